@@ -1,0 +1,222 @@
+"""The shard sample schema (DESIGN.md section 4): one WebDataset sample per clip.
+
+`encode_sample` turns arrays into the bytes members `webdataset.TarWriter.write` stores;
+`decode_sample` turns a raw sample read back by webdataset into checked numpy arrays, raising
+`SampleError` (naming shard, key, member and the problem) so that a loader can skip and count
+bad samples instead of crashing a run.
+
+Videos are mp4 (`mp4v`, through OpenCV/FFmpeg). The codec is lossy and crops odd sizes, so
+frame height and width must be even, and the mask is stored as 0/255 grey frames and
+re-binarised at 0.5 on decode.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+
+import cv2
+import numpy as np
+
+KEY = "__key__"
+URL = "__url__"
+VIDEO = "video.mp4"
+MASK = "mask.mp4"
+MOTION = "motion.npy"
+OBJECTS = "objects.npy"
+EMBODIMENT = "embodiment.png"
+META = "meta.json"
+MEMBERS = (VIDEO, MASK, MOTION, OBJECTS, EMBODIMENT, META)
+
+MOTION_DIM = 10  # position 3, rotation 6-D 6, grip 1
+OBJECT_DIM = 9  # position 3, rotation 6-D 6
+META_FIELDS = ("prompt", "task", "embodiment", "fps", "source", "episode", "intrinsics", "frame_indices")
+
+
+class SampleError(Exception):
+    """A sample that cannot be used; `url`, `key` and `member` say where it is."""
+
+    def __init__(self, *, url: str | None, key: str | None, member: str | None, problem: str):
+        self.url, self.key, self.member, self.problem = url, key, member, problem
+        super().__init__(f"shard {url or '<unknown>'}: key {key!r}: member {member or '-'}: {problem}")
+
+
+def check_key(key: str) -> None:
+    """Reject keys that do not survive a TarWriter -> WebDataset round trip.
+
+    webdataset names members `<key>.<member>` and splits the file name back at the first dot after
+    the last "/", so the last path component of a key must have no dot; "/" itself is fine (it
+    becomes a directory inside the tar and is kept in the key on reading).
+    """
+    parts = key.split("/")
+    if not key or key.startswith("__") or any(p in ("", ".", "..") for p in parts) or "." in parts[-1]:
+        raise ValueError(f"key {key!r} does not round-trip through webdataset (empty part, '..', "
+                         "leading '__' or a dot in its last component)")
+
+
+def encode_sample(
+    *,
+    key: str,
+    video: np.ndarray,
+    mask: np.ndarray,
+    motion: np.ndarray,
+    objects: np.ndarray,
+    embodiment_image: np.ndarray,
+    meta: dict,
+) -> dict:
+    """Arrays -> {member: bytes} for `TarWriter.write`; deterministic bytes for identical input.
+
+    video uint8 [F, H, W, 3] RGB, mask bool/0-1 [F, H, W], motion [F, hands, 10],
+    objects [F, objects, 9], embodiment_image uint8 [h, w, 3] RGB, meta a JSON-able dict.
+    """
+    check_key(key)
+    problem = _shape_problem(video=video, mask=mask, motion=motion, objects=objects, meta=meta)
+    if problem:
+        raise ValueError(f"key {key!r}: {problem[0]}: {problem[1]}")
+    if video.dtype != np.uint8:
+        raise ValueError(f"key {key!r}: video must be uint8, got {video.dtype}")
+    if video.shape[1] % 2 or video.shape[2] % 2:
+        raise ValueError(f"key {key!r}: mp4 needs even frame sizes, got {video.shape[1:3]}")
+    mask_frames = np.repeat((np.asarray(mask) > 0.5).astype(np.uint8)[..., None] * 255, 3, axis=-1)
+    fps = float(meta["fps"])
+    return {
+        KEY: key,
+        VIDEO: _encode_mp4(video, fps=fps),
+        MASK: _encode_mp4(mask_frames, fps=fps),
+        MOTION: _encode_npy(motion),
+        OBJECTS: _encode_npy(objects),
+        EMBODIMENT: _encode_png(embodiment_image),
+        META: json.dumps(meta, sort_keys=True).encode("utf-8"),
+    }
+
+
+def decode_sample(raw: dict) -> dict:
+    """Raw webdataset sample (bytes per member) -> checked arrays, or `SampleError`.
+
+    Returns key, url, video uint8 [F, H, W, 3] RGB, mask bool [F, H, W], motion float32
+    [F, hands, 10], objects float32 [F, objects, 9], embodiment_image uint8 [h, w, 3] RGB, meta.
+    """
+    url, key = raw.get(URL), raw.get(KEY)
+
+    def fail(member, problem):
+        return SampleError(url=url, key=key, member=member, problem=problem)
+
+    for member in MEMBERS:
+        if member not in raw:
+            raise fail(member, f"missing member (sample has {sorted(k for k in raw if not k.startswith('__'))})")
+    try:
+        meta = json.loads(bytes(raw[META]).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise fail(META, f"undecodable JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise fail(META, f"expected a JSON object, got {type(meta).__name__}")
+    missing = [f for f in META_FIELDS if f not in meta]
+    if missing:
+        raise fail(META, f"missing fields {missing}")
+    video = _decode_mp4(raw[VIDEO])
+    if video is None:
+        raise fail(VIDEO, "undecodable video")
+    mask = _decode_mp4(raw[MASK])
+    if mask is None:
+        raise fail(MASK, "undecodable video")
+    mask = mask.mean(axis=-1) > 127.5
+    motion = _decode_npy(raw[MOTION])
+    if motion is None:
+        raise fail(MOTION, "unreadable .npy")
+    objects = _decode_npy(raw[OBJECTS])
+    if objects is None:
+        raise fail(OBJECTS, "unreadable .npy")
+    image = cv2.imdecode(np.frombuffer(bytes(raw[EMBODIMENT]), np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise fail(EMBODIMENT, "undecodable image")
+    problem = _shape_problem(video=video, mask=mask, motion=motion, objects=objects, meta=meta)
+    if problem:
+        raise fail(*problem)
+    return {
+        "key": key,
+        "url": url,
+        "video": video,
+        "mask": mask,
+        "motion": motion.astype(np.float32, copy=False),
+        "objects": objects.astype(np.float32, copy=False),
+        "embodiment_image": np.ascontiguousarray(image[..., ::-1]),
+        "meta": meta,
+    }
+
+
+def _shape_problem(*, video, mask, motion, objects, meta) -> tuple[str, str] | None:
+    """(member, what is wrong) for the first inconsistency between members, else None."""
+    if video.ndim != 4 or video.shape[-1] != 3 or video.shape[0] == 0:
+        return VIDEO, f"expected [F, H, W, 3] with F > 0, got {list(video.shape)}"
+    frames, height, width = video.shape[:3]
+    if mask.shape != (frames, height, width):
+        return MASK, f"shape {list(mask.shape)} does not match video [F, H, W] = {[frames, height, width]}"
+    for member, array, dim in ((MOTION, motion, MOTION_DIM), (OBJECTS, objects, OBJECT_DIM)):
+        if array.ndim != 3 or array.shape[-1] != dim:
+            return member, f"expected [F, n, {dim}], got {list(array.shape)}"
+        if array.shape[0] != frames:
+            return member, f"{array.shape[0]} frames, video has {frames}"
+        if not np.issubdtype(array.dtype, np.floating) or not np.isfinite(array).all():
+            return member, f"expected finite floats, got dtype {array.dtype}"
+    if motion.shape[1] == 0:
+        return MOTION, "no hands"
+    indices = meta.get("frame_indices")
+    if indices is not None and len(indices) != frames:
+        return META, f"frame_indices has {len(indices)} entries, video has {frames} frames"
+    return None
+
+
+def _encode_mp4(frames: np.ndarray, *, fps: float) -> bytes:
+    """uint8 [F, H, W, 3] RGB -> mp4v bytes, via a temporary file (OpenCV writes only to paths)."""
+    height, width = frames.shape[1:3]
+    with tempfile.TemporaryDirectory(prefix="xembody-mp4-") as tmp:
+        path = os.path.join(tmp, "clip.mp4")
+        writer = cv2.VideoWriter(path, cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+        if not writer.isOpened():
+            raise RuntimeError("OpenCV cannot open an mp4v writer (FFmpeg backend missing?)")
+        for frame in frames:
+            writer.write(np.ascontiguousarray(frame[..., ::-1]))
+        writer.release()
+        with open(path, "rb") as f:
+            return f.read()
+
+
+def _decode_mp4(data: bytes) -> np.ndarray | None:
+    """mp4 bytes -> uint8 [F, H, W, 3] RGB, or None when nothing decodes."""
+    with tempfile.TemporaryDirectory(prefix="xembody-mp4-") as tmp:
+        path = os.path.join(tmp, "clip.mp4")
+        with open(path, "wb") as f:
+            f.write(data)
+        capture = cv2.VideoCapture(path, cv2.CAP_FFMPEG)
+        frames = []
+        while capture.isOpened():
+            ok, frame = capture.read()
+            if not ok:
+                break
+            frames.append(frame[..., ::-1])
+        capture.release()
+    return np.stack(frames) if frames else None
+
+
+def _encode_npy(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, np.ascontiguousarray(array, dtype=np.float32), allow_pickle=False)
+    return buffer.getvalue()
+
+
+def _decode_npy(data: bytes) -> np.ndarray | None:
+    try:
+        return np.load(io.BytesIO(bytes(data)), allow_pickle=False)
+    except (ValueError, OSError, EOFError):
+        return None
+
+
+def _encode_png(image: np.ndarray) -> bytes:
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
+        raise ValueError(f"embodiment image must be uint8 [h, w, 3], got {image.dtype} {list(image.shape)}")
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return png.tobytes()

@@ -1,0 +1,64 @@
+"""CLUB variational estimator q(z_emb | z_task) (paper, appendix "CLUB Variational Model Details").
+
+Trained by its own optimizer on detached embeddings (`learning_loss`); the main model minimises
+`bound`, whose gradient reaches the encoders but never the estimator (DESIGN.md section 3).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.func import functional_call
+
+from train.losses import club_bound, club_learning_loss
+
+
+def _mlp(in_dim: int, hidden_dim: int, out_dim: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden_dim),
+        nn.GELU(),
+        nn.Linear(hidden_dim, hidden_dim),
+        nn.GELU(),
+        nn.Linear(hidden_dim, out_dim),
+    )
+
+
+class CLUBEstimator(nn.Module):
+    """Gaussian q(y | x) = N(mu(x), exp(logvar(x))) with x = z_task, y = z_emb.
+
+    Two separate heads, each three linear layers with GELU in between (Linear-GELU-Linear-GELU-
+    Linear); the log-variance head ends in Tanh, so logvar is in (-1, 1). Separate heads follow
+    the CLUB reference (`p_mu`, `p_logvar`) and read the paper's "three linear layers with GELU"
+    as the depth of each head. Not part of the main model: it has its own AdamW and is replicated
+    (not sharded) across ranks.
+    """
+
+    def __init__(self, *, x_dim: int, y_dim: int, hidden_dim: int = 128):
+        super().__init__()
+        self.mu = _mlp(x_dim, hidden_dim, y_dim)
+        self.logvar = nn.Sequential(_mlp(x_dim, hidden_dim, y_dim), nn.Tanh())
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x [N, x_dim] -> (mu, logvar), each [N, y_dim], in the estimator's dtype."""
+        x = x.to(self.mu[0].weight.dtype)
+        return self.mu(x), self.logvar(x)
+
+    def learning_loss(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Negative log-likelihood of the true pairs; trains the estimator only.
+
+        x and y are detached here as well: maximising the likelihood w.r.t. the encoders would
+        push them towards more, not less, mutual information.
+        """
+        mu, logvar = self(x.detach())
+        return club_learning_loss(mu, logvar, y.detach())
+
+    def bound(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """All-pairs CLUB upper bound on I(x; y); gradients reach x and y, never the estimator.
+
+        The forward runs through `functional_call` with detached copies of the parameters, so the
+        main model's backward leaves every `.grad` of the estimator untouched (None if never set),
+        and the estimator's optimizer only ever sees `learning_loss` gradients.
+        """
+        params = {name: p.detach() for name, p in self.named_parameters()}
+        mu, logvar = functional_call(self, params, (x,))
+        return club_bound(mu, logvar, y)

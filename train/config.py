@@ -1,0 +1,125 @@
+"""The run configuration: dataclass defaults <- YAML (`--config FILE`) <- `dotted.key=value` overrides.
+
+Each field's help text is its documentation (`python train/main.py --help` lists them). Loading
+and type checking live in `train/config_io.py`; this file is only the schema.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from train.config_io import doc
+from train.presets import PRESETS
+
+
+@dataclass(kw_only=True)
+class ModelConfig:
+    preset: Literal["tiny", "wan2.1-vace-1.3b"] = doc("tiny", "model dimensions: 'tiny' (built in code) or the real 1.3B")
+    pretrained: str | None = doc(
+        None, "diffusers Wan2.1-VACE directory (transformer/, vae/, text_encoder/, tokenizer/); none = tiny preset"
+    )
+    image_encoder: str | None = doc(None, "CLIPVisionModel directory (with its image processor); required with pretrained")
+    seed: int = doc(0, "seed of the tiny preset's random weights")
+    embed_dim: int = doc(64, "width of the task/embodiment encoders and of z_task, z_emb (paper: 64)")
+    encoder_heads: int = doc(4, "attention heads of the encoders' self-attention layer")
+    num_cond_tokens: int = doc(4, "tokens per embedding fed to the adapter's decoupled cross-attention")
+    vace_scale: float = doc(1.0, "scale of the adapter hints added to the DiT blocks (paper: 1.0)")
+    max_text_len: int | None = doc(None, "UMT5 prompt length; none = 512 (real) or 16 (tiny)")
+    backbone_dtype: Literal["float32", "bfloat16"] = doc("float32", "dtype of the frozen backbone and encoders")
+    gradient_checkpointing: bool = doc(False, "recompute each block in backward (activation checkpointing)")
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            raise ValueError(f"model.preset: {self.preset!r} is not one of {PRESETS}")
+        if self.pretrained and not self.image_encoder:
+            raise ValueError("model.image_encoder: required when model.pretrained is set (a CLIPVisionModel directory)")
+        if self.embed_dim % self.encoder_heads:
+            raise ValueError(f"model.embed_dim: {self.embed_dim} is not divisible by encoder_heads={self.encoder_heads}")
+
+
+@dataclass(kw_only=True)
+class DataConfig:
+    shards: str = doc("runs/demo-data", "shard directory, glob or brace pattern of WebDataset tars")
+    batch_size: int = doc(4, "clips per step on each process")
+    shuffle: bool = doc(True, "shuffle shard order and samples (seeded by train.seed and the epoch)")
+    num_frames: int = doc(17, "frames per clip; must be 4k+1 for the Wan VAE (paper: 81)")
+    height: int = doc(64, "clip height in pixels; a multiple of 16 (paper: 480)")
+    width: int = doc(64, "clip width in pixels; a multiple of 16 (paper: 832)")
+
+    def __post_init__(self):
+        if self.batch_size < 1:
+            raise ValueError(f"data.batch_size: must be >= 1, got {self.batch_size}")
+        if (self.num_frames - 1) % 4:
+            raise ValueError(f"data.num_frames: {self.num_frames} is not 4k+1 (the VAE compresses time by 4)")
+        for name in ("height", "width"):
+            if getattr(self, name) % 16:
+                raise ValueError(f"data.{name}: {getattr(self, name)} is not a multiple of 16 (VAE 8x, patch 2x)")
+
+
+@dataclass(kw_only=True)
+class LossConfig:
+    lambda_dis: float = doc(1.0, "weight of L_disentangle, the CLUB bound (paper: 1.0; 0 = ablation)")
+    lambda_task: float = doc(0.5, "weight of L_task_contrast (paper: 0.5)")
+    lambda_emb: float = doc(0.5, "weight of L_emb_contrast (paper: 0.5)")
+    temperature: float = doc(0.1, "SupCon temperature of both contrastive losses")
+    sigma_shift: float = doc(5.0, "Wan's timestep shift of the sampled sigmas (5.0 at 480p)")
+    sigma_density: Literal["uniform", "logit_normal"] = doc("uniform", "density of sigma before the shift")
+    logit_mean: float = doc(0.0, "mean of the logit-normal density")
+    logit_std: float = doc(1.0, "std of the logit-normal density")
+
+
+@dataclass(kw_only=True)
+class ClubConfig:
+    lr: float = doc(1e-4, "AdamW learning rate of the CLUB estimator (paper: 1e-4)")
+    weight_decay: float = doc(0.0, "AdamW weight decay of the estimator")
+    hidden_dim: int = doc(128, "hidden width of the estimator's mean and log-variance heads")
+    main_every: int = doc(10, "the main model gets lambda_dis * L_disentangle every this many steps (paper: 10)")
+    warmup_steps: int = doc(0, "linear warm-up of the estimator's learning rate")
+
+    def __post_init__(self):
+        if self.main_every < 1:
+            raise ValueError(f"club.main_every: must be >= 1, got {self.main_every}")
+
+
+@dataclass(kw_only=True)
+class OptimConfig:
+    lr: float = doc(1e-5, "AdamW learning rate of encoders and adapter (paper: 1e-5)")
+    weight_decay: float = doc(0.01, "AdamW weight decay")
+    betas: tuple[float, float] = doc((0.9, 0.999), "AdamW betas")
+    warmup_steps: int = doc(0, "linear learning-rate warm-up")
+    schedule: Literal["constant", "cosine"] = doc("constant", "learning-rate schedule after warm-up")
+    grad_clip: float = doc(1.0, "clip the global gradient norm; 0 = off")
+
+
+@dataclass(kw_only=True)
+class TrainRunConfig:
+    name: str = doc("demo", "run name; the run directory is output_dir or runs/<name>")
+    output_dir: str | None = doc(None, "run directory (config, metrics, export); none = runs/<name>")
+    max_steps: int = doc(40, "optimizer steps to run")
+    seed: int = doc(0, "seed of data order, noise and sigma sampling")
+    device: Literal["auto", "cpu", "cuda"] = doc("auto", "where to train; auto = cuda when available")
+    log_every: int = doc(5, "print and record metrics every this many steps")
+    max_nonfinite: int = doc(3, "stop after this many consecutive steps with a non-finite loss or gradient")
+
+    def __post_init__(self):
+        if self.max_steps < 1:
+            raise ValueError(f"train.max_steps: must be >= 1, got {self.max_steps}")
+
+
+@dataclass(kw_only=True)
+class WandbConfig:
+    mode: Literal["disabled", "offline", "online"] = doc("disabled", "wandb mode; the API key is read from WANDB_API_KEY only")
+    project: str = doc("xembody", "wandb project")
+    entity: str | None = doc(None, "wandb entity (team)")
+
+
+@dataclass(kw_only=True)
+class Config:
+    model: ModelConfig = doc(factory=ModelConfig, help="models and dimensions")
+    data: DataConfig = doc(factory=DataConfig, help="training data")
+    loss: LossConfig = doc(factory=LossConfig, help="objective")
+    club: ClubConfig = doc(factory=ClubConfig, help="CLUB estimator and its schedule")
+    optim: OptimConfig = doc(factory=OptimConfig, help="main optimizer")
+    train: TrainRunConfig = doc(factory=TrainRunConfig, help="the run")
+    wandb: WandbConfig = doc(factory=WandbConfig, help="experiment tracking")

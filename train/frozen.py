@@ -1,0 +1,193 @@
+"""The frozen models and what they compute: prompt features, CLIP patch features, video latents, VACE context.
+
+Everything here runs under `torch.no_grad()` and follows the published recipes, so that the
+backbone sees inputs the way it was trained to see them:
+- prompts: UMT5 last hidden state, cut to each prompt's length and zero-padded to `max_text_len`
+  (diffusers' `WanPipeline._get_t5_prompt_embeds`);
+- images: CLIP vision tower, penultimate hidden state (Wan I2V), after the CLIP image processor;
+- video: `AutoencoderKLWan` posterior mode, normalised per channel with the VAE config's
+  `latents_mean` / `latents_std` (diffusers' `WanVACEPipeline.prepare_video_latents`);
+- VACE context: inactive = video * (1 - m), reactive = video * m, each VAE-encoded and
+  normalised, mask binarised at 0.5, pixel-unshuffled 8x8 to 64 channels and resampled
+  (nearest-exact) to the latent frame count: 96 channels (`prepare_masks`). The conditioning
+  video has the agent removed (pixels set to 0, i.e. mid-grey), so the agent region is what the
+  model must redraw.
+"""
+
+from __future__ import annotations
+
+import html
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from diffusers import AutoencoderKLWan, WanVACETransformer3DModel
+from transformers import AutoTokenizer, CLIPImageProcessor, CLIPVisionModel, UMT5EncoderModel
+
+from train import presets
+
+
+def _clean_prompt(text: str) -> str:
+    # diffusers' prompt_clean without the ftfy dependency: unescape HTML, collapse whitespace.
+    return re.sub(r"\s+", " ", html.unescape(html.unescape(text))).strip()
+
+
+@dataclass
+class FrozenModels:
+    """The frozen encoders a training step needs besides the backbone."""
+
+    vae: AutoencoderKLWan
+    text_encoder: UMT5EncoderModel
+    tokenizer: object
+    image_encoder: CLIPVisionModel
+    image_processor: CLIPImageProcessor
+    max_text_len: int
+
+    def modules(self) -> dict[str, torch.nn.Module]:
+        return {"vae": self.vae, "text_encoder": self.text_encoder, "image_encoder": self.image_encoder}
+
+    def to(self, device=None, dtype=None) -> "FrozenModels":
+        for module in self.modules().values():
+            module.to(device=device, dtype=dtype)
+        return self
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.vae.parameters()).device
+
+    @property
+    def latent_stride(self) -> tuple[int, int]:
+        """(temporal, spatial) compression of the VAE."""
+        return 2 ** sum(self.vae.temperal_downsample), 2 ** len(self.vae.temperal_downsample)
+
+    @torch.no_grad()
+    def encode_text(self, prompts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (features [B, L, text_dim] zero beyond each prompt, mask [B, L] bool)."""
+        tokens = self.tokenizer(
+            [_clean_prompt(p) for p in prompts],
+            padding="max_length",
+            max_length=self.max_text_len,
+            truncation=True,
+            add_special_tokens=True,
+            return_attention_mask=True,
+            return_tensors="pt",
+        )
+        device = self.text_encoder.device
+        ids, mask = tokens.input_ids.to(device), tokens.attention_mask.to(device)
+        hidden = self.text_encoder(ids, mask).last_hidden_state
+        keep = mask.bool()
+        return hidden * keep.unsqueeze(-1).to(hidden.dtype), keep
+
+    @torch.no_grad()
+    def encode_image(self, images_bhwc: torch.Tensor) -> torch.Tensor:
+        """uint8 [B, h, w, 3] end-effector images -> CLIP patch features [B, N, D] (penultimate layer)."""
+        pixels = self.image_processor(images=list(images_bhwc.cpu().numpy()), return_tensors="pt").pixel_values
+        pixels = pixels.to(self.image_encoder.device, self.image_encoder.dtype)
+        return self.image_encoder(pixel_values=pixels, output_hidden_states=True).hidden_states[-2]
+
+    def _latent_norm(self, device) -> tuple[torch.Tensor, torch.Tensor]:
+        shape = (1, self.vae.config.z_dim, 1, 1, 1)
+        mean = torch.tensor(self.vae.config.latents_mean, device=device, dtype=torch.float32).view(shape)
+        inv_std = 1.0 / torch.tensor(self.vae.config.latents_std, device=device, dtype=torch.float32).view(shape)
+        return mean, inv_std
+
+    @torch.no_grad()
+    def encode_video(self, video_bcthw: torch.Tensor) -> torch.Tensor:
+        """Video in [-1, 1] -> normalised latents [B, 16, (T+3)//4, H/8, W/8] (float32)."""
+        mean, inv_std = self._latent_norm(video_bcthw.device)
+        latents = self.vae.encode(video_bcthw.to(self.vae.dtype)).latent_dist.mode()
+        return (latents.float() - mean) * inv_std
+
+    @torch.no_grad()
+    def vace_context(self, video_bcthw: torch.Tensor, mask_b1thw: torch.Tensor) -> torch.Tensor:
+        """VACE context [B, 96, T', H', W'] from a conditioning video in [-1, 1] and an agent mask."""
+        mask = (mask_b1thw > 0.5).to(video_bcthw.dtype)
+        inactive = self.encode_video(video_bcthw * (1 - mask))
+        reactive = self.encode_video(video_bcthw * mask)
+        return torch.cat([inactive, reactive, self.mask_latents(mask_b1thw)], dim=1)
+
+    @torch.no_grad()
+    def features(self, batch: dict, *, device: torch.device) -> dict[str, torch.Tensor]:
+        """A raw batch (data/reader.py's format) -> what the conditioned model reads.
+
+        latents [B,16,T',H',W'] (the reconstruction target), vace_context [B,96,T',H',W'],
+        text_features [B,L,D] + text_mask [B,L], image_features [B,N,D'], motion, objects."""
+        dtype = self.vae.dtype
+        video = batch["video"].to(device, dtype)
+        mask = batch["mask"].to(device, dtype)
+        text_features, text_mask = self.encode_text(batch["prompt"])
+        return dict(
+            latents=self.encode_video(video),
+            vace_context=self.vace_context(conditioning_video(video, mask), mask),
+            text_features=text_features,
+            text_mask=text_mask,
+            image_features=self.encode_image(batch["embodiment_image"]),
+            motion=batch["motion"].to(device),
+            objects=batch["objects"].to(device),
+        )
+
+    def mask_latents(self, mask_b1thw: torch.Tensor) -> torch.Tensor:
+        """Binary mask [B, 1, T, H, W] -> [B, s*s, T', H/s, W/s]: 8x8 pixel-unshuffle, nearest-exact in time."""
+        t_stride, s = self.latent_stride
+        b, _, t, h, w = mask_b1thw.shape
+        mask = (mask_b1thw[:, 0] > 0.5).float().view(b, t, h // s, s, w // s, s)
+        mask = mask.permute(0, 3, 5, 1, 2, 4).reshape(b, s * s, t, h // s, w // s)
+        return F.interpolate(mask, size=((t + t_stride - 1) // t_stride, h // s, w // s), mode="nearest-exact")
+
+
+def conditioning_video(video_bcthw: torch.Tensor, mask_b1thw: torch.Tensor) -> torch.Tensor:
+    """The source clip with the agent removed (set to 0 = mid-grey in [-1, 1]): what VACE is asked to edit."""
+    return video_bcthw * (mask_b1thw <= 0.5).to(video_bcthw.dtype)
+
+
+def _require_dir(path: str | Path, what: str) -> Path:
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"{what}: {path} is not a directory")
+    return path
+
+
+def load_pretrained(
+    *, pretrained: str | Path, image_encoder: str | Path, max_text_len: int
+) -> tuple[WanVACETransformer3DModel, FrozenModels]:
+    """Load a diffusers Wan2.1-VACE directory (transformer/, vae/, text_encoder/, tokenizer/) and a
+    CLIPVisionModel directory with the real classes. Everything comes back in float32 on CPU; the
+    caller copies what it trains before casting the frozen parts down."""
+    root = _require_dir(pretrained, "model.pretrained")
+    for sub in ("transformer", "vae", "text_encoder", "tokenizer"):
+        _require_dir(root / sub, f"model.pretrained ({sub}/ missing)")
+    clip_dir = _require_dir(image_encoder, "model.image_encoder")
+    kw = dict(torch_dtype=torch.float32)
+    transformer = WanVACETransformer3DModel.from_pretrained(root, subfolder="transformer", **kw)
+    frozen = FrozenModels(
+        vae=AutoencoderKLWan.from_pretrained(root, subfolder="vae", **kw).eval(),
+        text_encoder=UMT5EncoderModel.from_pretrained(root / "text_encoder", **kw).eval(),
+        tokenizer=AutoTokenizer.from_pretrained(root / "tokenizer"),
+        image_encoder=CLIPVisionModel.from_pretrained(clip_dir, **kw).eval(),
+        image_processor=CLIPImageProcessor.from_pretrained(clip_dir),
+        max_text_len=max_text_len,
+    )
+    return transformer.eval(), frozen
+
+
+def build_frozen(
+    *, preset: str, pretrained: str | None, image_encoder: str | None, max_text_len: int | None, seed: int
+) -> tuple[WanVACETransformer3DModel, FrozenModels]:
+    """The backbone and frozen encoders for a model config: from paths when given, else the tiny preset."""
+    if pretrained:
+        if not image_encoder:
+            raise ValueError("model.image_encoder: a CLIPVisionModel directory is required with model.pretrained")
+        default_len = presets.REAL_MAX_TEXT_LEN if preset == presets.REAL_PRESET else presets.TINY_MAX_TEXT_LEN
+        return load_pretrained(pretrained=pretrained, image_encoder=image_encoder, max_text_len=max_text_len or default_len)
+    if preset != presets.TINY_PRESET:
+        raise ValueError(f"model.pretrained: preset {preset!r} has no built-in weights; give the Wan2.1-VACE directory")
+    parts = presets.tiny_components(seed=seed)
+    transformer = parts.pop("transformer")
+    return transformer, FrozenModels(**parts, max_text_len=max_text_len or presets.TINY_MAX_TEXT_LEN)
+
+
+def freeze(module: torch.nn.Module) -> torch.nn.Module:
+    module.requires_grad_(False)
+    return module.eval()

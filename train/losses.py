@@ -1,0 +1,141 @@
+"""Training objectives (DESIGN.md section 3): flow matching, the CLUB bound, SupCon.
+
+Pure functions of tensors; no module state. Everything reduces to a float32 scalar.
+
+Flow matching follows Wan / diffusers' `FlowMatchEulerDiscreteScheduler` so that the frozen
+pretrained weights keep their meaning: sigma in (0, 1), x_sigma = (1 - sigma) x0 + sigma noise,
+timestep = 1000 sigma, velocity target = noise - x0. (The paper's t = 1 - sigma, v = x1 - x0 is
+the same loss.)
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+# Sigmas are kept in [_SIGMA_EPS, 1 - _SIGMA_EPS]: sigma = 0 or 1 would be a clean or pure-noise
+# input the scheduler never feeds the model. 1 - 1e-6 is still representable in float32.
+_SIGMA_EPS = 1e-6
+
+
+def shift_sigmas(sigmas: torch.Tensor, *, shift: float) -> torch.Tensor:
+    """Wan / SD3 timestep shift, sigma' = shift * sigma / (1 + (shift - 1) * sigma).
+
+    The formula `FlowMatchEulerDiscreteScheduler` applies to its sigmas when
+    `use_dynamic_shifting` is off; shift > 1 moves mass towards high noise (Wan uses 5.0 at 480p).
+    """
+    return shift * sigmas / (1 + (shift - 1) * sigmas)
+
+
+def sample_sigmas(
+    batch_size: int,
+    *,
+    shift: float = 5.0,
+    density: str = "uniform",
+    logit_mean: float = 0.0,
+    logit_std: float = 1.0,
+    generator: torch.Generator | None = None,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """Draw training sigmas, float32 [batch_size], strictly inside (0, 1).
+
+    u ~ U(0, 1) ("uniform") or u = sigmoid(N(logit_mean, logit_std^2)) ("logit_normal", SD3's
+    density, as in diffusers' `compute_density_for_timestep_sampling`), then `shift_sigmas`.
+    Continuous, not snapped to the scheduler's 1000-step grid.
+    """
+    if device is None and generator is not None:
+        device = generator.device
+    if density == "uniform":
+        u = torch.rand(batch_size, generator=generator, device=device, dtype=torch.float64)
+    elif density == "logit_normal":
+        z = torch.randn(batch_size, generator=generator, device=device, dtype=torch.float64)
+        u = torch.sigmoid(z * logit_std + logit_mean)
+    else:
+        raise ValueError(f"density must be 'uniform' or 'logit_normal', got {density!r}")
+    # float64 until the clamp, so that the bound survives the cast to float32.
+    sigmas = shift_sigmas(u, shift=shift).clamp(_SIGMA_EPS, 1 - _SIGMA_EPS)
+    return sigmas.to(torch.float32)
+
+
+def _per_sample(sigmas: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    return sigmas.reshape(-1, *([1] * (like.ndim - 1)))
+
+
+def add_noise(latents: torch.Tensor, noise: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
+    """x_sigma = (1 - sigma) * latents + sigma * noise, one sigma per sample ([B, C, T, H, W]).
+
+    Same as the scheduler's `scale_noise`. Mixed in float32 (sigmas are float32; bf16 would
+    round 1 - sigma), returned in the latents' dtype for the model.
+    """
+    s = _per_sample(sigmas.float(), latents)
+    return ((1 - s) * latents + s * noise).to(latents.dtype)
+
+
+def flow_matching_target(latents: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    """Velocity d x_sigma / d sigma = noise - latents (what Wan's transformer predicts)."""
+    return noise - latents
+
+
+def flow_matching_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over every element, in float32 whatever the model's dtype."""
+    return F.mse_loss(pred.float(), target.float())
+
+
+def club_bound(mu: torch.Tensor, logvar: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """All-pairs CLUB upper bound on I(x; y) (Cheng et al. 2020, eq. for I_CLUB).
+
+    With q(y | x_i) = N(mu_i, exp(logvar_i)) and rows [N, D]:
+        pos_i = -sum_d (mu_i - y_i)^2 / (2 exp(logvar_i))
+        neg_i = -sum_d mean_j (y_j - mu_i)^2 / (2 exp(logvar_i))      (j over all N, i included)
+        bound = mean_i (pos_i - neg_i)
+    The log-variance and 2*pi terms of log q cancel between pos and neg. The mean over j is taken
+    in O(N D) via mean_j (y_j - mu_i)^2 = var(y) + (mean(y) - mu_i)^2 (population variance), an
+    exact identity with no [N, N, D] tensor and no E[y^2] - E[y]^2 cancellation.
+    """
+    mu, logvar, y = mu.float(), logvar.float(), y.float()
+    inv_var = torch.exp(-logvar)
+    y_mean = y.mean(dim=0, keepdim=True)
+    y_var = (y - y_mean).pow(2).mean(dim=0, keepdim=True)
+    pos = -((mu - y).pow(2) * inv_var).sum(dim=1) / 2
+    neg = -((y_var + (y_mean - mu).pow(2)) * inv_var).sum(dim=1) / 2
+    return (pos - neg).mean()
+
+
+def club_learning_loss(mu: torch.Tensor, logvar: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Negative log-likelihood of the true pairs under q(y | x) = N(mu, exp(logvar)).
+
+    mean_i sum_d [(mu - y)^2 / exp(logvar) + logvar] / 2; the constant D/2 * log(2 pi) is dropped
+    (it has no gradient). The CLUB reference's `learning_loss` is the same without the 1/2.
+    """
+    mu, logvar, y = mu.float(), logvar.float(), y.float()
+    return (((mu - y).pow(2) * torch.exp(-logvar) + logvar).sum(dim=1) / 2).mean()
+
+
+def supcon_loss(features: torch.Tensor, labels: torch.Tensor, *, temperature: float = 0.1) -> torch.Tensor:
+    """Supervised contrastive loss, SupCon's L_out (Khosla et al. 2020), on [N, D] features.
+
+    For anchor i with positives P(i) = {p != i : labels[p] == labels[i]}:
+        l_i = -1/|P(i)| sum_{p in P(i)} log( exp(s_ip / T) / sum_{a != i} exp(s_ia / T) )
+    with s the cosine similarity of L2-normalised features. The loss is the mean of l_i over
+    anchors with |P(i)| > 0 (HobbitLong's code counts the others as 0 in the mean; we leave them
+    out). If no anchor has a positive the result is a zero that still depends on `features`.
+    Features gathered from several ranks are just a bigger N. The log-sum-exp subtracts the row
+    max internally, which is the reference's stabilisation.
+    """
+    labels = torch.as_tensor(labels, device=features.device).reshape(-1)
+    n = features.shape[0]
+    if labels.shape[0] != n:
+        raise ValueError(f"{n} features but {labels.shape[0]} labels")
+    # Under bf16 autocast the matmul would round cosines by ~4e-3, i.e. ~4e-2 in logits at T = 0.1.
+    with torch.autocast(device_type=features.device.type, enabled=False):
+        z = F.normalize(features.float(), dim=1)
+        logits = z @ z.T / temperature
+    self_mask = torch.eye(n, dtype=torch.bool, device=features.device)
+    log_prob = logits - torch.logsumexp(logits.masked_fill(self_mask, float("-inf")), dim=1, keepdim=True)
+    positives = (labels[:, None] == labels[None, :]) & ~self_mask
+    num_pos = positives.sum(dim=1)
+    has_pos = num_pos > 0
+    if not has_pos.any():
+        return features.float().sum() * 0.0
+    mean_log_prob_pos = torch.where(positives, log_prob, 0.0).sum(dim=1)[has_pos] / num_pos[has_pos]
+    return -mean_log_prob_pos.mean()

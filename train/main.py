@@ -1,0 +1,34 @@
+"""Entry point: `python train/main.py --config FILE [dotted.key=value ...]`, or the same under `accelerate launch`.
+
+    train/config.py    what can be set (defaults, help)     train/trainer.py   the loop
+    train/model.py     the conditioned Wan2.1-VACE model    train/losses.py    FM, CLUB, SupCon
+    data/reader.py     shards -> batches                    checkpoints/       export format
+"""
+
+from __future__ import annotations
+
+import sys
+
+from train.config import Config
+from train.config_io import field_help, run_cli
+from train.trainer import TrainingError, train
+
+
+def _run(cfg: Config) -> None:
+    result = train(cfg)
+    print(f"run directory: {result.run_dir}")
+    print(f"exported weights: {result.export_dir}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if "-h" in argv or "--help" in argv:
+        print(__doc__)
+        for key, text in field_help(Config).items():
+            print(f"  {key:32s} {text}")
+        return
+    run_cli(Config, argv, _run, user_errors=(FileNotFoundError, TrainingError))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,263 @@
+"""The conditioned model: frozen Wan2.1-VACE backbone + trainable adapter, encoders and condition tokens.
+
+Adapter = one `WanVACETransformerBlock` per VACE layer, copied from the pretrained VACE branch
+(with the VACE patch embedding), which it replaces: hint_i is added to the output of DiT block
+`vace_layers[i]`, scaled by `vace_scale`, exactly as in `WanVACETransformer3DModel.forward`.
+z_task and z_emb become `num_cond_tokens` tokens of model width each; every adapter block reads
+them through a decoupled cross-attention (IP-Adapter style; a `WanAttention` initialised from the
+block's text cross-attention) whose output is multiplied by a per-block gate initialised to zero.
+With zero gates the model is pretrained VACE, bit for bit (tests/test_model.py checks it).
+
+State-dict names: the copied parts keep diffusers' names (`vace_blocks.N.*`,
+`vace_patch_embedding.*`) so that they load into a plain `WanVACETransformer3DModel`; the new
+parts sit under `cond_attn.*`, `cond_tokens.*`, `task_encoder.*`, `embodiment_encoder.*`.
+The frozen backbone lives under `backbone.*` and is never part of an export.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+from diffusers import WanVACETransformer3DModel
+from diffusers.models.transformers.transformer_wan import WanAttention, WanAttnProcessor
+from diffusers.models.transformers.transformer_wan_vace import WanVACETransformerBlock
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+from train.encoders import EmbodimentEncoder, TaskEncoder
+
+TRAINABLE_PREFIXES = ("vace_patch_embedding.", "vace_blocks.", "cond_attn.", "cond_tokens.", "task_encoder.", "embodiment_encoder.")
+
+
+class DecoupledCrossAttention(nn.Module):
+    """A second cross-attention to the condition tokens, scaled by a gate that starts at zero."""
+
+    def __init__(self, text_attn: WanAttention):
+        super().__init__()
+        self.attn = WanAttention(
+            dim=text_attn.to_out[0].out_features,
+            heads=text_attn.heads,
+            dim_head=text_attn.inner_dim // text_attn.heads,
+            eps=text_attn.norm_q.eps,
+            processor=WanAttnProcessor(),
+            is_cross_attention=True,
+        )
+        self.attn.load_state_dict(text_attn.state_dict())
+        self.gate = nn.Parameter(torch.zeros(1))
+
+    def forward(self, hidden_states: torch.Tensor, cond_tokens: torch.Tensor) -> torch.Tensor:
+        return self.gate * self.attn(hidden_states, cond_tokens, None, None)
+
+
+class ConditionTokens(nn.Module):
+    """(z_task [B, E], z_emb [B, E]) -> [B, 2K, dim]: K tokens from each embedding."""
+
+    def __init__(self, *, embed_dim: int, dim: int, num_tokens: int):
+        super().__init__()
+        self.task = nn.Linear(embed_dim, num_tokens * dim)
+        self.emb = nn.Linear(embed_dim, num_tokens * dim)
+        self.norm = nn.LayerNorm(dim)
+        self.num_tokens, self.dim = num_tokens, dim
+
+    def forward(self, z_task: torch.Tensor, z_emb: torch.Tensor) -> torch.Tensor:
+        b = z_task.shape[0]
+        tokens = torch.cat(
+            [self.task(z_task).view(b, self.num_tokens, self.dim), self.emb(z_emb).view(b, self.num_tokens, self.dim)],
+            dim=1,
+        )
+        return self.norm(tokens)
+
+
+def adapter_block_forward(
+    block: WanVACETransformerBlock,
+    cond_attn: DecoupledCrossAttention,
+    hidden_states: torch.Tensor,
+    encoder_hidden_states: torch.Tensor,
+    control_hidden_states: torch.Tensor,
+    temb: torch.Tensor,
+    rotary_emb: torch.Tensor,
+    cond_tokens: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """`WanVACETransformerBlock.forward`, op for op, plus the gated decoupled cross-attention."""
+    if block.proj_in is not None:
+        control_hidden_states = block.proj_in(control_hidden_states)
+        control_hidden_states = control_hidden_states + hidden_states
+
+    shift_msa, scale_msa, gate_msa, c_shift_msa, c_scale_msa, c_gate_msa = (
+        block.scale_shift_table.to(temb.device) + temb.float()
+    ).chunk(6, dim=1)
+
+    norm_hidden_states = (block.norm1(control_hidden_states.float()) * (1 + scale_msa) + shift_msa).type_as(
+        control_hidden_states
+    )
+    attn_output = block.attn1(norm_hidden_states, None, None, rotary_emb)
+    control_hidden_states = (control_hidden_states.float() + attn_output * gate_msa).type_as(control_hidden_states)
+
+    norm_hidden_states = block.norm2(control_hidden_states.float()).type_as(control_hidden_states)
+    attn_output = block.attn2(norm_hidden_states, encoder_hidden_states, None, None)
+    control_hidden_states = control_hidden_states + attn_output
+    # The only addition to the VACE block: exactly zero while the gate is zero.
+    control_hidden_states = control_hidden_states + cond_attn(norm_hidden_states, cond_tokens).type_as(
+        control_hidden_states
+    )
+
+    norm_hidden_states = (block.norm3(control_hidden_states.float()) * (1 + c_scale_msa) + c_shift_msa).type_as(
+        control_hidden_states
+    )
+    ff_output = block.ffn(norm_hidden_states)
+    control_hidden_states = (control_hidden_states.float() + ff_output.float() * c_gate_msa).type_as(
+        control_hidden_states
+    )
+    return block.proj_out(control_hidden_states), control_hidden_states
+
+
+@dataclass
+class ModelOutput:
+    pred: torch.Tensor  # [B, 16, T', H', W'] flow-matching velocity (noise - latents)
+    z_task: torch.Tensor  # [B, E]
+    z_emb: torch.Tensor  # [B, E]
+
+
+class ConditionedVACE(nn.Module):
+    def __init__(
+        self,
+        backbone: WanVACETransformer3DModel,
+        *,
+        text_dim: int,
+        image_dim: int,
+        embed_dim: int = 64,
+        encoder_heads: int = 4,
+        num_cond_tokens: int = 4,
+        vace_scale: float = 1.0,
+    ):
+        super().__init__()
+        dim = backbone.config.num_attention_heads * backbone.config.attention_head_dim
+        self.vace_layers = list(backbone.config.vace_layers)
+        self.vace_scale = vace_scale
+        self.gradient_checkpointing = False
+
+        # Copy the VACE branch out of the backbone, then drop it there: the adapter replaces it.
+        self.vace_patch_embedding = copy.deepcopy(backbone.vace_patch_embedding).float()
+        self.vace_blocks = copy.deepcopy(backbone.vace_blocks).float()
+        del backbone.vace_blocks, backbone.vace_patch_embedding
+        self.backbone = backbone.requires_grad_(False).eval()
+
+        self.cond_attn = nn.ModuleList(DecoupledCrossAttention(block.attn2) for block in self.vace_blocks).float()
+        self.cond_tokens = ConditionTokens(embed_dim=embed_dim, dim=dim, num_tokens=num_cond_tokens)
+        self.task_encoder = TaskEncoder(text_dim=text_dim, width=embed_dim, num_heads=encoder_heads)
+        self.embodiment_encoder = EmbodimentEncoder(image_dim=image_dim, width=embed_dim, num_heads=encoder_heads)
+
+    def train(self, mode: bool = True) -> "ConditionedVACE":
+        super().train(mode)
+        self.backbone.eval()  # frozen: never in training mode
+        return self
+
+    def trainable_named_parameters(self) -> list[tuple[str, nn.Parameter]]:
+        return [(n, p) for n, p in self.named_parameters() if not n.startswith("backbone.")]
+
+    def trainable_state_dict(self) -> dict[str, torch.Tensor]:
+        return {k: v for k, v in self.state_dict().items() if k.startswith(TRAINABLE_PREFIXES)}
+
+    def encode(self, *, text_features, text_mask, motion, objects, image_features) -> tuple[torch.Tensor, torch.Tensor]:
+        z_task = self.task_encoder(
+            text_features=text_features.float(), text_mask=text_mask, motion=motion.float(), objects=objects.float()
+        )
+        return z_task, self.embodiment_encoder(image_features.float())
+
+    def _run(self, fn, *args):
+        if self.gradient_checkpointing and torch.is_grad_enabled():
+            return checkpoint(fn, *args, use_reentrant=False)
+        return fn(*args)
+
+    def denoise(
+        self,
+        *,
+        latents: torch.Tensor,
+        timestep: torch.Tensor,
+        text_features: torch.Tensor,
+        vace_context: torch.Tensor,
+        cond_tokens: torch.Tensor,
+        vace_scale: float | None = None,
+    ) -> torch.Tensor:
+        """`WanVACETransformer3DModel.forward` with the adapter in place of the VACE branch."""
+        bb = self.backbone
+        dtype = bb.patch_embedding.weight.dtype
+        scale = self.vace_scale if vace_scale is None else vace_scale
+        batch_size, _, num_frames, height, width = latents.shape
+        p_t, p_h, p_w = bb.config.patch_size
+
+        rotary_emb = bb.rope(latents)
+        hidden_states = bb.patch_embedding(latents.to(dtype)).flatten(2).transpose(1, 2)
+
+        control = self.vace_patch_embedding(vace_context.to(self.vace_patch_embedding.weight.dtype))
+        control = control.flatten(2).transpose(1, 2)
+        padding = control.new_zeros(batch_size, hidden_states.size(1) - control.size(1), control.size(2))
+        control = torch.cat([control, padding], dim=1)
+
+        temb, timestep_proj, encoder_hidden_states, _ = bb.condition_embedder(timestep, text_features.to(dtype), None)
+        timestep_proj = timestep_proj.unflatten(1, (6, -1))
+
+        hints = []
+        for block, cond_attn in zip(self.vace_blocks, self.cond_attn):
+            hint, control = self._run(
+                adapter_block_forward,
+                block,
+                cond_attn,
+                hidden_states,
+                encoder_hidden_states,
+                control,
+                timestep_proj,
+                rotary_emb,
+                cond_tokens,
+            )
+            hints.append(hint)
+
+        hints = iter(hints)
+        for i, block in enumerate(bb.blocks):
+            hidden_states = self._run(block, hidden_states, encoder_hidden_states, timestep_proj, rotary_emb)
+            if i in self.vace_layers:
+                hidden_states = hidden_states + (next(hints) * scale).to(hidden_states.dtype)
+
+        shift, shift_scale = (bb.scale_shift_table.to(temb.device) + temb.unsqueeze(1)).chunk(2, dim=1)
+        hidden_states = (bb.norm_out(hidden_states.float()) * (1 + shift_scale) + shift).type_as(hidden_states)
+        hidden_states = bb.proj_out(hidden_states)
+        hidden_states = hidden_states.reshape(
+            batch_size, num_frames // p_t, height // p_h, width // p_w, p_t, p_h, p_w, -1
+        )
+        return hidden_states.permute(0, 7, 1, 4, 2, 5, 3, 6).flatten(6, 7).flatten(4, 5).flatten(2, 3)
+
+    def forward(
+        self,
+        *,
+        latents: torch.Tensor,
+        timestep: torch.Tensor,
+        text_features: torch.Tensor,
+        text_mask: torch.Tensor,
+        vace_context: torch.Tensor,
+        motion: torch.Tensor,
+        objects: torch.Tensor,
+        image_features: torch.Tensor,
+        vace_scale: float | None = None,
+    ) -> ModelOutput:
+        z_task, z_emb = self.encode(
+            text_features=text_features,
+            text_mask=text_mask,
+            motion=motion,
+            objects=objects,
+            image_features=image_features,
+        )
+        pred = self.denoise(
+            latents=latents,
+            timestep=timestep,
+            text_features=text_features,
+            vace_context=vace_context,
+            cond_tokens=self.cond_tokens(z_task, z_emb),
+            vace_scale=vace_scale,
+        )
+        return ModelOutput(pred=pred, z_task=z_task, z_emb=z_emb)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
