@@ -1,0 +1,275 @@
+"""The conditioned model against the real Wan2.1-VACE classes.
+
+- with fresh (zero) gates it is the pretrained VACE model, bit for bit, in float32;
+- after one training step the frozen parts are bit-identical and every trainable parameter has a
+  finite gradient (the gates included);
+- the real loading path (a diffusers directory written by save_pretrained) gives an adapter whose
+  copied blocks equal the saved `vace_blocks`;
+- at the real dimensions (on the meta device) the backbone is 2.15B parameters with a 0.73B VACE branch.
+"""
+
+from __future__ import annotations
+
+import copy
+import shutil
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from train import presets
+from train.config import Config
+from train.frozen import build_frozen
+from train.model import ConditionedVACE, count_parameters
+from train.trainer import build_models, train_step
+
+
+def _model_inputs(backbone, *, batch=2, frames=2, size=8, text_len=presets.TINY_MAX_TEXT_LEN, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    c = backbone.config
+    return dict(
+        latents=torch.randn(batch, c.in_channels, frames, size, size, generator=g),
+        timestep=torch.tensor([999.0, 250.0][:batch]),
+        text_features=torch.randn(batch, text_len, c.text_dim, generator=g),
+        vace_context=torch.randn(batch, c.vace_in_channels, frames, size, size, generator=g),
+    )
+
+
+def _conditioned(backbone, frozen, **kw) -> ConditionedVACE:
+    return ConditionedVACE(
+        backbone,
+        text_dim=frozen.text_encoder.config.d_model,
+        image_dim=frozen.image_encoder.config.hidden_size,
+        **kw,
+    )
+
+
+def _encoder_inputs(frozen, *, batch=2, frames=5, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    text, mask = frozen.encode_text(["pick up the red cube", "push the blue box left"][:batch])
+    image = frozen.encode_image(torch.randint(0, 256, (batch, 40, 40, 3), generator=g, dtype=torch.uint8))
+    return dict(
+        text_mask=mask,
+        motion=torch.randn(batch, frames, 1, 10, generator=g),
+        objects=torch.randn(batch, frames, 1, 9, generator=g),
+        image_features=image,
+    ), text
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    backbone, frozen = build_frozen(preset="tiny", pretrained=None, image_encoder=None, max_text_len=None, seed=0)
+    return backbone, frozen
+
+
+def test_fresh_adapter_is_plain_vace_bit_for_bit(tiny):
+    plain, frozen = tiny
+    model = _conditioned(copy.deepcopy(plain), frozen).eval()
+    x = _model_inputs(plain)
+    enc, text = _encoder_inputs(frozen, batch=2)
+    x["text_features"] = text  # real UMT5 features: zero beyond each prompt, as in training
+    with torch.no_grad():
+        reference = plain(
+            hidden_states=x["latents"],
+            timestep=x["timestep"],
+            encoder_hidden_states=x["text_features"],
+            control_hidden_states=x["vace_context"],
+            control_hidden_states_scale=torch.ones(len(plain.config.vace_layers)),
+            return_dict=False,
+        )[0]
+        ours = model(**x, **enc).pred
+    assert ours.shape == reference.shape == x["latents"].shape
+    assert torch.equal(ours, reference)
+
+
+def test_vace_scale_matches_plain_model(tiny):
+    plain, frozen = tiny
+    model = _conditioned(copy.deepcopy(plain), frozen, vace_scale=0.5).eval()
+    x = _model_inputs(plain, batch=1)
+    with torch.no_grad():
+        reference = plain(
+            hidden_states=x["latents"],
+            timestep=x["timestep"],
+            encoder_hidden_states=x["text_features"],
+            control_hidden_states=x["vace_context"],
+            control_hidden_states_scale=torch.full((len(plain.config.vace_layers),), 0.5),
+            return_dict=False,
+        )[0]
+        ours = model.denoise(**x, cond_tokens=torch.randn(1, 8, 32))
+    assert torch.equal(ours, reference)
+
+
+def test_open_gate_changes_prediction_and_depends_on_condition(tiny):
+    plain, frozen = tiny
+    model = _conditioned(copy.deepcopy(plain), frozen).eval()
+    x = _model_inputs(plain, batch=1)
+    tokens = torch.randn(1, 8, 32, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        closed = model.denoise(**x, cond_tokens=tokens)
+        for attn in model.cond_attn:
+            attn.gate.fill_(0.5)
+        opened = model.denoise(**x, cond_tokens=tokens)
+        other = model.denoise(**x, cond_tokens=tokens.flip(1) * 2)
+    assert not torch.allclose(closed, opened)
+    assert not torch.allclose(opened, other)
+
+
+def test_adapter_layout_and_names(tiny):
+    plain, frozen = tiny
+    model = _conditioned(copy.deepcopy(plain), frozen)
+    assert not hasattr(model.backbone, "vace_blocks")  # replaced by the adapter, not run twice
+    assert len(model.vace_blocks) == len(model.cond_attn) == len(plain.config.vace_layers)
+    names = set(model.trainable_state_dict())
+    plain_vace = {k for k in plain.state_dict() if k.startswith(("vace_blocks.", "vace_patch_embedding."))}
+    assert plain_vace <= names
+    assert all(n.startswith(("vace_", "cond_attn.", "cond_tokens.", "task_encoder.", "embodiment_encoder.")) for n in names)
+    assert all(not p.requires_grad for p in model.backbone.parameters())
+    assert all(p.requires_grad for _, p in model.trainable_named_parameters())
+    assert all(a.gate.item() == 0.0 for a in model.cond_attn)
+    model.train()
+    assert not model.backbone.training and model.vace_blocks.training
+
+
+def _batch(*, batch=4, frames=5, size=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    tasks = ["lift", "push", "lift", "push"][:batch]
+    embodiments = ["hand", "hand", "gripper", "gripper"][:batch]
+    mask = torch.zeros(batch, 1, frames, size, size)
+    mask[..., 8:20, 6:22] = 1
+    return dict(
+        key=[f"k{i}" for i in range(batch)],
+        video=torch.rand(batch, 3, frames, size, size, generator=g) * 2 - 1,
+        mask=mask,
+        motion=torch.randn(batch, frames, 1, 10, generator=g),
+        objects=torch.randn(batch, frames, 1, 9, generator=g),
+        embodiment_image=torch.randint(0, 256, (batch, 32, 32, 3), generator=g, dtype=torch.uint8),
+        prompt=[f"{t} the red cube" for t in tasks],
+        task_label=torch.tensor([hash(t) % 1000 for t in tasks]),
+        embodiment_label=torch.tensor([hash(e) % 1000 for e in embodiments]),
+    )
+
+
+def _snapshot(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def test_one_step_frozen_bit_identical_trainable_finite_grads():
+    cfg = Config()
+    cfg.optim.lr = 1e-3
+    device = torch.device("cpu")
+    torch.manual_seed(0)
+    model, frozen = build_models(cfg, device)
+    from train.club import CLUBEstimator
+
+    club = CLUBEstimator(x_dim=cfg.model.embed_dim, y_dim=cfg.model.embed_dim, hidden_dim=16)
+    params = [p for _, p in model.trainable_named_parameters()]
+    opt = torch.optim.AdamW(params, lr=cfg.optim.lr)
+    club_opt = torch.optim.AdamW(club.parameters(), lr=1e-3)
+    before_backbone = _snapshot(model.backbone)
+    before_frozen = {name: _snapshot(m) for name, m in frozen.modules().items()}
+    before_trainable = {n: p.detach().clone() for n, p in model.trainable_named_parameters()}
+    before_club = _snapshot(club)
+    model.train()
+    metrics = train_step(
+        cfg, step=0, batch=_batch(), model=model, frozen=frozen, club=club, opt=opt, club_opt=club_opt,
+        params=params, generator=torch.Generator().manual_seed(0), device=device,
+    )
+    assert metrics["applied"] and metrics["disentangle_applied"] == 1
+    for k, v in _snapshot(model.backbone).items():
+        assert torch.equal(v, before_backbone[k]), f"frozen backbone changed: {k}"
+    for name, module in frozen.modules().items():
+        for k, v in _snapshot(module).items():
+            assert torch.equal(v, before_frozen[name][k]), f"frozen {name} changed: {k}"
+    assert all(p.grad is None for p in model.backbone.parameters())
+    for n, p in model.trainable_named_parameters():
+        assert p.grad is not None, f"{n} has no gradient"
+        assert torch.isfinite(p.grad).all(), f"{n} has a non-finite gradient"
+    for i, attn in enumerate(model.cond_attn):
+        assert attn.gate.grad.abs().item() > 0, f"cond_attn.{i}.gate got a zero gradient"
+        assert attn.gate.item() != 0.0
+    changed = [n for n, p in model.trainable_named_parameters() if not torch.equal(p, before_trainable[n])]
+    assert any(n.startswith("vace_blocks.") for n in changed)
+    assert any(n.startswith("task_encoder.") for n in changed)
+    assert any(n.startswith("embodiment_encoder.") for n in changed)
+    assert any(not torch.equal(v, before_club[k]) for k, v in _snapshot(club).items())
+
+
+def test_gradient_checkpointing_gives_same_gradients(tiny):
+    plain, frozen = tiny
+    x = _model_inputs(plain, batch=1)
+    grads = []
+    for ckpt in (False, True):
+        model = _conditioned(copy.deepcopy(plain), frozen)
+        for attn in model.cond_attn:
+            attn.gate.data.fill_(0.1)
+        model.gradient_checkpointing = ckpt
+        tokens = torch.randn(1, 8, 32, generator=torch.Generator().manual_seed(5))
+        model.denoise(**x, cond_tokens=tokens).square().mean().backward()
+        grads.append({n: p.grad.clone() for n, p in model.trainable_named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys() and grads[0]
+    for n in grads[0]:
+        torch.testing.assert_close(grads[0][n], grads[1][n], rtol=1e-5, atol=1e-7)
+
+
+def test_real_loading_path_adapter_equals_saved_vace_blocks(tmp_path):
+    wan, clip = presets.save_tiny_pretrained(tmp_path, seed=7)
+    backbone, frozen = build_frozen(
+        preset="tiny", pretrained=str(wan), image_encoder=str(clip), max_text_len=None, seed=0
+    )
+    model = _conditioned(backbone, frozen)
+    saved = load_file(wan / "transformer" / "diffusion_pytorch_model.safetensors")
+    ours = model.trainable_state_dict()
+    copied = [k for k in saved if k.startswith(("vace_blocks.", "vace_patch_embedding."))]
+    assert copied
+    for k in copied:
+        assert torch.equal(ours[k], saved[k]), k
+    for k, v in model.backbone.state_dict().items():
+        assert torch.equal(v, saved[k]), k
+    # The tokenizer and encoders round-trip through their on-disk formats.
+    mem = presets.tiny_components(seed=7)
+    prompt = ["pick up the red cube"]
+    assert frozen.tokenizer(prompt).input_ids == mem["tokenizer"](prompt).input_ids
+    assert frozen.tokenizer(prompt).input_ids[0][-1] == 1  # </s>, like UMT5
+    text, _ = frozen.encode_text(prompt)
+    with torch.no_grad():
+        ids = mem["tokenizer"](prompt, return_tensors="pt").input_ids
+        ref = mem["text_encoder"](ids).last_hidden_state
+    torch.testing.assert_close(text[0, : ids.shape[1]], ref[0])
+
+
+def test_trainer_loads_pretrained_directories(tmp_path):
+    wan, clip = presets.save_tiny_pretrained(tmp_path, seed=3)
+    cfg = Config()
+    cfg.model.pretrained, cfg.model.image_encoder = str(wan), str(clip)
+    model, _ = build_models(cfg, torch.device("cpu"))
+    saved = load_file(wan / "transformer" / "diffusion_pytorch_model.safetensors")
+    assert torch.equal(model.vace_blocks[0].attn1.to_q.weight, saved["vace_blocks.0.attn1.to_q.weight"])
+
+
+def test_missing_pretrained_subdirectory_is_named(tmp_path):
+    wan, clip = presets.save_tiny_pretrained(tmp_path)
+    with pytest.raises(FileNotFoundError, match="model.image_encoder"):
+        build_frozen(preset="tiny", pretrained=str(wan), image_encoder=str(tmp_path / "nope"), max_text_len=None, seed=0)
+    shutil.rmtree(wan / "vae")
+    with pytest.raises(FileNotFoundError, match="vae"):
+        build_frozen(preset="tiny", pretrained=str(wan), image_encoder=str(clip), max_text_len=None, seed=0)
+
+
+def test_real_preset_parameter_counts_on_meta():
+    backbone = presets.backbone_on_meta()
+    total = count_parameters(backbone)
+    vace = count_parameters(backbone.vace_blocks) + count_parameters(backbone.vace_patch_embedding)
+    assert len(backbone.vace_blocks) == 15 and len(backbone.blocks) == 30
+    assert total == pytest.approx(2.15e9, rel=0.005)
+    assert vace == pytest.approx(0.73e9, rel=0.01)
+    with torch.device("meta"):
+        model = ConditionedVACE(backbone, text_dim=4096, image_dim=1280)
+    trainable = sum(p.numel() for _, p in model.trainable_named_parameters())
+    cond_attn = count_parameters(model.cond_attn)
+    attn2 = count_parameters(backbone.blocks[0].attn2)
+    assert cond_attn == 15 * (attn2 + 1)  # one gate per block
+    assert trainable == vace + cond_attn + sum(
+        count_parameters(m) for m in (model.cond_tokens, model.task_encoder, model.embodiment_encoder)
+    )
+    assert trainable == pytest.approx(0.878e9, rel=0.01)
+    assert count_parameters(model.backbone) == total - vace
