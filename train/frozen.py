@@ -21,6 +21,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+import ftfy
 import torch
 import torch.nn.functional as F
 from diffusers import AutoencoderKLWan, WanVACETransformer3DModel
@@ -30,8 +31,9 @@ from train import presets
 
 
 def _clean_prompt(text: str) -> str:
-    # diffusers' prompt_clean without the ftfy dependency: unescape HTML, collapse whitespace.
-    return re.sub(r"\s+", " ", html.unescape(html.unescape(text))).strip()
+    # diffusers' Wan `prompt_clean`: ftfy, HTML unescaped twice, whitespace collapsed.
+    text = html.unescape(html.unescape(ftfy.fix_text(text))).strip()
+    return re.sub(r"\s+", " ", text).strip()
 
 
 @dataclass
