@@ -119,12 +119,19 @@ def iter_batches(
     if shuffle:
         urls = [urls[i] for i in np.random.default_rng([seed, epoch]).permutation(len(urls))]
 
+    current = {"url": "?"}  # the shard being read, so that tar-level errors name it
+
+    def note_shard(sources):
+        for source in sources:
+            current["url"] = source["url"]
+            yield source
+
     def tar_error(exn: Exception) -> bool:
-        log.warning("skipping unreadable tar data: %s", exn)
-        stats.skipped.append(("?", "?", f"tar: {exn}"))
+        log.warning("skipping unreadable tar data in shard %s: %s", current["url"], exn)
+        stats.skipped.append((current["url"], "?", f"tar: {exn}"))
         return True
 
-    stages = [wds.SimpleShardList(urls), wds.tarfile_to_samples(handler=tar_error)]
+    stages = [wds.SimpleShardList(urls), note_shard, wds.tarfile_to_samples(handler=tar_error)]
     if shuffle:
         stages.append(wds.shuffle(shuffle_buffer, initial=shuffle_buffer, rng=random.Random(f"{seed}/{epoch}")))
     batch = []

@@ -1,0 +1,195 @@
+"""Synthetic benchmark: the CLI, reproducible tars, balanced labels, decodable samples, honest arrays."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import webdataset as wds
+
+from data import synthetic
+from data.rotation import rotation_6d_to_matrix
+from data.schema import decode_sample
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SIZE = dict(frames=5, height=32, width=32, image_size=32)
+NUM_CLIPS = 12  # len(TASKS) * len(EMBODIMENTS): every pair exactly once
+CLIPS_PER_SHARD = 5
+
+
+def _cli(out, *, seed, num_clips=NUM_CLIPS):
+    args = [sys.executable, "-m", "data.synthetic", "--out", str(out), "--num-clips", str(num_clips),
+            "--seed", str(seed), "--frames", str(SIZE["frames"]), "--height", str(SIZE["height"]),
+            "--width", str(SIZE["width"]), "--image-size", str(SIZE["image_size"]),
+            "--clips-per-shard", str(CLIPS_PER_SHARD)]
+    done = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    return done
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+    """Three CLI runs: seed 0 twice (a, b) and seed 1 (c)."""
+    root = tmp_path_factory.mktemp("synthetic")
+    dirs = {name: root / name for name in ("a", "b", "c")}
+    logs = {name: _cli(path, seed=1 if name == "c" else 0) for name, path in dirs.items()}
+    return dirs, logs
+
+
+def _samples(directory):
+    manifest = json.loads((directory / "manifest.json").read_text())
+    urls = [str(directory / shard) for shard in manifest["shards"]]
+    return [decode_sample(raw) for raw in wds.DataPipeline(wds.SimpleShardList(urls), wds.tarfile_to_samples())]
+
+
+@pytest.fixture(scope="module")
+def samples(datasets):
+    return _samples(datasets[0]["a"])
+
+
+def test_cli_writes_shards_and_manifest(datasets):
+    dirs, logs = datasets
+    names = sorted(os.listdir(dirs["a"]))
+    assert names == ["manifest.json", "shard-000000.tar", "shard-000001.tar", "shard-000002.tar"]
+    assert "wrote 12 clips in 3 shards" in logs["a"].stderr
+    manifest = json.loads((dirs["a"] / "manifest.json").read_text())
+    assert manifest["shards"] == names[1:]
+    assert manifest["counts"]["clips"] == NUM_CLIPS and manifest["counts"]["shards"] == 3
+    assert manifest["source"] == "synthetic"
+    assert manifest["embodiments"] == [e.name for e in synthetic.EMBODIMENTS]
+    assert [t["name"] for t in manifest["tasks"]] == [t.name for t in synthetic.TASKS]
+    assert manifest["args"] == {"num_clips": NUM_CLIPS, "seed": 0, "fps": 15.0,
+                                "clips_per_shard": CLIPS_PER_SHARD, **SIZE}
+    np.testing.assert_allclose(manifest["intrinsics"], synthetic.intrinsics(height=32, width=32))
+
+
+def test_same_seed_gives_byte_identical_tars(datasets):
+    dirs, _ = datasets
+    for name in sorted(os.listdir(dirs["a"])):
+        assert (dirs["a"] / name).read_bytes() == (dirs["b"] / name).read_bytes(), name
+
+
+def test_different_seed_gives_different_tars(datasets):
+    dirs, _ = datasets
+    manifest = json.loads((dirs["c"] / "manifest.json").read_text())
+    assert manifest["counts"]["clips"] == NUM_CLIPS
+    for name in manifest["shards"]:
+        assert (dirs["a"] / name).read_bytes() != (dirs["c"] / name).read_bytes(), name
+    a, c = _samples(dirs["a"]), _samples(dirs["c"])
+    assert [s["meta"]["task"] for s in a] == [s["meta"]["task"] for s in c]  # the assignment is not random
+    assert all(not np.array_equal(x["motion"], y["motion"]) for x, y in zip(a, c))
+    assert all(x["key"] != y["key"] for x, y in zip(a, c))  # the seed is in the episode name
+
+
+def test_all_samples_decode(samples):
+    assert len(samples) == NUM_CLIPS
+    keys = [s["key"] for s in samples]
+    assert len(set(keys)) == NUM_CLIPS
+    for s in samples:
+        f, h, w = SIZE["frames"], SIZE["height"], SIZE["width"]
+        assert s["video"].shape == (f, h, w, 3) and s["mask"].shape == (f, h, w)
+        assert s["motion"].shape == (f, 1, 10) and s["objects"].shape == (f, 1, 9)
+        assert s["embodiment_image"].shape == (SIZE["image_size"], SIZE["image_size"], 3)
+        meta = s["meta"]
+        assert meta["source"] == "synthetic" and meta["fps"] == 15.0
+        assert s["key"] == f"{meta['episode']}/{meta['clip_start']:06d}"
+        assert meta["frame_indices"] == list(range(meta["clip_start"], meta["clip_start"] + f))
+        assert 0 <= meta["clip_start"] <= synthetic.MAX_CLIP_START
+
+
+def test_labels_cover_every_pair(datasets, samples):
+    manifest = json.loads((datasets[0]["a"] / "manifest.json").read_text())
+    counts = manifest["counts"]
+    pairs = {f"{t.name}/{e.name}" for t in synthetic.TASKS for e in synthetic.EMBODIMENTS}
+    assert counts["per_pair"] == {p: 1 for p in pairs}
+    assert counts["per_task"] == {t.name: len(synthetic.EMBODIMENTS) for t in synthetic.TASKS}
+    assert counts["per_embodiment"] == {e.name: len(synthetic.TASKS) for e in synthetic.EMBODIMENTS}
+    assert {f"{s['meta']['task']}/{s['meta']['embodiment']}" for s in samples} == pairs
+    prompts = {t.name: t.prompt for t in synthetic.TASKS}
+    assert all(s["meta"]["prompt"] == prompts[s["meta"]["task"]] for s in samples)
+
+
+def test_clip_assignment_is_balanced():
+    n = len(synthetic.TASKS) * len(synthetic.EMBODIMENTS)
+    for start in (0, n, 5 * n):
+        pairs = {(t.name, e.name) for t, e in map(synthetic.clip_assignment, range(start, start + n))}
+        assert len(pairs) == n
+
+
+def test_samples_match_make_clip(samples):
+    """What is stored is what was rendered: arrays exact (video within mp4 loss) for the same (seed, index)."""
+    for s in samples[:4]:
+        clip = synthetic.make_clip(index=s["meta"]["clip_index"], seed=0, fps=15.0, **SIZE)
+        assert clip.key == s["key"] and clip.meta == s["meta"]
+        np.testing.assert_array_equal(clip.motion, s["motion"])
+        np.testing.assert_array_equal(clip.objects, s["objects"])
+        np.testing.assert_array_equal(clip.embodiment_image, s["embodiment_image"])
+        assert np.abs(clip.video.astype(int) - s["video"]).mean() < 8
+        assert (clip.mask == s["mask"]).mean() > 0.98
+
+
+def test_motion_and_objects_are_valid_poses(samples):
+    for s in samples:
+        for d6 in (s["motion"][..., 3:9], s["objects"][..., 3:9]):
+            rot = d6.reshape(-1, 2, 3).astype(np.float64)
+            np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1), np.broadcast_to(np.eye(2), (len(rot), 2, 2)),
+                                       atol=1e-5)  # two orthonormal rows: already a rotation's
+            np.testing.assert_allclose(rotation_6d_to_matrix(d6.astype(np.float64))[..., :2, :],
+                                       rot.reshape(*d6.shape[:-1], 2, 3), atol=1e-5)
+        grip = s["motion"][..., 9]
+        assert ((grip >= 0) & (grip <= 1)).all()
+        assert (s["objects"][..., 1] < synthetic.TABLE_Y).all()  # the object centre is above the table top
+
+
+def test_motion_carries_embodiment(samples):
+    """Wrist roll about the camera axis: the hand tilts one way, the black gripper the other, grey ~ 0.
+
+    R = rot_y(yaw) @ rot_z(tilt), so motion's 6-D r10 (index 3 + 3) is sin(tilt) in every frame.
+    """
+    tilt = {}
+    for s in samples:
+        tilt.setdefault(s["meta"]["embodiment"], []).append(np.degrees(np.arcsin(s["motion"][:, 0, 6])).mean())
+    assert min(tilt["human_hand"]) > 10
+    assert max(abs(t) for t in tilt["gripper_grey"]) < 4.5
+    assert max(tilt["gripper_black"]) < -3.5
+    # And grip: a hand never closes fully, a gripper does.
+    grip = {}
+    for s in samples:
+        grip.setdefault(s["meta"]["embodiment"], []).append(s["motion"][:, 0, 9].max())
+    assert max(grip["human_hand"]) <= 0.75 + 1e-6
+
+
+def test_masks_cover_the_agent():
+    for index in range(NUM_CLIPS):
+        clip = synthetic.make_clip(index=index, seed=0, fps=15.0, **SIZE)
+        assert clip.agent_pixels.any(axis=(1, 2)).all(), clip.key  # the agent is in every frame
+        assert not (clip.agent_pixels & ~clip.mask).any(), clip.key  # mask is a dilation of it
+        assert clip.mask.sum() > clip.agent_pixels.sum()
+        assert clip.mask.mean() < 0.6  # ... but not the whole frame
+
+
+def test_make_clip_is_deterministic_and_index_local():
+    a = synthetic.make_clip(index=7, seed=3, fps=15.0, **SIZE)
+    b = synthetic.make_clip(index=7, seed=3, fps=15.0, **SIZE)
+    c = synthetic.make_clip(index=8, seed=3, fps=15.0, **SIZE)
+    for name in ("video", "mask", "motion", "objects", "embodiment_image"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert a.meta == b.meta and a.key != c.key
+
+
+def test_write_dataset_rejects_bad_arguments(tmp_path):
+    with pytest.raises(ValueError, match="even"):
+        synthetic.write_dataset(out=str(tmp_path), num_clips=1, seed=0, frames=2, height=31, width=32)
+    with pytest.raises(ValueError, match="positive"):
+        synthetic.write_dataset(out=str(tmp_path), num_clips=0, seed=0)
+    with pytest.raises(ValueError, match="positive"):
+        synthetic.write_dataset(out=str(tmp_path), num_clips=1, seed=0, clips_per_shard=0)
+
+
+def test_write_dataset_single_partial_shard(tmp_path):
+    manifest = synthetic.write_dataset(out=str(tmp_path), num_clips=2, seed=0, clips_per_shard=16, **SIZE)
+    assert manifest["shards"] == ["shard-000000.tar"]
+    assert json.loads((tmp_path / "manifest.json").read_text()) == manifest
+    assert len(_samples(tmp_path)) == 2
