@@ -22,7 +22,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from train.club import CLUBEstimator
-from train.frozen import FrozenModels, build_frozen
+from train.frozen import FrozenModels, build_frozen, cast_frozen
 from train.model import ConditionedVACE
 
 FORMAT = "xembody-export"
@@ -122,6 +122,6 @@ def load_export(
     model.load_state_dict(weights, strict=False)
     club = CLUBEstimator(**config["club"])
     club.load_state_dict(load_file(export_dir / "club.safetensors"))
-    model.backbone.to(dtype)
+    cast_frozen(model.backbone, dtype)
     frozen.to(device=device, dtype=dtype)
     return model.to(device), club.to(device), frozen

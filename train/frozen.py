@@ -52,7 +52,9 @@ class FrozenModels:
 
     def to(self, device=None, dtype=None) -> "FrozenModels":
         for module in self.modules().values():
-            module.to(device=device, dtype=dtype)
+            module.to(device=device)
+            if dtype is not None:
+                cast_frozen(module, dtype)
         return self
 
     @property
@@ -188,6 +190,24 @@ def build_frozen(
     parts = presets.tiny_components(seed=seed)
     transformer = parts.pop("transformer")
     return transformer, FrozenModels(**parts, max_text_len=max_text_len or presets.TINY_MAX_TEXT_LEN)
+
+
+def cast_frozen(module: torch.nn.Module, dtype: torch.dtype) -> torch.nn.Module:
+    """Cast a frozen module to `dtype`, keeping its class's `_keep_in_fp32_modules` in float32.
+
+    The same rule diffusers' `from_pretrained(torch_dtype=...)` applies (a parameter stays float32
+    when one of its dotted name parts is listed): Wan's rope, time embedder, modulation tables and
+    norms stay float32 in a bf16 backbone, as in the published inference recipe.
+    """
+    if dtype == torch.float32:
+        return module.float()
+    keep = tuple(getattr(module, "_keep_in_fp32_modules", None) or ())
+    for name, tensor in list(module.named_parameters()) + list(module.named_buffers()):
+        if not tensor.is_floating_point():
+            continue
+        target = torch.float32 if any(k in name.split(".") for k in keep) else dtype
+        tensor.data = tensor.data.to(target)
+    return module
 
 
 def freeze(module: torch.nn.Module) -> torch.nn.Module:

@@ -30,7 +30,7 @@ from train import losses
 from train.club import CLUBEstimator
 from train.config import Config
 from train.config_io import ConfigError, dump_yaml, to_dict
-from train.frozen import FrozenModels, build_frozen, freeze
+from train.frozen import FrozenModels, build_frozen, cast_frozen, freeze
 from train.model import ConditionedVACE
 
 
@@ -80,7 +80,7 @@ def build_models(cfg: Config, device: torch.device) -> tuple[ConditionedVACE, Fr
     )
     model.gradient_checkpointing = m.gradient_checkpointing
     dtype = getattr(torch, m.backbone_dtype)
-    model.backbone.to(dtype)  # the trainable parts stay float32 (master weights)
+    cast_frozen(model.backbone, dtype)  # the trainable parts stay float32 (master weights)
     for module in frozen.modules().values():
         freeze(module)
     frozen.to(device=device, dtype=dtype)
@@ -245,7 +245,10 @@ def train_step(
         generator=generator, device=device,
     )
     noise = torch.randn(latents.shape, generator=generator, device=device, dtype=latents.dtype)
-    out = model(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **inputs)
+    # A bf16 backbone runs under autocast: the float32 trainable weights are cast per op, their
+    # gradients and optimizer state stay float32.
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.model.backbone_dtype == "bfloat16"):
+        out = model(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **inputs)
 
     # 1. The estimator learns q(z_emb | z_task) on this batch's detached embeddings.
     club_opt.zero_grad(set_to_none=True)
