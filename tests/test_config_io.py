@@ -99,6 +99,26 @@ def test_override_beats_yaml_beats_default(tmp_path):
     assert load_config(Cfg, [f"--config={path}"]).train.lr == 0.1
 
 
+def test_base_file_is_merged_under_the_child(tmp_path):
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "root.yaml").write_text("name: root\ntrain:\n  lr: 0.1\n  steps: 7\n")
+    (tmp_path / "sub" / "mid.yaml").write_text("base: ../root.yaml\ntrain:\n  steps: 9\n")
+    (tmp_path / "sub" / "leaf.yaml").write_text("base: mid.yaml\nmodel:\n  dim: 128\n")
+    cfg = load_config(Cfg, ["--config", str(tmp_path / "sub" / "leaf.yaml"), "train.lr=0.3"])
+    assert (cfg.name, cfg.train.lr, cfg.train.steps, cfg.model.dim) == ("root", 0.3, 9, 128)
+
+
+def test_base_errors_name_the_file(tmp_path):
+    (tmp_path / "a.yaml").write_text("base: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\n")
+    assert "cycle" in error(["--config", str(tmp_path / "a.yaml")])
+    (tmp_path / "c.yaml").write_text("base: missing.yaml\n")
+    message = error(["--config", str(tmp_path / "c.yaml")])
+    assert "missing.yaml" in message and "file not found" in message
+    (tmp_path / "d.yaml").write_text("base: 3\n")
+    assert "base" in error(["--config", str(tmp_path / "d.yaml")])
+
+
 def test_nested_override_and_factory_defaults_kept(tmp_path):
     cfg = load_config(Cfg, ["a.b.c=3"])
     assert cfg.a.b.c == 3

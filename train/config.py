@@ -32,6 +32,8 @@ class ModelConfig:
     def __post_init__(self):
         if self.preset not in PRESETS:
             raise ValueError(f"model.preset: {self.preset!r} is not one of {PRESETS}")
+        if self.preset != "tiny" and not self.pretrained:
+            raise ValueError(f"model.pretrained: required for preset {self.preset!r} (the diffusers Wan2.1-VACE directory)")
         if self.pretrained and not self.image_encoder:
             raise ValueError("model.image_encoder: required when model.pretrained is set (a CLIPVisionModel directory)")
         if self.embed_dim % self.encoder_heads:
@@ -40,7 +42,7 @@ class ModelConfig:
 
 @dataclass(kw_only=True)
 class DataConfig:
-    shards: str = doc("runs/demo-data", "shard directory, glob or brace pattern of WebDataset tars")
+    shards: str | None = doc("runs/demo-data", "shard directory, glob or brace pattern of WebDataset tars (required)")
     batch_size: int = doc(4, "clips per step on each process")
     shuffle: bool = doc(True, "shuffle shard order and samples (seeded by train.seed and the epoch)")
     num_frames: int = doc(17, "frames per clip; must be 4k+1 for the Wan VAE (paper: 81)")
@@ -48,6 +50,8 @@ class DataConfig:
     width: int = doc(64, "clip width in pixels; a multiple of 16 (paper: 832)")
 
     def __post_init__(self):
+        if not self.shards:
+            raise ValueError("data.shards: required (a shard directory, glob or brace pattern)")
         if self.batch_size < 1:
             raise ValueError(f"data.batch_size: must be >= 1, got {self.batch_size}")
         if (self.num_frames - 1) % 4:

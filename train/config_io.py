@@ -12,6 +12,7 @@ import dataclasses
 import difflib
 import hashlib
 import json
+import os
 import sys
 import types
 from collections.abc import Callable, Iterable, Mapping
@@ -222,10 +223,38 @@ def from_dict(cls: type[T], d: Any, *, path: str = "", base: T | None = None) ->
     except ConfigError:
         raise
     except ValueError as e:
-        raise ConfigError(f"{path}: {e}" if path else str(e)) from e
+        message = str(e)
+        named = not path or message.startswith((f"{path}.", f"{path}:"))
+        raise ConfigError(message if named else f"{path}: {message}") from e
 
 
 # --------------------------------------------------------------------------- loading
+
+
+BASE_KEY = "base"
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """``over`` on top of ``base``: mappings merge key by key, anything else replaces."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def _read_config_file(path: str, seen: tuple[str, ...] = ()) -> dict:
+    """A YAML config with its ``base:`` chain resolved (a path relative to the file that names it)."""
+    data = _read_yaml(path)
+    if BASE_KEY not in data:
+        return data
+    base = data.pop(BASE_KEY)
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"--config {path}: {BASE_KEY}: expected a path to a YAML file, got {_show(base)}")
+    base_path = os.path.normpath(os.path.join(os.path.dirname(path), base))
+    chain = seen + (os.path.realpath(path),)
+    if os.path.realpath(base_path) in chain:
+        raise ConfigError(f"--config {path}: {BASE_KEY}: {base} makes a cycle")
+    return _merge(_read_config_file(base_path, chain), data)
 
 
 def _read_yaml(path: str) -> dict:
@@ -343,7 +372,7 @@ def _apply_override(cls: type, tree: dict, key: str, raw: str) -> None:
 def load_config(cls: type[T], argv: Iterable[str]) -> T:
     """Build ``cls`` from ``["--config", FILE, "a.b=1", ...]``: defaults <- YAML file <- overrides."""
     config, overrides = _parse_argv(argv)
-    tree = _read_yaml(config) if config is not None else {}
+    tree = _read_config_file(config) if config is not None else {}
     for key, raw in overrides:
         _apply_override(cls, tree, key, raw)
     return from_dict(cls, tree)

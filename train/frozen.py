@@ -25,9 +25,10 @@ import ftfy
 import torch
 import torch.nn.functional as F
 from diffusers import AutoencoderKLWan, WanVACETransformer3DModel
-from transformers import AutoTokenizer, CLIPImageProcessor, CLIPVisionModel, UMT5EncoderModel
+from transformers import AutoTokenizer, CLIPVisionModel, UMT5EncoderModel
 
 from train import presets
+from train.presets import CLIPImageProcessor
 
 
 def _clean_prompt(text: str) -> str:

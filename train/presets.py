@@ -16,13 +16,17 @@ import torch
 from diffusers import AutoencoderKLWan, WanVACETransformer3DModel
 from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, processors
 from transformers import (
-    CLIPImageProcessor,
     CLIPVisionConfig,
     CLIPVisionModel,
     PreTrainedTokenizerFast,
     UMT5Config,
     UMT5EncoderModel,
 )
+
+try:  # transformers >= 5: the PIL/numpy processor (same pixels with or without torchvision)
+    from transformers import CLIPImageProcessorPil as CLIPImageProcessor
+except ImportError:  # transformers 4.x: CLIPImageProcessor is that processor
+    from transformers import CLIPImageProcessor
 
 REAL_PRESET = "wan2.1-vace-1.3b"
 TINY_PRESET = "tiny"

@@ -1,0 +1,6 @@
+# Ablation (paper Sec. 4.4): without L_disentangle. The CLUB estimator still trains (its bound is logged).
+base: ../ph2d.yaml
+loss:
+  lambda_dis: 0.0
+train:
+  name: ph2d-no-disentangle

@@ -1,0 +1,50 @@
+# The paper's training run (Sec. 4.1): Wan2.1-VACE-1.3B frozen, task/embodiment encoders (64-d, one
+# self-attention layer) and the 15-block adapter trained with FM + 1.0 L_dis + 0.5 L_task + 0.5 L_emb;
+# AdamW 1e-5, CLUB estimator AdamW 1e-4, L_dis reaches the main model every 10 steps; 81 frames at
+# 15 fps; global batch 40 on 8 GPUs (5 clips per GPU), two epochs.
+#
+#   accelerate launch --config_file launch/accelerate/fsdp.yaml train/main.py --config configs/ph2d.yaml \
+#       model.pretrained=/models/Wan2.1-VACE-1.3B-diffusers model.image_encoder=/models/clip-vit-h-14 \
+#       data.shards='/data/ph2d/shard-{000000..000511}.tar'
+#
+# model.image_encoder: a CLIPVisionModel directory, e.g. the image_encoder/ of Wan2.1-I2V-14B-480P-Diffusers
+# (ViT-H/14, 1280 wide). train.max_steps is two epochs: 2 * clips / 40; set it for your shard set.
+model:
+  preset: wan2.1-vace-1.3b
+  pretrained: null  # required: the diffusers Wan2.1-VACE-1.3B directory
+  image_encoder: null  # required: a CLIPVisionModel directory
+  embed_dim: 64
+  encoder_heads: 4
+  num_cond_tokens: 4
+  vace_scale: 1.0
+  max_text_len: 512
+  backbone_dtype: bfloat16
+  gradient_checkpointing: true
+data:
+  shards: null  # required: PH2D shards written by the ingest
+  batch_size: 5  # per GPU; 8 GPUs -> global batch 40
+  num_frames: 81
+  height: 480
+  width: 832
+loss:
+  lambda_dis: 1.0
+  lambda_task: 0.5
+  lambda_emb: 0.5
+  temperature: 0.1
+  sigma_shift: 5.0
+club:
+  lr: 1.0e-4
+  main_every: 10
+optim:
+  lr: 1.0e-5
+  weight_decay: 0.01
+  schedule: constant
+  grad_clip: 1.0
+train:
+  name: ph2d
+  max_steps: 10000
+  device: cuda
+  log_every: 10
+wandb:
+  mode: online
+  project: xembody
