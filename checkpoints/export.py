@@ -41,6 +41,11 @@ def model_settings(model: ConditionedVACE) -> dict:
     )
 
 
+def _public_config(config) -> dict:
+    """A diffusers config without its private entries (`_name_or_path`, `_class_name`, ...), JSON-ready."""
+    return json.loads(json.dumps({k: v for k, v in dict(config).items() if not k.startswith("_")}, default=list))
+
+
 def write_export(
     out_dir: str | Path,
     *,
@@ -61,12 +66,12 @@ def write_export(
     config = dict(
         format=FORMAT,
         format_version=FORMAT_VERSION,
-        backbone=dict(backbone, transformer_config=dict(model.backbone.config)),
+        backbone=dict(backbone, transformer_config=_public_config(model.backbone.config)),
         model=model_settings(model),
         club=dict(x_dim=club.mu[0].in_features, y_dim=club.mu[-1].out_features, hidden_dim=club.mu[0].out_features),
         training=training,
     )
-    (tmp / "config.json").write_text(json.dumps(config, indent=2, default=list))
+    (tmp / "config.json").write_text(json.dumps(config, indent=2, default=str))
     if out_dir.exists():
         shutil.rmtree(out_dir)
     os.replace(tmp, out_dir)
@@ -108,9 +113,8 @@ def load_export(
         max_text_len=bb.get("max_text_len"),
         seed=bb.get("seed", 0),
     )
-    expected = {k: v for k, v in bb["transformer_config"].items() if not k.startswith("_")}
-    actual = {k: v for k, v in dict(backbone.config).items() if not k.startswith("_")}
-    diff = sorted(k for k in expected if json.dumps(expected[k], default=list) != json.dumps(actual.get(k), default=list))
+    expected, actual = bb["transformer_config"], _public_config(backbone.config)
+    diff = sorted(k for k in expected.keys() | actual.keys() if expected.get(k) != actual.get(k))
     if diff:
         raise ValueError(f"{export_dir}: the backbone differs from the one trained against in {diff}")
     model = ConditionedVACE(backbone, **config["model"])

@@ -1,0 +1,17 @@
+"""Shared fixtures: a small synthetic shard set written once per test session."""
+
+from __future__ import annotations
+
+import pytest
+
+from data.synthetic import write_dataset
+
+# Small enough for a 2-core CI machine, large enough for batches with repeated task and embodiment labels.
+TINY_DATA = dict(num_clips=12, seed=0, frames=5, height=32, width=32, image_size=32, clips_per_shard=6)
+
+
+@pytest.fixture(scope="session")
+def tiny_shards(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny-shards")
+    write_dataset(out=str(out), **TINY_DATA)
+    return out

@@ -1,0 +1,130 @@
+"""The export format: round trip, the copied VACE parts load into a plain WanVACETransformer3DModel, bad exports refused."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from checkpoints.export import load_export, read_export_config, write_export
+from train import presets
+from train.club import CLUBEstimator
+from train.frozen import build_frozen
+from train.model import ConditionedVACE
+
+BACKBONE = dict(preset="tiny", pretrained=None, image_encoder=None, seed=0, max_text_len=16)
+
+
+def _trained_like(seed=0, pretrained=None, image_encoder=None):
+    """A conditioned model whose trainable weights all differ from their initial values (as after training)."""
+    backbone, frozen = build_frozen(
+        preset="tiny", pretrained=pretrained, image_encoder=image_encoder, max_text_len=None, seed=0
+    )
+    model = ConditionedVACE(backbone, text_dim=32, image_dim=32, embed_dim=16, encoder_heads=2, num_cond_tokens=2)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for _, p in model.trainable_named_parameters():
+            p.add_(torch.randn(p.shape, generator=g) * 0.01)
+    club = CLUBEstimator(x_dim=16, y_dim=16, hidden_dim=8)
+    return model, club, frozen
+
+
+def _inputs(batch=1):
+    g = torch.Generator().manual_seed(0)
+    return dict(
+        latents=torch.randn(batch, 16, 2, 8, 8, generator=g),
+        timestep=torch.tensor([500.0] * batch),
+        text_features=torch.randn(batch, 16, 32, generator=g),
+        text_mask=torch.ones(batch, 16, dtype=torch.bool),
+        vace_context=torch.randn(batch, 96, 2, 8, 8, generator=g),
+        motion=torch.randn(batch, 5, 1, 10, generator=g),
+        objects=torch.randn(batch, 5, 1, 9, generator=g),
+        image_features=torch.randn(batch, 17, 32, generator=g),
+    )
+
+
+def test_round_trip_same_weights_and_predictions(tmp_path):
+    model, club, _ = _trained_like()
+    out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={"num_steps": 1})
+    assert sorted(p.name for p in out.iterdir()) == ["club.safetensors", "config.json", "model.safetensors"]
+    assert not (tmp_path / "export.tmp").exists()
+    loaded, loaded_club, _ = load_export(out)
+    for k, v in model.trainable_state_dict().items():
+        assert torch.equal(loaded.trainable_state_dict()[k], v), k
+    for k, v in club.state_dict().items():
+        assert torch.equal(loaded_club.state_dict()[k], v), k
+    with torch.no_grad():
+        assert torch.equal(loaded.eval()(**_inputs()).pred, model.eval()(**_inputs()).pred)
+    config = read_export_config(out)
+    assert config["model"]["embed_dim"] == 16 and config["backbone"]["transformer_config"]["num_layers"] == 4
+
+
+def test_copied_parts_load_into_plain_vace_model(tmp_path):
+    model, club, _ = _trained_like(seed=1)
+    out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={})
+    weights = load_file(out / "model.safetensors")
+    names = {k for k in weights if k.startswith(("vace_blocks.", "vace_patch_embedding."))}
+    new = set(weights) - names
+    assert new and all(k.startswith(("cond_attn.", "cond_tokens.", "task_encoder.", "embodiment_encoder.")) for k in new)
+
+    plain = presets.tiny_components(seed=0)["transformer"]
+    vace_keys = {k for k in plain.state_dict() if k.startswith(("vace_blocks.", "vace_patch_embedding."))}
+    assert names == vace_keys
+    result = plain.load_state_dict({k: weights[k] for k in names}, strict=False)
+    assert not result.unexpected_keys and not set(result.missing_keys) & vace_keys
+    # With its gates closed, the exported adapter is exactly the plain model carrying the exported VACE weights.
+    gated_shut = copy.deepcopy(model)
+    with torch.no_grad():
+        for attn in gated_shut.cond_attn:
+            attn.gate.zero_()
+    x = _inputs()
+    with torch.no_grad():
+        ours = gated_shut.eval()(**x).pred
+        reference = plain(
+            hidden_states=x["latents"], timestep=x["timestep"], encoder_hidden_states=x["text_features"],
+            control_hidden_states=x["vace_context"], return_dict=False,
+        )[0]
+    assert torch.equal(ours, reference)
+
+
+def test_export_of_a_pretrained_run_reloads_from_recorded_paths(tmp_path):
+    wan, clip = presets.save_tiny_pretrained(tmp_path / "weights", seed=4)
+    model, club, _ = _trained_like(pretrained=str(wan), image_encoder=str(clip))
+    backbone = dict(BACKBONE, pretrained=str(wan), image_encoder=str(clip))
+    out = write_export(tmp_path / "export", model=model, club=club, backbone=backbone, training={})
+    loaded, _, frozen = load_export(out, dtype=torch.bfloat16)
+    assert loaded.backbone.blocks[0].attn1.to_q.weight.dtype == torch.bfloat16
+    assert loaded.backbone.blocks[0].norm2.weight.dtype == torch.float32  # Wan's keep-in-fp32 modules
+    assert loaded.vace_blocks[0].attn1.to_q.weight.dtype == torch.float32
+    saved = load_file(wan / "transformer" / "diffusion_pytorch_model.safetensors")
+    assert torch.equal(loaded.backbone.blocks[1].ffn.net[0].proj.weight.float(),
+                       saved["blocks.1.ffn.net.0.proj.weight"].bfloat16().float())
+
+
+def test_bad_exports_are_refused_with_their_path(tmp_path):
+    model, club, _ = _trained_like()
+    out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={})
+    with pytest.raises(FileNotFoundError, match="not an export"):
+        load_export(tmp_path)
+    config = json.loads((out / "config.json").read_text())
+
+    other = dict(config, format="something-else")
+    (out / "config.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="format"):
+        load_export(out)
+
+    changed = copy.deepcopy(config)
+    changed["backbone"]["transformer_config"]["num_layers"] = 30
+    (out / "config.json").write_text(json.dumps(changed))
+    with pytest.raises(ValueError, match="num_layers"):
+        load_export(out)
+
+    (out / "config.json").write_text(json.dumps(config))
+    weights = load_file(out / "model.safetensors")
+    weights.pop("cond_attn.0.gate")
+    save_file(weights, out / "model.safetensors")
+    with pytest.raises(ValueError, match="cond_attn.0.gate"):
+        load_export(out)

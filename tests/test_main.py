@@ -1,0 +1,138 @@
+"""The entry point as users run it: bad input exits 2 with one line; a tiny run writes config, metrics, export."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from checkpoints.export import load_export
+from train.config import Config
+from train.config_io import load_config
+from train.main import main
+from train.trainer import TrainingError, train
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "configs"
+
+
+def _cli(*args: str, cwd: Path = ROOT, timeout: int = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "train/main.py", *args], cwd=cwd, capture_output=True, text=True, timeout=timeout,
+        env=dict(os.environ, PYTHONWARNINGS="ignore"),
+    )
+
+
+def _tiny_args(shards: Path, out: Path, *extra: str) -> list[str]:
+    return [
+        "--config", str(CONFIGS / "demo.yaml"),
+        f"data.shards={shards}", "data.num_frames=5", "data.height=32", "data.width=32", "data.batch_size=6",
+        f"train.output_dir={out}", "train.max_steps=3", "train.log_every=1", *extra,
+    ]
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["model.bogus=1"], ["model.bogus"]),
+        (["train.max_steps=abc"], ["train.max_steps", "abc"]),
+        (["train.max_steps=0"], ["train.max_steps"]),
+        (["data.num_frames=16"], ["data.num_frames", "4k+1"]),
+        (["--config", "no/such/file.yaml"], ["no/such/file.yaml", "not found"]),
+        (["data.shards=/no/such/shards"], ["/no/such/shards"]),
+        (["model.preset=wan2.1-vace-1.3b"], ["model.pretrained"]),
+        (["model.pretrained=/no/such/wan", "model.image_encoder=/no/such/clip"], ["model.pretrained", "/no/such/wan"]),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(args, words, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--config", str(CONFIGS / "demo.yaml"), *args] if args[0] != "--config" else args)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    for word in words:
+        assert word in err[0]
+
+
+def test_bad_config_from_the_shell_prints_no_traceback(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("optim:\n  lr: fast\n")
+    result = _cli("--config", str(bad))
+    assert result.returncode == 2
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert lines == [lines[-1]] and lines[0].startswith("error: optim.lr"), result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_help_lists_every_key(capsys):
+    main(["--help"])
+    out = capsys.readouterr().out
+    for key in ("model.pretrained", "data.shards", "loss.lambda_dis", "club.main_every", "train.max_steps"):
+        assert key in out
+
+
+@pytest.mark.parametrize("name", ["demo.yaml", "ph2d.yaml", "ablations/no_disentangle.yaml",
+                                  "ablations/no_contrast.yaml", "ablations/vace_finetuned.yaml"])
+def test_shipped_configs_load(name):
+    paths = ["model.pretrained=/models/wan", "model.image_encoder=/models/clip", "data.shards=/data/ph2d"]
+    cfg = load_config(Config, ["--config", str(CONFIGS / name), *([] if name == "demo.yaml" else paths)])
+    if name == "demo.yaml":
+        assert cfg.model.preset == "tiny" and cfg.train.device == "cpu"
+        return
+    # The paper's settings (Sec. 4.1), shared by the ablations.
+    assert cfg.model.preset == "wan2.1-vace-1.3b" and cfg.model.embed_dim == 64
+    assert (cfg.data.num_frames, cfg.data.height, cfg.data.width, cfg.data.batch_size * 8) == (81, 480, 832, 40)
+    assert (cfg.optim.lr, cfg.club.lr, cfg.club.main_every) == (1e-5, 1e-4, 10)
+    lambdas = (cfg.loss.lambda_dis, cfg.loss.lambda_task, cfg.loss.lambda_emb)
+    assert lambdas == {
+        "ph2d.yaml": (1.0, 0.5, 0.5),
+        "ablations/no_disentangle.yaml": (0.0, 0.5, 0.5),
+        "ablations/no_contrast.yaml": (1.0, 0.0, 0.0),
+        "ablations/vace_finetuned.yaml": (0.0, 0.0, 0.0),
+    }[name]
+
+
+def test_tiny_run_writes_config_metrics_and_loadable_export(tiny_shards, tmp_path):
+    out = tmp_path / "run"
+    cfg = load_config(Config, _tiny_args(tiny_shards, out))
+    result = train(cfg)
+    assert result.run_dir == out and result.num_steps == 3
+    # The resolved config, loadable again, equals what ran.
+    assert load_config(Config, ["--config", str(out / "config.yaml")]) == cfg
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [0, 1, 2]
+    for r in records:
+        assert all(torch.isfinite(torch.tensor(r[k])) for k in ("loss", "loss_fm", "loss_disentangle", "grad_norm"))
+    assert records[0]["disentangle_applied"] == 1 and records[1]["disentangle_applied"] == 0
+    exported = json.loads((result.export_dir / "config.json").read_text())
+    assert exported["training"]["num_steps"] == 3
+    model, club, frozen = load_export(result.export_dir)
+    assert any(a.gate.item() != 0 for a in model.cond_attn)
+
+
+def test_data_that_does_not_match_the_config_is_refused(tiny_shards, tmp_path):
+    cfg = load_config(Config, _tiny_args(tiny_shards, tmp_path / "run", "data.num_frames=9"))
+    with pytest.raises(TrainingError, match="data.num_frames"):
+        train(cfg)
+
+
+@pytest.mark.slow
+def test_accelerate_launch_single_process(tiny_shards, tmp_path):
+    out = tmp_path / "run"
+    accelerate = Path(sys.executable).with_name("accelerate")
+    result = subprocess.run(
+        [str(accelerate), "launch", "--config_file", "launch/accelerate/single.yaml", "train/main.py",
+         *_tiny_args(tiny_shards, out, "train.max_steps=2")],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert f"run directory: {out}" in result.stdout
+    assert f"exported weights: {out / 'export'}" in result.stdout
+    assert yaml.safe_load((out / "config.yaml").read_text())["train"]["max_steps"] == 2
+    assert (out / "export" / "model.safetensors").is_file()
