@@ -1,0 +1,69 @@
+"""What can be checked here of the install path, CI entry and Dockerfile (no Docker engine on this machine)."""
+
+from __future__ import annotations
+
+import re
+import shlex
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _requirement_name(spec: str) -> str:
+    return re.split(r"[<>=!~\[; ]", spec, maxsplit=1)[0].lower().replace("_", "-")
+
+
+def test_constraints_pin_cpu_torch_and_every_direct_dependency():
+    pins = {}
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            name, _, version = line.partition("==")
+            pins[name.lower().replace("_", "-")] = version
+    assert pins["torch"] == "2.13.0"
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    for spec in project["dependencies"] + project["optional-dependencies"]["dev"]:
+        assert _requirement_name(spec) in pins, f"{spec} is not pinned in constraints.txt"
+    required = {_requirement_name(s) for s in project["dependencies"]}
+    assert {"torch", "accelerate", "deepspeed", "webdataset", "wandb", "opencv-python-headless", "diffusers",
+            "transformers", "safetensors"} <= required
+
+
+def test_pyproject_torch_range_admits_gpu_builds():
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    torch_spec = next(s for s in project["dependencies"] if _requirement_name(s) == "torch")
+    assert "==" not in torch_spec  # GPU users keep their CUDA build
+
+
+def test_readme_quick_start_is_make_demo_and_make_test():
+    readme = (ROOT / "README.md").read_text()
+    quick = readme.split("## Quick start", 1)[1].split("\n## ", 1)[0]
+    commands = [line.split("#")[0].strip() for line in quick.splitlines() if line.startswith("    make")]
+    assert commands == ["make demo", "make test"]
+    makefile = (ROOT / "Makefile").read_text()
+    assert re.search(r"^demo:", makefile, re.M) and re.search(r"^test:", makefile, re.M)
+    assert "-c constraints.txt" in makefile
+
+
+def test_ci_calls_make_test():
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert "make test" in ci and ci.startswith("#!/usr/bin/env bash")
+
+
+def test_dockerfile_copies_what_exists_and_runs_the_entry_point():
+    lines = (ROOT / "Dockerfile").read_text().splitlines()
+    copies = [shlex.split(line)[1:-1] for line in lines if line.startswith("COPY ")]
+    assert copies
+    for sources in copies:
+        for source in sources:
+            assert (ROOT / source).exists(), f"Dockerfile copies {source}, which is not in the repository"
+    text = "\n".join(lines)
+    assert re.search(r"^FROM \$\{BASE_IMAGE\}", text, re.M) and "ARG BASE_IMAGE=pytorch/pytorch:" in text
+    assert re.search(r"^USER (?!root)", text, re.M)
+    assert "grep -v '^torch==' constraints.txt" in text  # pinned, but the base image's CUDA torch stays
+    cmd = next(line for line in lines if line.startswith("CMD "))
+    for path in re.findall(r'"([\w/.-]+\.(?:py|yaml))"', cmd):
+        assert (ROOT / path).is_file(), path
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    assert ".venv" in ignored and "runs" in ignored
