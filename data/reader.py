@@ -54,8 +54,9 @@ def list_shards(spec: str) -> list[str]:
         shards = sorted(glob.glob(spec))
     else:
         shards = list(braceexpand(spec))
-    if not shards:
-        raise FileNotFoundError(f"no shards match {spec!r}")
+    local = "://" not in spec and not spec.startswith("pipe:")
+    if not shards or (shards == [spec] and local and not os.path.exists(spec)):
+        raise FileNotFoundError(f"no shards match {spec!r} (not a directory of .tar files, a glob or a brace pattern)")
     for shard in shards:
         if "://" not in shard and not shard.startswith("pipe:") and not os.path.isfile(shard):
             raise FileNotFoundError(f"shard {shard!r} (from {spec!r}) does not exist")

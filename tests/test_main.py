@@ -45,14 +45,16 @@ def _tiny_args(shards: Path, out: Path, *extra: str) -> list[str]:
         (["train.max_steps=0"], ["train.max_steps"]),
         (["data.num_frames=16"], ["data.num_frames", "4k+1"]),
         (["--config", "no/such/file.yaml"], ["no/such/file.yaml", "not found"]),
-        (["data.shards=/no/such/shards"], ["/no/such/shards"]),
+        (["data.shards=/no/such/shards"], ["data.shards", "/no/such/shards"]),
         (["model.preset=wan2.1-vace-1.3b"], ["model.pretrained"]),
         (["model.pretrained=/no/such/wan", "model.image_encoder=/no/such/clip"], ["model.pretrained", "/no/such/wan"]),
     ],
 )
-def test_bad_input_is_one_line_and_exit_2(args, words, capsys):
+def test_bad_input_is_one_line_and_exit_2(args, words, capsys, tiny_shards):
+    # Valid shards unless the case is about them, so that each case fails on its own input (a clean clone has no runs/).
+    base = ["--config", str(CONFIGS / "demo.yaml"), f"data.shards={tiny_shards}"]
     with pytest.raises(SystemExit) as exc:
-        main(["--config", str(CONFIGS / "demo.yaml"), *args] if args[0] != "--config" else args)
+        main([*base, *args] if args[0] != "--config" else args)
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: "), err

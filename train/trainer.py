@@ -143,7 +143,10 @@ def train(cfg: Config) -> TrainResult:
     run_dir = Path(cfg.train.output_dir or Path("runs") / cfg.train.name)
     run_dir.mkdir(parents=True, exist_ok=True)
     dump_yaml(cfg, run_dir / "config.yaml")
-    shards = list_shards(cfg.data.shards)
+    try:
+        shards = list_shards(cfg.data.shards)
+    except FileNotFoundError as e:
+        raise ConfigError(f"data.shards: {e}") from None
 
     seed_everything(cfg.train.seed)
     model, frozen = build_models(cfg, device)
