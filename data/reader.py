@@ -1,4 +1,7 @@
-"""A small single-process shard loader for the trainer, the demo and the tests.
+"""Shard listing, batch collation, labels, and a simple one-pass reader for tools and tests.
+
+Training reads through data/stream.py (rank/worker split, exact resume); `iter_batches` here is a
+plain single-process pass over a shard set.
 
 Deterministic for a given (seed, epoch): the shard order and the shuffle buffer are both seeded.
 Bad samples are skipped, logged with their shard and key, and counted in `ReaderStats`; they never
@@ -152,20 +155,3 @@ def iter_batches(
     if batch and not drop_last:
         stats.batches += 1
         yield collate(batch)
-
-
-def infinite_batches(
-    shards: str | Sequence[str], *, batch_size: int, seed: int, start_epoch: int = 0,
-    stats: ReaderStats | None = None, **kwargs,
-) -> Iterator[dict]:
-    """`iter_batches` over epochs start_epoch, start_epoch + 1, ...; raises if an epoch yields nothing."""
-    urls = list_shards(shards) if isinstance(shards, str) else list(shards)
-    epoch = start_epoch
-    while True:
-        produced = 0
-        for batch in iter_batches(urls, batch_size=batch_size, seed=seed, epoch=epoch, stats=stats, **kwargs):
-            produced += 1
-            yield batch
-        if not produced:
-            raise RuntimeError(f"epoch {epoch} produced no batch of size {batch_size} from {len(urls)} shards")
-        epoch += 1

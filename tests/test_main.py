@@ -16,7 +16,7 @@ from checkpoints.export import load_export
 from train.config import Config
 from train.config_io import load_config
 from train.main import main
-from train.trainer import TrainingError, train
+from train.trainer import train
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -118,10 +118,13 @@ def test_tiny_run_writes_config_metrics_and_loadable_export(tiny_shards, tmp_pat
     assert any(a.gate.item() != 0 for a in model.cond_attn)
 
 
-def test_data_that_does_not_match_the_config_is_refused(tiny_shards, tmp_path):
-    cfg = load_config(Config, _tiny_args(tiny_shards, tmp_path / "run", "data.num_frames=9"))
-    with pytest.raises(TrainingError, match="data.num_frames"):
-        train(cfg)
+def test_data_that_does_not_match_the_config_is_refused(tiny_shards, tmp_path, capsys):
+    # 5-frame clips cannot give 9-frame training clips: every sample is bad, and the run stops saying why.
+    with pytest.raises(SystemExit) as exc:
+        main(_tiny_args(tiny_shards, tmp_path / "run", "data.num_frames=9"))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("error: ") and "a clip needs 9" in err
 
 
 @pytest.mark.slow

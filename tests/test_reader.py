@@ -1,6 +1,5 @@
 """Shard reader: shard specs, batch layout, (seed, epoch) determinism, drop_last, skipping bad data."""
 
-import itertools
 import os
 import shutil
 import tarfile
@@ -12,7 +11,7 @@ import torch
 import webdataset as wds
 
 from data import schema, synthetic
-from data.reader import ReaderStats, collate, infinite_batches, iter_batches, label_id, list_shards
+from data.reader import ReaderStats, collate, iter_batches, label_id, list_shards
 from data.schema import decode_sample
 
 NUM_CLIPS, PER_SHARD = 12, 4
@@ -248,31 +247,6 @@ def test_unreadable_shards_are_skipped_and_recorded(tmp_path, shards):
     assert _clip_indices(batches) == [0, 1, 2, 3]
     assert {shard for shard, _, _ in stats.skipped} == {str(garbage), missing}
     assert all(why.startswith("tar:") for _, _, why in stats.skipped)
-
-
-# --- infinite_batches --------------------------------------------------------------------------
-
-
-def test_infinite_batches_cross_epochs(dataset):
-    stats = ReaderStats()
-    stream = infinite_batches(str(dataset), batch_size=5, seed=3, stats=stats)
-    got = list(itertools.islice(stream, 7))  # 2 batches per epoch (drop_last): epochs 0, 1, 2 and part of 3
-    expected = [b for epoch in range(4) for b in iter_batches(str(dataset), batch_size=5, seed=3, epoch=epoch)][:7]
-    _assert_batches_equal(got, expected)
-    assert stats.batches == 7
-    assert _keys(got[:2]) != _keys(got[2:4])  # each epoch reshuffled
-
-
-def test_infinite_batches_start_epoch_and_kwargs(dataset, shards):
-    got = list(itertools.islice(infinite_batches(shards, batch_size=4, seed=1, start_epoch=5), 3))
-    _assert_batches_equal(got, list(iter_batches(shards, batch_size=4, seed=1, epoch=5)))
-    ordered = list(itertools.islice(infinite_batches(shards, batch_size=12, seed=1, shuffle=False), 2))
-    assert [_clip_indices([b]) for b in ordered] == [list(range(NUM_CLIPS))] * 2
-
-
-def test_infinite_batches_raises_on_an_empty_epoch(dataset):
-    with pytest.raises(RuntimeError, match="epoch 4 produced no batch"):
-        next(infinite_batches(str(dataset), batch_size=NUM_CLIPS + 1, seed=0, start_epoch=4))
 
 
 # --- labels ------------------------------------------------------------------------------------

@@ -48,12 +48,20 @@ class DataConfig:
     num_frames: int = doc(17, "frames per clip; must be 4k+1 for the Wan VAE (paper: 81)")
     height: int = doc(64, "clip height in pixels; a multiple of 16 (paper: 480)")
     width: int = doc(64, "clip width in pixels; a multiple of 16 (paper: 832)")
+    fps: float = doc(15.0, "clip frame rate; stored clips are stepped down to it (paper: 15)")
+    num_workers: int = doc(0, "loader worker processes per rank (0 = read in the training process)")
+    chunk_size: int = doc(64, "samples per shuffled read chunk (the in-shard shuffle window)")
+    max_bad_fraction: float = doc(0.05, "stop when more than this fraction of samples is bad")
 
     def __post_init__(self):
         if not self.shards:
             raise ValueError("data.shards: required (a shard directory, glob or brace pattern)")
         if self.batch_size < 1:
             raise ValueError(f"data.batch_size: must be >= 1, got {self.batch_size}")
+        if self.num_workers < 0 or self.chunk_size < 1 or self.fps <= 0:
+            raise ValueError("data.num_workers must be >= 0, data.chunk_size >= 1 and data.fps > 0")
+        if not 0 <= self.max_bad_fraction <= 1:
+            raise ValueError(f"data.max_bad_fraction: must be in [0, 1], got {self.max_bad_fraction}")
         if (self.num_frames - 1) % 4:
             raise ValueError(f"data.num_frames: {self.num_frames} is not 4k+1 (the VAE compresses time by 4)")
         for name in ("height", "width"):

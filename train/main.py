@@ -11,6 +11,7 @@ import sys
 
 from train.config import Config
 from train.config_io import field_help, run_cli
+from data.stream import DataError
 from train.trainer import TrainingError, train
 
 
@@ -27,7 +28,7 @@ def main(argv: list[str] | None = None) -> None:
         for key, text in field_help(Config).items():
             print(f"  {key:32s} {text}")
         return
-    run_cli(Config, argv, _run, user_errors=(FileNotFoundError, TrainingError))
+    run_cli(Config, argv, _run, user_errors=(FileNotFoundError, TrainingError, DataError))
 
 
 if __name__ == "__main__":

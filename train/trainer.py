@@ -25,7 +25,8 @@ import torch
 from accelerate import Accelerator
 
 from checkpoints.export import write_export
-from data.reader import infinite_batches, list_shards
+from data.reader import list_shards
+from data.stream import ShardStream
 from train import losses
 from train.club import CLUBEstimator
 from train.config import Config
@@ -85,16 +86,6 @@ def build_models(cfg: Config, device: torch.device) -> tuple[ConditionedVACE, Fr
         freeze(module)
     frozen.to(device=device, dtype=dtype)
     return model.to(device), frozen
-
-
-def check_batch(batch: dict, cfg: Config) -> None:
-    _, _, f, h, w = batch["video"].shape
-    want = (cfg.data.num_frames, cfg.data.height, cfg.data.width)
-    if (f, h, w) != want:
-        raise TrainingError(
-            f"data.shards: clip {batch['key'][0]} is {f} frames at {h}x{w}, the config expects "
-            f"{want[0]} at {want[1]}x{want[2]} (data.num_frames, data.height, data.width)"
-        )
 
 
 class MetricsLog:
@@ -162,7 +153,13 @@ def train(cfg: Config) -> TrainResult:
         club_opt, lr_lambda(warmup_steps=cfg.club.warmup_steps, total_steps=total, schedule="constant")
     )
     generator = torch.Generator(device=device).manual_seed(cfg.train.seed)
-    batches = infinite_batches(shards, batch_size=cfg.data.batch_size, seed=cfg.train.seed, shuffle=cfg.data.shuffle)
+    d = cfg.data
+    stream = ShardStream(
+        shards, batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames, height=d.height, width=d.width,
+        fps=d.fps, num_workers=d.num_workers, shuffle=d.shuffle, chunk_size=d.chunk_size,
+        max_bad_fraction=d.max_bad_fraction,
+    )
+    batches = iter(stream)
     log = MetricsLog(run_dir, cfg)
     num_trainable = sum(p.numel() for p in params)
     print(f"run directory: {run_dir}  trainable parameters: {num_trainable:,}  device: {device}", flush=True)
@@ -170,13 +167,11 @@ def train(cfg: Config) -> TrainResult:
     model.train()
     num_nonfinite = num_skipped = 0
     metrics: dict = {}
-    t_last = time.perf_counter()
+    t_last, step_last = time.perf_counter(), -1
     for step in range(total):
         t_data = time.perf_counter()
         batch = next(batches)
         data_s = time.perf_counter() - t_data
-        if step == 0:
-            check_batch(batch, cfg)
         step_metrics = train_step(
             cfg, step=step, batch=batch, model=model, frozen=frozen, club=club, opt=opt, club_opt=club_opt,
             params=params, generator=generator, device=device,
@@ -201,10 +196,13 @@ def train(cfg: Config) -> TrainResult:
                 lr=sched.get_last_lr()[0],
                 club_lr=club_sched.get_last_lr()[0],
                 data_s=data_s,
-                step_time_s=(now - t_last) / (cfg.train.log_every if step else 1),
+                step_time_s=(now - t_last) / (step - step_last),
                 skipped_steps=num_skipped,
+                epoch=batch["epoch"],
+                bad_samples=stream.stats.bad,
+                bad_shards=stream.stats.bad_shards,
             )
-            t_last = now
+            t_last, step_last = now, step
             log.log(step, metrics)
     log.close()
 
