@@ -75,6 +75,11 @@ def collate(samples: list[dict]) -> dict:
     """
     if not samples:
         raise ValueError("cannot collate an empty list of samples")
+    kinds = {"features" in s for s in samples}
+    if len(kinds) > 1:
+        raise ValueError(f"a batch mixes raw and precomputed samples (keys {[s['key'] for s in samples]})")
+    if kinds == {True}:
+        return _collate_precomputed(samples)
 
     def stack(name):
         shapes = {s[name].shape for s in samples}
@@ -92,6 +97,26 @@ def collate(samples: list[dict]) -> dict:
         "motion": stack("motion").to(torch.float32),
         "objects": stack("objects").to(torch.float32),
         "embodiment_image": stack("embodiment_image").to(torch.uint8),
+        "prompt": [m["prompt"] for m in metas],
+        "task_label": torch.tensor([label_id(m["task"]) for m in metas], dtype=torch.int64),
+        "embodiment_label": torch.tensor([label_id(m["embodiment"]) for m in metas], dtype=torch.int64),
+        "meta": metas,
+    }
+
+
+def _collate_precomputed(samples: list[dict]) -> dict:
+    """Precomputed samples -> {key, features: {name: [B, ...]}, prompt, labels, meta}."""
+    names = samples[0]["features"].keys()
+    features = {}
+    for name in names:
+        shapes = {tuple(s["features"][name].shape) for s in samples}
+        if len(shapes) > 1:
+            raise ValueError(f"features.{name} shapes differ within a batch: {sorted(shapes)}")
+        features[name] = torch.stack([s["features"][name] for s in samples])
+    metas = [s["meta"] for s in samples]
+    return {
+        "key": [s["key"] for s in samples],
+        "features": features,
         "prompt": [m["prompt"] for m in metas],
         "task_label": torch.tensor([label_id(m["task"]) for m in metas], dtype=torch.int64),
         "embodiment_label": torch.tensor([label_id(m["embodiment"]) for m in metas], dtype=torch.int64),

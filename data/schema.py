@@ -29,6 +29,9 @@ OBJECTS = "objects.npy"
 EMBODIMENT = "embodiment.png"
 META = "meta.json"
 MEMBERS = (VIDEO, MASK, MOTION, OBJECTS, EMBODIMENT, META)
+# A precomputed sample (python -m data.precompute): the frozen models' outputs for one fixed clip.
+FEATURES = "features.safetensors"
+FEATURE_NAMES = ("latents", "vace_context", "text_features", "text_mask", "image_features", "motion", "objects")
 
 MOTION_DIM = 10  # position 3, rotation 6-D 6, grip 1
 OBJECT_DIM = 9  # position 3, rotation 6-D 6
@@ -144,6 +147,47 @@ def decode_sample(raw: dict) -> dict:
         "embodiment_image": np.ascontiguousarray(image[..., ::-1]),
         "meta": meta,
     }
+
+
+def is_precomputed(raw: dict) -> bool:
+    return FEATURES in raw
+
+
+def encode_precomputed(*, key: str, features: dict, meta: dict) -> dict:
+    """Frozen-model outputs of one clip (tensors named FEATURE_NAMES, no batch dim) -> member bytes."""
+    from safetensors.torch import save
+
+    check_key(key)
+    missing = [n for n in FEATURE_NAMES if n not in features]
+    if missing:
+        raise ValueError(f"key {key!r}: features lack {missing}")
+    tensors = {n: features[n].detach().cpu().contiguous() for n in FEATURE_NAMES}
+    return {KEY: key, FEATURES: save(tensors), META: json.dumps(meta, sort_keys=True).encode("utf-8")}
+
+
+def decode_precomputed(raw: dict) -> dict:
+    """Raw precomputed sample -> {key, url, features: {name: tensor}, meta}, or SampleError."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load
+
+    url, key = raw.get(URL), raw.get(KEY)
+    for member in (FEATURES, META):
+        if member not in raw:
+            raise SampleError(url=url, key=key, member=member, problem="missing member")
+    try:
+        features = load(bytes(raw[FEATURES]))
+    except (SafetensorError, ValueError, OSError) as exc:
+        raise SampleError(url=url, key=key, member=FEATURES, problem=f"unreadable safetensors ({exc})") from None
+    missing = [n for n in FEATURE_NAMES if n not in features]
+    if missing:
+        raise SampleError(url=url, key=key, member=FEATURES, problem=f"missing tensors {missing}")
+    try:
+        meta = json.loads(bytes(raw[META]).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SampleError(url=url, key=key, member=META, problem=f"undecodable JSON ({exc})") from None
+    if not isinstance(meta, dict) or "clip" not in meta:
+        raise SampleError(url=url, key=key, member=META, problem="no 'clip' settings (not written by data.precompute)")
+    return {"key": key, "url": url, "features": features, "meta": meta}
 
 
 def _shape_problem(*, video, mask, motion, objects, meta) -> tuple[str, str] | None:

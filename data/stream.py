@@ -46,7 +46,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from data.clips import make_clip
 from data.reader import collate, list_shards
-from data.schema import SampleError, decode_sample
+from data.schema import SampleError, decode_precomputed, decode_sample, is_precomputed
 from data.tarindex import ShardIndex, index_shard, is_local, iter_raw_samples, read_sample
 
 log = logging.getLogger(__name__)
@@ -264,8 +264,11 @@ class ShardStream:
             sample = None
             if isinstance(raw, dict):
                 try:
-                    sample = make_clip(decode_sample(raw), num_frames=self.num_frames, fps=self.fps, height=self.height,
-                                       width=self.width, rng=_rng(self.seed, epoch, 2, positions[k]))
+                    if is_precomputed(raw):
+                        sample = self._check_precomputed(decode_precomputed(raw))
+                    else:
+                        sample = make_clip(decode_sample(raw), num_frames=self.num_frames, fps=self.fps,
+                                           height=self.height, width=self.width, rng=_rng(self.seed, epoch, 2, positions[k]))
                 except SampleError as exc:
                     bad.append((exc.url or "?", exc.key or "?", str(exc)))
             else:
@@ -273,6 +276,14 @@ class ShardStream:
                 bad.append((url, f"#{i}", str(raw) if raw is not None else "sample not found in shard"))
             out.append((k, sample))
         return dict(chunk=c, size=len(positions), samples=out, bad=bad)
+
+    def _check_precomputed(self, sample: dict) -> dict:
+        clip = sample["meta"]["clip"]
+        want = dict(num_frames=self.num_frames, height=self.height, width=self.width, fps=self.fps)
+        if {k: clip.get(k) for k in want} != want:
+            raise SampleError(url=sample["url"], key=sample["key"], member="meta.json",
+                              problem=f"precomputed for {clip}, the stream is set to {want}")
+        return sample
 
     def _read_raw(self, url: str, wanted: list[tuple[int, int]]) -> dict[int, dict | Exception]:
         """{chunk slot k: raw sample or the error} for (index in shard i, slot k) pairs of one shard."""

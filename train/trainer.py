@@ -222,6 +222,13 @@ def train(cfg: Config) -> TrainResult:
     return TrainResult(run_dir=run_dir, export_dir=export_dir, num_steps=total, metrics=metrics)
 
 
+def model_inputs(batch: dict, frozen: FrozenModels, device: torch.device) -> dict[str, torch.Tensor]:
+    """What the conditioned model reads: computed by the frozen models, or read from a precomputed batch."""
+    if "features" in batch:  # stored in the frozen models' dtype by data.precompute
+        return {k: v.to(device) for k, v in batch["features"].items()}
+    return frozen.features(batch, device=device)
+
+
 def train_step(
     cfg: Config,
     *,
@@ -238,7 +245,7 @@ def train_step(
 ) -> dict:
     """One step of both optimizers; returns float metrics and whether the main step was applied."""
     lc = cfg.loss
-    inputs = frozen.features(batch, device=device)
+    inputs = model_inputs(batch, frozen, device)
     latents = inputs.pop("latents")
     b = latents.shape[0]
     sigmas = losses.sample_sigmas(

@@ -1,0 +1,145 @@
+"""Run the frozen VAE, UMT5 and CLIP once per sample, off the training GPUs.
+
+    python -m data.precompute --shards IN --out OUT --config FILE [dotted.key=value ...]
+    accelerate launch -m data.precompute --shards IN --out OUT --config FILE      # split across ranks
+
+For every raw sample the training clip is cut once (data.num_frames at data.fps, data.height x
+data.width; the start frame drawn from (train.seed, the sample key), so a rerun writes the same
+clip), and the models of `model.*` compute what a training step would: the reconstruction latents, the
+VACE context, the prompt features and mask, the CLIP features. Each output sample holds them in one
+`features.safetensors` member (with the clip's motion and objects) beside its `meta.json`, whose
+`clip` entry records the clip settings and `frozen` the models, so that a stream set to other settings
+refuses the sample. Output shards keep their input names; shard i goes to rank i mod world size.
+Bad samples are skipped, counted and listed in OUT/precompute-rank-NNN.json.
+
+The features are stored in model.backbone_dtype (bf16 halves the size); training on them skips the
+frozen encoders' work, which is identical to computing them online (tests/test_precompute.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+import torch
+import webdataset as wds
+
+from data.clips import make_clip
+from data.reader import collate, list_shards
+from data.schema import SampleError, decode_sample, encode_precomputed
+from data.tarindex import iter_raw_samples
+from train.config import Config
+from train.config_io import ConfigError, config_hash, load_config
+from train.frozen import FrozenModels, build_frozen, freeze
+
+
+def clip_rng(key: str, seed: int) -> np.random.Generator:
+    """The start-frame generator of a sample's precomputed clip."""
+    return np.random.default_rng([seed, zlib.crc32(key.encode("utf-8"))])
+
+
+def clip_settings(cfg: Config) -> dict:
+    d = cfg.data
+    return dict(num_frames=d.num_frames, height=d.height, width=d.width, fps=d.fps)
+
+
+def frozen_settings(cfg: Config) -> dict:
+    m = cfg.model
+    return dict(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder, seed=m.seed,
+                max_text_len=m.max_text_len, dtype=m.backbone_dtype,
+                hash=config_hash(m, exclude=("embed_dim", "encoder_heads", "num_cond_tokens", "vace_scale",
+                                             "gradient_checkpointing")))
+
+
+def load_frozen(cfg: Config, device: torch.device) -> FrozenModels:
+    m = cfg.model
+    _, frozen = build_frozen(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder,
+                             max_text_len=m.max_text_len, seed=m.seed)
+    for module in frozen.modules().values():
+        freeze(module)
+    return frozen.to(device=device, dtype=getattr(torch, m.backbone_dtype))
+
+
+def features_of(samples: list[dict], frozen: FrozenModels, device: torch.device) -> list[dict]:
+    """Clipped samples -> per-sample feature dicts (CPU tensors, no batch dim)."""
+    batch = collate(samples)
+    feats = frozen.features(batch, device=device)
+    return [{name: value[i].cpu() for name, value in feats.items()} for i in range(len(samples))]
+
+
+def precompute_shard(url: str, out_path: Path, cfg: Config, frozen: FrozenModels, device: torch.device,
+                     batch_size: int = 4) -> dict:
+    clip, fz = clip_settings(cfg), frozen_settings(cfg)
+    bad, written, errors = [], 0, []
+    tmp = out_path.with_name(out_path.name + ".tmp")
+
+    def flush(pending, writer):
+        nonlocal written
+        if not pending:
+            return
+        for sample, feats in zip(pending, features_of(pending, frozen, device)):
+            meta = dict(sample["meta"], clip=clip, frozen=fz)
+            writer.write(encode_precomputed(key=sample["key"], features=feats, meta=meta))
+            written += 1
+        pending.clear()
+
+    with wds.TarWriter(str(tmp)) as writer:
+        pending: list[dict] = []
+        for _, raw in iter_raw_samples(url, errors=errors):
+            try:
+                sample = make_clip(decode_sample(raw), num_frames=clip["num_frames"], fps=clip["fps"],
+                                   height=clip["height"], width=clip["width"], rng=clip_rng(raw["__key__"], cfg.train.seed))
+            except SampleError as exc:
+                bad.append(dict(shard=url, key=exc.key, why=str(exc)))
+                print(f"skipping bad sample: {exc}", file=sys.stderr)
+                continue
+            pending.append(sample)
+            if len(pending) == batch_size:
+                flush(pending, writer)
+        flush(pending, writer)
+    os.replace(tmp, out_path)
+    return dict(shard=url, out=str(out_path), samples=written, bad=bad, tar_errors=[e[1] for e in errors])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m data.precompute", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--shards", required=True, help="raw shards: a directory, glob or brace pattern")
+    parser.add_argument("--out", required=True, help="output directory for the precomputed shards")
+    parser.add_argument("--batch-size", type=int, default=4, help="samples per frozen-model call")
+    args, rest = parser.parse_known_args(argv)
+    try:
+        cfg = load_config(Config, rest)
+        shards = list_shards(args.shards)
+    except (ConfigError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    from accelerate import PartialState
+
+    state = PartialState(cpu=cfg.train.device == "cpu")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    frozen = load_frozen(cfg, state.device)
+    mine = [s for i, s in enumerate(shards) if i % state.num_processes == state.process_index]
+    reports, t0 = [], time.perf_counter()
+    for url in mine:
+        name = os.path.basename(url.rstrip("/").split(" ")[-1]) or "shard.tar"
+        reports.append(precompute_shard(url, out / name, cfg, frozen, state.device, batch_size=args.batch_size))
+        r = reports[-1]
+        print(f"{url}: {r['samples']} samples, {len(r['bad'])} bad -> {r['out']}", flush=True)
+    summary = dict(rank=state.process_index, world_size=state.num_processes, clip=clip_settings(cfg),
+                   frozen=frozen_settings(cfg), seconds=time.perf_counter() - t0, shards=reports,
+                   samples=sum(r["samples"] for r in reports), bad=sum(len(r["bad"]) for r in reports))
+    (out / f"precompute-rank-{state.process_index:03d}.json").write_text(json.dumps(summary, indent=2))
+    print(f"rank {state.process_index}: {summary['samples']} samples, {summary['bad']} bad, "
+          f"{summary['seconds']:.1f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
