@@ -252,3 +252,29 @@ def test_clip_sampling_steps_frames_and_resizes():
     assert np.array_equal(out["motion"], clip.motion[start : start + 9 : 2])
     assert out["meta"]["frame_indices"] == clip.meta["frame_indices"][start : start + 9 : 2]
     assert out["mask"].dtype == bool
+
+
+def test_pipe_shards_read_sequentially_give_the_same_batches(uneven):
+    piped = [f"pipe:cat {p}" for p in uneven]
+    local = _take(_stream(uneven), 6)
+    stream = _stream(piped)
+    assert stream.counts == [7, 2, 12, 5]  # counted by a sequential pass, as URLs cannot be indexed
+    _assert_batches_equal(_take(stream, 6), local)
+
+
+def test_training_on_planted_bad_data_runs_to_the_end(planted, tmp_path):
+    from train.config import Config
+    from train.config_io import load_config
+    from train.trainer import train
+
+    shards, bad = planted
+    out = tmp_path / "run"
+    cfg = load_config(Config, [
+        "--config", str(ROOT / "configs" / "demo.yaml"), f"data.shards={Path(shards[0]).parent}",
+        "data.num_frames=5", "data.height=32", "data.width=32", "data.batch_size=7", "data.chunk_size=8",
+        "data.max_bad_fraction=0.5", "train.max_steps=4", "train.log_every=1", f"train.output_dir={out}",
+    ])
+    train(cfg)  # 4 steps of 7 = all 28 planned samples: every bad one is met
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert len(records) == 4
+    assert records[-1]["bad_samples"] == bad and records[-1]["bad_shards"] == 2
