@@ -1,0 +1,241 @@
+"""python -m data.inspect: counts on a good set, every planted fault named, clip-length checks, JSON, exit codes."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import webdataset as wds
+
+from data import inspect as data_inspect
+from data import synthetic
+from data.reader import label_id
+from data.schema import encode_sample
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = dict(num_clips=8, seed=0, frames=5, height=32, width=32, image_size=32, clips_per_shard=4)
+
+
+def _encoded(index: int, *, frames: int = 5) -> dict:
+    clip = synthetic.make_clip(index=index, seed=0, frames=frames, height=32, width=32, fps=15.0, image_size=32)
+    return encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion, objects=clip.objects,
+                         embodiment_image=clip.embodiment_image, meta=clip.meta)
+
+
+def _write(path: Path, samples: list[dict]) -> str:
+    with wds.TarWriter(str(path)) as w:
+        for s in samples:
+            w.write(s)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory):
+    out = tmp_path_factory.mktemp("good")
+    manifest = synthetic.write_dataset(out=str(out), **SMALL)
+    return out, manifest
+
+
+@pytest.fixture(scope="module")
+def planted(tmp_path_factory):
+    """One fault of each kind; returns (dir, {key: member the reason names}, too-short key, damaged shard names)."""
+    root = tmp_path_factory.mktemp("planted")
+    goods = [_encoded(i) for i in range(10)]
+    bad_video = dict(_encoded(100), **{"video.mp4": b"not an mp4"})
+    missing = {k: v for k, v in _encoded(101).items() if k != "motion.npy"}
+    extra_ok = dict(_encoded(102), **{"extra.txt": b"ignored"})  # an extra member is not an error
+    wrong_shape = _encoded(103)
+    buf = io.BytesIO()
+    np.save(buf, np.zeros((3, 1, 10), np.float32))
+    wrong_shape["motion.npy"] = buf.getvalue()
+    bad_npy = dict(_encoded(104), **{"objects.npy": b"\x93NUMPY garbage"})
+    short = _encoded(105, frames=3)  # decodes, but too short for a 5-frame clip
+    empty_image = dict(_encoded(106), **{"embodiment.png": b""})  # cv2.imdecode raises on an empty buffer
+    not_raw = {"__key__": "precomputed/000000", "features.safetensors": b"\x00" * 16,
+               "meta.json": json.dumps({"task": "lift", "embodiment": "human_hand"}).encode()}
+    _write(root / "shard-000000.tar", goods[:3] + [bad_video, missing])
+    _write(root / "shard-000001.tar", goods[3:6] + [extra_ok, wrong_shape, bad_npy, short, empty_image, not_raw])
+    full = _write(root / "full.tar", goods[6:10])  # truncated: its last samples are cut off mid-member
+    data = Path(full).read_bytes()
+    (root / "shard-000002.tar").write_bytes(data[: len(data) * 3 // 4])
+    os.remove(full)
+    (root / "shard-000003.tar").write_bytes(b"this is not a tar file" * 100)  # not a tar at all
+    bad = {bad_video["__key__"]: "video.mp4", missing["__key__"]: "motion.npy", wrong_shape["__key__"]: "motion.npy",
+           bad_npy["__key__"]: "objects.npy", empty_image["__key__"]: None}
+    return root, bad, short["__key__"], extra_ok["__key__"], not_raw["__key__"], ["shard-000002.tar", "shard-000003.tar"]
+
+
+def _run(capsys, *argv) -> tuple[int, str, str]:
+    code = data_inspect.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_good_set_counts_match_the_manifest(good, tmp_path, capsys):
+    out, manifest = good
+    code, text, _ = _run(capsys, out, "--json", tmp_path / "r.json")
+    assert code == 0
+    report = json.loads((tmp_path / "r.json").read_text())
+    counts = manifest["counts"]
+    assert report["ok"] is True
+    assert report["num_shards"] == counts["shards"] == 2
+    assert report["num_samples"] == report["num_good"] == counts["clips"] == 8
+    assert report["num_bad"] == report["num_not_raw"] == report["num_damaged_shards"] == 0
+    assert [Path(s["shard"]).name for s in report["per_shard"]] == manifest["shards"]
+    assert [s["samples"] for s in report["per_shard"]] == [4, 4]
+    for group in ("per_task", "per_embodiment", "per_pair"):
+        assert report[group] == counts[group], group
+    assert report["label_ids"]["task"] == {t: label_id(t) for t in counts["per_task"]}
+    assert report["frames"] == {"min": 5, "median": 5, "max": 5, "histogram": [{"lo": 5, "hi": 5, "count": 8}]}
+    assert report["fps"] == {"15": 8} and report["frame_sizes"] == {"32x32": 8}
+    assert report["hands"] == {"1": 8} and report["objects"] == {"1": 8}
+    assert report["members"] == {m: 8 for m in sorted(data_inspect.MEMBERS)}
+    assert report["extra_members"] == {} and report["bad_samples"] == [] and report["damaged_shards"] == []
+    assert report["clip_check"] is None and report["duplicate_keys"] == []
+    # The text report says the same.
+    assert "2 shards, 8 samples (8 good, 0 bad, 0 not raw clips)" in text
+    for name, n in counts["per_pair"].items():
+        assert any(line.split() == [name, str(n)] for line in text.splitlines()), name
+    assert "min 5, median 5, max 5" in text and text.rstrip().endswith("OK")
+
+
+def test_json_keys_are_stable(good, tmp_path, capsys):
+    out, _ = good
+    assert _run(capsys, out, "--num-frames", 3, "--json", tmp_path / "r.json")[0] == 0
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert list(report) == [
+        "version", "spec", "ok", "num_shards", "num_samples", "num_good", "num_bad", "num_not_raw",
+        "num_damaged_shards", "per_shard", "per_task", "per_embodiment", "per_pair", "per_source", "label_ids",
+        "frames", "fps", "frame_sizes", "embodiment_image_sizes", "hands", "objects", "members", "extra_members",
+        "not_raw", "duplicate_keys", "bad_samples", "damaged_shards", "clip_check",
+    ]
+    assert report["version"] == 1 and report["spec"] == str(out)
+    assert set(report["per_shard"][0]) == {"shard", "samples", "good", "bad", "not_raw", "error"}
+    assert set(report["not_raw"]) == {"count", "members", "per_task", "per_embodiment", "samples"}
+    assert report["clip_check"] == {"num_frames": 3, "fps": None, "too_short": [], "unusable_fps": []}
+
+
+def test_every_planted_fault_is_named_with_its_reason(planted, tmp_path, capsys):
+    root, bad, short_key, extra_key, not_raw_key, damaged = planted
+    code, text, _ = _run(capsys, root, "--json", tmp_path / "r.json")
+    assert code == 1
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["ok"] is False
+    by_key = {b["key"]: b for b in report["bad_samples"]}
+    assert sorted(by_key) == sorted(bad) and report["num_bad"] == len(bad)
+    for key, member in bad.items():
+        entry = by_key[key]
+        assert entry["member"] == member
+        assert entry["shard"].endswith(("shard-000000.tar", "shard-000001.tar"))
+        assert key in entry["reason"] and entry["shard"] in entry["reason"]
+        assert entry["reason"] in text  # the SampleError text, with shard and key
+    assert "undecodable video" in by_key[next(k for k, m in bad.items() if m == "video.mp4")]["problem"]
+    assert "missing member" in text and "unreadable .npy" in text and "3 frames, video has 5" in text
+    # Damaged shards: named with the index error; the truncated one keeps its complete samples.
+    shards = {Path(d["shard"]).name: d for d in report["damaged_shards"]}
+    assert sorted(shards) == damaged and report["num_damaged_shards"] == 2
+    assert 0 < shards["shard-000002.tar"]["samples"] < 4 and shards["shard-000003.tar"]["samples"] == 0
+    for d in shards.values():
+        assert d["error"] and f"{d['shard']}: {d['error']}" in text
+    # Not errors: the extra member, the too-short clip (no clip check asked), the precomputed sample.
+    assert report["extra_members"] == {"extra.txt": 1}
+    assert report["not_raw"]["count"] == 1 and report["not_raw"]["samples"][0]["key"] == not_raw_key
+    assert report["not_raw"]["members"] == {"features.safetensors": 1, "meta.json": 1}
+    assert report["not_raw"]["per_task"] == {"lift": 1}
+    assert "not raw clips (no video.mp4" in text
+    per_shard = {Path(s["shard"]).name: s for s in report["per_shard"]}
+    assert (per_shard["shard-000001.tar"]["good"], per_shard["shard-000001.tar"]["bad"],
+            per_shard["shard-000001.tar"]["not_raw"]) == (5, 3, 1)
+    assert report["frames"]["min"] == 3 and report["frames"]["max"] == 5
+    assert {b["lo"]: b["count"] for b in report["frames"]["histogram"]}[3] == 1
+    assert report["num_good"] == report["num_samples"] - len(bad) - 1
+    assert extra_key not in by_key and short_key not in by_key
+
+
+def test_too_short_clips_are_counted_when_asked(planted, good, tmp_path, capsys):
+    root, _, short_key, *_ = planted
+    code, text, _ = _run(capsys, root, "--num-frames", 5, "--json", tmp_path / "r.json")
+    check = json.loads((tmp_path / "r.json").read_text())["clip_check"]
+    assert code == 1
+    assert [(t["key"], t["frames"], t["needed"]) for t in check["too_short"]] == [(short_key, 3, 5)]
+    assert f"key {short_key!r}: 3 frames at 15 fps, needs 5" in text
+
+    out, _ = good
+    # At 7.5 fps from a 15 fps source the step is 2: 3 frames need 5 (all fit), 4 frames need 7 (none do).
+    assert _run(capsys, out, "--num-frames", 3, "--fps", 7.5)[0] == 0
+    code, text, _ = _run(capsys, out, "--num-frames", 4, "--fps", 7.5, "--json", tmp_path / "r.json")
+    check = json.loads((tmp_path / "r.json").read_text())["clip_check"]
+    assert code == 1 and len(check["too_short"]) == 8
+    assert {(t["step"], t["needed"]) for t in check["too_short"]} == {(2, 7)}
+    assert "8 samples too short" in text
+    # 10 fps cannot be sampled from 15 fps (step 1.5): every sample is listed as unusable.
+    code, text, _ = _run(capsys, out, "--num-frames", 2, "--fps", 10, "--json", tmp_path / "r.json")
+    check = json.loads((tmp_path / "r.json").read_text())["clip_check"]
+    assert code == 1 and len(check["unusable_fps"]) == 8 and check["too_short"] == []
+    assert "cannot sample 10 fps from a 15 fps source" in text
+
+
+def test_patterns_select_shards(good, capsys):
+    out, _ = good
+    code, text, _ = _run(capsys, f"{out}/shard-00000[1].tar")
+    assert code == 0 and "1 shards, 4 samples" in text
+    code, text, _ = _run(capsys, f"{out}/shard-00000{{0,1}}.tar")
+    assert code == 0 and "2 shards, 8 samples" in text
+
+
+def test_workers_give_the_same_report(planted):
+    root = planted[0]
+    from data.reader import list_shards
+
+    shards = list_shards(str(root))
+    one = data_inspect.build_report(str(root), data_inspect.inspect_shards(shards, workers=1))
+    two = data_inspect.build_report(str(root), data_inspect.inspect_shards(shards, workers=2))
+    assert one == two
+
+
+def test_usage_errors_exit_2_with_one_line(tmp_path, good, capsys):
+    out, _ = good
+    for argv in ([tmp_path / "missing"], [tmp_path / "*.tar"], [out, "--fps", 15],
+                 [out, "--num-frames", 0], [out, "--json", tmp_path / "no" / "r.json"]):
+        code, text, err = _run(capsys, *argv)
+        assert code == 2, argv
+        assert text == "" and err.startswith("error: ") and err.count("\n") == 1, (argv, err)
+
+
+def test_histogram_bins_many_lengths():
+    bins = data_inspect._histogram(list(range(10, 110)))  # 100 distinct lengths -> 10 ranges of 10
+    assert len(bins) == 10 and bins[0] == {"lo": 10, "hi": 19, "count": 10} and bins[-1]["hi"] == 109
+    assert sum(b["count"] for b in bins) == 100
+    assert data_inspect._histogram([5, 5, 7]) == [{"lo": 5, "hi": 5, "count": 2}, {"lo": 7, "hi": 7, "count": 1}]
+
+
+def test_cli_exit_codes_through_a_subprocess(good, planted, tmp_path):
+    def cli(*argv):
+        return subprocess.run([sys.executable, "-m", "data.inspect", *map(str, argv)], cwd=ROOT, capture_output=True,
+                              text=True, timeout=120, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+
+    ok = cli(good[0], "--json", tmp_path / "r.json")
+    assert ok.returncode == 0, ok.stderr
+    assert "8 samples (8 good" in ok.stdout and json.loads((tmp_path / "r.json").read_text())["ok"] is True
+    bad = cli(planted[0])
+    assert bad.returncode == 1 and "BAD SAMPLES: 5" in bad.stdout and "DAMAGED SHARDS: 2" in bad.stdout
+    missing = cli(tmp_path / "missing")
+    assert missing.returncode == 2 and missing.stdout == ""
+    assert missing.stderr.startswith("error: no shards match") and missing.stderr.count("\n") == 1
+    assert "Traceback" not in missing.stderr
+
+
+def test_pipe_shards_are_read_sequentially(good, capsys, tmp_path):
+    out, _ = good
+    code, text, _ = _run(capsys, f"pipe:cat {out}/shard-00000{{0,1}}.tar", "--json", tmp_path / "r.json")
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert code == 0 and report["num_good"] == 8 and report["per_pair"] == good[1]["counts"]["per_pair"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert _run(capsys, empty)[0] == 2
