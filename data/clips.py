@@ -55,16 +55,18 @@ def make_clip(sample: dict, *, num_frames: int, fps: float, height: int, width: 
             problem=f"{available} frames at {meta['fps']} fps, a clip needs {span} ({num_frames} at {fps:g} fps)",
         )
     start = int(rng.integers(0, available - span + 1))
-    index = np.arange(start, start + span, step)
+    index = slice(start, start + span, step)  # a view: no copy of the frames
     frame_indices = meta.get("frame_indices")
     meta = dict(meta, fps=fps, clip_start=start, frame_step=step)
     if frame_indices is not None:
-        meta["frame_indices"] = [frame_indices[i] for i in index]
-    mask = _resize_crop(sample["mask"][index].astype(np.uint8), height, width, cv2.INTER_NEAREST)
+        meta["frame_indices"] = list(frame_indices[index])
+    mask = sample["mask"][index]
+    if mask.shape[1:] != (height, width):
+        mask = _resize_crop(mask.astype(np.uint8), height, width, cv2.INTER_NEAREST).astype(bool)
     return dict(
         sample,
         video=_resize_crop(sample["video"][index], height, width, cv2.INTER_AREA),
-        mask=mask.astype(bool),
+        mask=mask,
         motion=sample["motion"][index],
         objects=sample["objects"][index],
         meta=meta,

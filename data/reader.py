@@ -69,9 +69,10 @@ def list_shards(spec: str) -> list[str]:
 def collate(samples: list[dict]) -> dict:
     """Decoded samples (`decode_sample` output) -> the batch dict the trainer consumes.
 
-    video float32 [B, 3, F, H, W] in [-1, 1], mask float32 [B, 1, F, H, W] in {0, 1},
-    motion [B, F, hands, 10], objects [B, F, objects, 9], embodiment_image uint8 [B, h, w, 3],
-    task_label / embodiment_label int64 [B], key / prompt / meta lists.
+    video uint8 [B, F, H, W, 3] RGB and mask bool [B, F, H, W], as decoded (the frozen models' side,
+    train/frozen.py, moves them to the device first and converts there: 4x fewer bytes to copy than
+    float32 channels-first), motion [B, F, hands, 10], objects [B, F, objects, 9], embodiment_image
+    uint8 [B, h, w, 3], task_label / embodiment_label int64 [B], key / prompt / meta lists.
     """
     if not samples:
         raise ValueError("cannot collate an empty list of samples")
@@ -88,12 +89,11 @@ def collate(samples: list[dict]) -> dict:
                              f"(keys {[s['key'] for s in samples]})")
         return torch.from_numpy(np.stack([s[name] for s in samples]))
 
-    video = stack("video").permute(0, 4, 1, 2, 3).float() / 127.5 - 1.0  # [B, F, H, W, 3] -> [B, 3, F, H, W]
     metas = [s["meta"] for s in samples]
     return {
         "key": [s["key"] for s in samples],
-        "video": video.contiguous(),
-        "mask": stack("mask").to(torch.float32).unsqueeze(1),
+        "video": stack("video"),
+        "mask": stack("mask"),
         "motion": stack("motion").to(torch.float32),
         "objects": stack("objects").to(torch.float32),
         "embodiment_image": stack("embodiment_image").to(torch.uint8),

@@ -33,6 +33,10 @@ MEMBERS = (VIDEO, MASK, MOTION, OBJECTS, EMBODIMENT, META)
 FEATURES = "features.safetensors"
 FEATURE_NAMES = ("latents", "vace_context", "text_features", "text_mask", "image_features", "motion", "objects")
 
+# Reading the luma plane of a mask (CAP_PROP_CONVERT_RGB off) makes OpenCV warn once per process that
+# it treats yuv420p as one channel, which is what we want; keep its log to errors.
+cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+
 MOTION_DIM = 10  # position 3, rotation 6-D 6, grip 1
 OBJECT_DIM = 9  # position 3, rotation 6-D 6
 META_FIELDS = ("prompt", "task", "embodiment", "fps", "source", "episode", "intrinsics", "frame_indices")
@@ -121,17 +125,18 @@ def decode_sample(raw: dict) -> dict:
     video = _decode_mp4(raw[VIDEO])
     if video is None:
         raise fail(VIDEO, "undecodable video")
-    mask = _decode_mp4(raw[MASK])
+    mask = _decode_mp4(raw[MASK], grey=True)
     if mask is None:
         raise fail(MASK, "undecodable video")
-    mask = mask.mean(axis=-1) > 127.5
+    mask = mask > 127
     motion = _decode_npy(raw[MOTION])
     if motion is None:
         raise fail(MOTION, "unreadable .npy")
     objects = _decode_npy(raw[OBJECTS])
     if objects is None:
         raise fail(OBJECTS, "unreadable .npy")
-    image = cv2.imdecode(np.frombuffer(bytes(raw[EMBODIMENT]), np.uint8), cv2.IMREAD_COLOR)
+    png = bytes(raw[EMBODIMENT])
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR) if png else None
     if image is None:
         raise fail(EMBODIMENT, "undecodable image")
     problem = _shape_problem(video=video, mask=mask, motion=motion, objects=objects, meta=meta)
@@ -227,21 +232,38 @@ def _encode_mp4(frames: np.ndarray, *, fps: float) -> bytes:
             return f.read()
 
 
-def _decode_mp4(data: bytes) -> np.ndarray | None:
-    """mp4 bytes -> uint8 [F, H, W, 3] RGB, or None when nothing decodes."""
+def _decode_mp4(data: bytes, *, grey: bool = False) -> np.ndarray | None:
+    """mp4 bytes -> uint8 [F, H, W, 3] RGB (or [F, H, W] luma with `grey`), or None when nothing decodes.
+
+    One decoder thread: loader workers are the parallelism, and FFmpeg's own threads only contend
+    with them (on 2 cores a 480x832 mask decoded 4x slower with them). `grey` reads the luma plane
+    straight from the decoder (no colour conversion), which is all a binary mask needs.
+    """
     with tempfile.TemporaryDirectory(prefix="xembody-mp4-") as tmp:
         path = os.path.join(tmp, "clip.mp4")
         with open(path, "wb") as f:
             f.write(data)
-        capture = cv2.VideoCapture(path, cv2.CAP_FFMPEG)
+        capture = cv2.VideoCapture(path, cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, 1])
+        if grey:
+            capture.set(cv2.CAP_PROP_CONVERT_RGB, 0)
         frames = []
         while capture.isOpened():
             ok, frame = capture.read()
             if not ok:
                 break
-            frames.append(frame[..., ::-1])
+            frames.append(frame)
         capture.release()
-    return np.stack(frames) if frames else None
+    if not frames:
+        return None
+    first = frames[0]
+    if grey:
+        if first.ndim == 3:  # a backend that converted anyway
+            return np.stack([f[..., 1] for f in frames])
+        return np.stack(frames)
+    out = np.empty((len(frames), *first.shape), dtype=np.uint8)
+    for i, frame in enumerate(frames):
+        cv2.cvtColor(frame, cv2.COLOR_BGR2RGB, dst=out[i])
+    return out
 
 
 def _encode_npy(array: np.ndarray) -> bytes:

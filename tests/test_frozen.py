@@ -89,3 +89,16 @@ def test_image_features_are_penultimate_clip_layer(parts):
         hidden = frozen.image_encoder(pixel_values=pixels, output_hidden_states=True).hidden_states
     torch.testing.assert_close(feats, hidden[-2])
     assert not torch.allclose(feats, hidden[-1])
+
+
+def test_pixels_converts_uint8_channels_last_on_the_device():
+    from train.frozen import pixels
+
+    video = torch.zeros(2, 5, 4, 6, 3, dtype=torch.uint8)
+    video[0, 1, 2, 3] = torch.tensor([0, 255, 51], dtype=torch.uint8)
+    mask = torch.zeros(2, 5, 4, 6, dtype=torch.bool)
+    mask[1, 4, 0, 0] = True
+    v, m = pixels(dict(video=video, mask=mask), device=torch.device("cpu"), dtype=torch.float32)
+    assert v.shape == (2, 3, 5, 4, 6) and m.shape == (2, 1, 5, 4, 6)
+    assert v[0, :, 1, 2, 3].tolist() == pytest.approx([-1.0, 1.0, 51 / 127.5 - 1])
+    assert m.sum() == 1 and m[1, 0, 4, 0, 0] == 1.0

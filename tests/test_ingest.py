@@ -185,7 +185,7 @@ def test_ph2d_reads_back_through_the_reader_and_resizes(ph2d_run, ph2d_dir, tmp_
     _, out, _, _ = ph2d_run
     batches = list(iter_batches(str(out), batch_size=3, seed=0, shuffle=False))
     assert len(batches) == 1
-    assert batches[0]["video"].shape == (3, 3, FRAMES, H, W) and batches[0]["motion"].shape == (3, FRAMES, 2, 10)
+    assert batches[0]["video"].shape == (3, FRAMES, H, W, 3) and batches[0]["motion"].shape == (3, FRAMES, 2, 10)
     assert batches[0]["objects"].shape == (3, FRAMES, 0, 9)
     # --height 24 halves both sides (width by aspect); a tiny size target gives one shard per clip.
     root, _ = ph2d_dir
@@ -416,7 +416,7 @@ def test_egodex_workers_give_the_same_shards_and_read_back(egodex_run, egodex_di
     assert (tmp_path / "w2" / "shard-000000.tar").read_bytes() == (out / "shard-000000.tar").read_bytes()
     batches = list(iter_batches(str(out), batch_size=2, seed=0))
     assert len(batches) == 2 and batches[0]["motion"].shape == (2, FRAMES, 2, 10)
-    assert batches[0]["mask"].shape == (2, 1, FRAMES, H, W)
+    assert batches[0]["mask"].shape == (2, FRAMES, H, W)
     assert batches[0]["embodiment_image"].shape == (2, IMAGE, IMAGE, 3)
 
 

@@ -56,7 +56,7 @@ def planted(tmp_path_factory):
     wrong_shape["motion.npy"] = buf.getvalue()
     bad_npy = dict(_encoded(104), **{"objects.npy": b"\x93NUMPY garbage"})
     short = _encoded(105, frames=3)  # decodes, but too short for a 5-frame clip
-    empty_image = dict(_encoded(106), **{"embodiment.png": b""})  # cv2.imdecode raises on an empty buffer
+    empty_image = dict(_encoded(106), **{"embodiment.png": b""})  # an empty image is a SampleError, not a cv2.error
     not_raw = {"__key__": "precomputed/000000", "features.safetensors": b"\x00" * 16,
                "meta.json": json.dumps({"task": "lift", "embodiment": "human_hand"}).encode()}
     _write(root / "shard-000000.tar", goods[:3] + [bad_video, missing])
@@ -67,7 +67,7 @@ def planted(tmp_path_factory):
     os.remove(full)
     (root / "shard-000003.tar").write_bytes(b"this is not a tar file" * 100)  # not a tar at all
     bad = {bad_video["__key__"]: "video.mp4", missing["__key__"]: "motion.npy", wrong_shape["__key__"]: "motion.npy",
-           bad_npy["__key__"]: "objects.npy", empty_image["__key__"]: None}
+           bad_npy["__key__"]: "objects.npy", empty_image["__key__"]: "embodiment.png"}
     return root, bad, short["__key__"], extra_ok["__key__"], not_raw["__key__"], ["shard-000002.tar", "shard-000003.tar"]
 
 

@@ -134,11 +134,11 @@ def _batch(*, batch=4, frames=5, size=32, seed=0):
     g = torch.Generator().manual_seed(seed)
     tasks = ["lift", "push", "lift", "push"][:batch]
     embodiments = ["hand", "hand", "gripper", "gripper"][:batch]
-    mask = torch.zeros(batch, 1, frames, size, size)
-    mask[..., 8:20, 6:22] = 1
+    mask = torch.zeros(batch, frames, size, size, dtype=torch.bool)
+    mask[..., 8:20, 6:22] = True
     return dict(
         key=[f"k{i}" for i in range(batch)],
-        video=torch.rand(batch, 3, frames, size, size, generator=g) * 2 - 1,
+        video=torch.randint(0, 256, (batch, frames, size, size, 3), generator=g, dtype=torch.uint8),
         mask=mask,
         motion=torch.randn(batch, frames, 1, 10, generator=g),
         objects=torch.randn(batch, frames, 1, 9, generator=g),

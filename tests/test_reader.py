@@ -104,11 +104,10 @@ def test_batch_shapes_and_dtypes(dataset):
     assert len(batches) == 3 and stats.batches == 3 and stats.samples == NUM_CLIPS and stats.num_skipped == 0
     for batch in batches:
         video, mask = batch["video"], batch["mask"]
-        assert video.dtype == torch.float32 and video.shape == (4, 3, FRAMES, HEIGHT, WIDTH)
+        assert video.dtype == torch.uint8 and video.shape == (4, FRAMES, HEIGHT, WIDTH, 3)
         assert video.is_contiguous()
-        assert video.min() >= -1.0 and video.max() <= 1.0
-        assert mask.dtype == torch.float32 and mask.shape == (4, 1, FRAMES, HEIGHT, WIDTH)
-        assert set(mask.unique().tolist()) <= {0.0, 1.0} and mask.sum() > 0
+        assert mask.dtype == torch.bool and mask.shape == (4, FRAMES, HEIGHT, WIDTH)
+        assert mask.sum() > 0
         assert batch["motion"].dtype == torch.float32 and batch["motion"].shape == (4, FRAMES, 1, 10)
         assert batch["objects"].dtype == torch.float32 and batch["objects"].shape == (4, FRAMES, 1, 9)
         image = batch["embodiment_image"]
@@ -126,9 +125,8 @@ def test_collate_values_match_decoded_samples(shards):
                                                                wds.tarfile_to_samples())]
     batch = collate(samples)
     first = samples[0]
-    expected = torch.from_numpy(first["video"]).permute(3, 0, 1, 2).float() / 127.5 - 1.0
-    torch.testing.assert_close(batch["video"][0], expected, rtol=0, atol=1e-6)
-    assert torch.equal(batch["mask"][0, 0], torch.from_numpy(first["mask"]).float())
+    assert torch.equal(batch["video"][0], torch.from_numpy(first["video"]))
+    assert torch.equal(batch["mask"][0], torch.from_numpy(first["mask"]))
     assert torch.equal(batch["motion"][0], torch.from_numpy(first["motion"]))
     assert torch.equal(batch["embodiment_image"][0], torch.from_numpy(first["embodiment_image"]))
     assert batch["key"] == [s["key"] for s in samples]

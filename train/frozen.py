@@ -120,8 +120,7 @@ class FrozenModels:
         latents [B,16,T',H',W'] (the reconstruction target), vace_context [B,96,T',H',W'],
         text_features [B,L,D] + text_mask [B,L], image_features [B,N,D'], motion, objects."""
         dtype = self.vae.dtype
-        video = batch["video"].to(device, dtype)
-        mask = batch["mask"].to(device, dtype)
+        video, mask = pixels(batch, device=device, dtype=dtype)
         text_features, text_mask = self.encode_text(batch["prompt"])
         return dict(
             latents=self.encode_video(video),
@@ -140,6 +139,14 @@ class FrozenModels:
         mask = (mask_b1thw[:, 0] > 0.5).float().view(b, t, h // s, s, w // s, s)
         mask = mask.permute(0, 3, 5, 1, 2, 4).reshape(b, s * s, t, h // s, w // s)
         return F.interpolate(mask, size=((t + t_stride - 1) // t_stride, h // s, w // s), mode="nearest-exact")
+
+
+def pixels(batch: dict, *, device: torch.device, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """A batch's uint8 [B, F, H, W, 3] video and bool [B, F, H, W] mask -> video [B, 3, F, H, W] in [-1, 1]
+    and mask [B, 1, F, H, W] in {0, 1}, converted on `device` (the host copies only bytes)."""
+    video = batch["video"].to(device, non_blocking=True).permute(0, 4, 1, 2, 3).float() / 127.5 - 1.0
+    mask = batch["mask"].to(device, non_blocking=True).unsqueeze(1)
+    return video.to(dtype), mask.to(dtype)
 
 
 def conditioning_video(video_bcthw: torch.Tensor, mask_b1thw: torch.Tensor) -> torch.Tensor:
