@@ -16,6 +16,7 @@ import io
 import json
 import os
 import tempfile
+import warnings
 
 import cv2
 import numpy as np
@@ -170,18 +171,51 @@ def encode_precomputed(*, key: str, features: dict, meta: dict) -> dict:
     return {KEY: key, FEATURES: save(tensors), META: json.dumps(meta, sort_keys=True).encode("utf-8")}
 
 
+_SAFETENSORS_DTYPES = {"BF16": "bfloat16", "F16": "float16", "F32": "float32", "F64": "float64", "BOOL": "bool",
+                       "U8": "uint8", "I8": "int8", "I32": "int32", "I64": "int64"}
+
+
+def _load_safetensors(data) -> dict:
+    """safetensors bytes -> tensors that share `data`'s memory (bytes, bytearray or memoryview; no copy).
+
+    The format: an 8-byte little-endian header length, a JSON header {name: {dtype, shape,
+    data_offsets}}, then the tensor bytes. safetensors.torch.load would copy every tensor; at the paper's
+    size that copy is a third of a precomputed sample's read time.
+    """
+    import torch
+
+    view = memoryview(data)
+    (n,) = np.frombuffer(view[:8], dtype="<u8")
+    header = json.loads(bytes(view[8 : 8 + n]))
+    base, out = 8 + int(n), {}
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        begin, end = info["data_offsets"]
+        dtype = getattr(torch, _SAFETENSORS_DTYPES[info["dtype"]])
+        count = int(np.prod(info["shape"])) if info["shape"] else 1
+        if end - begin != count * torch.empty((), dtype=dtype).element_size() or base + end > len(view):
+            raise ValueError(f"tensor {name}: byte range {begin}..{end} does not fit shape {info['shape']}")
+        if count:
+            with warnings.catch_warnings():  # a read-only buffer: the tensors are only read (collate copies)
+                warnings.simplefilter("ignore", UserWarning)
+                flat = torch.frombuffer(view, dtype=dtype, count=count, offset=base + begin)
+        else:
+            flat = torch.empty(0, dtype=dtype)
+        out[name] = flat.reshape(info["shape"])
+    return out
+
+
 def decode_precomputed(raw: dict) -> dict:
     """Raw precomputed sample -> {key, url, features: {name: tensor}, meta}, or SampleError."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load
-
     url, key = raw.get(URL), raw.get(KEY)
     for member in (FEATURES, META):
         if member not in raw:
             raise SampleError(url=url, key=key, member=member, problem="missing member")
+    data = raw[FEATURES]
     try:
-        features = load(bytes(raw[FEATURES]))
-    except (SafetensorError, ValueError, OSError) as exc:
+        features = _load_safetensors(data)
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise SampleError(url=url, key=key, member=FEATURES, problem=f"unreadable safetensors ({exc})") from None
     missing = [n for n in FEATURE_NAMES if n not in features]
     if missing:

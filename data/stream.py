@@ -47,7 +47,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from data.clips import make_clip
 from data.reader import collate, list_shards
 from data.schema import SampleError, decode_precomputed, decode_sample, is_precomputed
-from data.tarindex import ShardIndex, index_shard, is_local, iter_raw_samples, read_sample
+from data.tarindex import ShardIndex, index_shard, is_local, iter_raw_samples, map_shard, read_sample
 
 log = logging.getLogger(__name__)
 STATE_VERSION = 1
@@ -290,15 +290,18 @@ class ShardStream:
         got: dict[int, dict | Exception] = {}
         index = self.indexes.get(url)
         if index is not None:
-            with open(url, "rb") as f:
-                for i, k in wanted:
-                    if i < len(index):
-                        try:
-                            got[k] = read_sample(index, i, f)
-                        except OSError as exc:
-                            got[k] = exc
-                    else:
-                        got[k] = SampleError(url=url, key=None, member=None, problem=f"shard has no sample #{i}")
+            try:
+                mapped = map_shard(url)
+            except (OSError, ValueError) as exc:  # ValueError: an empty file cannot be mapped
+                return {k: exc for _, k in wanted}
+            for i, k in wanted:
+                if i < len(index):
+                    try:
+                        got[k] = read_sample(index, i, mapped=mapped)
+                    except OSError as exc:
+                        got[k] = exc
+                else:
+                    got[k] = SampleError(url=url, key=None, member=None, problem=f"shard has no sample #{i}")
             return got
         slots = dict(wanted)
         errors: list = []

@@ -13,6 +13,7 @@ usable, and `ShardIndex.error` says what stopped the index.
 
 from __future__ import annotations
 
+import mmap
 import os
 import tarfile
 from dataclasses import dataclass, field
@@ -70,20 +71,39 @@ def index_shard(url: str) -> ShardIndex:
     return index
 
 
-def read_sample(index: ShardIndex, i: int, file=None) -> dict:
-    """Raw sample i of an indexed local shard: {__key__, __url__, suffix: bytes}."""
+def read_sample(index: ShardIndex, i: int, file=None, mapped: mmap.mmap | None = None) -> dict:
+    """Raw sample i of an indexed local shard: {__key__, __url__, suffix: bytes}.
+
+    With `mapped` (the shard's mmap, see `map_shard`) the members are read-only memoryviews of the
+    page cache instead: no copy, which is what makes large precomputed samples cheap to read.
+    """
     entry = index.samples[i]
     raw: dict = {KEY: entry.key, URL: index.url}
+    if mapped is not None:
+        view = memoryview(mapped)
+        for suffix, (offset, size) in entry.members.items():
+            if offset + size > len(mapped):
+                raise OSError(f"{index.url}: member {entry.key}.{suffix} is cut short")
+            raw[suffix] = view[offset : offset + size]
+        return raw
     own = file is None
     f = open(index.url, "rb") if own else file
     try:
         for suffix, (offset, size) in entry.members.items():
             f.seek(offset)
             raw[suffix] = f.read(size)
+            if len(raw[suffix]) != size:
+                raise OSError(f"{index.url}: member {entry.key}.{suffix} is cut short")
     finally:
         if own:
             f.close()
     return raw
+
+
+def map_shard(url: str) -> mmap.mmap:
+    """A read-only memory map of a local shard (for `read_sample(..., mapped=...)`)."""
+    with open(url, "rb") as f:
+        return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
 
 
 def iter_raw_samples(url: str, start: int = 0, stop: int | None = None, errors: list | None = None):
