@@ -97,3 +97,24 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
     assert main(["--shards", str(tmp_path), "--out", str(tmp_path / "o"), "model.bogus=1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert all(line.startswith("error: ") for line in err) and len(err) == 2
+
+
+@pytest.mark.slow
+def test_two_processes_split_the_shards(tiny_shards, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "pre2"
+    torchrun = Path(sys.executable).with_name("torchrun")
+    result = subprocess.run(
+        [str(torchrun), "--nproc_per_node", "2", "-m", "data.precompute", "--shards", str(tiny_shards),
+         "--out", str(out), "--config", str(ROOT / "configs" / "demo.yaml"), *SIZE],
+        cwd=ROOT, capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    summaries = [json.loads((out / f"precompute-rank-{r:03d}.json").read_text()) for r in range(2)]
+    assert [s["world_size"] for s in summaries] == [2, 2]
+    assert [len(s["shards"]) for s in summaries] == [1, 1]  # 2 input shards, one per rank
+    assert sum(s["samples"] for s in summaries) == 12
+    assert sorted(p.name for p in out.glob("*.tar")) == sorted(p.name for p in Path(tiny_shards).glob("*.tar"))
