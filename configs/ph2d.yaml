@@ -26,6 +26,10 @@ data:
   num_frames: 81
   height: 480
   width: 832
+  fps: 15.0
+  num_workers: 6  # raw clips decode at ~5/s per core at this size; precomputed shards need fewer
+  chunk_size: 64
+  max_bad_fraction: 0.01
 loss:
   lambda_dis: 1.0
   lambda_task: 0.5
