@@ -17,6 +17,7 @@ The frozen backbone lives under `backbone.*` and is never part of an export.
 from __future__ import annotations
 
 import copy
+import types
 from dataclasses import dataclass
 
 import torch
@@ -72,15 +73,20 @@ class ConditionTokens(nn.Module):
 
 def adapter_block_forward(
     block: WanVACETransformerBlock,
-    cond_attn: DecoupledCrossAttention,
     hidden_states: torch.Tensor,
     encoder_hidden_states: torch.Tensor,
     control_hidden_states: torch.Tensor,
     temb: torch.Tensor,
     rotary_emb: torch.Tensor,
     cond_tokens: torch.Tensor,
+    cond_attn: DecoupledCrossAttention,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """`WanVACETransformerBlock.forward`, op for op, plus the gated decoupled cross-attention."""
+    """`WanVACETransformerBlock.forward`, op for op, plus the gated decoupled cross-attention.
+
+    Installed as each adapter block's own `forward` (see ConditionedVACE), so that the block is run
+    through `block(...)`: module hooks (FSDP2's all-gather and reshard, activation checkpointing) see
+    it as one call, and the decoupled cross-attention, a module of its own, is called inside it.
+    """
     if block.proj_in is not None:
         control_hidden_states = block.proj_in(control_hidden_states)
         control_hidden_states = control_hidden_states + hidden_states
@@ -145,6 +151,8 @@ class ConditionedVACE(nn.Module):
         self.backbone = backbone.requires_grad_(False).eval()
 
         self.cond_attn = nn.ModuleList(DecoupledCrossAttention(block.attn2) for block in self.vace_blocks).float()
+        for block in self.vace_blocks:
+            block.forward = types.MethodType(adapter_block_forward, block)
         self.cond_tokens = ConditionTokens(embed_dim=embed_dim, dim=dim, num_tokens=num_cond_tokens)
         self.task_encoder = TaskEncoder(text_dim=text_dim, width=embed_dim, num_heads=encoder_heads)
         self.embodiment_encoder = EmbodimentEncoder(image_dim=image_dim, width=embed_dim, num_heads=encoder_heads)
@@ -202,15 +210,7 @@ class ConditionedVACE(nn.Module):
         hints = []
         for block, cond_attn in zip(self.vace_blocks, self.cond_attn):
             hint, control = self._run(
-                adapter_block_forward,
-                block,
-                cond_attn,
-                hidden_states,
-                encoder_hidden_states,
-                control,
-                timestep_proj,
-                rotary_emb,
-                cond_tokens,
+                block, hidden_states, encoder_hidden_states, control, timestep_proj, rotary_emb, cond_tokens, cond_attn
             )
             hints.append(hint)
 

@@ -1,0 +1,142 @@
+"""Process group, sharding and collectives of the training step.
+
+accelerate launches the processes and owns the process group (NCCL on GPUs, gloo on CPUs); the model
+is sharded here, by our own parallelize function, so that the CPU tests run the same FSDP2 code as
+the GPUs (accelerate's FSDP plugin does not apply on CPU):
+
+- `fully_shard` on each adapter block and each decoupled cross-attention, then on the VACE patch
+  embedding, the condition tokens and each encoder.
+  Parameters stay float32 (master weights; AdamW state is float32 too); on CUDA the compute copies are
+  bf16 and gradients are reduced in float32 (`MixedPrecisionPolicy(bf16, fp32)`).
+- The frozen backbone is not sharded: it is replicated in bf16, has no gradients and no optimizer state.
+- The CLUB estimator is replicated; its gradients are averaged across ranks by `average_gradients`.
+
+Contrastive losses and the CLUB bound see the global batch through `gather_with_grad`, whose backward
+sums the gradient of every rank's (identical) loss and keeps this rank's slice, so that FSDP's
+gradient averaging yields exactly the single-process gradient of the global-batch loss.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+
+def is_distributed() -> bool:
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+def world_size() -> int:
+    return dist.get_world_size() if is_distributed() else 1
+
+
+def rank() -> int:
+    return dist.get_rank() if is_distributed() else 0
+
+
+def parallelize(model: nn.Module, *, device: torch.device, bf16_compute: bool) -> nn.Module:
+    """Apply FSDP2 to the trainable parts of a ConditionedVACE in place (no-op in one process)."""
+    if not is_distributed():
+        return model
+    from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
+
+    mesh = dist.device_mesh.init_device_mesh(device.type, (dist.get_world_size(),))
+    policy = MixedPrecisionPolicy(
+        param_dtype=torch.bfloat16 if bf16_compute else torch.float32, reduce_dtype=torch.float32
+    )
+    # Each adapter block and each decoupled cross-attention is a unit (the cross-attention is called
+    # from inside its block's forward, so it gathers and reshards within it); then the small parts.
+    units = [m for pair in zip(model.cond_attn, model.vace_blocks) for m in pair]
+    units += [model.vace_patch_embedding, model.cond_tokens, model.task_encoder, model.embodiment_encoder]
+    for unit in units:
+        fully_shard(unit, mesh=mesh, mp_policy=policy, reshard_after_forward=True)
+    return model
+
+
+def broadcast_module(module: nn.Module, src: int = 0) -> None:
+    """Make a replicated module identical on every rank (rank src's values)."""
+    if not is_distributed():
+        return
+    with torch.no_grad():
+        for tensor in list(module.parameters()) + list(module.buffers()):
+            dist.broadcast(tensor.data, src)
+
+
+def average_gradients(module: nn.Module) -> None:
+    """All-reduce the gradients of a replicated module and divide by the world size."""
+    if not is_distributed():
+        return
+    grads = [p.grad for p in module.parameters() if p.grad is not None]
+    if not grads:
+        return
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat)
+    flat /= dist.get_world_size()
+    offset = 0
+    for g in grads:
+        g.copy_(flat[offset : offset + g.numel()].view_as(g))
+        offset += g.numel()
+
+
+class _GatherWithGrad(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        ctx.rank, ctx.n = dist.get_rank(), x.shape[0]
+        parts = [torch.empty_like(x) for _ in range(dist.get_world_size())]
+        dist.all_gather(parts, x.contiguous())
+        return torch.cat(parts)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        grad = grad.contiguous()
+        dist.all_reduce(grad)  # every rank computed the same global loss: sum their gradients
+        return grad[ctx.rank * ctx.n : (ctx.rank + 1) * ctx.n]
+
+
+def gather_with_grad(x: torch.Tensor) -> torch.Tensor:
+    """[n, ...] per rank -> [world * n, ...] on every rank, differentiable (see the module doc)."""
+    if not is_distributed():
+        return x
+    return _GatherWithGrad.apply(x)
+
+
+def gather(x: torch.Tensor) -> torch.Tensor:
+    """All-gather without gradient (labels, detached embeddings)."""
+    if not is_distributed():
+        return x
+    parts = [torch.empty_like(x) for _ in range(dist.get_world_size())]
+    dist.all_gather(parts, x.contiguous())
+    return torch.cat(parts)
+
+
+def all_true(flag: bool, device: torch.device) -> bool:
+    """True on every rank only if `flag` is True on every rank (one tiny all-reduce)."""
+    if not is_distributed():
+        return flag
+    t = torch.tensor([0 if flag else 1], device=device)
+    dist.all_reduce(t)
+    return int(t.item()) == 0
+
+
+def any_true(flag: bool, device: torch.device) -> bool:
+    if not is_distributed():
+        return flag
+    t = torch.tensor([1 if flag else 0], device=device)
+    dist.all_reduce(t)
+    return int(t.item()) > 0
+
+
+def mean_across_ranks(values: dict[str, float], device: torch.device) -> dict[str, float]:
+    if not is_distributed() or not values:
+        return values
+    keys = sorted(values)
+    t = torch.tensor([float(values[k]) for k in keys], device=device, dtype=torch.float64)
+    dist.all_reduce(t)
+    t /= dist.get_world_size()
+    return dict(zip(keys, t.tolist()))
+
+
+def barrier() -> None:
+    if is_distributed():
+        dist.barrier()
