@@ -53,13 +53,20 @@ def write_export(
     club: CLUBEstimator,
     backbone: dict,
     training: dict,
+    weights: dict[str, torch.Tensor] | None = None,
 ) -> Path:
-    """Write an export; `backbone` holds preset, pretrained, image_encoder, seed, max_text_len."""
+    """Write an export; `backbone` holds preset, pretrained, image_encoder, seed, max_text_len.
+
+    `weights` are the trainable weights when the model's own are sharded (from
+    checkpoints.state.full_trainable_weights); by default they are read from the model.
+    """
     out_dir = Path(out_dir)
     tmp = out_dir.with_name(out_dir.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    weights = {k: v.detach().float().contiguous().cpu() for k, v in model.trainable_state_dict().items()}
+    if weights is None:
+        weights = model.trainable_state_dict()
+    weights = {k: v.detach().float().contiguous().cpu() for k, v in weights.items()}
     save_file(weights, tmp / "model.safetensors", metadata={"format": FORMAT})
     club_weights = {k: v.detach().float().contiguous().cpu() for k, v in club.state_dict().items()}
     save_file(club_weights, tmp / "club.safetensors", metadata={"format": FORMAT})
@@ -72,10 +79,35 @@ def write_export(
         training=training,
     )
     (tmp / "config.json").write_text(json.dumps(config, indent=2, default=str))
+    (tmp / "README.md").write_text(_model_card(config, weights))
     if out_dir.exists():
         shutil.rmtree(out_dir)
     os.replace(tmp, out_dir)
     return out_dir
+
+
+def _model_card(config: dict, weights: dict) -> str:
+    bb, m, t = config["backbone"], config["model"], config["training"]
+    copied = sum(v.numel() for k, v in weights.items() if k.startswith(("vace_blocks.", "vace_patch_embedding.")))
+    new = sum(v.numel() for v in weights.values()) - copied
+    return f"""# Conditioned Wan2.1-VACE: task and embodiment encoders + adapter
+
+Trained parts of a disentangled cross-embodiment video editing model (xembody export format
+v{config['format_version']}). The frozen backbone is not included: it is the diffusers
+Wan2.1-VACE model `{bb.get('pretrained') or bb['preset']}` (preset `{bb['preset']}`), with the CLIP
+vision encoder `{bb.get('image_encoder')}`.
+
+- `model.safetensors`: {copied:,} parameters copied from VACE and trained (`vace_blocks.N.*`,
+  `vace_patch_embedding.*`, diffusers' names: they load into a plain `WanVACETransformer3DModel`) and
+  {new:,} new ones (`cond_attn.*` gated decoupled cross-attention, `cond_tokens.*`, `task_encoder.*`,
+  `embodiment_encoder.*`).
+- `club.safetensors`: the CLUB estimator q(z_emb | z_task), for diagnostics.
+- `config.json`: the backbone's config and every setting needed to rebuild: embed_dim {m['embed_dim']},
+  {m['num_cond_tokens']} condition tokens per embedding, VACE scale {m['vace_scale']}.
+
+Load with `checkpoints.export.load_exported(dir, pretrained=..., image_encoder=...)`.
+Training: {json.dumps({k: v for k, v in t.items() if k != 'final_metrics'}, default=str)}
+"""
 
 
 def read_export_config(export_dir: str | Path) -> dict:
@@ -90,7 +122,7 @@ def read_export_config(export_dir: str | Path) -> dict:
     return config
 
 
-def load_export(
+def load_exported(
     export_dir: str | Path,
     *,
     pretrained: str | None = None,
@@ -129,3 +161,51 @@ def load_export(
     cast_frozen(model.backbone, dtype)
     frozen.to(device=device, dtype=dtype)
     return model.to(device), club.to(device), frozen
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python -m checkpoints.export RUN_OR_STEP_DIR --out DIR: an export from a training checkpoint."""
+    import argparse
+    import sys
+
+    from checkpoints import state as ckpt
+    from train.config import Config
+    from train.config_io import load_config
+
+    parser = argparse.ArgumentParser(prog="python -m checkpoints.export", description=main.__doc__)
+    parser.add_argument("source", help="a run directory (its newest complete checkpoint) or a step-N directory")
+    parser.add_argument("--out", required=True)
+    args = parser.parse_args(argv)
+    source = Path(args.source)
+    if ckpt.is_complete(source):
+        path = source
+    else:
+        found = ckpt.complete_checkpoints(source)
+        if not found:
+            print(f"error: {source}: no complete checkpoint (neither a step-N directory nor a run with one)", file=sys.stderr)
+            return 2
+        path = found[-1].path
+    meta = ckpt.read_meta(path)
+    cfg = load_config(Config, ["--config", str(path / "config.yaml")])
+    from train.trainer import build_models
+
+    model, frozen = build_models(cfg, torch.device("cpu"))
+    ckpt.load_trainable_weights(path, model)
+    club = CLUBEstimator(x_dim=cfg.model.embed_dim, y_dim=cfg.model.embed_dim, hidden_dim=cfg.club.hidden_dim)
+    from torch.distributed.checkpoint import load as dcp_load
+
+    club_state = {"club": club.state_dict()}
+    dcp_load(club_state, checkpoint_id=str(path / "dcp"), no_dist=True)
+    club.load_state_dict(club_state["club"])
+    out = write_export(
+        args.out, model=model, club=club,
+        backbone=dict(preset=cfg.model.preset, pretrained=cfg.model.pretrained, image_encoder=cfg.model.image_encoder,
+                      seed=cfg.model.seed, max_text_len=frozen.max_text_len),
+        training=dict(num_steps=meta["step"], checkpoint=str(path), samples_seen=meta.get("samples_seen")),
+    )
+    print(f"exported weights: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -9,7 +9,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from checkpoints.export import load_export, read_export_config, write_export
+from checkpoints.export import load_exported, read_export_config, write_export
 from train import presets
 from train.club import CLUBEstimator
 from train.frozen import build_frozen
@@ -49,9 +49,10 @@ def _inputs(batch=1):
 def test_round_trip_same_weights_and_predictions(tmp_path):
     model, club, _ = _trained_like()
     out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={"num_steps": 1})
-    assert sorted(p.name for p in out.iterdir()) == ["club.safetensors", "config.json", "model.safetensors"]
+    assert sorted(p.name for p in out.iterdir()) == ["README.md", "club.safetensors", "config.json", "model.safetensors"]
+    assert "vace_blocks.N" in (out / "README.md").read_text()
     assert not (tmp_path / "export.tmp").exists()
-    loaded, loaded_club, _ = load_export(out)
+    loaded, loaded_club, _ = load_exported(out)
     for k, v in model.trainable_state_dict().items():
         assert torch.equal(loaded.trainable_state_dict()[k], v), k
     for k, v in club.state_dict().items():
@@ -95,7 +96,7 @@ def test_export_of_a_pretrained_run_reloads_from_recorded_paths(tmp_path):
     model, club, _ = _trained_like(pretrained=str(wan), image_encoder=str(clip))
     backbone = dict(BACKBONE, pretrained=str(wan), image_encoder=str(clip))
     out = write_export(tmp_path / "export", model=model, club=club, backbone=backbone, training={})
-    loaded, _, frozen = load_export(out, dtype=torch.bfloat16)
+    loaded, _, frozen = load_exported(out, dtype=torch.bfloat16)
     assert loaded.backbone.blocks[0].attn1.to_q.weight.dtype == torch.bfloat16
     assert loaded.backbone.blocks[0].norm2.weight.dtype == torch.float32  # Wan's keep-in-fp32 modules
     assert loaded.vace_blocks[0].attn1.to_q.weight.dtype == torch.float32
@@ -108,23 +109,23 @@ def test_bad_exports_are_refused_with_their_path(tmp_path):
     model, club, _ = _trained_like()
     out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={})
     with pytest.raises(FileNotFoundError, match="not an export"):
-        load_export(tmp_path)
+        load_exported(tmp_path)
     config = json.loads((out / "config.json").read_text())
 
     other = dict(config, format="something-else")
     (out / "config.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="format"):
-        load_export(out)
+        load_exported(out)
 
     changed = copy.deepcopy(config)
     changed["backbone"]["transformer_config"]["num_layers"] = 30
     (out / "config.json").write_text(json.dumps(changed))
     with pytest.raises(ValueError, match="num_layers"):
-        load_export(out)
+        load_exported(out)
 
     (out / "config.json").write_text(json.dumps(config))
     weights = load_file(out / "model.safetensors")
     weights.pop("cond_attn.0.gate")
     save_file(weights, out / "model.safetensors")
     with pytest.raises(ValueError, match="cond_attn.0.gate"):
-        load_export(out)
+        load_exported(out)

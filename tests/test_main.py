@@ -12,7 +12,7 @@ import pytest
 import torch
 import yaml
 
-from checkpoints.export import load_export
+from checkpoints.export import load_exported
 from train.config import Config
 from train.config_io import load_config
 from train.main import main
@@ -114,7 +114,7 @@ def test_tiny_run_writes_config_metrics_and_loadable_export(tiny_shards, tmp_pat
     assert records[0]["disentangle_applied"] == 1 and records[1]["disentangle_applied"] == 0
     exported = json.loads((result.export_dir / "config.json").read_text())
     assert exported["training"]["num_steps"] == 3
-    model, club, frozen = load_export(result.export_dir)
+    model, club, frozen = load_exported(result.export_dir)
     assert any(a.gate.item() != 0 for a in model.cond_attn)
 
 

@@ -21,7 +21,8 @@ from train import presets
 from train.config import Config
 from train.frozen import build_frozen
 from train.model import ConditionedVACE, count_parameters
-from train.trainer import build_models, train_step
+from train.config_io import load_config
+from train.trainer import Trainer, build_models
 
 
 def _model_inputs(backbone, *, batch=2, frames=2, size=8, text_len=presets.TINY_MAX_TEXT_LEN, seed=0):
@@ -153,28 +154,18 @@ def _snapshot(module: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in module.state_dict().items()}
 
 
-def test_one_step_frozen_bit_identical_trainable_finite_grads():
-    cfg = Config()
-    cfg.optim.lr = 1e-3
-    device = torch.device("cpu")
-    torch.manual_seed(0)
-    model, frozen = build_models(cfg, device)
-    from train.club import CLUBEstimator
-
-    club = CLUBEstimator(x_dim=cfg.model.embed_dim, y_dim=cfg.model.embed_dim, hidden_dim=16)
-    params = [p for _, p in model.trainable_named_parameters()]
-    opt = torch.optim.AdamW(params, lr=cfg.optim.lr)
-    club_opt = torch.optim.AdamW(club.parameters(), lr=1e-3)
+def test_one_step_frozen_bit_identical_trainable_finite_grads(tiny_shards, tmp_path):
+    cfg = load_config(Config, [f"data.shards={tiny_shards}", "data.num_frames=5", "data.height=32", "data.width=32",
+                               "optim.lr=1e-3", f"train.output_dir={tmp_path}", "train.device=cpu"])
+    trainer = Trainer(cfg)
+    model, frozen, club = trainer.model, trainer.frozen, trainer.club
     before_backbone = _snapshot(model.backbone)
     before_frozen = {name: _snapshot(m) for name, m in frozen.modules().items()}
     before_trainable = {n: p.detach().clone() for n, p in model.trainable_named_parameters()}
     before_club = _snapshot(club)
     model.train()
-    metrics = train_step(
-        cfg, step=0, batch=_batch(), model=model, frozen=frozen, club=club, opt=opt, club_opt=club_opt,
-        params=params, generator=torch.Generator().manual_seed(0), device=device,
-    )
-    assert metrics["applied"] and metrics["disentangle_applied"] == 1
+    metrics = trainer.train_step(iter([_batch()]))
+    assert metrics["applied"] == 1.0 and metrics["disentangle_applied"] == 1.0
     for k, v in _snapshot(model.backbone).items():
         assert torch.equal(v, before_backbone[k]), f"frozen backbone changed: {k}"
     for name, module in frozen.modules().items():

@@ -43,7 +43,10 @@ class ModelConfig:
 @dataclass(kw_only=True)
 class DataConfig:
     shards: str | None = doc("runs/demo-data", "shard directory, glob or brace pattern of WebDataset tars (required)")
-    batch_size: int = doc(4, "clips per step on each process")
+    batch_size: int = doc(4, "clips per micro-batch on each process")
+    global_batch_size: int | None = doc(
+        None, "clips per optimizer step over all processes; must equal batch_size x processes x train.grad_accum"
+    )
     shuffle: bool = doc(True, "shuffle shard order and samples (seeded by train.seed and the epoch)")
     num_frames: int = doc(17, "frames per clip; must be 4k+1 for the Wan VAE (paper: 81)")
     height: int = doc(64, "clip height in pixels; a multiple of 16 (paper: 480)")
@@ -113,10 +116,35 @@ class TrainRunConfig:
     device: Literal["auto", "cpu", "cuda"] = doc("auto", "where to train; auto = cuda when available")
     log_every: int = doc(5, "print and record metrics every this many steps")
     max_nonfinite: int = doc(3, "stop after this many consecutive steps with a non-finite loss or gradient")
+    grad_accum: int = doc(1, "micro-batches per optimizer step (gradient accumulation)")
+    resume: str = doc("auto", "auto = newest complete checkpoint of this run, never, or a checkpoint directory")
+    stop_after_steps: int | None = doc(None, "save and stop after this many steps of this invocation (time-limited jobs)")
+    record_keys: bool = doc(False, "write each step's sample keys to <run>/keys-rank-N.jsonl (data-order audits)")
+    parallelism: Literal["auto", "fsdp", "single"] = doc(
+        "auto", "fsdp = FSDP2 over the processes (auto picks it when there are several), single = one process"
+    )
 
     def __post_init__(self):
         if self.max_steps < 1:
             raise ValueError(f"train.max_steps: must be >= 1, got {self.max_steps}")
+        if self.grad_accum < 1:
+            raise ValueError(f"train.grad_accum: must be >= 1, got {self.grad_accum}")
+        if self.stop_after_steps is not None and self.stop_after_steps < 1:
+            raise ValueError(f"train.stop_after_steps: must be >= 1, got {self.stop_after_steps}")
+
+
+@dataclass(kw_only=True)
+class CheckpointConfig:
+    every_steps: int = doc(0, "write a checkpoint every this many steps (0 = only at the end and on preemption)")
+    keep: int = doc(2, "complete checkpoints to keep (>= 2: the newest may be the one being replaced)")
+    async_save: bool = doc(False, "write checkpoints in a background thread (shorter stall; needs a process group)")
+    export_every_save: bool = doc(False, "also write an export next to every checkpoint")
+
+    def __post_init__(self):
+        if self.keep < 2:
+            raise ValueError(f"checkpoint.keep: must be >= 2, got {self.keep}")
+        if self.every_steps < 0:
+            raise ValueError(f"checkpoint.every_steps: must be >= 0, got {self.every_steps}")
 
 
 @dataclass(kw_only=True)
@@ -134,4 +162,13 @@ class Config:
     club: ClubConfig = doc(factory=ClubConfig, help="CLUB estimator and its schedule")
     optim: OptimConfig = doc(factory=OptimConfig, help="main optimizer")
     train: TrainRunConfig = doc(factory=TrainRunConfig, help="the run")
+    checkpoint: CheckpointConfig = doc(factory=CheckpointConfig, help="checkpoints and resume")
     wandb: WandbConfig = doc(factory=WandbConfig, help="experiment tracking")
+
+
+# Settings a resumed run may change; every other key must match the checkpoint's run (config hash).
+RESUMABLE_CHANGES = (
+    "train.max_steps", "train.resume", "train.stop_after_steps", "train.log_every", "train.device",
+    "train.max_nonfinite", "train.record_keys", "data.num_workers", "data.shards", "model.pretrained", "model.image_encoder",
+    "checkpoint", "wandb",
+)

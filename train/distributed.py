@@ -51,6 +51,10 @@ def parallelize(model: nn.Module, *, device: torch.device, bf16_compute: bool) -
     units += [model.vace_patch_embedding, model.cond_tokens, model.task_encoder, model.embodiment_encoder]
     for unit in units:
         fully_shard(unit, mesh=mesh, mp_policy=policy, reshard_after_forward=True)
+    # One root over them all, owning no parameters of its own (the frozen backbone is ignored: replicated),
+    # so that forward, backward and their collectives run in one order on every rank. Without it each
+    # unit would be a root of its own and the ranks' backward collectives could interleave differently.
+    fully_shard(model, mesh=mesh, mp_policy=policy, ignored_params=set(model.backbone.parameters()))
     return model
 
 

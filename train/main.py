@@ -9,16 +9,23 @@ from __future__ import annotations
 
 import sys
 
+from train import distributed as dist_utils
 from train.config import Config
 from train.config_io import field_help, run_cli
+from checkpoints.state import CheckpointError
 from data.stream import DataError
 from train.trainer import TrainingError, train
 
 
 def _run(cfg: Config) -> None:
     result = train(cfg)
+    if dist_utils.rank() != 0:
+        return
     print(f"run directory: {result.run_dir}")
-    print(f"exported weights: {result.export_dir}")
+    if result.stopped_early:
+        print(f"stopped at step {result.num_steps}; resume with the same command (train.resume=auto): {result.checkpoint}")
+    else:
+        print(f"exported weights: {result.export_dir}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -28,7 +35,7 @@ def main(argv: list[str] | None = None) -> None:
         for key, text in field_help(Config).items():
             print(f"  {key:32s} {text}")
         return
-    run_cli(Config, argv, _run, user_errors=(FileNotFoundError, TrainingError, DataError))
+    run_cli(Config, argv, _run, user_errors=(FileNotFoundError, TrainingError, DataError, CheckpointError))
 
 
 if __name__ == "__main__":

@@ -1,13 +1,20 @@
-"""The training loop: one process (the distributed system builds on this in its own issue).
+"""The training loop, in one process or many (FSDP2 over accelerate's process group).
 
-Data flows one way: shard -> batch -> frozen features -> conditioned model -> losses ->
-two optimizers -> metrics / export. Per step (DESIGN.md section 3):
-1. the CLUB estimator takes its own AdamW step on the detached (z_task, z_emb) of the batch;
-2. the main model steps on L_FM + lambda_task * L_task + lambda_emb * L_emb, plus
-   lambda_dis * L_disentangle (the CLUB bound through the just-updated estimator) on every
-   `club.main_every`-th step (steps 0, main_every, 2*main_every, ...).
-A step whose loss or gradient is not finite is skipped, counted and logged; `train.max_nonfinite`
-consecutive ones stop the run.
+Data flows one way: shard stream -> batch -> frozen features -> conditioned model -> losses ->
+two optimizers -> metrics / checkpoints / export. Per optimizer step (DESIGN.md section 3), over
+`train.grad_accum` micro-batches of `data.batch_size` clips on each rank:
+
+1. the main objective L_FM + lambda_task * L_task + lambda_emb * L_emb, plus lambda_dis * L_disentangle
+   (the CLUB bound through the estimator as it stands at the start of the step) on steps 0,
+   club.main_every, 2 * club.main_every, ...; the contrastive losses and the bound see the global
+   batch (all ranks' embeddings, gathered with gradient);
+2. the CLUB estimator learns q(z_emb | z_task) from the step's detached embeddings, its gradients
+   averaged across ranks, and takes its own AdamW step, every step.
+
+A step whose loss or gradient is not finite on any rank is skipped on every rank, counted and logged;
+`train.max_nonfinite` in a row stop the run. Checkpoints (checkpoints/state.py) hold everything needed
+to continue exactly; `train.resume=auto` continues from the newest complete one. SIGUSR1/SIGTERM save
+and stop at the next step boundary (train/preemption.py).
 """
 
 from __future__ import annotations
@@ -24,15 +31,19 @@ import numpy as np
 import torch
 from accelerate import Accelerator
 
+from checkpoints import state as ckpt
 from checkpoints.export import write_export
 from data.reader import list_shards
 from data.stream import ShardStream
+from train import distributed as dist_utils
 from train import losses
 from train.club import CLUBEstimator
-from train.config import Config
-from train.config_io import ConfigError, dump_yaml, to_dict
+from train.config import RESUMABLE_CHANGES, Config
+from train.config_io import ConfigError, config_hash, dump_yaml
 from train.frozen import FrozenModels, build_frozen, cast_frozen, freeze
+from train.metrics import MetricsLog
 from train.model import ConditionedVACE
+from train.preemption import PreemptionFlag
 
 
 class TrainingError(RuntimeError):
@@ -42,9 +53,11 @@ class TrainingError(RuntimeError):
 @dataclass
 class TrainResult:
     run_dir: Path
-    export_dir: Path
+    export_dir: Path | None
     num_steps: int
     metrics: dict
+    stopped_early: bool = False
+    checkpoint: Path | None = None
 
 
 def lr_lambda(*, warmup_steps: int, total_steps: int, schedule: str):
@@ -88,138 +101,24 @@ def build_models(cfg: Config, device: torch.device) -> tuple[ConditionedVACE, Fr
     return model.to(device), frozen
 
 
-class MetricsLog:
-    """Metrics to stdout, <run>/metrics.jsonl and (when enabled) wandb."""
-
-    def __init__(self, run_dir: Path, cfg: Config):
-        self.path = run_dir / "metrics.jsonl"
-        self.wandb = None
-        if cfg.wandb.mode != "disabled":
-            import wandb
-
-            # The API key comes from the environment only; argv capture off (REFERENCES.md, pitfalls).
-            self.wandb = wandb.init(
-                project=cfg.wandb.project,
-                entity=cfg.wandb.entity,
-                name=cfg.train.name,
-                mode=cfg.wandb.mode,
-                dir=str(run_dir),
-                config=to_dict(cfg),
-                settings=wandb.Settings(disable_code=True, x_disable_meta=True),
-            )
-
-    def log(self, step: int, metrics: dict) -> None:
-        with self.path.open("a") as f:
-            f.write(json.dumps({"step": step, **metrics}) + "\n")
-        shown = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items())
-        print(f"step {step:>6} {shown}", flush=True)
-        if self.wandb is not None:
-            self.wandb.log(metrics, step=step)
-
-    def close(self) -> None:
-        if self.wandb is not None:
-            self.wandb.finish()
+def _use_cpu(cfg: Config) -> bool:
+    return cfg.train.device == "cpu" or (cfg.train.device == "auto" and not torch.cuda.is_available())
 
 
-def train(cfg: Config) -> TrainResult:
-    accelerator = Accelerator(cpu=cfg.train.device == "cpu")
-    if accelerator.num_processes > 1:
+def _check_layout(cfg: Config, world: int) -> str:
+    """The parallelism to use, after checking batch sizes and the process count against the config."""
+    parallelism = cfg.train.parallelism
+    if parallelism == "auto":
+        parallelism = "fsdp" if world > 1 else "single"
+    if parallelism == "single" and world > 1:
+        raise ConfigError(f"train.parallelism: single, but {world} processes were launched")
+    global_batch = cfg.data.batch_size * world * cfg.train.grad_accum
+    if cfg.data.global_batch_size is not None and cfg.data.global_batch_size != global_batch:
         raise ConfigError(
-            f"train: {accelerator.num_processes} processes launched; this trainer runs one process "
-            "(multi-process FSDP/DeepSpeed training is not in this version)"
+            f"data.global_batch_size: {cfg.data.global_batch_size} != data.batch_size {cfg.data.batch_size} x "
+            f"{world} processes x train.grad_accum {cfg.train.grad_accum} = {global_batch}"
         )
-    if cfg.train.device == "cuda" and accelerator.device.type != "cuda":
-        raise ConfigError("train.device: cuda requested but no CUDA device is visible")
-    device = accelerator.device
-    run_dir = Path(cfg.train.output_dir or Path("runs") / cfg.train.name)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    dump_yaml(cfg, run_dir / "config.yaml")
-    try:
-        shards = list_shards(cfg.data.shards)
-    except FileNotFoundError as e:
-        raise ConfigError(f"data.shards: {e}") from None
-
-    seed_everything(cfg.train.seed)
-    model, frozen = build_models(cfg, device)
-    club = CLUBEstimator(x_dim=cfg.model.embed_dim, y_dim=cfg.model.embed_dim, hidden_dim=cfg.club.hidden_dim).to(device)
-    params = [p for _, p in model.trainable_named_parameters()]
-    opt = torch.optim.AdamW(params, lr=cfg.optim.lr, betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay)
-    club_opt = torch.optim.AdamW(club.parameters(), lr=cfg.club.lr, weight_decay=cfg.club.weight_decay)
-    total = cfg.train.max_steps
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lr_lambda(warmup_steps=cfg.optim.warmup_steps, total_steps=total, schedule=cfg.optim.schedule)
-    )
-    club_sched = torch.optim.lr_scheduler.LambdaLR(
-        club_opt, lr_lambda(warmup_steps=cfg.club.warmup_steps, total_steps=total, schedule="constant")
-    )
-    generator = torch.Generator(device=device).manual_seed(cfg.train.seed)
-    d = cfg.data
-    stream = ShardStream(
-        shards, batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames, height=d.height, width=d.width,
-        fps=d.fps, num_workers=d.num_workers, shuffle=d.shuffle, chunk_size=d.chunk_size,
-        max_bad_fraction=d.max_bad_fraction,
-    )
-    batches = iter(stream)
-    log = MetricsLog(run_dir, cfg)
-    num_trainable = sum(p.numel() for p in params)
-    print(f"run directory: {run_dir}  trainable parameters: {num_trainable:,}  device: {device}", flush=True)
-
-    model.train()
-    num_nonfinite = num_skipped = 0
-    metrics: dict = {}
-    t_last, step_last = time.perf_counter(), -1
-    for step in range(total):
-        t_data = time.perf_counter()
-        batch = next(batches)
-        data_s = time.perf_counter() - t_data
-        step_metrics = train_step(
-            cfg, step=step, batch=batch, model=model, frozen=frozen, club=club, opt=opt, club_opt=club_opt,
-            params=params, generator=generator, device=device,
-        )
-        club_sched.step()
-        if step_metrics.pop("applied"):
-            sched.step()
-            num_nonfinite = 0
-        else:
-            num_nonfinite += 1
-            num_skipped += 1
-            print(f"step {step}: non-finite loss or gradient, step skipped ({num_nonfinite} in a row)", flush=True)
-            if num_nonfinite >= cfg.train.max_nonfinite:
-                raise TrainingError(
-                    f"{num_nonfinite} consecutive non-finite steps (train.max_nonfinite={cfg.train.max_nonfinite}); "
-                    "lower optim.lr or check the data"
-                )
-        if step % cfg.train.log_every == 0 or step == total - 1:
-            now = time.perf_counter()
-            metrics = dict(
-                step_metrics,
-                lr=sched.get_last_lr()[0],
-                club_lr=club_sched.get_last_lr()[0],
-                data_s=data_s,
-                step_time_s=(now - t_last) / (step - step_last),
-                skipped_steps=num_skipped,
-                epoch=batch["epoch"],
-                bad_samples=stream.stats.bad,
-                bad_shards=stream.stats.bad_shards,
-            )
-            t_last, step_last = now, step
-            log.log(step, metrics)
-    log.close()
-
-    export_dir = write_export(
-        run_dir / "export",
-        model=model,
-        club=club,
-        backbone=dict(
-            preset=cfg.model.preset,
-            pretrained=cfg.model.pretrained,
-            image_encoder=cfg.model.image_encoder,
-            seed=cfg.model.seed,
-            max_text_len=frozen.max_text_len,
-        ),
-        training=dict(num_steps=total, skipped_steps=num_skipped, run_dir=os.fspath(run_dir), final_metrics=metrics),
-    )
-    return TrainResult(run_dir=run_dir, export_dir=export_dir, num_steps=total, metrics=metrics)
+    return parallelism
 
 
 def model_inputs(batch: dict, frozen: FrozenModels, device: torch.device) -> dict[str, torch.Tensor]:
@@ -229,69 +128,258 @@ def model_inputs(batch: dict, frozen: FrozenModels, device: torch.device) -> dic
     return frozen.features(batch, device=device)
 
 
-def train_step(
-    cfg: Config,
-    *,
-    step: int,
-    batch: dict,
-    model: ConditionedVACE,
-    frozen: FrozenModels,
-    club: CLUBEstimator,
-    opt: torch.optim.Optimizer,
-    club_opt: torch.optim.Optimizer,
-    params: list[torch.nn.Parameter],
-    generator: torch.Generator,
-    device: torch.device,
-) -> dict:
-    """One step of both optimizers; returns float metrics and whether the main step was applied."""
-    lc = cfg.loss
-    inputs = model_inputs(batch, frozen, device)
-    latents = inputs.pop("latents")
-    b = latents.shape[0]
-    sigmas = losses.sample_sigmas(
-        b, shift=lc.sigma_shift, density=lc.sigma_density, logit_mean=lc.logit_mean, logit_std=lc.logit_std,
-        generator=generator, device=device,
-    )
-    noise = torch.randn(latents.shape, generator=generator, device=device, dtype=latents.dtype)
-    # A bf16 backbone runs under autocast: the float32 trainable weights are cast per op, their
-    # gradients and optimizer state stay float32.
-    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.model.backbone_dtype == "bfloat16"):
-        out = model(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **inputs)
+class Trainer:
+    """One run: models, optimizers, stream and their state; `run()` trains to cfg.train.max_steps."""
 
-    # 1. The estimator learns q(z_emb | z_task) on this batch's detached embeddings.
-    club_opt.zero_grad(set_to_none=True)
-    club_loss = club.learning_loss(out.z_task, out.z_emb)
-    club_loss.backward()
-    club_opt.step()
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self.accelerator = Accelerator(cpu=_use_cpu(cfg))
+        if cfg.train.device == "cuda" and self.accelerator.device.type != "cuda":
+            raise ConfigError("train.device: cuda requested but no CUDA device is visible")
+        self.device = self.accelerator.device
+        self.rank, self.world = dist_utils.rank(), dist_utils.world_size()
+        self.parallelism = _check_layout(cfg, self.world)
+        self.run_dir = Path(cfg.train.output_dir or Path("runs") / cfg.train.name)
+        try:
+            shards = list_shards(cfg.data.shards)
+        except FileNotFoundError as e:
+            raise ConfigError(f"data.shards: {e}") from None
+        self.config_hash = config_hash(cfg, exclude=RESUMABLE_CHANGES)
+        self.resume_from = ckpt.find_resume(self.run_dir, cfg.train.resume, self.config_hash)
+        if self.rank == 0:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            dump_yaml(cfg, self.run_dir / "config.yaml")
+        dist_utils.barrier()
 
-    # 2. The main objective; the bound's gradient reaches the encoders only every main_every steps.
-    task_labels, emb_labels = batch["task_label"].to(device), batch["embodiment_label"].to(device)
-    fm = losses.flow_matching_loss(out.pred, losses.flow_matching_target(latents, noise))
-    task_c = losses.supcon_loss(out.z_task, task_labels, temperature=lc.temperature)
-    emb_c = losses.supcon_loss(out.z_emb, emb_labels, temperature=lc.temperature)
-    apply_dis = lc.lambda_dis > 0 and step % cfg.club.main_every == 0
-    with torch.set_grad_enabled(apply_dis):
-        dis = club.bound(out.z_task, out.z_emb)
-    loss = fm + lc.lambda_task * task_c + lc.lambda_emb * emb_c
-    if apply_dis:
-        loss = loss + lc.lambda_dis * dis
+        seed_everything(cfg.train.seed)  # the same on every rank: identical initial weights
+        self.model, self.frozen = build_models(cfg, self.device)
+        m = cfg.model
+        self.club = CLUBEstimator(x_dim=m.embed_dim, y_dim=m.embed_dim, hidden_dim=cfg.club.hidden_dim).to(self.device)
+        if self.parallelism == "fsdp":
+            bf16_compute = self.device.type == "cuda" and m.backbone_dtype == "bfloat16"
+            dist_utils.parallelize(self.model, device=self.device, bf16_compute=bf16_compute)
+        dist_utils.broadcast_module(self.club)
+        self.params = [p for _, p in self.model.trainable_named_parameters()]
+        o = cfg.optim
+        self.opt = torch.optim.AdamW(self.params, lr=o.lr, betas=o.betas, weight_decay=o.weight_decay)
+        self.club_opt = torch.optim.AdamW(self.club.parameters(), lr=cfg.club.lr, weight_decay=cfg.club.weight_decay)
+        total = cfg.train.max_steps
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.opt, lr_lambda(warmup_steps=o.warmup_steps, total_steps=total, schedule=o.schedule)
+        )
+        self.club_sched = torch.optim.lr_scheduler.LambdaLR(
+            self.club_opt, lr_lambda(warmup_steps=cfg.club.warmup_steps, total_steps=total, schedule="constant")
+        )
+        # Noise and sigmas are drawn per sample from (seed, step, micro-batch, global sample index):
+        # the same for any split of the global batch over ranks, and reproduced exactly on resume.
+        # The global RNGs (anything else random) are reseeded per rank and checkpointed.
+        torch.manual_seed(cfg.train.seed * 1_000_003 + self.rank)
+        d = cfg.data
+        self.stream = ShardStream(
+            shards, batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames, height=d.height,
+            width=d.width, fps=d.fps, rank=self.rank, world_size=self.world, num_workers=d.num_workers,
+            shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction,
+        )
+        self.step = 0
+        self.num_nonfinite = self.num_skipped = 0
+        self.wandb_id = None
+        if self.resume_from is not None:
+            self._load(self.resume_from)
 
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    clip = cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else float("inf")
-    grad_norm = torch.nn.utils.clip_grad_norm_(params, clip)
-    applied = bool(torch.isfinite(loss) and torch.isfinite(grad_norm))
-    if applied:
-        opt.step()
-    return dict(
-        applied=applied,
-        loss=loss.item(),
-        loss_fm=fm.item(),
-        loss_task_contrast=task_c.item(),
-        loss_emb_contrast=emb_c.item(),
-        loss_disentangle=dis.item(),
-        club_learning_loss=club_loss.item(),
-        disentangle_applied=int(apply_dis),
-        grad_norm=grad_norm.item(),
-        gate_abs_mean=torch.cat([a.gate.detach().abs() for a in model.cond_attn]).mean().item(),
-    )
+    # ------------------------------------------------------------------ state
+    def _load(self, path: Path) -> None:
+        meta = ckpt.load(path, model=self.model, opt=self.opt, club=self.club, club_opt=self.club_opt)
+        self.sched.load_state_dict(meta["schedulers"]["main"])
+        self.club_sched.load_state_dict(meta["schedulers"]["club"])
+        self.stream.load_state_dict(meta["stream"])
+        self.step = meta["step"]
+        self.num_skipped = meta["counters"]["skipped_steps"]
+        self.num_nonfinite = meta["counters"]["nonfinite_in_a_row"]
+        self.wandb_id = meta.get("wandb_id")
+        if meta["world_size"] != self.world:  # global RNG states could not be restored: derive them from the step
+            torch.manual_seed(self.cfg.train.seed * 1_000_003 + self.rank + 7919 * self.step)
+        if self.rank == 0:
+            print(f"resumed from {path} at step {self.step}", flush=True)
+
+    def save(self) -> Path:
+        stream_state = self.stream.state_dict()  # a collective: every rank's position
+        meta = dict(
+            samples_seen=self.step * self.cfg.data.batch_size * self.world * self.cfg.train.grad_accum,
+            schedulers=dict(main=self.sched.state_dict(), club=self.club_sched.state_dict()),
+            stream=stream_state,
+            counters=dict(skipped_steps=self.num_skipped, nonfinite_in_a_row=self.num_nonfinite),
+            wandb_id=self.wandb_id,
+            config_hash=self.config_hash,
+        )
+        path = ckpt.save(self.run_dir, self.step, model=self.model, opt=self.opt, club=self.club,
+                         club_opt=self.club_opt, meta=meta, keep=self.cfg.checkpoint.keep)
+        if self.rank == 0:
+            dump_yaml(self.cfg, path / "config.yaml")
+        if self.cfg.checkpoint.export_every_save:
+            self.export(path / "export")
+        return path
+
+    def export(self, out_dir: Path) -> Path:
+        weights = ckpt.full_trainable_weights(self.model)  # a collective under FSDP2
+        if self.rank == 0:
+            m = self.cfg.model
+            write_export(
+                out_dir, model=self.model, club=self.club, weights=weights,
+                backbone=dict(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder, seed=m.seed,
+                              max_text_len=self.frozen.max_text_len),
+                training=dict(num_steps=self.step, skipped_steps=self.num_skipped, run_dir=os.fspath(self.run_dir),
+                              world_size=self.world),
+            )
+        dist_utils.barrier()
+        return out_dir
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> TrainResult:
+        cfg = self.cfg
+        log = MetricsLog(self.run_dir, cfg, enabled=self.rank == 0, resume_id=self.wandb_id)
+        self.wandb_id = self.wandb_id or log.run_id
+        if self.rank == 0:
+            n = sum(p.numel() for p in self.params)  # a DTensor's numel is its global size
+            print(f"run directory: {self.run_dir}  trainable parameters: {n:,}  device: {self.device}  "
+                  f"processes: {self.world} ({self.parallelism})", flush=True)
+        batches = iter(self.stream)
+        self.model.train()
+        metrics: dict = {}
+        start = self.step
+        t_last, step_last = time.perf_counter(), self.step - 1
+        stopped, checkpoint = False, None
+        with PreemptionFlag() as flag:
+            while self.step < cfg.train.max_steps:
+                step_metrics = self.train_step(batches)
+                self.step += 1
+                step = self.step - 1
+                if step % cfg.train.log_every == 0 or self.step == cfg.train.max_steps:
+                    now = time.perf_counter()
+                    metrics = dist_utils.mean_across_ranks(step_metrics, self.device)
+                    metrics.update(
+                        gate_abs_mean=self.gate_abs_mean(), lr=self.sched.get_last_lr()[0], club_lr=self.club_sched.get_last_lr()[0],
+                        step_time_s=(now - t_last) / (step - step_last), skipped_steps=self.num_skipped,
+                        epoch=self.stream.epoch, bad_samples=self.stream.stats.bad,
+                        bad_shards=self.stream.stats.bad_shards,
+                    )
+                    t_last, step_last = now, step
+                    log.log(step, metrics)
+                preempted = dist_utils.any_true(flag.requested, self.device)
+                every = cfg.checkpoint.every_steps
+                stop_here = cfg.train.stop_after_steps is not None and self.step - start >= cfg.train.stop_after_steps
+                if preempted or stop_here or self.step == cfg.train.max_steps or (every and self.step % every == 0):
+                    checkpoint = self.save()
+                if preempted or (stop_here and self.step < cfg.train.max_steps):
+                    stopped = True
+                    if self.rank == 0:
+                        reason = f"signal {flag.signal}" if preempted else "train.stop_after_steps"
+                        (self.run_dir / "preempted.json").write_text(json.dumps(
+                            dict(step=self.step, checkpoint=str(checkpoint), reason=reason)))
+                        print(f"stopped at step {self.step} ({reason}); checkpoint: {checkpoint}", flush=True)
+                    break
+        log.close()
+        export_dir = None
+        if not stopped:
+            if self.rank == 0:
+                (self.run_dir / "preempted.json").unlink(missing_ok=True)
+            export_dir = self.export(self.run_dir / "export")
+        return TrainResult(run_dir=self.run_dir, export_dir=export_dir, num_steps=self.step, metrics=metrics,
+                           stopped_early=stopped, checkpoint=checkpoint)
+
+    def train_step(self, batches) -> dict:
+        """One optimizer step of both optimizers over grad_accum micro-batches; returns float metrics."""
+        cfg, lc = self.cfg, self.cfg.loss
+        accum = cfg.train.grad_accum
+        apply_dis = lc.lambda_dis > 0 and self.step % cfg.club.main_every == 0
+        self.opt.zero_grad(set_to_none=True)
+        self.club_opt.zero_grad(set_to_none=True)
+        totals = dict(loss=0.0, loss_fm=0.0, loss_task_contrast=0.0, loss_emb_contrast=0.0, loss_disentangle=0.0,
+                      club_learning_loss=0.0)
+        finite = True
+        for micro in range(accum):
+            batch = next(batches)
+            if cfg.train.record_keys:
+                with (self.run_dir / f"keys-rank-{self.rank}.jsonl").open("a") as f:
+                    f.write(json.dumps(dict(step=self.step, micro=micro, keys=batch["key"])) + "\n")
+            parts = self.micro_step(batch, apply_dis=apply_dis, scale=1.0 / accum, micro=micro)
+            for k, v in parts.items():
+                totals[k] += v.item() / accum
+            finite = finite and all(bool(torch.isfinite(v)) for v in parts.values())
+        dist_utils.average_gradients(self.club)
+        clip = cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else float("inf")
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, clip)
+        grad_norm = grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm
+        applied = dist_utils.all_true(finite and bool(torch.isfinite(grad_norm)), self.device)
+        if applied:
+            self.opt.step()
+            self.club_opt.step()
+            self.sched.step()
+            self.club_sched.step()
+            self.num_nonfinite = 0
+        else:
+            self.num_nonfinite += 1
+            self.num_skipped += 1
+            if self.rank == 0:
+                print(f"step {self.step}: non-finite loss or gradient on some rank, step skipped on all "
+                      f"({self.num_nonfinite} in a row)", flush=True)
+            if self.num_nonfinite >= cfg.train.max_nonfinite:
+                raise TrainingError(
+                    f"{self.num_nonfinite} consecutive non-finite steps (train.max_nonfinite={cfg.train.max_nonfinite}); "
+                    "lower optim.lr or check the data"
+                )
+        return dict(totals, grad_norm=float(grad_norm), disentangle_applied=float(apply_dis), applied=float(applied))
+
+    def gate_abs_mean(self) -> float:
+        """Mean |gate| of the decoupled cross-attentions (a collective under FSDP2: call on every rank)."""
+        gates = [a.gate.detach() for a in self.model.cond_attn]
+        gates = [g.full_tensor() if hasattr(g, "full_tensor") else g for g in gates]
+        return float(torch.cat([g.abs().reshape(-1) for g in gates]).mean())
+
+    def noise_and_sigmas(self, latents: torch.Tensor, micro: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-sample noise and sigma from (seed, step, micro-batch, global sample index)."""
+        lc, b = self.cfg.loss, latents.shape[0]
+        noises, sigmas = [], []
+        for i in range(b):
+            words = np.random.SeedSequence([self.cfg.train.seed, self.step, micro, self.rank * b + i]).generate_state(2)
+            g = torch.Generator(device=self.device).manual_seed(int(words[0]) << 32 | int(words[1]))
+            sigmas.append(losses.sample_sigmas(1, shift=lc.sigma_shift, density=lc.sigma_density,
+                                               logit_mean=lc.logit_mean, logit_std=lc.logit_std, generator=g,
+                                               device=self.device))
+            noises.append(torch.randn((1, *latents.shape[1:]), generator=g, device=self.device, dtype=latents.dtype))
+        return torch.cat(noises), torch.cat(sigmas)
+
+    def micro_step(self, batch: dict, *, apply_dis: bool, scale: float, micro: int = 0) -> dict[str, torch.Tensor]:
+        """Forward and backward of one micro-batch (gradients accumulate); returns its detached losses."""
+        lc, device = self.cfg.loss, self.device
+        inputs = model_inputs(batch, self.frozen, device)
+        latents = inputs.pop("latents")
+        noise, sigmas = self.noise_and_sigmas(latents, micro)
+        # A bf16 backbone runs under autocast: float32 trainable weights are cast per op; their gradients
+        # and optimizer state stay float32.
+        bf16 = self.cfg.model.backbone_dtype == "bfloat16"
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            out = self.model(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **inputs)
+
+        # The estimator's learning signal: this rank's detached embeddings (gradients averaged later).
+        club_loss = self.club.learning_loss(out.z_task, out.z_emb)
+        (club_loss * scale).backward()
+
+        z_task, z_emb = dist_utils.gather_with_grad(out.z_task), dist_utils.gather_with_grad(out.z_emb)
+        task_labels = dist_utils.gather(batch["task_label"].to(device))
+        emb_labels = dist_utils.gather(batch["embodiment_label"].to(device))
+        fm = losses.flow_matching_loss(out.pred, losses.flow_matching_target(latents, noise))
+        task_c = losses.supcon_loss(z_task, task_labels, temperature=lc.temperature)
+        emb_c = losses.supcon_loss(z_emb, emb_labels, temperature=lc.temperature)
+        with torch.set_grad_enabled(apply_dis):
+            dis = self.club.bound(z_task, z_emb)
+        loss = fm + lc.lambda_task * task_c + lc.lambda_emb * emb_c
+        if apply_dis:
+            loss = loss + lc.lambda_dis * dis
+        (loss * scale).backward()
+        return dict(loss=loss.detach(), loss_fm=fm.detach(), loss_task_contrast=task_c.detach(),
+                    loss_emb_contrast=emb_c.detach(), loss_disentangle=dis.detach(),
+                    club_learning_loss=club_loss.detach())
+
+
+def train(cfg: Config) -> TrainResult:
+    return Trainer(cfg).run()

@@ -1,0 +1,245 @@
+"""Training checkpoints: everything a run needs to continue exactly, written so that a reader never sees half.
+
+    <run>/checkpoints/step-00000040/
+        dcp/             torch.distributed.checkpoint: trainable weights (FSDP2-sharded or not), the main
+                         AdamW state, the CLUB estimator and its AdamW state; loadable on any number of ranks
+        rng-rank-00000.pt  one per rank: python, numpy, torch (CPU and CUDA) RNG states
+                         (torch.save of tensors, ints and lists: weights_only loads it)
+        meta.json        step, samples seen, both LR schedulers, the data stream's position (all ranks),
+                         counters, the wandb run id, the config hash and the resolved config; written last
+    <run>/checkpoints/latest   the name of the newest complete checkpoint, updated after it is complete
+
+Every rank writes into `step-N.tmp/`; when all are done rank 0 writes meta.json and renames the directory,
+then updates `latest`, then deletes the oldest complete checkpoints beyond `keep` (never before the new
+one is complete). A directory without meta.json, or still named *.tmp, is incomplete and never loaded;
+one whose config hash differs from the run's is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed.checkpoint as dcp
+from torch.distributed.checkpoint.state_dict import (
+    StateDictOptions,
+    get_model_state_dict,
+    get_optimizer_state_dict,
+    set_model_state_dict,
+    set_optimizer_state_dict,
+)
+
+from train import distributed as dist_utils
+
+FORMAT = "xembody-checkpoint"
+FORMAT_VERSION = 1
+_NAME = re.compile(r"^step-(\d{8})$")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used for this run (foreign, incomplete, unreadable)."""
+
+
+@dataclass
+class Found:
+    path: Path
+    step: int
+
+
+def root(run_dir: str | Path) -> Path:
+    return Path(run_dir) / "checkpoints"
+
+
+def step_dir(run_dir: str | Path, step: int) -> Path:
+    return root(run_dir) / f"step-{step:08d}"
+
+
+def is_complete(path: Path) -> bool:
+    return _NAME.match(path.name) is not None and (path / "meta.json").is_file() and (path / "dcp").is_dir()
+
+
+def complete_checkpoints(run_dir: str | Path) -> list[Found]:
+    """The complete checkpoints of a run, oldest first; incomplete ones are reported and skipped."""
+    out = []
+    base = root(run_dir)
+    if not base.is_dir():
+        return out
+    for path in sorted(base.iterdir()):
+        if not path.is_dir():
+            continue
+        if is_complete(path):
+            out.append(Found(path, int(_NAME.match(path.name).group(1))))
+        elif dist_utils.rank() == 0:
+            print(f"checkpoint {path}: incomplete (no meta.json or still being written), skipped", flush=True)
+    return sorted(out, key=lambda f: f.step)
+
+
+def read_meta(path: Path) -> dict:
+    try:
+        meta = json.loads((path / "meta.json").read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"checkpoint {path}: unreadable meta.json ({exc})") from None
+    if meta.get("format") != FORMAT or meta.get("format_version", 0) > FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint {path}: not a {FORMAT} v{FORMAT_VERSION} checkpoint")
+    return meta
+
+
+def find_resume(run_dir: str | Path, resume: str, config_hash: str) -> Path | None:
+    """The checkpoint to resume from for train.resume = auto | never | PATH, checked against the run's hash."""
+    if resume == "never":
+        return None
+    if resume == "auto":
+        found = complete_checkpoints(run_dir)
+        if not found:
+            return None
+        path = found[-1].path
+    else:
+        path = Path(resume)
+        if not is_complete(path):
+            raise CheckpointError(f"train.resume: {path} is not a complete checkpoint (step-NNNNNNNN with meta.json and dcp/)")
+    meta = read_meta(path)
+    if meta["config_hash"] != config_hash:
+        raise CheckpointError(
+            f"train.resume: checkpoint {path} is from another run (config hash {meta['config_hash']}, this run "
+            f"{config_hash}); start afresh with train.resume=never or another train.output_dir"
+        )
+    return path
+
+
+def _options(full: bool = False) -> StateDictOptions:
+    return StateDictOptions(ignore_frozen_params=True, full_state_dict=full, cpu_offload=full)
+
+
+def tensor_state(model, opt, club, club_opt) -> dict:
+    """The DCP part of a checkpoint: sharded where the model is, keyed by parameter names."""
+    return {
+        "model": get_model_state_dict(model, options=_options()),
+        "optim": get_optimizer_state_dict(model, opt, options=_options()),
+        "club": get_model_state_dict(club),
+        "club_optim": get_optimizer_state_dict(club, club_opt),
+    }
+
+
+def full_trainable_weights(model) -> dict[str, torch.Tensor]:
+    """Unsharded float32 CPU copies of the trainable weights (a collective under FSDP2)."""
+    state = get_model_state_dict(model, options=_options(full=True))
+    return {k: v.detach().float().cpu() for k, v in state.items() if not k.startswith("backbone.")}
+
+
+def rng_state() -> dict:
+    np_state = np.random.get_state()
+    state = {
+        "python": random.getstate(),
+        "numpy": [np_state[0], torch.from_numpy(np_state[1].copy()), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save(run_dir: str | Path, step: int, *, model, opt, club, club_opt, meta: dict, keep: int,
+         async_save: bool = False):
+    """Write checkpoint `step` collectively; returns its path (after the rename) on every rank.
+
+    With `async_save` the tensor files are written by a background thread after the state is staged;
+    the caller must `finish(pending)` before the next save (or at exit), which completes the rename.
+    """
+    final = step_dir(run_dir, step)
+    tmp = final.with_name(final.name + ".tmp")
+    if dist_utils.rank() == 0:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    dist_utils.barrier()
+    r = dist_utils.rank()
+    torch.save(rng_state(), tmp / f"rng-rank-{r:05d}.pt")
+    state = tensor_state(model, opt, club, club_opt)
+    meta = dict(meta, format=FORMAT, format_version=FORMAT_VERSION, step=step, world_size=dist_utils.world_size())
+    if async_save and dist_utils.is_distributed():
+        future = dcp.async_save(state, checkpoint_id=str(tmp / "dcp"))
+        return _Pending(future, tmp, final, meta, keep, run_dir)
+    dcp.save(state, checkpoint_id=str(tmp / "dcp"), no_dist=not dist_utils.is_distributed())
+    _complete(tmp, final, meta, keep, run_dir)
+    return final
+
+
+@dataclass
+class _Pending:
+    future: object
+    tmp: Path
+    final: Path
+    meta: dict
+    keep: int
+    run_dir: Path
+
+
+def finish(pending) -> Path | None:
+    """Wait for an async save and complete it (collective); a path passes through."""
+    if pending is None or isinstance(pending, Path):
+        return pending
+    future = pending.future
+    (future.result if hasattr(future, "result") else future.upload_completion.result)()
+    _complete(pending.tmp, pending.final, pending.meta, pending.keep, pending.run_dir)
+    return pending.final
+
+
+def _complete(tmp: Path, final: Path, meta: dict, keep: int, run_dir) -> None:
+    dist_utils.barrier()
+    if dist_utils.rank() == 0:
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        latest = root(run_dir) / "latest"
+        latest_tmp = latest.with_name("latest.tmp")
+        latest_tmp.write_text(final.name + "\n")
+        os.replace(latest_tmp, latest)
+        for old in complete_checkpoints(run_dir)[:-keep]:
+            shutil.rmtree(old.path, ignore_errors=True)
+    dist_utils.barrier()
+
+
+def load(path: Path, *, model, opt, club, club_opt) -> dict:
+    """Load a checkpoint into the (already parallelized) model and optimizers; returns its meta.
+
+    Weights and optimizer state load on any number of ranks (DCP reshards). RNG states are per rank:
+    a rank that has no file in the checkpoint (the run grew) keeps its fresh seeding.
+    """
+    meta = read_meta(path)
+    state = tensor_state(model, opt, club, club_opt)
+    dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=not dist_utils.is_distributed())
+    set_model_state_dict(model, state["model"], options=_options())
+    set_optimizer_state_dict(model, opt, state["optim"], options=_options())
+    set_model_state_dict(club, state["club"])
+    set_optimizer_state_dict(club, club_opt, state["club_optim"])
+    rng_file = path / f"rng-rank-{dist_utils.rank():05d}.pt"
+    if meta["world_size"] == dist_utils.world_size() and rng_file.is_file():
+        set_rng_state(torch.load(rng_file, weights_only=True))
+    elif dist_utils.rank() == 0:
+        print(f"checkpoint {path}: written by {meta['world_size']} ranks, resumed on {dist_utils.world_size()}: "
+              "RNG streams start afresh", flush=True)
+    return meta
+
+
+def load_trainable_weights(path: Path, model) -> None:
+    """Load only the trainable weights of a checkpoint into a single-process model (for export)."""
+    state = {"model": get_model_state_dict(model, options=_options())}
+    dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=True)
+    set_model_state_dict(model, state["model"], options=_options())
