@@ -113,8 +113,16 @@ def find_resume(run_dir: str | Path, resume: str, config_hash: str) -> Path | No
     return path
 
 
-def _options(full: bool = False) -> StateDictOptions:
-    return StateDictOptions(ignore_frozen_params=True, full_state_dict=full, cpu_offload=full)
+def _options(full: bool = False, strict: bool = True) -> StateDictOptions:
+    return StateDictOptions(ignore_frozen_params=True, full_state_dict=full, cpu_offload=full, strict=strict)
+
+
+def _set_trainable(model, weights: dict, where: Path) -> None:
+    """Load trainable weights (the frozen backbone is not in checkpoints); any other missing key is an error."""
+    result = set_model_state_dict(model, weights, options=_options(strict=False))
+    missing = [k for k in result.missing_keys if not k.startswith("backbone.")]
+    if missing or result.unexpected_keys:
+        raise CheckpointError(f"checkpoint {where}: missing {missing[:5]}, unexpected {list(result.unexpected_keys)[:5]}")
 
 
 def tensor_state(model, opt, club, club_opt) -> dict:
@@ -225,7 +233,7 @@ def load(path: Path, *, model, opt, club, club_opt) -> dict:
     meta = read_meta(path)
     state = tensor_state(model, opt, club, club_opt)
     dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=not dist_utils.is_distributed())
-    set_model_state_dict(model, state["model"], options=_options())
+    _set_trainable(model, state["model"], path)
     set_optimizer_state_dict(model, opt, state["optim"], options=_options())
     set_model_state_dict(club, state["club"])
     set_optimizer_state_dict(club, club_opt, state["club_optim"])
@@ -242,4 +250,4 @@ def load_trainable_weights(path: Path, model) -> None:
     """Load only the trainable weights of a checkpoint into a single-process model (for export)."""
     state = {"model": get_model_state_dict(model, options=_options())}
     dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=True)
-    set_model_state_dict(model, state["model"], options=_options())
+    _set_trainable(model, state["model"], path)

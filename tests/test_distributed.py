@@ -1,0 +1,307 @@
+"""Distributed training on CPU (2 processes over gloo, the same FSDP2 code as the GPUs): exact resume,
+preemption, incomplete and foreign checkpoints, resharding, the CLUB schedule, FSDP2 vs one process."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+from torch.distributed.checkpoint.format_utils import dcp_to_torch_save
+
+from checkpoints import state as ckpt
+from checkpoints.export import load_exported
+from checkpoints.export import main as export_main
+from train.config import Config
+from train.config_io import load_config
+from train.trainer import Trainer
+
+ROOT = Path(__file__).resolve().parents[1]
+STEPS = 8  # 3 steps per epoch at 2 ranks x 2 clips over 12 clips: the runs cross two epoch boundaries
+
+pytestmark = pytest.mark.slow
+
+
+def _args(shards, out, *extra) -> list[str]:
+    return [
+        "--config", str(ROOT / "configs" / "demo.yaml"), f"data.shards={shards}", "data.num_frames=5",
+        "data.height=32", "data.width=32", "data.batch_size=2", f"train.max_steps={STEPS}", "train.log_every=1",
+        "club.main_every=2", "train.record_keys=true", "optim.lr=1e-3", "optim.warmup_steps=2",
+        "optim.schedule=cosine", f"train.output_dir={out}", *extra,
+    ]
+
+
+def _command(nproc: int, args: list[str]) -> list[str]:
+    if nproc == 1:
+        return [sys.executable, "train/main.py", *args]
+    accelerate = str(Path(sys.executable).with_name("accelerate"))
+    return [accelerate, "launch", "--config_file", "launch/accelerate/cpu.yaml", "--num_processes", str(nproc),
+            "train/main.py", *args]
+
+
+ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+
+
+def _launch(nproc: int, args: list[str], timeout: int = 300) -> subprocess.CompletedProcess:
+    result = subprocess.run(_command(nproc, args), cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=ENV)
+    assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-4000:])
+    return result
+
+
+def _keys(run: Path) -> dict[int, list]:
+    out = {}
+    for path in sorted(run.glob("keys-rank-*.jsonl")):
+        records = [json.loads(line) for line in path.read_text().splitlines()]
+        out[int(path.stem.split("-")[-1])] = [(r["step"], r["micro"], r["keys"]) for r in records]
+    return out
+
+
+def _final_state(run: Path) -> dict[str, torch.Tensor]:
+    """Trainable weights, CLUB weights and both optimizer states of a run's final checkpoint, flattened."""
+    final = ckpt.complete_checkpoints(run)[-1]
+    assert final.step == STEPS
+    flat = run / "final.pt"
+    dcp_to_torch_save(str(final.path / "dcp"), str(flat))
+    state = torch.load(flat, weights_only=True)
+    out = {}
+
+    def walk(prefix, value):
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(f"{prefix}/{k}", v)
+        elif isinstance(value, torch.Tensor):
+            out[prefix] = value
+
+    walk("", state)
+    assert any(k.startswith("/optim/state") for k in out) and any(k.startswith("/club_optim/state") for k in out)
+    return out
+
+
+def _assert_same_run(a: Path, b: Path) -> None:
+    sa, sb = _final_state(a), _final_state(b)
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), f"{k} differs"
+    for name in ("model.safetensors", "club.safetensors"):
+        wa, wb = load_file(a / "export" / name), load_file(b / "export" / name)
+        assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa), name
+    assert _keys(a) == _keys(b)
+
+
+@pytest.fixture(scope="module")
+def reference(tiny_shards, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("reference") / "run"
+    _launch(2, _args(tiny_shards, out))
+    return out
+
+
+@pytest.mark.parametrize("stop", [3, 4], ids=["epoch-boundary", "mid-epoch"])
+def test_stopped_and_resumed_run_is_bit_identical(reference, tiny_shards, tmp_path, stop):
+    out = tmp_path / "run"
+    first = _launch(2, _args(tiny_shards, out, f"train.stop_after_steps={stop}"))
+    assert f"stopped at step {stop}" in first.stdout
+    assert json.loads((out / "preempted.json").read_text())["step"] == stop
+    assert not (out / "export").exists()
+    second = _launch(2, _args(tiny_shards, out))  # train.resume=auto, in fresh processes
+    assert f"resumed from {ckpt.step_dir(out, stop)} at step {stop}" in second.stdout
+    assert not (out / "preempted.json").exists()
+    _assert_same_run(reference, out)
+
+
+def _worker_pids(pid: int) -> list[int]:
+    """Descendants of `pid` running train/main.py (the ranks under accelerate's torchrun)."""
+    found, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            children = Path(f"/proc/{p}/task/{p}/children").read_text().split()
+        except OSError:
+            continue
+        for c in map(int, children):
+            todo.append(c)
+            try:
+                if b"train/main.py" in Path(f"/proc/{c}/cmdline").read_bytes() and b"accelerate" not in Path(
+                        f"/proc/{c}/cmdline").read_bytes():
+                    found.append(c)
+            except OSError:
+                pass
+    return found
+
+
+def test_sigusr1_saves_at_the_next_step_and_resume_matches(reference, tiny_shards, tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen(_command(2, _args(tiny_shards, out)), cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    metrics = out / "metrics.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and not (metrics.exists() and metrics.read_text().strip()):
+        time.sleep(0.05)
+    workers = _worker_pids(proc.pid)
+    assert len(workers) == 2, workers
+    for pid in workers:
+        os.kill(pid, signal.SIGUSR1)
+    stdout, stderr = proc.communicate(timeout=240)
+    assert proc.returncode == 0, stderr[-4000:]
+    stopped = json.loads((out / "preempted.json").read_text())
+    assert 1 <= stopped["step"] < STEPS and "signal" in stopped["reason"], stdout[-2000:]
+    assert ckpt.complete_checkpoints(out)[-1].step == stopped["step"]
+    _launch(2, _args(tiny_shards, out))
+    _assert_same_run(reference, out)
+
+
+@pytest.mark.parametrize("before, after", [(2, 1), (1, 2)])
+def test_checkpoint_resumes_on_another_number_of_processes(tiny_shards, tmp_path, before, after):
+    out = tmp_path / "run"
+    _launch(before, _args(tiny_shards, out, "train.stop_after_steps=3"))
+    result = _launch(after, _args(tiny_shards, out, "train.max_steps=5"))
+    assert "resumed from" in result.stdout and "exported weights" in result.stdout
+    steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [0, 1, 2, 3, 4]
+    weights = load_file(out / "export" / "model.safetensors")
+    assert all(torch.isfinite(v).all() for v in weights.values())
+
+
+# ----------------------------------------------------------------------------- in-process (one rank)
+
+
+def _cfg(shards, out, *extra) -> Config:
+    return load_config(Config, _args(shards, out, "train.device=cpu", "train.record_keys=false", *extra))
+
+
+def test_incomplete_checkpoints_are_skipped_and_foreign_ones_refused(tiny_shards, tmp_path, capsys):
+    out = tmp_path / "run"
+    Trainer(_cfg(tiny_shards, out, "checkpoint.every_steps=2", "checkpoint.keep=3", "train.stop_after_steps=4")).run()
+    assert [f.step for f in ckpt.complete_checkpoints(out)] == [2, 4]
+    assert (ckpt.root(out) / "latest").read_text().strip() == "step-00000004"
+    # Killed mid-save: a .tmp directory, and a renamed one whose meta.json never came.
+    (ckpt.root(out) / "step-00000006.tmp" / "dcp").mkdir(parents=True)
+    (ckpt.root(out) / "step-00000008" / "dcp").mkdir(parents=True)
+    trainer = Trainer(_cfg(tiny_shards, out))
+    assert trainer.step == 4
+    printed = capsys.readouterr().out
+    assert "step-00000006.tmp: incomplete" in printed and "step-00000008: incomplete" in printed
+    with pytest.raises(ckpt.CheckpointError, match="another run"):
+        Trainer(_cfg(tiny_shards, out, "optim.lr=5e-4"))
+    with pytest.raises(ckpt.CheckpointError, match="not a complete checkpoint"):
+        Trainer(_cfg(tiny_shards, out, f"train.resume={ckpt.root(out) / 'step-00000008'}"))
+    assert Trainer(_cfg(tiny_shards, out, "train.resume=never")).step == 0
+
+
+def test_keep_deletes_only_older_complete_checkpoints(tiny_shards, tmp_path):
+    out = tmp_path / "run"
+    Trainer(_cfg(tiny_shards, out, "checkpoint.every_steps=1", "checkpoint.keep=2", "train.max_steps=5")).run()
+    assert [f.step for f in ckpt.complete_checkpoints(out)] == [4, 5]
+
+
+def test_club_schedule(tiny_shards, tmp_path):
+    """The bound's gradient reaches the main model exactly on steps 0, 5, 10; the estimator steps every step."""
+    trainer = Trainer(_cfg(tiny_shards, tmp_path / "run", "club.main_every=5", "train.max_steps=12"))
+    club = trainer.club
+    reached: list[int] = []
+    bound = club.bound
+
+    def recording_bound(x, y):
+        value = bound(x, y)
+        if value.requires_grad:
+            step = trainer.step
+            value.register_hook(lambda g: reached.append(step))
+        return value
+
+    club.bound = recording_bound
+    batches = iter(trainer.stream)
+    club_changed = []
+    for _ in range(12):
+        before = [p.detach().clone() for p in club.parameters()]
+        metrics = trainer.train_step(batches)
+        trainer.step += 1
+        club_changed.append(any(not torch.equal(a, b) for a, b in zip(before, club.parameters())))
+        assert metrics["disentangle_applied"] == float((trainer.step - 1) % 5 == 0)
+    assert reached == [0, 5, 10]
+    assert all(club_changed)
+
+
+def test_no_disentangle_gradient_when_lambda_is_zero(tiny_shards, tmp_path):
+    trainer = Trainer(_cfg(tiny_shards, tmp_path / "run", "loss.lambda_dis=0"))
+    metrics = trainer.train_step(iter(trainer.stream))
+    assert metrics["disentangle_applied"] == 0.0
+
+
+FSDP_SCRIPT = """
+import json, sys, torch
+from train.config import Config
+from train.config_io import load_config
+from train.trainer import Trainer
+from train import distributed as du
+args, out = json.loads(sys.argv[1]), sys.argv[2]
+trainer = Trainer(load_config(Config, args))
+batches = torch.load(out + "/batches.pt", weights_only=False)
+r, w = du.rank(), du.world_size()
+losses = []
+for batch in batches:
+    n = len(batch["key"]) // w
+    local = {k: (v[r * n:(r + 1) * n] if hasattr(v, "__getitem__") else v) for k, v in batch.items()}
+    m = trainer.train_step(iter([local]))
+    trainer.step += 1
+    losses.append(du.mean_across_ranks({k: m[k] for k in ("loss", "loss_fm", "loss_task_contrast",
+                                                          "loss_emb_contrast", "loss_disentangle", "grad_norm")},
+                                       trainer.device))
+if r == 0:
+    json.dump(losses, open(out + f"/losses-{w}.json", "w"))
+"""
+
+
+def test_fsdp_and_single_process_agree_on_the_first_steps(tiny_shards, tmp_path):
+    """The same global batches (4 clips, split 2 + 2 over two processes): fp32 on CPU, so the first steps'
+    losses agree to 1e-5 relative or 1e-5 absolute (FSDP2 sums gradients in another order; the CLUB bound is
+    a difference of two sums of ~30, so its absolute error is what is bounded; bf16 on GPUs would need ~1e-2)."""
+    from data.stream import ShardStream
+
+    stream = ShardStream(str(tiny_shards), batch_size=4, seed=0, num_frames=5, height=32, width=32)
+    it = iter(stream)
+    torch.save([next(it) for _ in range(3)], tmp_path / "batches.pt")
+    args = _args(tiny_shards, tmp_path / "run", "data.batch_size=2")
+    torchrun = str(Path(sys.executable).with_name("torchrun"))
+    subprocess.run([torchrun, "--nproc_per_node", "2", str(_script(tmp_path)), json.dumps(args), str(tmp_path)],
+                   cwd=ROOT, check=True, timeout=300, env=dict(ENV, PYTHONPATH=str(ROOT)))
+    single = _args(tiny_shards, tmp_path / "run1", "data.batch_size=4", "train.device=cpu")
+    subprocess.run([sys.executable, str(_script(tmp_path)), json.dumps(single), str(tmp_path)], cwd=ROOT, check=True,
+                   timeout=300, env=dict(ENV, PYTHONPATH=str(ROOT)))
+    two = json.loads((tmp_path / "losses-2.json").read_text())
+    one = json.loads((tmp_path / "losses-1.json").read_text())
+    assert len(two) == len(one) == 3
+    for a, b in zip(two, one):
+        for k in a:
+            assert a[k] == pytest.approx(b[k], rel=1e-5, abs=1e-5), (k, a, b)
+
+
+def _script(tmp_path: Path) -> Path:
+    path = tmp_path / "fsdp_losses.py"
+    path.write_text(FSDP_SCRIPT)
+    return path
+
+
+def test_export_from_checkpoint_and_load_exported_prediction(tiny_shards, tmp_path):
+    out = tmp_path / "run"
+    trainer = Trainer(_cfg(tiny_shards, out, "train.max_steps=3"))
+    result = trainer.run()
+    assert export_main([str(out), "--out", str(tmp_path / "from-ckpt")]) == 0
+    a, b = load_file(result.export_dir / "model.safetensors"), load_file(tmp_path / "from-ckpt" / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    model, _, frozen = load_exported(tmp_path / "from-ckpt")
+    batch = next(iter(trainer.stream))
+    from train.trainer import model_inputs
+
+    inputs = model_inputs(batch, frozen, torch.device("cpu"))
+    latents = inputs.pop("latents")
+    t = torch.full((latents.shape[0],), 500.0)
+    with torch.no_grad():
+        ours = model.eval()(latents=latents, timestep=t, **inputs).pred
+        trained = trainer.model.eval()(latents=latents, timestep=t, **inputs).pred
+    assert torch.equal(ours, trained)
