@@ -164,11 +164,13 @@ def set_rng_state(state: dict) -> None:
 
 
 def save(run_dir: str | Path, step: int, *, model, opt, club, club_opt, meta: dict, keep: int,
-         async_save: bool = False):
+         config_yaml: str = "", async_group=None):
     """Write checkpoint `step` collectively; returns its path (after the rename) on every rank.
 
-    With `async_save` the tensor files are written by a background thread after the state is staged;
-    the caller must `finish(pending)` before the next save (or at exit), which completes the rename.
+    With `async_group` (a process group of its own, so that the writer thread's collectives never
+    interleave with training's) the tensor files are written by a background thread once the state
+    is staged in host memory, and a pending save is returned: `finish(pending)` (collective) waits for
+    it and completes the rename; call it before the next save and before exit.
     """
     final = step_dir(run_dir, step)
     tmp = final.with_name(final.name + ".tmp")
@@ -178,10 +180,12 @@ def save(run_dir: str | Path, step: int, *, model, opt, club, club_opt, meta: di
     dist_utils.barrier()
     r = dist_utils.rank()
     torch.save(rng_state(), tmp / f"rng-rank-{r:05d}.pt")
+    if r == 0 and config_yaml:
+        (tmp / "config.yaml").write_text(config_yaml)
     state = tensor_state(model, opt, club, club_opt)
     meta = dict(meta, format=FORMAT, format_version=FORMAT_VERSION, step=step, world_size=dist_utils.world_size())
-    if async_save and dist_utils.is_distributed():
-        future = dcp.async_save(state, checkpoint_id=str(tmp / "dcp"))
+    if async_group is not None and dist_utils.is_distributed():
+        future = dcp.async_save(state, checkpoint_id=str(tmp / "dcp"), process_group=async_group)
         return _Pending(future, tmp, final, meta, keep, run_dir)
     dcp.save(state, checkpoint_id=str(tmp / "dcp"), no_dist=not dist_utils.is_distributed())
     _complete(tmp, final, meta, keep, run_dir)

@@ -305,3 +305,13 @@ def test_export_from_checkpoint_and_load_exported_prediction(tiny_shards, tmp_pa
         ours = model.eval()(latents=latents, timestep=t, **inputs).pred
         trained = trainer.model.eval()(latents=latents, timestep=t, **inputs).pred
     assert torch.equal(ours, trained)
+
+
+def test_async_checkpoints_resume_exactly(reference, tiny_shards, tmp_path):
+    out = tmp_path / "run"
+    _launch(2, _args(tiny_shards, out, "checkpoint.every_steps=2", "checkpoint.async_save=true",
+                     "checkpoint.keep=3", "train.stop_after_steps=5"))
+    assert [f.step for f in ckpt.complete_checkpoints(out)] == [2, 4, 5]
+    assert (ckpt.step_dir(out, 4) / "config.yaml").is_file()
+    _launch(2, _args(tiny_shards, out, "checkpoint.every_steps=2", "checkpoint.async_save=true"))
+    _assert_same_run(reference, out)

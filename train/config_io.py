@@ -392,11 +392,16 @@ def to_dict(cfg: Any) -> Any:
     return cfg
 
 
+def yaml_text(cfg: Any) -> str:
+    """The resolved config as YAML text (loadable again with ``load_config``)."""
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
 def dump_yaml(cfg: Any, path: str | Path) -> None:
     """Write the resolved config as YAML (loadable again with ``load_config``); creates parent dirs."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False), encoding="utf-8")
+    path.write_text(yaml_text(cfg), encoding="utf-8")
 
 
 def config_hash(cfg: Any, *, exclude: Iterable[str] = ()) -> str:

@@ -39,7 +39,7 @@ from train import distributed as dist_utils
 from train import losses
 from train.club import CLUBEstimator
 from train.config import RESUMABLE_CHANGES, Config
-from train.config_io import ConfigError, config_hash, dump_yaml
+from train.config_io import ConfigError, config_hash, dump_yaml, yaml_text
 from train.frozen import FrozenModels, build_frozen, cast_frozen, freeze
 from train.metrics import MetricsLog
 from train.model import ConditionedVACE
@@ -180,6 +180,12 @@ class Trainer:
             width=d.width, fps=d.fps, rank=self.rank, world_size=self.world, num_workers=d.num_workers,
             shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction,
         )
+        self._pending_save = None
+        self._async_group = None
+        if cfg.checkpoint.async_save and self.world > 1:
+            import torch.distributed as dist
+
+            self._async_group = dist.new_group(backend="gloo")  # the writer thread's own collectives
         self.step = 0
         self.num_nonfinite = self.num_skipped = 0
         self.wandb_id = None
@@ -201,7 +207,10 @@ class Trainer:
         if self.rank == 0:
             print(f"resumed from {path} at step {self.step}", flush=True)
 
-    def save(self) -> Path:
+    def save(self, *, wait: bool = True) -> Path:
+        """Checkpoint the current step; with checkpoint.async_save and not `wait`, the write finishes later."""
+        ckpt.finish(self._pending_save)
+        self._pending_save = None
         stream_state = self.stream.state_dict()  # a collective: every rank's position
         meta = dict(
             samples_seen=self.step * self.cfg.data.batch_size * self.world * self.cfg.train.grad_accum,
@@ -211,12 +220,15 @@ class Trainer:
             wandb_id=self.wandb_id,
             config_hash=self.config_hash,
         )
-        path = ckpt.save(self.run_dir, self.step, model=self.model, opt=self.opt, club=self.club,
-                         club_opt=self.club_opt, meta=meta, keep=self.cfg.checkpoint.keep)
-        if self.rank == 0:
-            dump_yaml(self.cfg, path / "config.yaml")
+        result = ckpt.save(self.run_dir, self.step, model=self.model, opt=self.opt, club=self.club,
+                           club_opt=self.club_opt, meta=meta, keep=self.cfg.checkpoint.keep,
+                           config_yaml=yaml_text(self.cfg), async_group=None if wait else self._async_group)
+        if isinstance(result, Path):
+            path = result
+        else:
+            self._pending_save, path = result, result.final
         if self.cfg.checkpoint.export_every_save:
-            self.export(path / "export")
+            self.export(self.run_dir / "exports" / path.name)
         return path
 
     def export(self, out_dir: Path) -> Path:
@@ -267,8 +279,9 @@ class Trainer:
                 preempted = dist_utils.any_true(flag.requested, self.device)
                 every = cfg.checkpoint.every_steps
                 stop_here = cfg.train.stop_after_steps is not None and self.step - start >= cfg.train.stop_after_steps
-                if preempted or stop_here or self.step == cfg.train.max_steps or (every and self.step % every == 0):
-                    checkpoint = self.save()
+                final = preempted or stop_here or self.step == cfg.train.max_steps
+                if final or (every and self.step % every == 0):
+                    checkpoint = self.save(wait=final)
                 if preempted or (stop_here and self.step < cfg.train.max_steps):
                     stopped = True
                     if self.rank == 0:
@@ -277,6 +290,8 @@ class Trainer:
                             dict(step=self.step, checkpoint=str(checkpoint), reason=reason)))
                         print(f"stopped at step {self.step} ({reason}); checkpoint: {checkpoint}", flush=True)
                     break
+        ckpt.finish(self._pending_save)
+        self._pending_save = None
         log.close()
         export_dir = None
         if not stopped:
