@@ -315,3 +315,27 @@ def test_async_checkpoints_resume_exactly(reference, tiny_shards, tmp_path):
     assert (ckpt.step_dir(out, 4) / "config.yaml").is_file()
     _launch(2, _args(tiny_shards, out, "checkpoint.every_steps=2", "checkpoint.async_save=true"))
     _assert_same_run(reference, out)
+
+
+def test_non_finite_steps_are_skipped_then_stop_the_run(tiny_shards, tmp_path, monkeypatch):
+    from train import losses
+    from train.trainer import TrainingError
+
+    trainer = Trainer(_cfg(tiny_shards, tmp_path / "run", "train.max_nonfinite=2"))
+    real = losses.flow_matching_loss
+    poisoned = {1, 3, 4}
+    monkeypatch.setattr(losses, "flow_matching_loss",
+                        lambda p, t: real(p, t) * (float("nan") if trainer.step in poisoned else 1.0))
+    batches = iter(trainer.stream)
+    for step in range(4):
+        before = {n: p.detach().clone() for n, p in trainer.model.trainable_named_parameters()}
+        club_before = [p.detach().clone() for p in trainer.club.parameters()]
+        metrics = trainer.train_step(batches)
+        unchanged = all(torch.equal(p, before[n]) for n, p in trainer.model.trainable_named_parameters())
+        assert metrics["applied"] == float(step not in poisoned)
+        assert unchanged == (step in poisoned)
+        assert all(torch.equal(a, b) for a, b in zip(club_before, trainer.club.parameters())) == (step in poisoned)
+        trainer.step += 1
+    assert trainer.num_skipped == 2 and trainer.num_nonfinite == 1
+    with pytest.raises(TrainingError, match="2 consecutive non-finite steps"):
+        trainer.train_step(batches)
