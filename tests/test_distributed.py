@@ -266,7 +266,8 @@ def test_fsdp_and_single_process_agree_on_the_first_steps(tiny_shards, tmp_path)
     stream = ShardStream(str(tiny_shards), batch_size=4, seed=0, num_frames=5, height=32, width=32)
     it = iter(stream)
     torch.save([next(it) for _ in range(3)], tmp_path / "batches.pt")
-    args = _args(tiny_shards, tmp_path / "run", "data.batch_size=2")
+    # The two-process side also recomputes every block in backward (activation checkpointing under FSDP2).
+    args = _args(tiny_shards, tmp_path / "run", "data.batch_size=2", "model.gradient_checkpointing=true")
     torchrun = str(Path(sys.executable).with_name("torchrun"))
     subprocess.run([torchrun, "--nproc_per_node", "2", str(_script(tmp_path)), json.dumps(args), str(tmp_path)],
                    cwd=ROOT, check=True, timeout=300, env=dict(ENV, PYTHONPATH=str(ROOT)))
