@@ -340,3 +340,18 @@ def test_non_finite_steps_are_skipped_then_stop_the_run(tiny_shards, tmp_path, m
     assert trainer.num_skipped == 2 and trainer.num_nonfinite == 1
     with pytest.raises(TrainingError, match="2 consecutive non-finite steps"):
         trainer.train_step(batches)
+
+
+def test_resumed_run_continues_the_same_wandb_run(tiny_shards, tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    out = tmp_path / "run"
+    first = Trainer(_cfg(tiny_shards, out, "wandb.mode=offline", "train.stop_after_steps=2", "train.max_steps=4"))
+    result = first.run()
+    run_id = ckpt.read_meta(result.checkpoint)["wandb_id"]
+    assert run_id
+    second = Trainer(_cfg(tiny_shards, out, "wandb.mode=offline", "train.max_steps=4"))
+    assert second.wandb_id == run_id
+    second.run()
+    assert ckpt.read_meta(ckpt.complete_checkpoints(out)[-1].path)["wandb_id"] == run_id
+    runs = sorted(p.name for p in (out / "wandb").glob("offline-run-*"))
+    assert runs and all(name.endswith(run_id) for name in runs)
