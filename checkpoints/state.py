@@ -125,18 +125,20 @@ def _set_trainable(model, weights: dict, where: Path) -> None:
         raise CheckpointError(f"checkpoint {where}: missing {missing[:5]}, unexpected {list(result.unexpected_keys)[:5]}")
 
 
-def tensor_state(model, opt, club, club_opt) -> dict:
-    """The DCP part of a checkpoint: sharded where the model is, keyed by parameter names."""
-    return {
-        "model": get_model_state_dict(model, options=_options()),
-        "optim": get_optimizer_state_dict(model, opt, options=_options()),
-        "club": get_model_state_dict(club),
-        "club_optim": get_optimizer_state_dict(club, club_opt),
-    }
+def tensor_state(model, opt, club, club_opt, engine=None) -> dict:
+    """The DCP part of a checkpoint: sharded where the model is, keyed by parameter names. Under DeepSpeed
+    the engine writes the model and its optimizer itself (deepspeed/), and DCP holds the estimator only."""
+    state = {"club": get_model_state_dict(club), "club_optim": get_optimizer_state_dict(club, club_opt)}
+    if engine is None:
+        state["model"] = get_model_state_dict(model, options=_options())
+        state["optim"] = get_optimizer_state_dict(model, opt, options=_options())
+    return state
 
 
-def full_trainable_weights(model) -> dict[str, torch.Tensor]:
+def full_trainable_weights(model, engine=None) -> dict[str, torch.Tensor]:
     """Unsharded float32 CPU copies of the trainable weights (a collective under FSDP2)."""
+    if engine is not None:  # ZeRO-2 keeps whole parameters on every rank; ZeRO-3 would gather them
+        return {k: v.detach().float().cpu() for k, v in model.trainable_state_dict().items()}
     state = get_model_state_dict(model, options=_options(full=True))
     return {k: v.detach().float().cpu() for k, v in state.items() if not k.startswith("backbone.")}
 
@@ -164,7 +166,7 @@ def set_rng_state(state: dict) -> None:
 
 
 def save(run_dir: str | Path, step: int, *, model, opt, club, club_opt, meta: dict, keep: int,
-         config_yaml: str = "", async_group=None):
+         config_yaml: str = "", async_group=None, engine=None):
     """Write checkpoint `step` collectively; returns its path (after the rename) on every rank.
 
     With `async_group` (a process group of its own, so that the writer thread's collectives never
@@ -182,8 +184,12 @@ def save(run_dir: str | Path, step: int, *, model, opt, club, club_opt, meta: di
     torch.save(rng_state(), tmp / f"rng-rank-{r:05d}.pt")
     if r == 0 and config_yaml:
         (tmp / "config.yaml").write_text(config_yaml)
-    state = tensor_state(model, opt, club, club_opt)
-    meta = dict(meta, format=FORMAT, format_version=FORMAT_VERSION, step=step, world_size=dist_utils.world_size())
+    state = tensor_state(model, opt, club, club_opt, engine)
+    meta = dict(meta, format=FORMAT, format_version=FORMAT_VERSION, step=step, world_size=dist_utils.world_size(),
+                engine="deepspeed" if engine is not None else "dcp")
+    if engine is not None:
+        engine.save_checkpoint(str(tmp / "deepspeed"), tag="state", save_latest=False, exclude_frozen_parameters=True)
+        async_group = None
     if async_group is not None and dist_utils.is_distributed():
         future = dcp.async_save(state, checkpoint_id=str(tmp / "dcp"), process_group=async_group)
         return _Pending(future, tmp, final, meta, keep, run_dir)
@@ -228,17 +234,28 @@ def _complete(tmp: Path, final: Path, meta: dict, keep: int, run_dir) -> None:
     dist_utils.barrier()
 
 
-def load(path: Path, *, model, opt, club, club_opt) -> dict:
+def load(path: Path, *, model, opt, club, club_opt, engine=None) -> dict:
     """Load a checkpoint into the (already parallelized) model and optimizers; returns its meta.
 
     Weights and optimizer state load on any number of ranks (DCP reshards). RNG states are per rank:
     a rank that has no file in the checkpoint (the run grew) keeps its fresh seeding.
     """
     meta = read_meta(path)
-    state = tensor_state(model, opt, club, club_opt)
+    written_by = meta.get("engine", "dcp")
+    if written_by != ("deepspeed" if engine is not None else "dcp"):
+        raise CheckpointError(f"checkpoint {path}: written by the {written_by} path, this run uses the "
+                              f"{'deepspeed' if engine is not None else 'dcp'} one (train.parallelism)")
+    if engine is not None and meta["world_size"] != dist_utils.world_size():
+        raise CheckpointError(f"checkpoint {path}: a DeepSpeed ZeRO checkpoint of {meta['world_size']} ranks cannot "
+                              f"resume on {dist_utils.world_size()} (FSDP2 checkpoints can)")
+    state = tensor_state(model, opt, club, club_opt, engine)
     dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=not dist_utils.is_distributed())
-    _set_trainable(model, state["model"], path)
-    set_optimizer_state_dict(model, opt, state["optim"], options=_options())
+    if engine is None:
+        _set_trainable(model, state["model"], path)
+        set_optimizer_state_dict(model, opt, state["optim"], options=_options())
+    else:
+        engine.load_checkpoint(str(path / "deepspeed"), tag="state", load_optimizer_states=True,
+                               load_lr_scheduler_states=False, load_module_strict=False)
     set_model_state_dict(club, state["club"])
     set_optimizer_state_dict(club, club_opt, state["club_optim"])
     rng_file = path / f"rng-rank-{dist_utils.rank():05d}.pt"
@@ -251,7 +268,15 @@ def load(path: Path, *, model, opt, club, club_opt) -> dict:
 
 
 def load_trainable_weights(path: Path, model) -> None:
-    """Load only the trainable weights of a checkpoint into a single-process model (for export)."""
+    """Load only the trainable weights of a checkpoint into a single-process model (for export).
+
+    From a DeepSpeed checkpoint these are the engine's module weights: float32 on CPU, bf16 (the compute
+    copy, not the float32 masters in the ZeRO partitions) when it trained in bf16.
+    """
+    if read_meta(path).get("engine") == "deepspeed":
+        module = torch.load(path / "deepspeed" / "state" / "mp_rank_00_model_states.pt", weights_only=True)["module"]
+        _set_trainable(model, {k: v.float() for k, v in module.items() if not k.startswith("backbone.")}, path)
+        return
     state = {"model": get_model_state_dict(model, options=_options())}
     dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=True)
     _set_trainable(model, state["model"], path)

@@ -355,3 +355,29 @@ def test_resumed_run_continues_the_same_wandb_run(tiny_shards, tmp_path, monkeyp
     assert ckpt.read_meta(ckpt.complete_checkpoints(out)[-1].path)["wandb_id"] == run_id
     runs = sorted(p.name for p in (out / "wandb").glob("offline-run-*"))
     assert runs and all(name.endswith(run_id) for name in runs)
+
+
+def _torchrun(nproc: int, args: list[str]) -> subprocess.CompletedProcess:
+    torchrun = str(Path(sys.executable).with_name("torchrun"))
+    result = subprocess.run([torchrun, "--nproc_per_node", str(nproc), "train/main.py", *args], cwd=ROOT,
+                            capture_output=True, text=True, timeout=300, env=ENV)
+    assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-4000:])
+    return result
+
+
+def test_deepspeed_zero2_stop_and_resume_is_bit_identical(tiny_shards, tmp_path):
+    """ZeRO-2 on 2 CPU processes (plain torchrun: accelerate's DeepSpeed launch checks batch sizes against
+    one process on CPU); the export CLI reads its checkpoints too."""
+    ds = ["train.parallelism=deepspeed", "train.max_steps=4"]
+    _torchrun(2, _args(tiny_shards, tmp_path / "ref", *ds))
+    _torchrun(2, _args(tiny_shards, tmp_path / "res", *ds, "train.stop_after_steps=2"))
+    assert (ckpt.step_dir(tmp_path / "res", 2) / "deepspeed").is_dir()
+    second = _torchrun(2, _args(tiny_shards, tmp_path / "res", *ds))
+    assert "resumed from" in second.stdout
+    for name in ("model.safetensors", "club.safetensors"):
+        a, b = load_file(tmp_path / "ref" / "export" / name), load_file(tmp_path / "res" / "export" / name)
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
+    assert _keys(tmp_path / "ref") == _keys(tmp_path / "res")
+    assert export_main([str(tmp_path / "res"), "--out", str(tmp_path / "from-ckpt")]) == 0
+    a, b = load_file(tmp_path / "res" / "export" / "model.safetensors"), load_file(tmp_path / "from-ckpt" / "model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)

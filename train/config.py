@@ -120,8 +120,9 @@ class TrainRunConfig:
     resume: str = doc("auto", "auto = newest complete checkpoint of this run, never, or a checkpoint directory")
     stop_after_steps: int | None = doc(None, "save and stop after this many steps of this invocation (time-limited jobs)")
     record_keys: bool = doc(False, "write each step's sample keys to <run>/keys-rank-N.jsonl (data-order audits)")
-    parallelism: Literal["auto", "fsdp", "single"] = doc(
-        "auto", "fsdp = FSDP2 over the processes (auto picks it when there are several), single = one process"
+    parallelism: Literal["auto", "fsdp", "deepspeed", "single"] = doc(
+        "auto", "fsdp = FSDP2 over the processes (auto: with several, unless launched with a DeepSpeed "
+        "config), deepspeed = ZeRO via DeepSpeed, single = one process"
     )
 
     def __post_init__(self):

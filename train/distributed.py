@@ -144,3 +144,30 @@ def mean_across_ranks(values: dict[str, float], device: torch.device) -> dict[st
 def barrier() -> None:
     if is_distributed():
         dist.barrier()
+
+
+def init_deepspeed(model: nn.Module, optimizer: torch.optim.Optimizer, cfg, accelerator):
+    """Wrap the conditioned model and its AdamW in a DeepSpeed ZeRO engine (stage 2 unless the launch
+    config's DeepSpeed plugin says otherwise). Only the trainable parameters are in the optimizer; the
+    frozen backbone rides along in the module. The CLUB estimator stays outside (replicated, see above),
+    which is what keeps its own optimizer. Its checkpoints resume on the same number of ranks only (FSDP2's
+    resume on any)."""
+    import deepspeed
+
+    plugin = getattr(accelerator.state, "deepspeed_plugin", None)
+    stage = int(getattr(plugin, "zero_stage", None) or 2)
+    bf16 = accelerator.device.type == "cuda" and cfg.model.backbone_dtype == "bfloat16"
+    config = {
+        "train_micro_batch_size_per_gpu": cfg.data.batch_size,
+        "gradient_accumulation_steps": 1,
+        "gradient_clipping": cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else 0.0,
+        # Not elastic: DeepSpeed's elastic ZeRO-1/2 restore asserts a "step" in the param groups, which
+        # torch's AdamW keeps per parameter; a DeepSpeed checkpoint resumes on the same number of ranks.
+        "zero_optimization": {"stage": stage, "elastic_checkpoint": False, "overlap_comm": accelerator.device.type == "cuda"},
+        "bf16": {"enabled": bf16},
+        "steps_per_print": 10**12,
+        "wall_clock_breakdown": False,
+    }
+    engine, _, _, _ = deepspeed.initialize(model=model, optimizer=optimizer, config=config,
+                                           dist_init_required=False)
+    return engine

@@ -105,13 +105,16 @@ def _use_cpu(cfg: Config) -> bool:
     return cfg.train.device == "cpu" or (cfg.train.device == "auto" and not torch.cuda.is_available())
 
 
-def _check_layout(cfg: Config, world: int) -> str:
+def _check_layout(cfg: Config, world: int, deepspeed_launch: bool = False) -> str:
     """The parallelism to use, after checking batch sizes and the process count against the config."""
     parallelism = cfg.train.parallelism
     if parallelism == "auto":
-        parallelism = "fsdp" if world > 1 else "single"
+        parallelism = "deepspeed" if deepspeed_launch else "fsdp" if world > 1 else "single"
     if parallelism == "single" and world > 1:
         raise ConfigError(f"train.parallelism: single, but {world} processes were launched")
+    if parallelism == "deepspeed" and cfg.train.grad_accum != 1:
+        raise ConfigError("train.grad_accum: the DeepSpeed path steps once per micro-batch (set 1 and raise "
+                          "data.batch_size, or use FSDP2 for gradient accumulation)")
     global_batch = cfg.data.batch_size * world * cfg.train.grad_accum
     if cfg.data.global_batch_size is not None and cfg.data.global_batch_size != global_batch:
         raise ConfigError(
@@ -138,7 +141,11 @@ class Trainer:
             raise ConfigError("train.device: cuda requested but no CUDA device is visible")
         self.device = self.accelerator.device
         self.rank, self.world = dist_utils.rank(), dist_utils.world_size()
-        self.parallelism = _check_layout(cfg, self.world)
+        from accelerate.utils import DistributedType
+
+        self.parallelism = _check_layout(
+            cfg, self.world, deepspeed_launch=self.accelerator.distributed_type == DistributedType.DEEPSPEED
+        )
         self.run_dir = Path(cfg.train.output_dir or Path("runs") / cfg.train.name)
         try:
             shards = list_shards(cfg.data.shards)
@@ -170,6 +177,9 @@ class Trainer:
         self.club_sched = torch.optim.lr_scheduler.LambdaLR(
             self.club_opt, lr_lambda(warmup_steps=cfg.club.warmup_steps, total_steps=total, schedule="constant")
         )
+        self.engine = None
+        if self.parallelism == "deepspeed":
+            self.engine = dist_utils.init_deepspeed(self.model, self.opt, cfg, self.accelerator)
         # Noise and sigmas are drawn per sample from (seed, step, micro-batch, global sample index):
         # the same for any split of the global batch over ranks, and reproduced exactly on resume.
         # The global RNGs (anything else random) are reseeded per rank and checkpointed.
@@ -194,7 +204,8 @@ class Trainer:
 
     # ------------------------------------------------------------------ state
     def _load(self, path: Path) -> None:
-        meta = ckpt.load(path, model=self.model, opt=self.opt, club=self.club, club_opt=self.club_opt)
+        meta = ckpt.load(path, model=self.model, opt=self.opt, club=self.club, club_opt=self.club_opt,
+                         engine=self.engine)
         self.sched.load_state_dict(meta["schedulers"]["main"])
         self.club_sched.load_state_dict(meta["schedulers"]["club"])
         self.stream.load_state_dict(meta["stream"])
@@ -221,7 +232,7 @@ class Trainer:
             config_hash=self.config_hash,
         )
         result = ckpt.save(self.run_dir, self.step, model=self.model, opt=self.opt, club=self.club,
-                           club_opt=self.club_opt, meta=meta, keep=self.cfg.checkpoint.keep,
+                           club_opt=self.club_opt, meta=meta, keep=self.cfg.checkpoint.keep, engine=self.engine,
                            config_yaml=yaml_text(self.cfg), async_group=None if wait else self._async_group)
         if isinstance(result, Path):
             path = result
@@ -232,7 +243,7 @@ class Trainer:
         return path
 
     def export(self, out_dir: Path) -> Path:
-        weights = ckpt.full_trainable_weights(self.model)  # a collective under FSDP2
+        weights = ckpt.full_trainable_weights(self.model, engine=self.engine)  # a collective under FSDP2
         if self.rank == 0:
             m = self.cfg.model
             write_export(
@@ -306,6 +317,8 @@ class Trainer:
         cfg, lc = self.cfg, self.cfg.loss
         accum = cfg.train.grad_accum
         apply_dis = lc.lambda_dis > 0 and self.step % cfg.club.main_every == 0
+        if self.engine is not None:
+            return self._deepspeed_step(batches, apply_dis)
         self.opt.zero_grad(set_to_none=True)
         self.club_opt.zero_grad(set_to_none=True)
         totals = dict(loss=0.0, loss_fm=0.0, loss_task_contrast=0.0, loss_emb_contrast=0.0, loss_disentangle=0.0,
@@ -313,9 +326,7 @@ class Trainer:
         finite = True
         for micro in range(accum):
             batch = next(batches)
-            if cfg.train.record_keys:
-                with (self.run_dir / f"keys-rank-{self.rank}.jsonl").open("a") as f:
-                    f.write(json.dumps(dict(step=self.step, micro=micro, keys=batch["key"])) + "\n")
+            self._record_keys(batch, micro)
             parts = self.micro_step(batch, apply_dis=apply_dis, scale=1.0 / accum, micro=micro)
             for k, v in parts.items():
                 totals[k] += v.item() / accum
@@ -328,6 +339,12 @@ class Trainer:
         if applied:
             self.opt.step()
             self.club_opt.step()
+        self._after_step(applied)
+        return dict(totals, grad_norm=float(grad_norm), disentangle_applied=float(apply_dis), applied=float(applied))
+
+    def _after_step(self, applied: bool) -> None:
+        cfg = self.cfg
+        if applied:
             self.sched.step()
             self.club_sched.step()
             self.num_nonfinite = 0
@@ -342,7 +359,32 @@ class Trainer:
                     f"{self.num_nonfinite} consecutive non-finite steps (train.max_nonfinite={cfg.train.max_nonfinite}); "
                     "lower optim.lr or check the data"
                 )
-        return dict(totals, grad_norm=float(grad_norm), disentangle_applied=float(apply_dis), applied=float(applied))
+
+    def _deepspeed_step(self, batches, apply_dis: bool) -> dict:
+        """The DeepSpeed engine's step: it reduces, clips and applies the gradients itself, so a
+        non-finite loss (checked on every rank first) skips the backward and the step altogether."""
+        batch = next(batches)
+        self._record_keys(batch, 0)
+        self.club_opt.zero_grad(set_to_none=True)
+        parts, loss = self.forward_losses(batch, apply_dis=apply_dis, micro=0)
+        applied = dist_utils.all_true(all(bool(torch.isfinite(v)) for v in parts.values()), self.device)
+        grad_norm = float("nan")
+        if applied:
+            self.engine.backward(loss)
+            self.engine.step()
+            grad_norm = float(self.engine.get_global_grad_norm() or 0.0)
+            applied = bool(getattr(self.engine, "was_step_applied", lambda: True)())
+        if applied:
+            dist_utils.average_gradients(self.club)
+            self.club_opt.step()
+        self._after_step(applied)
+        totals = {k: v.item() for k, v in parts.items() if not k.startswith("_")}
+        return dict(totals, grad_norm=grad_norm, disentangle_applied=float(apply_dis), applied=float(applied))
+
+    def _record_keys(self, batch: dict, micro: int) -> None:
+        if self.cfg.train.record_keys:
+            with (self.run_dir / f"keys-rank-{self.rank}.jsonl").open("a") as f:
+                f.write(json.dumps(dict(step=self.step, micro=micro, keys=batch["key"])) + "\n")
 
     def gate_abs_mean(self) -> float:
         """Mean |gate| of the decoupled cross-attentions (a collective under FSDP2: call on every rank)."""
@@ -365,6 +407,12 @@ class Trainer:
 
     def micro_step(self, batch: dict, *, apply_dis: bool, scale: float, micro: int = 0) -> dict[str, torch.Tensor]:
         """Forward and backward of one micro-batch (gradients accumulate); returns its detached losses."""
+        parts, loss = self.forward_losses(batch, apply_dis=apply_dis, micro=micro, club_scale=scale)
+        (loss * scale).backward()
+        return parts
+
+    def forward_losses(self, batch: dict, *, apply_dis: bool, micro: int, club_scale: float = 1.0):
+        """(detached losses, the main loss) of one micro-batch; the estimator's own loss is back-propagated here."""
         lc, device = self.cfg.loss, self.device
         inputs = model_inputs(batch, self.frozen, device)
         latents = inputs.pop("latents")
@@ -372,12 +420,13 @@ class Trainer:
         # A bf16 backbone runs under autocast: float32 trainable weights are cast per op; their gradients
         # and optimizer state stay float32.
         bf16 = self.cfg.model.backbone_dtype == "bfloat16"
+        model = self.engine if self.engine is not None else self.model
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-            out = self.model(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **inputs)
+            out = model(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **inputs)
 
         # The estimator's learning signal: this rank's detached embeddings (gradients averaged later).
         club_loss = self.club.learning_loss(out.z_task, out.z_emb)
-        (club_loss * scale).backward()
+        (club_loss * club_scale).backward()
 
         z_task, z_emb = dist_utils.gather_with_grad(out.z_task), dist_utils.gather_with_grad(out.z_emb)
         task_labels = dist_utils.gather(batch["task_label"].to(device))
@@ -390,10 +439,10 @@ class Trainer:
         loss = fm + lc.lambda_task * task_c + lc.lambda_emb * emb_c
         if apply_dis:
             loss = loss + lc.lambda_dis * dis
-        (loss * scale).backward()
-        return dict(loss=loss.detach(), loss_fm=fm.detach(), loss_task_contrast=task_c.detach(),
-                    loss_emb_contrast=emb_c.detach(), loss_disentangle=dis.detach(),
-                    club_learning_loss=club_loss.detach())
+        parts = dict(loss=loss.detach(), loss_fm=fm.detach(), loss_task_contrast=task_c.detach(),
+                     loss_emb_contrast=emb_c.detach(), loss_disentangle=dis.detach(),
+                     club_learning_loss=club_loss.detach())
+        return parts, loss
 
 
 def train(cfg: Config) -> TrainResult:
