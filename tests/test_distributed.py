@@ -381,3 +381,22 @@ def test_deepspeed_zero2_stop_and_resume_is_bit_identical(tiny_shards, tmp_path)
     assert export_main([str(tmp_path / "res"), "--out", str(tmp_path / "from-ckpt")]) == 0
     a, b = load_file(tmp_path / "res" / "export" / "model.safetensors"), load_file(tmp_path / "from-ckpt" / "model.safetensors")
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_gradient_accumulation_equals_the_larger_batch(tiny_shards, tmp_path):
+    """2 micro-batches of 2 = one batch of 4 (same samples, same per-sample noise): same update for the
+    per-sample terms (FM, the estimator's likelihood). The contrastive losses and the CLUB bound see each
+    micro-batch's global batch, not the accumulated one, so they are off here (and documented as such)."""
+    per_sample = ["loss.lambda_task=0", "loss.lambda_emb=0", "loss.lambda_dis=0"]
+    big = Trainer(_cfg(tiny_shards, tmp_path / "big", "data.batch_size=4", "train.grad_accum=1", *per_sample))
+    acc = Trainer(_cfg(tiny_shards, tmp_path / "acc", "data.batch_size=2", "train.grad_accum=2", *per_sample))
+    # The batch-4 stream and the batch-2 stream read the same samples in the same order.
+    mb, ma = big.train_step(iter(big.stream)), acc.train_step(iter(acc.stream))
+    for k in ("loss_fm", "club_learning_loss", "grad_norm"):
+        assert ma[k] == pytest.approx(mb[k], rel=1e-5), k
+    # Gradients, not weights: Adam's first step is lr * sign(g) for tiny g, which turns rounding into 2 * lr.
+    for (n, p), (_, q) in zip(big.model.trainable_named_parameters(), acc.model.trainable_named_parameters()):
+        scale = p.grad.abs().max().item() + 1e-12
+        assert (p.grad - q.grad).abs().max().item() <= 1e-4 * scale + 1e-9, n  # fp32 summation order
+    with pytest.raises(Exception, match="global_batch_size"):
+        Trainer(_cfg(tiny_shards, tmp_path / "bad", "data.batch_size=2", "train.grad_accum=2", "data.global_batch_size=8"))

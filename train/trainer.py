@@ -11,6 +11,10 @@ two optimizers -> metrics / checkpoints / export. Per optimizer step (DESIGN.md 
 2. the CLUB estimator learns q(z_emb | z_task) from the step's detached embeddings, its gradients
    averaged across ranks, and takes its own AdamW step, every step.
 
+With gradient accumulation the per-sample terms (FM, the estimator's likelihood) add up to exactly the
+larger batch's; the contrastive losses and the bound are computed per micro-batch (over all ranks), so
+their batch is data.batch_size x processes, not the accumulated global batch.
+
 A step whose loss or gradient is not finite on any rank is skipped on every rank, counted and logged;
 `train.max_nonfinite` in a row stop the run. Checkpoints (checkpoints/state.py) hold everything needed
 to continue exactly; `train.resume=auto` continues from the newest complete one. SIGUSR1/SIGTERM save
@@ -180,7 +184,7 @@ class Trainer:
         self.engine = None
         if self.parallelism == "deepspeed":
             self.engine = dist_utils.init_deepspeed(self.model, self.opt, cfg, self.accelerator)
-        # Noise and sigmas are drawn per sample from (seed, step, micro-batch, global sample index):
+        # Noise and sigmas are drawn per sample from (seed, step, index in the global batch):
         # the same for any split of the global batch over ranks, and reproduced exactly on resume.
         # The global RNGs (anything else random) are reseeded per rank and checkpointed.
         torch.manual_seed(cfg.train.seed * 1_000_003 + self.rank)
@@ -393,11 +397,14 @@ class Trainer:
         return float(torch.cat([g.abs().reshape(-1) for g in gates]).mean())
 
     def noise_and_sigmas(self, latents: torch.Tensor, micro: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-sample noise and sigma from (seed, step, micro-batch, global sample index)."""
+        """Per-sample noise and sigma from (seed, step, the sample's index in the step's global batch), the
+        index counting micro-batch by micro-batch, rank by rank: one process with batch 4, or 2 micro-batches
+        of 2, or 2 ranks of 2, draw the same noise for the same position."""
         lc, b = self.cfg.loss, latents.shape[0]
         noises, sigmas = [], []
+        first = (micro * self.world + self.rank) * b
         for i in range(b):
-            words = np.random.SeedSequence([self.cfg.train.seed, self.step, micro, self.rank * b + i]).generate_state(2)
+            words = np.random.SeedSequence([self.cfg.train.seed, self.step, first + i]).generate_state(2)
             g = torch.Generator(device=self.device).manual_seed(int(words[0]) << 32 | int(words[1]))
             sigmas.append(losses.sample_sigmas(1, shift=lc.sigma_shift, density=lc.sigma_density,
                                                logit_mean=lc.logit_mean, logit_std=lc.logit_std, generator=g,
