@@ -38,12 +38,21 @@ def _args(shards, out, *extra) -> list[str]:
     ]
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _command(nproc: int, args: list[str]) -> list[str]:
     if nproc == 1:
         return [sys.executable, "train/main.py", *args]
     accelerate = str(Path(sys.executable).with_name("accelerate"))
+    # A port of its own per launch: a previous job's rendezvous port may still be held while it shuts down.
     return [accelerate, "launch", "--config_file", "launch/accelerate/cpu.yaml", "--num_processes", str(nproc),
-            "train/main.py", *args]
+            "--main_process_port", str(_free_port()), "train/main.py", *args]
 
 
 ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
@@ -269,17 +278,21 @@ def test_fsdp_and_single_process_agree_on_the_first_steps(tiny_shards, tmp_path)
     # The two-process side also recomputes every block in backward (activation checkpointing under FSDP2).
     args = _args(tiny_shards, tmp_path / "run", "data.batch_size=2", "model.gradient_checkpointing=true")
     torchrun = str(Path(sys.executable).with_name("torchrun"))
-    subprocess.run([torchrun, "--nproc_per_node", "2", str(_script(tmp_path)), json.dumps(args), str(tmp_path)],
-                   cwd=ROOT, check=True, timeout=300, env=dict(ENV, PYTHONPATH=str(ROOT)))
+    _checked([torchrun, "--standalone", "--nproc_per_node", "2", str(_script(tmp_path)), json.dumps(args), str(tmp_path)])
     single = _args(tiny_shards, tmp_path / "run1", "data.batch_size=4", "train.device=cpu")
-    subprocess.run([sys.executable, str(_script(tmp_path)), json.dumps(single), str(tmp_path)], cwd=ROOT, check=True,
-                   timeout=300, env=dict(ENV, PYTHONPATH=str(ROOT)))
+    _checked([sys.executable, str(_script(tmp_path)), json.dumps(single), str(tmp_path)])
     two = json.loads((tmp_path / "losses-2.json").read_text())
     one = json.loads((tmp_path / "losses-1.json").read_text())
     assert len(two) == len(one) == 3
     for a, b in zip(two, one):
         for k in a:
             assert a[k] == pytest.approx(b[k], rel=1e-5, abs=1e-5), (k, a, b)
+
+
+def _checked(cmd: list[str]) -> None:
+    result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300,
+                            env=dict(ENV, PYTHONPATH=str(ROOT)))
+    assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-4000:])
 
 
 def _script(tmp_path: Path) -> Path:
@@ -359,7 +372,7 @@ def test_resumed_run_continues_the_same_wandb_run(tiny_shards, tmp_path, monkeyp
 
 def _torchrun(nproc: int, args: list[str]) -> subprocess.CompletedProcess:
     torchrun = str(Path(sys.executable).with_name("torchrun"))
-    result = subprocess.run([torchrun, "--nproc_per_node", str(nproc), "train/main.py", *args], cwd=ROOT,
+    result = subprocess.run([torchrun, "--standalone", "--nproc_per_node", str(nproc), "train/main.py", *args], cwd=ROOT,
                             capture_output=True, text=True, timeout=300, env=ENV)
     assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-4000:])
     return result

@@ -108,7 +108,7 @@ def test_two_processes_split_the_shards(tiny_shards, tmp_path):
     out = tmp_path / "pre2"
     torchrun = Path(sys.executable).with_name("torchrun")
     result = subprocess.run(
-        [str(torchrun), "--nproc_per_node", "2", "-m", "data.precompute", "--shards", str(tiny_shards),
+        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "data.precompute", "--shards", str(tiny_shards),
          "--out", str(out), "--config", str(ROOT / "configs" / "demo.yaml"), *SIZE],
         cwd=ROOT, capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"),
     )
