@@ -138,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     (out / f"precompute-rank-{state.process_index:03d}.json").write_text(json.dumps(summary, indent=2))
     print(f"rank {state.process_index}: {summary['samples']} samples, {summary['bad']} bad, "
           f"{summary['seconds']:.1f} s", flush=True)
+    state.destroy_process_group()
     return 0
 
 

@@ -263,6 +263,7 @@ for batch in batches:
                                        trainer.device))
 if r == 0:
     json.dump(losses, open(out + f"/losses-{w}.json", "w"))
+du.shutdown()
 """
 
 

@@ -171,3 +171,10 @@ def init_deepspeed(model: nn.Module, optimizer: torch.optim.Optimizer, cfg, acce
     engine, _, _, _ = deepspeed.initialize(model=model, optimizer=optimizer, config=config,
                                            dist_init_required=False)
     return engine
+
+
+def shutdown() -> None:
+    """Leave the process group cleanly (an abandoned gloo group can abort the interpreter at exit)."""
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()

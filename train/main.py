@@ -19,7 +19,9 @@ from train.trainer import TrainingError, train
 
 def _run(cfg: Config) -> None:
     result = train(cfg)
-    if dist_utils.rank() != 0:
+    rank = dist_utils.rank()
+    dist_utils.shutdown()
+    if rank != 0:
         return
     print(f"run directory: {result.run_dir}")
     if result.stopped_early:
