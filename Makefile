@@ -17,6 +17,7 @@ install: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m data.synthetic --out runs/demo-data --num-clips 48 --seed 0
+	rm -rf runs/demo  # a fresh run each time (a kept run directory would resume: train.resume=auto)
 	$(PY) train/main.py --config configs/demo.yaml
 
 test: $(STAMP)

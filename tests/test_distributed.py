@@ -200,7 +200,8 @@ def test_incomplete_checkpoints_are_skipped_and_foreign_ones_refused(tiny_shards
         Trainer(_cfg(tiny_shards, out, "optim.lr=5e-4"))
     with pytest.raises(ckpt.CheckpointError, match="not a complete checkpoint"):
         Trainer(_cfg(tiny_shards, out, f"train.resume={ckpt.root(out) / 'step-00000008'}"))
-    assert Trainer(_cfg(tiny_shards, out, "train.resume=never")).step == 0
+    with pytest.raises(Exception, match="holds checkpoints of an earlier run"):
+        Trainer(_cfg(tiny_shards, out, "train.resume=never"))
 
 
 def test_keep_deletes_only_older_complete_checkpoints(tiny_shards, tmp_path):

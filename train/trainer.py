@@ -157,9 +157,17 @@ class Trainer:
             raise ConfigError(f"data.shards: {e}") from None
         self.config_hash = config_hash(cfg, exclude=RESUMABLE_CHANGES)
         self.resume_from = ckpt.find_resume(self.run_dir, cfg.train.resume, self.config_hash)
+        if self.resume_from is None and ckpt.complete_checkpoints(self.run_dir):
+            raise ConfigError(
+                f"train.resume: {cfg.train.resume}, but {self.run_dir} holds checkpoints of an earlier run; a fresh "
+                "run there would mix with them: remove them or choose another train.output_dir"
+            )
         if self.rank == 0:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             dump_yaml(cfg, self.run_dir / "config.yaml")
+            if self.resume_from is None:  # a fresh run: no records of an earlier attempt
+                for old in [self.run_dir / "metrics.jsonl", *self.run_dir.glob("keys-rank-*.jsonl")]:
+                    old.unlink(missing_ok=True)
         dist_utils.barrier()
 
         seed_everything(cfg.train.seed)  # the same on every rank: identical initial weights
