@@ -119,6 +119,7 @@ class TrainRunConfig:
     grad_accum: int = doc(1, "micro-batches per optimizer step (gradient accumulation)")
     resume: str = doc("auto", "auto = newest complete checkpoint of this run, never, or a checkpoint directory")
     stop_after_steps: int | None = doc(None, "save and stop after this many steps of this invocation (time-limited jobs)")
+    peak_tflops: float | None = doc(None, "device peak (dense bf16 TFLOP/s) for the logged MFU; none = from the GPU's name")
     record_keys: bool = doc(False, "write each step's sample keys to <run>/keys-rank-N.jsonl (data-order audits)")
     parallelism: Literal["auto", "fsdp", "deepspeed", "single"] = doc(
         "auto", "fsdp = FSDP2 over the processes (auto: with several, unless launched with a DeepSpeed "
@@ -170,6 +171,6 @@ class Config:
 # Settings a resumed run may change; every other key must match the checkpoint's run (config hash).
 RESUMABLE_CHANGES = (
     "train.max_steps", "train.resume", "train.stop_after_steps", "train.log_every", "train.device",
-    "train.max_nonfinite", "train.record_keys", "data.num_workers", "data.shards", "model.pretrained", "model.image_encoder",
+    "train.max_nonfinite", "train.record_keys", "train.peak_tflops", "data.num_workers", "data.shards", "model.pretrained", "model.image_encoder",
     "checkpoint", "wandb",
 )

@@ -40,6 +40,7 @@ from checkpoints.export import write_export
 from data.reader import list_shards
 from data.stream import ShardStream
 from train import distributed as dist_utils
+from train import flops as flop_model
 from train import losses
 from train.club import CLUBEstimator
 from train.config import RESUMABLE_CHANGES, Config
@@ -202,6 +203,10 @@ class Trainer:
             width=d.width, fps=d.fps, rank=self.rank, world_size=self.world, num_workers=d.num_workers,
             shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction,
         )
+        self._flops_per_sample: float | None = None  # from train/flops.py, at the first batch's shapes
+        self.peak_tflops = cfg.train.peak_tflops or (
+            flop_model.peak_tflops_of(torch.cuda.get_device_name(self.device)) if self.device.type == "cuda" else None
+        )
         self._pending_save = None
         self._async_group = None
         if cfg.checkpoint.async_save and self.world > 1:
@@ -291,9 +296,15 @@ class Trainer:
                 if step % cfg.train.log_every == 0 or self.step == cfg.train.max_steps:
                     now = time.perf_counter()
                     metrics = dist_utils.mean_across_ranks(step_metrics, self.device)
+                    step_time = (now - t_last) / (step - step_last)
+                    samples = cfg.data.batch_size * cfg.train.grad_accum  # per device
+                    tflops = (self._flops_per_sample or 0.0) * samples / step_time / 1e12
+                    if self.peak_tflops:
+                        metrics["mfu"] = tflops / self.peak_tflops
                     metrics.update(
+                        tflops_per_device=tflops, samples_per_s=samples * self.world / step_time,
                         gate_abs_mean=self.gate_abs_mean(), lr=self.sched.get_last_lr()[0], club_lr=self.club_sched.get_last_lr()[0],
-                        step_time_s=(now - t_last) / (step - step_last), skipped_steps=self.num_skipped,
+                        step_time_s=step_time, skipped_steps=self.num_skipped,
                         epoch=self.stream.epoch, bad_samples=self.stream.stats.bad,
                         bad_shards=self.stream.stats.bad_shards,
                     )
@@ -404,6 +415,16 @@ class Trainer:
         gates = [g.full_tensor() if hasattr(g, "full_tensor") else g for g in gates]
         return float(torch.cat([g.abs().reshape(-1) for g in gates]).mean())
 
+    def _count_flops(self, latents: torch.Tensor, inputs: dict) -> float:
+        model = self.engine.module if self.engine is not None else self.model
+        dims = flop_model.dims_from_model(
+            model, latent_frames=latents.shape[2], latent_height=latents.shape[3], latent_width=latents.shape[4],
+            text_tokens=inputs["text_features"].shape[1], image_tokens=inputs["image_features"].shape[1],
+            motion_tokens=inputs["motion"].shape[1] * inputs["motion"].shape[2],
+            object_tokens=inputs["objects"].shape[1] * inputs["objects"].shape[2], club_hidden=self.cfg.club.hidden_dim,
+        )
+        return flop_model.step_flops(dims).model
+
     def noise_and_sigmas(self, latents: torch.Tensor, micro: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-sample noise and sigma from (seed, step, the sample's index in the step's global batch), the
         index counting micro-batch by micro-batch, rank by rank: one process with batch 4, or 2 micro-batches
@@ -431,6 +452,8 @@ class Trainer:
         lc, device = self.cfg.loss, self.device
         inputs = model_inputs(batch, self.frozen, device)
         latents = inputs.pop("latents")
+        if self._flops_per_sample is None:
+            self._flops_per_sample = self._count_flops(latents, inputs)
         noise, sigmas = self.noise_and_sigmas(latents, micro)
         # A bf16 backbone runs under autocast: float32 trainable weights are cast per op; their gradients
         # and optimizer state stay float32.
