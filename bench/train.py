@@ -50,12 +50,14 @@ def build(preset: str, device: torch.device, dtype: torch.dtype, checkpointing: 
     from diffusers import WanVACETransformer3DModel
 
     torch.manual_seed(0)
-    with torch.device(device):
+    with torch.device(device):  # random weights made on the device itself
         backbone = WanVACETransformer3DModel(**config)
-    model = ConditionedVACE(backbone, text_dim=TEXT[preset][1], image_dim=IMAGE[preset][1]).to(device)
+        model = ConditionedVACE(backbone, text_dim=TEXT[preset][1], image_dim=IMAGE[preset][1])
     cast_frozen(model.backbone, dtype)
     model.gradient_checkpointing = checkpointing
-    return model.train(), CLUBEstimator(x_dim=64, y_dim=64).to(device)
+    with torch.device(device):
+        club = CLUBEstimator(x_dim=64, y_dim=64)
+    return model.train(), club
 
 
 def inputs(batch: int, frames: int, height: int, width: int, preset: str, device, dtype) -> dict:
