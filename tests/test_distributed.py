@@ -408,7 +408,7 @@ def test_gradient_accumulation_equals_the_larger_batch(tiny_shards, tmp_path):
     # The batch-4 stream and the batch-2 stream read the same samples in the same order.
     mb, ma = big.train_step(iter(big.stream)), acc.train_step(iter(acc.stream))
     for k in ("loss_fm", "club_learning_loss", "grad_norm"):
-        assert ma[k] == pytest.approx(mb[k], rel=1e-5), k
+        assert float(ma[k]) == pytest.approx(float(mb[k]), rel=1e-5), k
     # Gradients, not weights: Adam's first step is lr * sign(g) for tiny g, which turns rounding into 2 * lr.
     for (n, p), (_, q) in zip(big.model.trainable_named_parameters(), acc.model.trainable_named_parameters()):
         scale = p.grad.abs().max().item() + 1e-12

@@ -131,7 +131,9 @@ def any_true(flag: bool, device: torch.device) -> bool:
     return int(t.item()) > 0
 
 
-def mean_across_ranks(values: dict[str, float], device: torch.device) -> dict[str, float]:
+def mean_across_ranks(values: dict, device: torch.device) -> dict[str, float]:
+    """Floats (or 0-d tensors) averaged over the ranks, as floats; a collective when distributed."""
+    values = {k: float(v) for k, v in values.items()}
     if not is_distributed() or not values:
         return values
     keys = sorted(values)

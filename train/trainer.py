@@ -295,7 +295,7 @@ class Trainer:
                 step = self.step - 1
                 if step % cfg.train.log_every == 0 or self.step == cfg.train.max_steps:
                     now = time.perf_counter()
-                    metrics = dist_utils.mean_across_ranks(step_metrics, self.device)
+                    metrics = dist_utils.mean_across_ranks({k: float(v) for k, v in step_metrics.items()}, self.device)
                     step_time = (now - t_last) / (step - step_last)
                     samples = cfg.data.batch_size * cfg.train.grad_accum  # per device
                     tflops = (self._flops_per_sample or 0.0) * samples / step_time / 1e12
@@ -344,26 +344,25 @@ class Trainer:
             return self._deepspeed_step(batches, apply_dis)
         self.opt.zero_grad(set_to_none=True)
         self.club_opt.zero_grad(set_to_none=True)
-        totals = dict(loss=0.0, loss_fm=0.0, loss_task_contrast=0.0, loss_emb_contrast=0.0, loss_disentangle=0.0,
-                      club_learning_loss=0.0)
-        finite = True
+        totals: dict[str, torch.Tensor] = {}
         for micro in range(accum):
             batch = next(batches)
             self._record_keys(batch, micro)
             parts = self.micro_step(batch, apply_dis=apply_dis, scale=1.0 / accum, micro=micro)
-            for k, v in parts.items():
-                totals[k] += v.item() / accum
-            finite = finite and all(bool(torch.isfinite(v)) for v in parts.values())
+            for k, v in parts.items():  # kept on the device: no host sync until the step's one check
+                totals[k] = totals.get(k, 0.0) + v / accum
         dist_utils.average_gradients(self.club)
         clip = cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else float("inf")
         grad_norm = torch.nn.utils.clip_grad_norm_(self.params, clip)
         grad_norm = grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm
-        applied = dist_utils.all_true(finite and bool(torch.isfinite(grad_norm)), self.device)
+        # The step's one host sync: were the losses and the gradient norm finite on every rank?
+        finite = torch.stack([torch.isfinite(v).all() for v in totals.values()] + [torch.isfinite(grad_norm)]).all()
+        applied = dist_utils.all_true(bool(finite), self.device)
         if applied:
             self.opt.step()
             self.club_opt.step()
         self._after_step(applied)
-        return dict(totals, grad_norm=float(grad_norm), disentangle_applied=float(apply_dis), applied=float(applied))
+        return dict(totals, grad_norm=grad_norm.detach(), disentangle_applied=float(apply_dis), applied=float(applied))
 
     def _after_step(self, applied: bool) -> None:
         cfg = self.cfg
@@ -401,8 +400,7 @@ class Trainer:
             dist_utils.average_gradients(self.club)
             self.club_opt.step()
         self._after_step(applied)
-        totals = {k: v.item() for k, v in parts.items() if not k.startswith("_")}
-        return dict(totals, grad_norm=grad_norm, disentangle_applied=float(apply_dis), applied=float(applied))
+        return dict(parts, grad_norm=grad_norm, disentangle_applied=float(apply_dis), applied=float(applied))
 
     def _record_keys(self, batch: dict, micro: int) -> None:
         if self.cfg.train.record_keys:
