@@ -193,8 +193,8 @@ def planted(tmp_path_factory):
     wrong_shape["motion.npy"] = buf.getvalue()
     bad_npy = dict(_encoded(104), **{"objects.npy": b"\x93NUMPY garbage"})
     short = _encoded(105, frames=3)  # too short for a 5-frame clip
-    s0 = _write(root / "shard-000000.tar", good[:8] + [bad_video, missing])
-    s1 = _write(root / "shard-000001.tar", good[8:16] + [extra_ok, wrong_shape, bad_npy, short])
+    _write(root / "shard-000000.tar", good[:8] + [bad_video, missing])
+    _write(root / "shard-000001.tar", good[8:16] + [extra_ok, wrong_shape, bad_npy, short])
     # A truncated tar: its last samples are cut off mid-member.
     full = _write(root / "full.tar", good[16:24])
     data = Path(full).read_bytes()
