@@ -46,7 +46,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from data.clips import make_clip
 from data.reader import collate, list_shards
-from data.schema import SampleError, decode_precomputed, decode_sample, is_precomputed
+from data.schema import FEATURES, SampleError, decode_precomputed, decode_sample, is_precomputed
 from data.tarindex import ShardIndex, index_shard, is_local, iter_raw_samples, map_shard, read_sample
 
 log = logging.getLogger(__name__)
@@ -219,6 +219,14 @@ class ShardStream:
         self.session: Session | None = None
         self.position = Position()
         self._order_cache: tuple = (None, None, None)
+
+    @property
+    def kind(self) -> str:
+        """'precomputed' or 'raw' from the first sample of the first non-empty indexed shard ('raw' if none)."""
+        for index in self.indexes.values():
+            if len(index):
+                return "precomputed" if FEATURES in index.samples[0].members else "raw"
+        return "raw"
 
     # ------------------------------------------------------------------ plan
     @property

@@ -228,6 +228,15 @@ def test_real_loading_path_adapter_equals_saved_vace_blocks(tmp_path):
     torch.testing.assert_close(text[0, : ids.shape[1]], ref[0])
 
 
+def test_backbone_only_load_reads_the_encoder_widths_from_their_configs(tmp_path):
+    wan, clip = presets.save_tiny_pretrained(tmp_path, seed=3)
+    _, frozen = build_frozen(preset="tiny", pretrained=str(wan), image_encoder=str(clip), max_text_len=None, seed=0,
+                             encoders=False)
+    assert not frozen.loaded and (frozen.text_dim, frozen.image_dim) == (32, 32)
+    with pytest.raises(RuntimeError, match="all raw or all precomputed"):
+        frozen.features({}, device=torch.device("cpu"))
+
+
 def test_trainer_loads_pretrained_directories(tmp_path):
     wan, clip = presets.save_tiny_pretrained(tmp_path, seed=3)
     cfg = Config()

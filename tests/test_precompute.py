@@ -88,7 +88,13 @@ def test_flow_matching_loss_equals_online_features(tiny_shards, precomputed):
 def test_training_runs_on_precomputed_shards(precomputed, tmp_path):
     cfg = load_config(Config, ["--config", str(ROOT / "configs" / "demo.yaml"), *SIZE, f"data.shards={precomputed}",
                                "data.batch_size=4", "train.max_steps=2", f"train.output_dir={tmp_path / 'run'}"])
-    result = train(cfg)
+    from train.trainer import Trainer
+
+    trainer = Trainer(cfg)
+    assert trainer.stream.kind == "precomputed"
+    assert not trainer.frozen.loaded and trainer.frozen.modules() == {}  # UMT5, VAE, CLIP never loaded
+    assert (trainer.frozen.text_dim, trainer.frozen.image_dim) == (32, 32)
+    result = trainer.run()
     assert (result.export_dir / "model.safetensors").is_file()
 
 

@@ -39,17 +39,34 @@ def _clean_prompt(text: str) -> str:
 
 @dataclass
 class FrozenModels:
-    """The frozen encoders a training step needs besides the backbone."""
+    """The frozen encoders a training step needs besides the backbone.
 
-    vae: AutoencoderKLWan
-    text_encoder: UMT5EncoderModel
+    Training from precomputed shards needs none of them: then they are None (not loaded, so the GPUs do
+    not hold UMT5-XXL) and only their output widths, `text_dim` and `image_dim`, are known.
+    """
+
+    vae: AutoencoderKLWan | None
+    text_encoder: UMT5EncoderModel | None
     tokenizer: object
-    image_encoder: CLIPVisionModel
-    image_processor: CLIPImageProcessor
+    image_encoder: CLIPVisionModel | None
+    image_processor: CLIPImageProcessor | None
     max_text_len: int
+    text_dim: int = 0
+    image_dim: int = 0
+
+    def __post_init__(self):
+        if self.text_encoder is not None:
+            self.text_dim = self.text_encoder.config.d_model
+        if self.image_encoder is not None:
+            self.image_dim = self.image_encoder.config.hidden_size
+
+    @property
+    def loaded(self) -> bool:
+        return self.vae is not None
 
     def modules(self) -> dict[str, torch.nn.Module]:
-        return {"vae": self.vae, "text_encoder": self.text_encoder, "image_encoder": self.image_encoder}
+        parts = {"vae": self.vae, "text_encoder": self.text_encoder, "image_encoder": self.image_encoder}
+        return {k: v for k, v in parts.items() if v is not None}
 
     def to(self, device=None, dtype=None) -> "FrozenModels":
         for module in self.modules().values():
@@ -119,6 +136,9 @@ class FrozenModels:
 
         latents [B,16,T',H',W'] (the reconstruction target), vace_context [B,96,T',H',W'],
         text_features [B,L,D] + text_mask [B,L], image_features [B,N,D'], motion, objects."""
+        if not self.loaded:
+            raise RuntimeError("a raw batch, but the frozen encoders were not loaded (the shards were taken for "
+                               "precomputed ones); a shard set must be all raw or all precomputed")
         dtype = self.vae.dtype
         video, mask = pixels(batch, device=device, dtype=dtype)
         text_features, text_mask = self.encode_text(batch["prompt"])
@@ -162,7 +182,7 @@ def _require_dir(path: str | Path, what: str) -> Path:
 
 
 def load_pretrained(
-    *, pretrained: str | Path, image_encoder: str | Path, max_text_len: int
+    *, pretrained: str | Path, image_encoder: str | Path, max_text_len: int, encoders: bool = True
 ) -> tuple[WanVACETransformer3DModel, FrozenModels]:
     """Load a diffusers Wan2.1-VACE directory (transformer/, vae/, text_encoder/, tokenizer/) and a
     CLIPVisionModel directory with the real classes. Everything comes back in float32 on CPU; the
@@ -173,6 +193,16 @@ def load_pretrained(
     clip_dir = _require_dir(image_encoder, "model.image_encoder")
     kw = dict(torch_dtype=torch.float32)
     transformer = WanVACETransformer3DModel.from_pretrained(root, subfolder="transformer", **kw)
+    if not encoders:
+        from transformers import AutoConfig
+
+        text_config = AutoConfig.from_pretrained(root / "text_encoder")
+        clip_config = AutoConfig.from_pretrained(clip_dir)
+        clip_config = getattr(clip_config, "vision_config", clip_config)
+        return transformer.eval(), FrozenModels(
+            vae=None, text_encoder=None, tokenizer=None, image_encoder=None, image_processor=None,
+            max_text_len=max_text_len, text_dim=text_config.d_model, image_dim=clip_config.hidden_size,
+        )
     frozen = FrozenModels(
         vae=AutoencoderKLWan.from_pretrained(root, subfolder="vae", **kw).eval(),
         text_encoder=UMT5EncoderModel.from_pretrained(root / "text_encoder", **kw).eval(),
@@ -185,19 +215,26 @@ def load_pretrained(
 
 
 def build_frozen(
-    *, preset: str, pretrained: str | None, image_encoder: str | None, max_text_len: int | None, seed: int
+    *, preset: str, pretrained: str | None, image_encoder: str | None, max_text_len: int | None, seed: int,
+    encoders: bool = True,
 ) -> tuple[WanVACETransformer3DModel, FrozenModels]:
-    """The backbone and frozen encoders for a model config: from paths when given, else the tiny preset."""
+    """The backbone and frozen encoders for a model config: from paths when given, else the tiny preset.
+    Without `encoders` only the backbone is loaded (training from precomputed shards)."""
     if pretrained:
         if not image_encoder:
             raise ValueError("model.image_encoder: a CLIPVisionModel directory is required with model.pretrained")
         default_len = presets.REAL_MAX_TEXT_LEN if preset == presets.REAL_PRESET else presets.TINY_MAX_TEXT_LEN
-        return load_pretrained(pretrained=pretrained, image_encoder=image_encoder, max_text_len=max_text_len or default_len)
+        return load_pretrained(pretrained=pretrained, image_encoder=image_encoder,
+                               max_text_len=max_text_len or default_len, encoders=encoders)
     if preset != presets.TINY_PRESET:
         raise ValueError(f"model.pretrained: preset {preset!r} has no built-in weights; give the Wan2.1-VACE directory")
     parts = presets.tiny_components(seed=seed)
     transformer = parts.pop("transformer")
-    return transformer, FrozenModels(**parts, max_text_len=max_text_len or presets.TINY_MAX_TEXT_LEN)
+    frozen = FrozenModels(**parts, max_text_len=max_text_len or presets.TINY_MAX_TEXT_LEN)
+    if not encoders:
+        frozen = FrozenModels(vae=None, text_encoder=None, tokenizer=None, image_encoder=None, image_processor=None,
+                              max_text_len=frozen.max_text_len, text_dim=frozen.text_dim, image_dim=frozen.image_dim)
+    return transformer, frozen
 
 
 def cast_frozen(module: torch.nn.Module, dtype: torch.dtype) -> torch.nn.Module:

@@ -83,15 +83,17 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def build_models(cfg: Config, device: torch.device) -> tuple[ConditionedVACE, FrozenModels]:
+def build_models(cfg: Config, device: torch.device, *, encoders: bool = True) -> tuple[ConditionedVACE, FrozenModels]:
+    """The conditioned model and the frozen encoders (not loaded without `encoders`: precomputed data)."""
     m = cfg.model
     backbone, frozen = build_frozen(
-        preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder, max_text_len=m.max_text_len, seed=m.seed
+        preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder, max_text_len=m.max_text_len, seed=m.seed,
+        encoders=encoders,
     )
     model = ConditionedVACE(
         backbone,
-        text_dim=frozen.text_encoder.config.d_model,
-        image_dim=frozen.image_encoder.config.hidden_size,
+        text_dim=frozen.text_dim,
+        image_dim=frozen.image_dim,
         embed_dim=m.embed_dim,
         encoder_heads=m.encoder_heads,
         num_cond_tokens=m.num_cond_tokens,
@@ -171,8 +173,15 @@ class Trainer:
                     old.unlink(missing_ok=True)
         dist_utils.barrier()
 
+        d = cfg.data
+        self.stream = ShardStream(
+            shards, batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames, height=d.height,
+            width=d.width, fps=d.fps, rank=self.rank, world_size=self.world, num_workers=d.num_workers,
+            shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction,
+        )
         seed_everything(cfg.train.seed)  # the same on every rank: identical initial weights
-        self.model, self.frozen = build_models(cfg, self.device)
+        # Precomputed shards carry the frozen encoders' outputs: then only the backbone is loaded.
+        self.model, self.frozen = build_models(cfg, self.device, encoders=self.stream.kind != "precomputed")
         m = cfg.model
         self.club = CLUBEstimator(x_dim=m.embed_dim, y_dim=m.embed_dim, hidden_dim=cfg.club.hidden_dim).to(self.device)
         if self.parallelism == "fsdp":
@@ -197,12 +206,6 @@ class Trainer:
         # the same for any split of the global batch over ranks, and reproduced exactly on resume.
         # The global RNGs (anything else random) are reseeded per rank and checkpointed.
         torch.manual_seed(cfg.train.seed * 1_000_003 + self.rank)
-        d = cfg.data
-        self.stream = ShardStream(
-            shards, batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames, height=d.height,
-            width=d.width, fps=d.fps, rank=self.rank, world_size=self.world, num_workers=d.num_workers,
-            shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction,
-        )
         self._flops_per_sample: float | None = None  # from train/flops.py, at the first batch's shapes
         self.peak_tflops = cfg.train.peak_tflops or (
             flop_model.peak_tflops_of(torch.cuda.get_device_name(self.device)) if self.device.type == "cuda" else None
