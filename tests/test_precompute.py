@@ -17,7 +17,7 @@ from data.tarindex import index_shard, read_sample
 from train import losses
 from train.config import Config
 from train.config_io import load_config
-from train.trainer import build_models, model_inputs, train
+from train.trainer import build_models, model_inputs
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = ["data.num_frames=5", "data.height=32", "data.width=32", "train.device=cpu"]
