@@ -415,3 +415,9 @@ def test_gradient_accumulation_equals_the_larger_batch(tiny_shards, tmp_path):
         assert (p.grad - q.grad).abs().max().item() <= 1e-4 * scale + 1e-9, n  # fp32 summation order
     with pytest.raises(Exception, match="global_batch_size"):
         Trainer(_cfg(tiny_shards, tmp_path / "bad", "data.batch_size=2", "train.grad_accum=2", "data.global_batch_size=8"))
+
+
+def test_timed_checkpoints(tiny_shards, tmp_path):
+    out = tmp_path / "run"
+    Trainer(_cfg(tiny_shards, out, "checkpoint.every_minutes=1e-6", "checkpoint.keep=10", "train.max_steps=3")).run()
+    assert [f.step for f in ckpt.complete_checkpoints(out)] == [1, 2, 3]

@@ -138,6 +138,7 @@ class TrainRunConfig:
 @dataclass(kw_only=True)
 class CheckpointConfig:
     every_steps: int = doc(0, "write a checkpoint every this many steps (0 = only at the end and on preemption)")
+    every_minutes: float = doc(0.0, "also write one when this many minutes passed since the last (0 = off)")
     keep: int = doc(2, "complete checkpoints to keep (>= 2: the newest may be the one being replaced)")
     async_save: bool = doc(False, "write checkpoints in a background thread (shorter stall; needs a process group)")
     export_every_save: bool = doc(False, "also write an export next to every checkpoint")
@@ -145,8 +146,8 @@ class CheckpointConfig:
     def __post_init__(self):
         if self.keep < 2:
             raise ValueError(f"checkpoint.keep: must be >= 2, got {self.keep}")
-        if self.every_steps < 0:
-            raise ValueError(f"checkpoint.every_steps: must be >= 0, got {self.every_steps}")
+        if self.every_steps < 0 or self.every_minutes < 0:
+            raise ValueError("checkpoint.every_steps and checkpoint.every_minutes must be >= 0")
 
 
 @dataclass(kw_only=True)

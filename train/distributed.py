@@ -131,6 +131,15 @@ def any_true(flag: bool, device: torch.device) -> bool:
     return int(t.item()) > 0
 
 
+def any_true_each(flags: list[bool], device: torch.device) -> list[bool]:
+    """For each flag, whether it is set on any rank (one all-reduce for all of them)."""
+    if not is_distributed():
+        return list(flags)
+    t = torch.tensor([1 if f else 0 for f in flags], device=device)
+    dist.all_reduce(t)
+    return [bool(v) for v in t.tolist()]
+
+
 def mean_across_ranks(values: dict, device: torch.device) -> dict[str, float]:
     """Floats (or 0-d tensors) averaged over the ranks, as floats; a collective when distributed."""
     values = {k: float(v) for k, v in values.items()}

@@ -291,6 +291,7 @@ class Trainer:
         start = self.step
         t_last, step_last = time.perf_counter(), self.step - 1
         stopped, checkpoint = False, None
+        last_save = time.monotonic()
         with PreemptionFlag() as flag:
             while self.step < cfg.train.max_steps:
                 step_metrics = self.train_step(batches)
@@ -313,12 +314,16 @@ class Trainer:
                     )
                     t_last, step_last = now, step
                     log.log(step, metrics)
-                preempted = dist_utils.any_true(flag.requested, self.device)
+                # One all-reduce: a signal on any rank, and rank 0's clock for timed checkpoints.
+                minutes = cfg.checkpoint.every_minutes
+                time_due = self.rank == 0 and minutes > 0 and time.monotonic() - last_save >= minutes * 60
+                preempted, time_due = dist_utils.any_true_each([flag.requested, time_due], self.device)
                 every = cfg.checkpoint.every_steps
                 stop_here = cfg.train.stop_after_steps is not None and self.step - start >= cfg.train.stop_after_steps
                 final = preempted or stop_here or self.step == cfg.train.max_steps
-                if final or (every and self.step % every == 0):
+                if final or time_due or (every and self.step % every == 0):
                     checkpoint = self.save(wait=final)
+                    last_save = time.monotonic()
                 if preempted or (stop_here and self.step < cfg.train.max_steps):
                     stopped = True
                     if self.rank == 0:
