@@ -1,0 +1,116 @@
+"""Video fidelity and latent-space metrics, in torch, with nothing downloaded.
+
+- `psnr`, `ssim`: per frame on [0, 1] RGB, averaged over frames and clips. SSIM is Wang et al.'s with
+  an 11x11 Gaussian window (sigma 1.5), K1 = 0.01, K2 = 0.03 and population covariances, per channel
+  then averaged: scikit-image's `structural_similarity(gaussian_weights=True, sigma=1.5,
+  use_sample_covariance=False, data_range=1, channel_axis=-1)` (tests/test_evaluation.py checks it).
+- `frechet_distance`: ||mu1 - mu2||^2 + Tr(S1 + S2 - 2 (S1^1/2 S2 S1^1/2)^1/2), the FVD/FID formula,
+  computed in float64 with symmetric eigendecompositions (no scipy).
+- `linear_probe`: a multinomial logistic regression (L-BFGS, L2) fit on a training split of embeddings
+  and scored on the held-out rest: how much of a label an embedding carries.
+- `cross_correlation`: the mean absolute Pearson correlation between the dimensions of two spaces.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def _frames(video: torch.Tensor) -> torch.Tensor:
+    """[B, F, H, W, 3] or [F, H, W, 3] in [0, 1] -> [B*F, 3, H, W] float64."""
+    if video.ndim == 4:
+        video = video[None]
+    return video.reshape(-1, *video.shape[2:]).permute(0, 3, 1, 2).double()
+
+
+def psnr(pred: torch.Tensor, target: torch.Tensor, data_range: float = 1.0) -> float:
+    """Mean over frames of 10 log10(range^2 / MSE); frames [.., H, W, 3] in [0, data_range]."""
+    p, t = _frames(pred), _frames(target)
+    mse = (p - t).pow(2).mean(dim=(1, 2, 3))
+    return float((10 * torch.log10(data_range**2 / mse.clamp_min(1e-20))).mean())
+
+
+def _gaussian_window(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
+    g = torch.exp(-(x**2) / (2 * sigma**2))
+    g = g / g.sum()
+    return (g[:, None] * g[None, :])[None, None]
+
+
+def ssim(pred: torch.Tensor, target: torch.Tensor, data_range: float = 1.0) -> float:
+    """Mean SSIM over frames and channels (valid window positions only, as scikit-image crops)."""
+    p, t = _frames(pred), _frames(target)
+    n, c, h, w = p.shape
+    win = _gaussian_window()
+    if min(h, w) < win.shape[-1]:
+        raise ValueError(f"frames of {h}x{w} are smaller than the 11x11 SSIM window")
+    x, y = p.reshape(n * c, 1, h, w), t.reshape(n * c, 1, h, w)
+
+    def blur(z):
+        return F.conv2d(z, win)
+
+    mx, my = blur(x), blur(y)
+    vx, vy, cxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
+    c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
+    s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+    return float(s.mean())
+
+
+def _sqrtm_psd(m: torch.Tensor) -> torch.Tensor:
+    vals, vecs = torch.linalg.eigh((m + m.T) / 2)
+    return (vecs * vals.clamp_min(0).sqrt()) @ vecs.T
+
+
+def frechet_distance(mu1, sigma1, mu2, sigma2) -> float:
+    """Fréchet distance between N(mu1, sigma1) and N(mu2, sigma2)."""
+    mu1, mu2 = torch.as_tensor(mu1, dtype=torch.float64), torch.as_tensor(mu2, dtype=torch.float64)
+    s1, s2 = torch.as_tensor(sigma1, dtype=torch.float64), torch.as_tensor(sigma2, dtype=torch.float64)
+    root1 = _sqrtm_psd(s1)
+    cross = _sqrtm_psd(root1 @ s2 @ root1)
+    return float((mu1 - mu2).pow(2).sum() + torch.trace(s1) + torch.trace(s2) - 2 * torch.trace(cross))
+
+
+def frechet_distance_of_features(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Fréchet distance of two feature sets [N, D] (their means and sample covariances)."""
+    a, b = a.double(), b.double()
+    return frechet_distance(a.mean(0), torch.cov(a.T), b.mean(0), torch.cov(b.T))
+
+
+def linear_probe(z: torch.Tensor, labels: list, *, train_fraction: float = 2 / 3, seed: int = 0,
+                 weight_decay: float = 1e-2) -> dict:
+    """Held-out accuracy of a linear classifier of `labels` from embeddings `z` [N, D]."""
+    names = sorted(set(labels))
+    y = torch.tensor([names.index(v) for v in labels])
+    n = len(y)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    cut = max(1, min(n - 1, int(round(n * train_fraction))))
+    train, test = perm[:cut], perm[cut:]
+    z = z.detach().double()
+    mean, std = z[train].mean(0), z[train].std(0).clamp_min(1e-6)
+    z = (z - mean) / std
+    w = torch.zeros(z.shape[1], len(names), dtype=torch.float64, requires_grad=True)
+    b = torch.zeros(len(names), dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([w, b], max_iter=300, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = F.cross_entropy(z[train] @ w + b, y[train]) + weight_decay * w.pow(2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    with torch.no_grad():
+        accuracy = float(((z[test] @ w + b).argmax(1) == y[test]).double().mean())
+    counts = torch.bincount(y[test], minlength=len(names))
+    return dict(accuracy=accuracy, chance=float(counts.max()) / len(test), classes=len(names), test_samples=len(test))
+
+
+def cross_correlation(a: torch.Tensor, b: torch.Tensor) -> tuple[float, torch.Tensor]:
+    """(mean |corr|, the [Da, Db] correlation matrix) between the dimensions of two embedding sets."""
+    a, b = a.detach().double(), b.detach().double()
+    a = (a - a.mean(0)) / a.std(0).clamp_min(1e-12)
+    b = (b - b.mean(0)) / b.std(0).clamp_min(1e-12)
+    corr = a.T @ b / (a.shape[0] - 1)
+    return float(corr.abs().mean()), corr
+

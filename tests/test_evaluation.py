@@ -1,0 +1,72 @@
+"""Fidelity and latent-space metrics against independent implementations and closed forms."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+from evaluation.metrics import cross_correlation, frechet_distance, frechet_distance_of_features, linear_probe, psnr, ssim
+
+
+def _videos(seed=0, frames=3, size=24):
+    g = torch.Generator().manual_seed(seed)
+    target = torch.rand(2, frames, size, size, 3, generator=g, dtype=torch.float64)
+    pred = (target + 0.1 * torch.randn(target.shape, generator=g, dtype=torch.float64)).clamp(0, 1)
+    return pred, target
+
+
+def test_psnr_matches_scikit_image():
+    pred, target = _videos()
+    ref = np.mean([peak_signal_noise_ratio(t.numpy(), p.numpy(), data_range=1.0)
+                   for pv, tv in zip(pred, target) for p, t in zip(pv, tv)])
+    assert psnr(pred, target) == pytest.approx(ref, rel=1e-9)
+
+
+def test_ssim_matches_scikit_image():
+    pred, target = _videos(seed=1)
+    ref = np.mean([structural_similarity(t.numpy(), p.numpy(), data_range=1.0, channel_axis=-1, gaussian_weights=True,
+                                         sigma=1.5, use_sample_covariance=False)
+                   for pv, tv in zip(pred, target) for p, t in zip(pv, tv)])
+    assert ssim(pred, target) == pytest.approx(ref, rel=1e-9)
+    assert ssim(target, target) == pytest.approx(1.0)
+
+
+def test_frechet_distance_closed_form_on_gaussians():
+    # Diagonal covariances: FD = |mu1 - mu2|^2 + sum (s1 + s2 - 2 sqrt(s1 s2)).
+    mu1, mu2 = torch.tensor([0.0, 1.0, 2.0]), torch.tensor([1.0, 1.0, 0.0])
+    s1, s2 = torch.tensor([1.0, 4.0, 9.0]), torch.tensor([4.0, 1.0, 1.0])
+    expected = float((mu1 - mu2).pow(2).sum() + (s1 + s2 - 2 * (s1 * s2).sqrt()).sum())
+    assert frechet_distance(mu1, torch.diag(s1), mu2, torch.diag(s2)) == pytest.approx(expected, rel=1e-12)
+    # A general pair: rotating both covariances by the same orthogonal matrix changes nothing.
+    q, _ = torch.linalg.qr(torch.randn(3, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64))
+    rotated = frechet_distance(q @ mu1.double(), q @ torch.diag(s1).double() @ q.T, q @ mu2.double(),
+                               q @ torch.diag(s2).double() @ q.T)
+    assert rotated == pytest.approx(expected, rel=1e-9)
+    # From samples it converges to the population value.
+    g = torch.Generator().manual_seed(1)
+    a = torch.randn(200_000, 3, generator=g, dtype=torch.float64) * s1.sqrt() + mu1
+    b = torch.randn(200_000, 3, generator=g, dtype=torch.float64) * s2.sqrt() + mu2
+    assert frechet_distance_of_features(a, b) == pytest.approx(expected, rel=0.02)
+    assert frechet_distance_of_features(a, a) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_linear_probe_reads_what_an_embedding_carries():
+    g = torch.Generator().manual_seed(0)
+    labels = [i % 3 for i in range(90)]
+    centres = torch.randn(3, 8, generator=g) * 4
+    z = centres[torch.tensor(labels)] + torch.randn(90, 8, generator=g)
+    assert linear_probe(z, labels)["accuracy"] > 0.95
+    noise = torch.randn(90, 8, generator=g)
+    result = linear_probe(noise, labels)
+    assert result["accuracy"] < 0.6 and result["classes"] == 3 and result["test_samples"] == 30
+
+
+def test_cross_correlation_of_independent_and_dependent_spaces():
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(5000, 4, generator=g)
+    assert cross_correlation(a, torch.randn(5000, 4, generator=g))[0] < 0.03
+    value, corr = cross_correlation(a, a)
+    assert corr.shape == (4, 4) and torch.allclose(corr.diagonal(), torch.ones(4, dtype=torch.float64))
+    assert 0.25 <= value < 0.28  # the 4 unit diagonal entries of 16, the rest near 0
