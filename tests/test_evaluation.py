@@ -70,3 +70,52 @@ def test_cross_correlation_of_independent_and_dependent_spaces():
     value, corr = cross_correlation(a, a)
     assert corr.shape == (4, 4) and torch.allclose(corr.diagonal(), torch.ones(4, dtype=torch.float64))
     assert 0.25 <= value < 0.28  # the 4 unit diagonal entries of 16, the rest near 0
+
+
+def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards, tmp_path):
+    import json
+
+    from train.config import Config
+    from train.config_io import load_config
+    from train.evaluate import main as evaluate_main
+    from train.trainer import train
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    cfg = load_config(Config, ["--config", str(root / "configs" / "demo.yaml"), f"data.shards={tiny_shards}",
+                               "data.num_frames=5", "data.height=32", "data.width=32", "train.max_steps=2",
+                               f"train.output_dir={tmp_path / 'run'}"])
+    export = train(cfg).export_dir
+    out = tmp_path / "eval"
+    code = evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(out), "--steps", "2",
+                          "--max-clips", "8", "--videos", "1", "--num-frames", "5", "--height", "32", "--width", "32"])
+    assert code == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["clips"] == 8
+    assert 0 < m["reconstruction"]["psnr"] < 100 and -1 <= m["reconstruction"]["ssim"] <= 1
+    assert set(m["unavailable"]) >= {"lpips", "fvd"} and "--i3d" in m["unavailable"]["fvd"]
+    probes = m["disentanglement"]["probes"]
+    assert {"task_from_z_task", "embodiment_from_z_task", "task_from_z_emb", "embodiment_from_z_emb"} <= set(probes)
+    assert 0 <= m["disentanglement"]["mean_abs_cross_correlation"] <= 1
+    assert (out / "videos" / "reconstruction-000.mp4").stat().st_size > 0
+    assert any(p.name.startswith("transfer-") for p in (out / "videos").iterdir())
+    assert {p.name for p in (out / "plots").iterdir()} >= {"tsne-z_task-by-task.png", "correlation-task-embodiment.png"}
+
+
+def test_sampling_is_seeded_and_decodes_to_video():
+    from evaluation.sampling import decode, sample_latents
+    from train.frozen import build_frozen
+    from train.model import ConditionedVACE
+
+    backbone, frozen = build_frozen(preset="tiny", pretrained=None, image_encoder=None, max_text_len=None, seed=0)
+    model = ConditionedVACE(backbone, text_dim=32, image_dim=32).eval()
+    g = torch.Generator().manual_seed(0)
+    kw = dict(vace_context=torch.randn(1, 96, 2, 4, 4, generator=g), text_features=torch.randn(1, 16, 32, generator=g),
+              z_task=torch.randn(1, 64, generator=g), z_emb=torch.randn(1, 64, generator=g), steps=3)
+    a, b, c = sample_latents(model, **kw, seed=1), sample_latents(model, **kw, seed=1), sample_latents(model, **kw, seed=2)
+    assert a.shape == (1, 16, 2, 4, 4) and torch.equal(a, b) and not torch.equal(a, c)
+    with pytest.raises(ValueError, match="negative_text_features"):
+        sample_latents(model, **kw, guidance=3.0)
+    guided = sample_latents(model, **kw, guidance=3.0, negative_text_features=torch.zeros(1, 16, 32))
+    assert not torch.equal(guided, a)
+    video = decode(frozen, a)
+    assert video.dtype == torch.uint8 and video.shape == (1, 5, 32, 32, 3)

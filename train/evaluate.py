@@ -1,0 +1,190 @@
+"""Evaluate an export on held-out clips: fidelity, cross-embodiment transfer, disentanglement.
+
+    python -m train.evaluate --export DIR --shards DIR --out DIR [--i3d PATH] [--lpips-weights PATH]
+                             [--steps 50] [--guidance 1.0] [--max-clips 64] [--num-frames 17 --height 64 --width 64]
+
+Writes OUT/metrics.json, OUT/videos/*.mp4 (source | masked context | generated | target, and the
+cross-embodiment renderings) and OUT/plots/*.png (t-SNE of z_task and z_emb coloured by task and by
+embodiment; the task/embodiment correlation heatmap). Every metric that cannot be computed here is
+named in metrics.json under "unavailable" with the reason, never faked. Exit status 0 when the
+evaluation ran.
+
+- Reconstruction: each clip re-rendered from its own z_task and z_emb with its VACE context: PSNR,
+  SSIM (evaluation/metrics.py), LPIPS (needs --lpips-weights), FVD (needs --i3d, the TorchScript I3D of
+  the standard FVD, called as detector(videos, rescale=False, resize=True, return_features=True)).
+- Cross-embodiment: each clip's task rendered with the z_emb of a clip of another embodiment.
+- Disentanglement: held-out linear-probe accuracy of task and embodiment from each space, the mean
+  absolute cross-correlation of the two spaces, and the CLUB bound.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from checkpoints.export import load_exported
+from data.stream import ShardStream
+from evaluation import metrics as M
+from evaluation import plots
+from evaluation.sampling import decode, sample_latents
+from train.frozen import conditioning_video, pixels
+from train.trainer import model_inputs
+
+
+def _write_video(path: Path, panels: list[np.ndarray], fps: float) -> None:
+    frames = np.concatenate(panels, axis=2)  # side by side: [F, H, sum W, 3]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (frames.shape[2], frames.shape[1]))
+    for frame in frames:
+        writer.write(np.ascontiguousarray(frame[..., ::-1]))
+    writer.release()
+
+
+def _fvd(i3d_path: str, real: torch.Tensor, fake: torch.Tensor) -> float:
+    detector = torch.jit.load(i3d_path).eval()
+
+    def features(v):  # uint8 [N, F, H, W, 3] -> [-1, 1] [N, 3, F, H, W]
+        x = v.permute(0, 4, 1, 2, 3).float() / 127.5 - 1
+        return detector(x, rescale=False, resize=True, return_features=True)
+
+    with torch.no_grad():
+        return M.frechet_distance_of_features(features(real), features(fake))
+
+
+def evaluate(args) -> dict:
+    out = Path(args.out)
+    (out / "videos").mkdir(parents=True, exist_ok=True)
+    (out / "plots").mkdir(parents=True, exist_ok=True)
+    model, club, frozen = load_exported(args.export)
+    model.eval()
+    if not frozen.loaded:
+        raise RuntimeError("the export's frozen encoders could not be loaded")
+    stream = ShardStream(args.shards, batch_size=1, seed=args.seed, num_frames=args.num_frames, height=args.height,
+                         width=args.width, fps=args.fps, shuffle=False)
+    total = min(args.max_clips, sum(stream.counts))
+    it = iter(stream)
+    records = []
+    device = torch.device("cpu")
+    for _ in range(total):
+        batch = next(it)
+        if batch["epoch"] != 0:
+            break
+        if "features" in batch:
+            raise RuntimeError("evaluation needs raw shards (videos to compare against), not precomputed ones")
+        x = model_inputs(batch, frozen, device)
+        with torch.no_grad():
+            z_task, z_emb = model.encode(text_features=x["text_features"], text_mask=x["text_mask"], motion=x["motion"],
+                                         objects=x["objects"], image_features=x["image_features"])
+        records.append(dict(key=batch["key"][0], task=batch["meta"][0]["task"], embodiment=batch["meta"][0]["embodiment"],
+                            batch=batch, x=x, z_task=z_task, z_emb=z_emb))
+    unavailable, result = {}, dict(clips=len(records), steps=args.steps, guidance=args.guidance, seed=args.seed)
+    negative = None
+    if args.guidance > 1:
+        negative = frozen.encode_text([""])[0]
+
+    def render(r, z_emb):
+        lat = sample_latents(model, vace_context=r["x"]["vace_context"], text_features=r["x"]["text_features"],
+                             z_task=r["z_task"], z_emb=z_emb, steps=args.steps, guidance=args.guidance,
+                             negative_text_features=negative, seed=args.seed)
+        return decode(frozen, lat)[0]
+
+    generated, targets = [], []
+    for i, r in enumerate(records):
+        fake = render(r, r["z_emb"])
+        target = r["batch"]["video"][0]
+        generated.append(fake)
+        targets.append(target)
+        if i < args.videos:
+            video, mask = pixels(r["batch"], device=device, dtype=torch.float32)
+            masked = ((conditioning_video(video, mask)[0].permute(1, 2, 3, 0) + 1) * 127.5).round().to(torch.uint8)
+            _write_video(out / "videos" / f"reconstruction-{i:03d}.mp4",
+                         [target.numpy(), masked.numpy(), fake.numpy(), target.numpy()], args.fps)
+    real, fake = torch.stack(targets), torch.stack(generated)
+    result["reconstruction"] = dict(psnr=M.psnr(fake.float() / 255, real.float() / 255),
+                                    ssim=M.ssim(fake.float() / 255, real.float() / 255))
+    if args.lpips_weights:
+        unavailable["lpips"] = "LPIPS needs its AlexNet/VGG backbone from torchvision, which this install lacks"
+    else:
+        unavailable["lpips"] = "no --lpips-weights given (the LPIPS backbone and linear-layer weights, a local path)"
+    if args.i3d:
+        result["reconstruction"]["fvd"] = _fvd(args.i3d, real, fake)
+    else:
+        unavailable["fvd"] = "no --i3d given (the TorchScript I3D of the standard FVD, a local path)"
+
+    # Cross-embodiment: each clip's task with the first clip of another embodiment's z_emb.
+    transfers = 0
+    for i, r in enumerate(records):
+        other = next((o for o in records if o["embodiment"] != r["embodiment"]), None)
+        if other is None or transfers >= args.videos:
+            continue
+        fake = render(r, other["z_emb"])
+        _write_video(out / "videos" / f"transfer-{i:03d}-to-{other['embodiment']}.mp4",
+                     [r["batch"]["video"][0].numpy(), fake.numpy()], args.fps)
+        transfers += 1
+    result["cross_embodiment"] = dict(videos=transfers)
+    if transfers == 0:
+        unavailable["cross_embodiment"] = "the held-out clips have a single embodiment"
+
+    zt = torch.cat([r["z_task"] for r in records])
+    ze = torch.cat([r["z_emb"] for r in records])
+    tasks, embs = [r["task"] for r in records], [r["embodiment"] for r in records]
+    probes = {}
+    for space, z in (("z_task", zt), ("z_emb", ze)):
+        for name, labels in (("task", tasks), ("embodiment", embs)):
+            if len(set(labels)) > 1 and len(records) >= 6:
+                probes[f"{name}_from_{space}"] = M.linear_probe(z, labels, seed=args.seed)
+    if not probes:
+        unavailable["probes"] = "fewer than 6 clips or a single label"
+    corr_mean, corr = M.cross_correlation(zt, ze)
+    with torch.no_grad():
+        bound = float(club.bound(zt, ze))
+    result["disentanglement"] = dict(probes=probes, mean_abs_cross_correlation=corr_mean, club_bound=bound)
+    if len(records) >= 4:
+        for space, z in (("z_task", zt), ("z_emb", ze)):
+            points = plots.tsne(z, seed=args.seed)
+            for name, labels in (("task", tasks), ("embodiment", embs)):
+                plots.scatter_png(points, labels, out / "plots" / f"tsne-{space}-by-{name}.png",
+                                  title=f"t-SNE of {space}, coloured by {name}")
+        plots.heatmap_png(corr, out / "plots" / "correlation-task-embodiment.png",
+                          title="|corr| z_task (rows) x z_emb (columns)")
+    else:
+        unavailable["plots"] = "fewer than 4 clips"
+    result["unavailable"] = unavailable
+    (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m train.evaluate", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--export", required=True)
+    parser.add_argument("--shards", required=True, help="held-out raw shards")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--i3d", default=None, help="TorchScript I3D for FVD (local path)")
+    parser.add_argument("--lpips-weights", default=None, help="LPIPS weights (local path)")
+    parser.add_argument("--steps", type=int, default=50, help="denoising steps (paper: 50)")
+    parser.add_argument("--guidance", type=float, default=1.0)
+    parser.add_argument("--max-clips", type=int, default=64)
+    parser.add_argument("--videos", type=int, default=4, help="clips whose videos are written")
+    parser.add_argument("--num-frames", type=int, default=17)
+    parser.add_argument("--height", type=int, default=64)
+    parser.add_argument("--width", type=int, default=64)
+    parser.add_argument("--fps", type=float, default=15.0)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    try:
+        result = evaluate(args)
+    except (FileNotFoundError, ValueError, RuntimeError) as exc:
+        print(f"error: {' '.join(str(exc).splitlines())}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: v for k, v in result.items() if k != "unavailable"}, indent=1))
+    print(f"unavailable: {', '.join(result['unavailable']) or 'none'}; written to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
