@@ -421,3 +421,21 @@ def test_timed_checkpoints(tiny_shards, tmp_path):
     out = tmp_path / "run"
     Trainer(_cfg(tiny_shards, out, "checkpoint.every_minutes=1e-6", "checkpoint.keep=10", "train.max_steps=3")).run()
     assert [f.step for f in ckpt.complete_checkpoints(out)] == [1, 2, 3]
+
+
+def test_periodic_validation_in_one_process(tiny_shards, tmp_path):
+    out = tmp_path / "run"
+    Trainer(_cfg(tiny_shards, out, f"eval.shards={tiny_shards}", "eval.every_steps=2", "eval.max_clips=6",
+                 "eval.steps=2", "train.max_steps=4")).run()
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    val = [r for r in records if "val_psnr" in r]
+    assert [r["step"] for r in val] == [1, 3]
+    assert all(r["val_clips"] == 6 and "val_probe_embodiment_from_z_task" in r for r in val)
+
+
+def test_validation_over_a_set_that_does_not_divide_across_ranks(tiny_shards, tmp_path):
+    out = tmp_path / "run"
+    _launch(2, _args(tiny_shards, out, f"eval.shards={tiny_shards}", "eval.every_steps=2", "eval.max_clips=5",
+                     "eval.steps=2", "train.max_steps=2"))
+    val = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if "val_psnr" in line]
+    assert len(val) == 1 and val[0]["val_clips"] == 5  # 3 + 2 real clips; rank 1 padded, no hang

@@ -151,6 +151,18 @@ class CheckpointConfig:
 
 
 @dataclass(kw_only=True)
+class EvalConfig:
+    shards: str | None = doc(None, "held-out raw shards for periodic validation; none = no validation")
+    every_steps: int = doc(0, "validate every this many steps (0 = never)")
+    max_clips: int = doc(16, "held-out clips per validation (split across ranks)")
+    steps: int = doc(10, "denoising steps when validating (the paper samples with 50)")
+
+    def __post_init__(self):
+        if self.every_steps < 0 or self.max_clips < 1 or self.steps < 1:
+            raise ValueError("eval.every_steps must be >= 0, eval.max_clips and eval.steps >= 1")
+
+
+@dataclass(kw_only=True)
 class WandbConfig:
     mode: Literal["disabled", "offline", "online"] = doc("disabled", "wandb mode; the API key is read from WANDB_API_KEY only")
     project: str = doc("xembody", "wandb project")
@@ -166,6 +178,7 @@ class Config:
     optim: OptimConfig = doc(factory=OptimConfig, help="main optimizer")
     train: TrainRunConfig = doc(factory=TrainRunConfig, help="the run")
     checkpoint: CheckpointConfig = doc(factory=CheckpointConfig, help="checkpoints and resume")
+    eval: EvalConfig = doc(factory=EvalConfig, help="periodic validation")
     wandb: WandbConfig = doc(factory=WandbConfig, help="experiment tracking")
 
 
@@ -173,5 +186,5 @@ class Config:
 RESUMABLE_CHANGES = (
     "train.max_steps", "train.resume", "train.stop_after_steps", "train.log_every", "train.device",
     "train.max_nonfinite", "train.record_keys", "train.peak_tflops", "data.num_workers", "data.shards", "model.pretrained", "model.image_encoder",
-    "checkpoint", "wandb",
+    "checkpoint", "eval", "wandb",
 )

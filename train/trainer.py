@@ -179,9 +179,17 @@ class Trainer:
             width=d.width, fps=d.fps, rank=self.rank, world_size=self.world, num_workers=d.num_workers,
             shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction,
         )
+        self.validator = None
+        if cfg.eval.shards and cfg.eval.every_steps:
+            from evaluation.validation import Validator
+
+            self.validator = Validator(cfg.eval.shards, max_clips=cfg.eval.max_clips, steps=cfg.eval.steps,
+                                       num_frames=d.num_frames, height=d.height, width=d.width, fps=d.fps,
+                                       seed=cfg.train.seed)
         seed_everything(cfg.train.seed)  # the same on every rank: identical initial weights
         # Precomputed shards carry the frozen encoders' outputs: then only the backbone is loaded.
-        self.model, self.frozen = build_models(cfg, self.device, encoders=self.stream.kind != "precomputed")
+        encoders = self.stream.kind != "precomputed" or self.validator is not None  # validation reads raw clips
+        self.model, self.frozen = build_models(cfg, self.device, encoders=encoders)
         m = cfg.model
         self.club = CLUBEstimator(x_dim=m.embed_dim, y_dim=m.embed_dim, hidden_dim=cfg.club.hidden_dim).to(self.device)
         if self.parallelism == "fsdp":
@@ -314,6 +322,9 @@ class Trainer:
                     )
                     t_last, step_last = now, step
                     log.log(step, metrics)
+                if self.validator is not None and self.step % cfg.eval.every_steps == 0:
+                    model = self.engine.module if self.engine is not None else self.model
+                    log.log(step, self.validator.run(model, self.frozen, self.club, self.device))
                 # One all-reduce: a signal on any rank, and rank 0's clock for timed checkpoints.
                 minutes = cfg.checkpoint.every_minutes
                 time_due = self.rank == 0 and minutes > 0 and time.monotonic() - last_save >= minutes * 60

@@ -1,0 +1,81 @@
+"""Periodic validation inside a training run, on a fixed held-out set split across ranks.
+
+The held-out clips are read once. Rank r takes clips r, r + world, ...; ranks with fewer clips repeat
+their first one as padding (excluded from every metric), so every rank runs the same number of model
+calls and the sharded model's collectives never wait on a rank that has finished: a set that does not
+divide does not hang. Reconstruction PSNR/SSIM are summed over each rank's real clips and all-reduced;
+the embeddings are gathered for the probes, the cross-correlation and the CLUB bound.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.distributed as dist
+
+from data.stream import ShardStream
+from evaluation import metrics as M
+from evaluation.sampling import decode, sample_latents
+from train import distributed as dist_utils
+
+
+class Validator:
+    def __init__(self, shards: str, *, max_clips: int, steps: int, num_frames: int, height: int, width: int,
+                 fps: float, seed: int):
+        stream = ShardStream(shards, batch_size=1, seed=seed, num_frames=num_frames, height=height, width=width,
+                             fps=fps, shuffle=False)
+        it = iter(stream)
+        clips = []
+        for _ in range(min(max_clips, sum(stream.counts))):
+            batch = next(it)
+            if batch["epoch"] != 0:
+                break
+            clips.append(batch)
+        if not clips:
+            raise ValueError(f"eval.shards: no usable clip in {shards}")
+        self.num_clips, self.steps, self.seed = len(clips), steps, seed
+        rank, world = dist_utils.rank(), dist_utils.world_size()
+        mine = clips[rank::world]
+        per_rank = math.ceil(len(clips) / world)
+        self.local = [(clip, True) for clip in mine] + [(mine[0] if mine else clips[0], False)] * (per_rank - len(mine))
+
+    @torch.no_grad()
+    def run(self, model, frozen, club, device: torch.device) -> dict[str, float]:
+        """Validation metrics (the same on every rank); a collective: every rank must call it."""
+        from train.trainer import model_inputs  # the trainer's own feature path
+
+        was_training = model.training
+        model.eval()
+        sums = torch.zeros(3, dtype=torch.float64, device=device)  # psnr, ssim, count
+        rows = []
+        for clip, real in self.local:
+            x = model_inputs(clip, frozen, device)
+            z_task, z_emb = model.encode(text_features=x["text_features"], text_mask=x["text_mask"],
+                                         motion=x["motion"], objects=x["objects"], image_features=x["image_features"])
+            latents = sample_latents(model, vace_context=x["vace_context"], text_features=x["text_features"],
+                                     z_task=z_task, z_emb=z_emb, steps=self.steps, seed=self.seed)
+            if not real:
+                continue
+            fake = decode(frozen, latents).float().cpu() / 255
+            target = clip["video"].float() / 255
+            sums += torch.tensor([M.psnr(fake, target), M.ssim(fake, target), 1.0], dtype=torch.float64, device=device)
+            rows.append((z_task.float().cpu(), z_emb.float().cpu(), clip["meta"][0]["task"], clip["meta"][0]["embodiment"]))
+        if was_training:
+            model.train()
+        if dist_utils.is_distributed():
+            dist.all_reduce(sums)
+            gathered: list = [None] * dist_utils.world_size()
+            dist.all_gather_object(gathered, rows)
+            rows = [r for part in gathered for r in part]
+        out = dict(val_psnr=float(sums[0] / sums[2]), val_ssim=float(sums[1] / sums[2]), val_clips=float(sums[2]))
+        zt, ze = torch.cat([r[0] for r in rows]), torch.cat([r[1] for r in rows])
+        tasks, embs = [r[2] for r in rows], [r[3] for r in rows]
+        out["val_cross_correlation"] = M.cross_correlation(zt, ze)[0]
+        out["val_club_bound"] = float(club.bound(zt.to(device), ze.to(device)))
+        if len(rows) >= 6:
+            for space, z in (("z_task", zt), ("z_emb", ze)):
+                for name, labels in (("task", tasks), ("embodiment", embs)):
+                    if len(set(labels)) > 1:
+                        out[f"val_probe_{name}_from_{space}"] = M.linear_probe(z, labels, seed=self.seed)["accuracy"]
+        return out
