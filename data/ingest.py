@@ -656,7 +656,9 @@ def ingest(*, opts: Options, input_dir: str, out: str, shard_size_mb: float = 10
     embodiment_images = {"agent_crop": 0, "first_frame": 0}
     jobs = [(input_dir, rel, opts) for rel in files]
     if workers > 1:
-        pool = multiprocessing.get_context("fork").Pool(workers, initializer=cv2.setNumThreads, initargs=(1,))
+        # spawn, not fork: a forked child of a process with running threads (torch, OpenCV, a test runner)
+        # can inherit a held lock and hang (seen once in CI).
+        pool = multiprocessing.get_context("spawn").Pool(workers, initializer=cv2.setNumThreads, initargs=(1,))
         results = pool.imap(_work, jobs)  # in order: the shards do not depend on the worker count
     else:
         pool, results = None, map(_work, jobs)
