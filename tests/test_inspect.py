@@ -2,37 +2,24 @@
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
-import webdataset as wds
 
 from data import inspect as data_inspect
 from data import synthetic
 from data.reader import label_id
-from data.schema import encode_sample
+
+from tests.helpers import encoded_clip, planted_samples, write_tar
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = dict(num_clips=8, seed=0, frames=5, height=32, width=32, image_size=32, clips_per_shard=4)
 
 
-def _encoded(index: int, *, frames: int = 5) -> dict:
-    clip = synthetic.make_clip(index=index, seed=0, frames=frames, height=32, width=32, fps=15.0, image_size=32)
-    return encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion, objects=clip.objects,
-                         embodiment_image=clip.embodiment_image, meta=clip.meta)
-
-
-def _write(path: Path, samples: list[dict]) -> str:
-    with wds.TarWriter(str(path)) as w:
-        for s in samples:
-            w.write(s)
-    return str(path)
 
 
 @pytest.fixture(scope="module")
@@ -46,22 +33,16 @@ def good(tmp_path_factory):
 def planted(tmp_path_factory):
     """One fault of each kind; returns (dir, {key: member the reason names}, too-short key, damaged shard names)."""
     root = tmp_path_factory.mktemp("planted")
-    goods = [_encoded(i) for i in range(10)]
-    bad_video = dict(_encoded(100), **{"video.mp4": b"not an mp4"})
-    missing = {k: v for k, v in _encoded(101).items() if k != "motion.npy"}
-    extra_ok = dict(_encoded(102), **{"extra.txt": b"ignored"})  # an extra member is not an error
-    wrong_shape = _encoded(103)
-    buf = io.BytesIO()
-    np.save(buf, np.zeros((3, 1, 10), np.float32))
-    wrong_shape["motion.npy"] = buf.getvalue()
-    bad_npy = dict(_encoded(104), **{"objects.npy": b"\x93NUMPY garbage"})
-    short = _encoded(105, frames=3)  # decodes, but too short for a 5-frame clip
-    empty_image = dict(_encoded(106), **{"embodiment.png": b""})  # an empty image is a SampleError, not a cv2.error
+    goods = [encoded_clip(i) for i in range(10)]
+    faults = planted_samples()
+    bad_video, missing, extra_ok = faults["bad_video"], faults["missing_member"], faults["extra_member"]
+    wrong_shape, bad_npy, short = faults["wrong_shape"], faults["bad_npy"], faults["too_short"]
+    empty_image = dict(encoded_clip(106), **{"embodiment.png": b""})  # an empty image is a SampleError, not a cv2.error
     not_raw = {"__key__": "precomputed/000000", "features.safetensors": b"\x00" * 16,
                "meta.json": json.dumps({"task": "lift", "embodiment": "human_hand"}).encode()}
-    _write(root / "shard-000000.tar", goods[:3] + [bad_video, missing])
-    _write(root / "shard-000001.tar", goods[3:6] + [extra_ok, wrong_shape, bad_npy, short, empty_image, not_raw])
-    full = _write(root / "full.tar", goods[6:10])  # truncated: its last samples are cut off mid-member
+    write_tar(root / "shard-000000.tar", goods[:3] + [bad_video, missing])
+    write_tar(root / "shard-000001.tar", goods[3:6] + [extra_ok, wrong_shape, bad_npy, short, empty_image, not_raw])
+    full = write_tar(root / "full.tar", goods[6:10])  # truncated: its last samples are cut off mid-member
     data = Path(full).read_bytes()
     (root / "shard-000002.tar").write_bytes(data[: len(data) * 3 // 4])
     os.remove(full)

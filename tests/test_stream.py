@@ -3,7 +3,6 @@ resharding, bad data, clip sampling."""
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import subprocess
@@ -13,28 +12,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import webdataset as wds
 
 from data import synthetic
 from data.clips import make_clip
-from data.schema import encode_sample
 from data.stream import DataError, ShardStream
+
+from tests.helpers import encoded_clip, planted_samples, write_tar
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIP = dict(num_frames=5, height=32, width=32, fps=15.0)
 
 
-def _encoded(index: int, *, frames=5, size=32, fps=15.0) -> dict:
-    clip = synthetic.make_clip(index=index, seed=0, frames=frames, height=size, width=size, fps=fps, image_size=32)
-    return encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion, objects=clip.objects,
-                         embodiment_image=clip.embodiment_image, meta=clip.meta)
-
-
-def _write(path: Path, samples: list[dict]) -> str:
-    with wds.TarWriter(str(path)) as w:
-        for s in samples:
-            w.write(s)
-    return str(path)
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +31,7 @@ def uneven(tmp_path_factory) -> list[str]:
     root = tmp_path_factory.mktemp("uneven")
     shards, n = [], 0
     for j, size in enumerate((7, 2, 12, 5)):
-        shards.append(_write(root / f"shard-{j:06d}.tar", [_encoded(n + i) for i in range(size)]))
+        shards.append(write_tar(root / f"shard-{j:06d}.tar", [encoded_clip(n + i) for i in range(size)]))
         n += size
     return shards
 
@@ -183,20 +171,14 @@ def test_state_from_another_shard_set_is_refused(uneven):
 def planted(tmp_path_factory):
     """Shards with one planted fault of each kind; returns (shards, number of bad samples planted)."""
     root = tmp_path_factory.mktemp("planted")
-    good = [_encoded(i) for i in range(24)]
-    bad_video = dict(_encoded(100), **{"video.mp4": b"not an mp4"})
-    missing = {k: v for k, v in _encoded(101).items() if k != "motion.npy"}
-    extra_ok = dict(_encoded(102), **{"extra.txt": b"ignored"})  # an extra member is not an error
-    wrong_shape = _encoded(103)
-    buf = io.BytesIO()
-    np.save(buf, np.zeros((3, 1, 10), np.float32))
-    wrong_shape["motion.npy"] = buf.getvalue()
-    bad_npy = dict(_encoded(104), **{"objects.npy": b"\x93NUMPY garbage"})
-    short = _encoded(105, frames=3)  # too short for a 5-frame clip
-    _write(root / "shard-000000.tar", good[:8] + [bad_video, missing])
-    _write(root / "shard-000001.tar", good[8:16] + [extra_ok, wrong_shape, bad_npy, short])
+    good = [encoded_clip(i) for i in range(24)]
+    faults = planted_samples()
+    bad_video, missing, extra_ok = faults["bad_video"], faults["missing_member"], faults["extra_member"]
+    wrong_shape, bad_npy, short = faults["wrong_shape"], faults["bad_npy"], faults["too_short"]
+    write_tar(root / "shard-000000.tar", good[:8] + [bad_video, missing])
+    write_tar(root / "shard-000001.tar", good[8:16] + [extra_ok, wrong_shape, bad_npy, short])
     # A truncated tar: its last samples are cut off mid-member.
-    full = _write(root / "full.tar", good[16:24])
+    full = write_tar(root / "full.tar", good[16:24])
     data = Path(full).read_bytes()
     (root / "shard-000002.tar").write_bytes(data[: len(data) * 3 // 4])
     os.remove(full)

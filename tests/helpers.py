@@ -1,0 +1,42 @@
+"""Sample builders shared by the data tests: encoded synthetic clips, tars, and one planted fault of each kind."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+import webdataset as wds
+
+from data import synthetic
+from data.schema import encode_sample
+
+
+def encoded_clip(index: int, *, frames: int = 5, size: int = 32, fps: float = 15.0) -> dict:
+    """Synthetic clip `index` (seed 0) as the member bytes of one shard sample."""
+    clip = synthetic.make_clip(index=index, seed=0, frames=frames, height=size, width=size, fps=fps, image_size=32)
+    return encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion, objects=clip.objects,
+                         embodiment_image=clip.embodiment_image, meta=clip.meta)
+
+
+def write_tar(path: Path, samples: list[dict]) -> str:
+    with wds.TarWriter(str(path)) as w:
+        for s in samples:
+            w.write(s)
+    return str(path)
+
+
+def planted_samples() -> dict[str, dict]:
+    """One sample per fault (and one harmless extra member), keyed by what is wrong with it."""
+    wrong_shape = encoded_clip(103)
+    buf = io.BytesIO()
+    np.save(buf, np.zeros((3, 1, 10), np.float32))
+    wrong_shape["motion.npy"] = buf.getvalue()
+    return {
+        "bad_video": dict(encoded_clip(100), **{"video.mp4": b"not an mp4"}),
+        "missing_member": {k: v for k, v in encoded_clip(101).items() if k != "motion.npy"},
+        "extra_member": dict(encoded_clip(102), **{"extra.txt": b"ignored"}),  # not an error
+        "wrong_shape": wrong_shape,
+        "bad_npy": dict(encoded_clip(104), **{"objects.npy": b"\x93NUMPY garbage"}),
+        "too_short": encoded_clip(105, frames=3),  # decodes, but too short for a 5-frame clip
+    }
