@@ -36,6 +36,18 @@ def _model_inputs(backbone, *, batch=2, frames=2, size=8, text_len=presets.TINY_
     )
 
 
+def _plain_forward(plain, x: dict, *, scale: float) -> torch.Tensor:
+    """The unmodified WanVACETransformer3DModel forward on the same inputs (the reference)."""
+    return plain(
+        hidden_states=x["latents"],
+        timestep=x["timestep"],
+        encoder_hidden_states=x["text_features"],
+        control_hidden_states=x["vace_context"],
+        control_hidden_states_scale=torch.full((len(plain.config.vace_layers),), scale),
+        return_dict=False,
+    )[0]
+
+
 def _conditioned(backbone, frozen, **kw) -> ConditionedVACE:
     return ConditionedVACE(
         backbone,
@@ -70,14 +82,7 @@ def test_fresh_adapter_is_plain_vace_bit_for_bit(tiny):
     enc, text = _encoder_inputs(frozen, batch=2)
     x["text_features"] = text  # real UMT5 features: zero beyond each prompt, as in training
     with torch.no_grad():
-        reference = plain(
-            hidden_states=x["latents"],
-            timestep=x["timestep"],
-            encoder_hidden_states=x["text_features"],
-            control_hidden_states=x["vace_context"],
-            control_hidden_states_scale=torch.ones(len(plain.config.vace_layers)),
-            return_dict=False,
-        )[0]
+        reference = _plain_forward(plain, x, scale=1.0)
         ours = model(**x, **enc).pred
     assert ours.shape == reference.shape == x["latents"].shape
     assert torch.equal(ours, reference)
@@ -88,14 +93,7 @@ def test_vace_scale_matches_plain_model(tiny):
     model = _conditioned(copy.deepcopy(plain), frozen, vace_scale=0.5).eval()
     x = _model_inputs(plain, batch=1)
     with torch.no_grad():
-        reference = plain(
-            hidden_states=x["latents"],
-            timestep=x["timestep"],
-            encoder_hidden_states=x["text_features"],
-            control_hidden_states=x["vace_context"],
-            control_hidden_states_scale=torch.full((len(plain.config.vace_layers),), 0.5),
-            return_dict=False,
-        )[0]
+        reference = _plain_forward(plain, x, scale=0.5)
         ours = model.denoise(**x, cond_tokens=torch.randn(1, 8, 32))
     assert torch.equal(ours, reference)
 
