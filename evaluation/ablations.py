@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from pathlib import Path
 
 from data.synthetic import write_dataset
@@ -19,11 +20,11 @@ from train.config_io import load_config
 from train.evaluate import main as evaluate_main
 from train.trainer import train
 
-VARIANTS = {
-    "full objective": [],
-    "w/o L_disentangle": ["loss.lambda_dis=0"],
-    "w/o L_contrast": ["loss.lambda_task=0", "loss.lambda_emb=0"],
-    "VACE-finetuned (FM only)": ["loss.lambda_dis=0", "loss.lambda_task=0", "loss.lambda_emb=0"],
+VARIANTS = {  # run directory: (table row, overrides of configs/demo.yaml)
+    "full": ("full objective", []),
+    "no_disentangle": ("w/o L_disentangle", ["loss.lambda_dis=0"]),
+    "no_contrast": ("w/o L_contrast", ["loss.lambda_task=0", "loss.lambda_emb=0"]),
+    "vace_finetuned": ("VACE-finetuned (FM only)", ["loss.lambda_dis=0", "loss.lambda_task=0", "loss.lambda_emb=0"]),
 }
 COLUMNS = [("task_from_z_task", "task <- z_task"), ("embodiment_from_z_task", "emb <- z_task"),
            ("embodiment_from_z_emb", "emb <- z_emb"), ("task_from_z_emb", "task <- z_emb")]
@@ -43,15 +44,11 @@ def main(argv=None) -> None:
     write_dataset(out=str(train_data), num_clips=args.clips, seed=0)
     write_dataset(out=str(held_out), num_clips=args.held_out, seed=1)
     rows = []
-    for name, overrides in VARIANTS.items():
-        slug = name.split(" ")[0].replace("/", "").lower() + str(len(overrides))
+    for slug, (name, overrides) in VARIANTS.items():
         run = out / slug
+        shutil.rmtree(run, ignore_errors=True)  # a fresh run each time
         cfg = load_config(Config, ["--config", "configs/demo.yaml", f"data.shards={train_data}", f"train.max_steps={args.steps}",
                                    f"train.seed={args.seed}", f"train.output_dir={run}", "train.resume=never", *overrides])
-        if (run / "checkpoints").exists():
-            import shutil
-
-            shutil.rmtree(run)
         export = train(cfg).export_dir
         evaluate_main(["--export", str(export), "--shards", str(held_out), "--out", str(run / "eval"),
                        "--steps", str(args.sample_steps), "--max-clips", str(args.held_out), "--videos", "2",
