@@ -14,7 +14,6 @@ from pathlib import Path
 import pytest
 import torch
 from safetensors.torch import load_file
-from torch.distributed.checkpoint.format_utils import dcp_to_torch_save
 
 from checkpoints import state as ckpt
 from checkpoints.export import load_exported
@@ -22,6 +21,8 @@ from checkpoints.export import main as export_main
 from train.config import Config
 from train.config_io import load_config
 from train.trainer import Trainer
+
+from tests.run_checks import assert_same_run, keys
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 8  # 3 steps per epoch at 2 ranks x 2 clips over 12 clips: the runs cross two epoch boundaries
@@ -64,46 +65,6 @@ def _launch(nproc: int, args: list[str], timeout: int = 300) -> subprocess.Compl
     return result
 
 
-def _keys(run: Path) -> dict[int, list]:
-    out = {}
-    for path in sorted(run.glob("keys-rank-*.jsonl")):
-        records = [json.loads(line) for line in path.read_text().splitlines()]
-        out[int(path.stem.split("-")[-1])] = [(r["step"], r["micro"], r["keys"]) for r in records]
-    return out
-
-
-def _final_state(run: Path) -> dict[str, torch.Tensor]:
-    """Trainable weights, CLUB weights and both optimizer states of a run's final checkpoint, flattened."""
-    final = ckpt.complete_checkpoints(run)[-1]
-    assert final.step == STEPS
-    flat = run / "final.pt"
-    dcp_to_torch_save(str(final.path / "dcp"), str(flat))
-    state = torch.load(flat, weights_only=True)
-    out = {}
-
-    def walk(prefix, value):
-        if isinstance(value, dict):
-            for k, v in value.items():
-                walk(f"{prefix}/{k}", v)
-        elif isinstance(value, torch.Tensor):
-            out[prefix] = value
-
-    walk("", state)
-    assert any(k.startswith("/optim/state") for k in out) and any(k.startswith("/club_optim/state") for k in out)
-    return out
-
-
-def _assert_same_run(a: Path, b: Path) -> None:
-    sa, sb = _final_state(a), _final_state(b)
-    assert sa.keys() == sb.keys()
-    for k in sa:
-        assert torch.equal(sa[k], sb[k]), f"{k} differs"
-    for name in ("model.safetensors", "club.safetensors"):
-        wa, wb = load_file(a / "export" / name), load_file(b / "export" / name)
-        assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa), name
-    assert _keys(a) == _keys(b)
-
-
 @pytest.fixture(scope="module")
 def reference(tiny_shards, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("reference") / "run"
@@ -121,7 +82,7 @@ def test_stopped_and_resumed_run_is_bit_identical(reference, tiny_shards, tmp_pa
     second = _launch(2, _args(tiny_shards, out))  # train.resume=auto, in fresh processes
     assert f"resumed from {ckpt.step_dir(out, stop)} at step {stop}" in second.stdout
     assert not (out / "preempted.json").exists()
-    _assert_same_run(reference, out)
+    assert_same_run(reference, out, STEPS)
 
 
 def _worker_pids(pid: int) -> list[int]:
@@ -162,7 +123,7 @@ def test_sigusr1_saves_at_the_next_step_and_resume_matches(reference, tiny_shard
     assert 1 <= stopped["step"] < STEPS and "signal" in stopped["reason"], stdout[-2000:]
     assert ckpt.complete_checkpoints(out)[-1].step == stopped["step"]
     _launch(2, _args(tiny_shards, out))
-    _assert_same_run(reference, out)
+    assert_same_run(reference, out, STEPS)
 
 
 @pytest.mark.parametrize("before, after", [(2, 1), (1, 2)])
@@ -330,7 +291,7 @@ def test_async_checkpoints_resume_exactly(reference, tiny_shards, tmp_path):
     assert [f.step for f in ckpt.complete_checkpoints(out)] == [2, 4, 5]
     assert (ckpt.step_dir(out, 4) / "config.yaml").is_file()
     _launch(2, _args(tiny_shards, out, "checkpoint.every_steps=2", "checkpoint.async_save=true"))
-    _assert_same_run(reference, out)
+    assert_same_run(reference, out, STEPS)
 
 
 def test_non_finite_steps_are_skipped_then_stop_the_run(tiny_shards, tmp_path, monkeypatch):
@@ -392,7 +353,7 @@ def test_deepspeed_zero2_stop_and_resume_is_bit_identical(tiny_shards, tmp_path)
     for name in ("model.safetensors", "club.safetensors"):
         a, b = load_file(tmp_path / "ref" / "export" / name), load_file(tmp_path / "res" / "export" / name)
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
-    assert _keys(tmp_path / "ref") == _keys(tmp_path / "res")
+    assert keys(tmp_path / "ref") == keys(tmp_path / "res")
     assert export_main([str(tmp_path / "res"), "--out", str(tmp_path / "from-ckpt")]) == 0
     a, b = load_file(tmp_path / "res" / "export" / "model.safetensors"), load_file(tmp_path / "from-ckpt" / "model.safetensors")
     assert all(torch.equal(a[k], b[k]) for k in a)
