@@ -1,0 +1,77 @@
+"""Object 6-D trajectories and agent masks from raw video, merged into the shards (data/trajectory/).
+
+    python -m data.trajectories --input SHARDS --out DIR --config FILE [dotted.key=value ...]
+    accelerate launch -m data.trajectories --input SHARDS --out DIR --config FILE     # split across ranks
+    python -m data.trajectories --input SHARDS --out DIR --config FILE --merge        # merge only
+
+SHARDS are raw shards (data.ingest or data.synthetic output): a directory, glob or brace pattern.
+Each clip goes through detection (Grounding DINO), mask tracking (SAM2), depth (Depth Anything, made
+consistent over time and metric from the hand poses), lifting and trimmed ICP; its result lands in
+DIR/clips/, so a rerun skips finished clips. Rank 0 then writes DIR/<shard> with objects.npy and
+mask.mp4 replaced, and DIR/trajectory-report.json with every clip's statistics and the clips left out.
+Exit status: 0 when clips were kept, 1 when none were, 2 for bad usage (unknown key, missing input).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from data.reader import list_shards
+from data.trajectory.config import TrajectoryConfig
+from data.trajectory.run import REPORT, merge, process, wait_for_ranks, world
+from train.config_io import ConfigError, load_config
+
+
+# Rank markers older than this process by more than the launch skew are from an earlier run.
+LAUNCH_SKEW_S = 60.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    started = time.time()
+    parser = argparse.ArgumentParser(prog="python -m data.trajectories", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--input", required=True, help="raw shards: a directory, glob or brace pattern")
+    parser.add_argument("--out", required=True, help="output directory (shards, clips/, trajectory-report.json)")
+    parser.add_argument("--merge", action="store_true", help="only merge the finished clips into shards")
+    parser.add_argument("--no-merge", action="store_true", help="only process this rank's clips")
+    parser.add_argument("--retry-failed", action="store_true", help="process the clips that failed before again")
+    args, rest = parser.parse_known_args(argv)
+    try:
+        cfg = load_config(TrajectoryConfig, rest)
+        shards = list_shards(args.input)
+    except (ConfigError, FileNotFoundError) as exc:
+        print(f"error: {' '.join(str(exc).splitlines())}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    inputs = {os.path.realpath(s) for s in shards if "://" not in s and not s.startswith("pipe:")}
+    names = [os.path.basename(s.rstrip("/").split(" ")[-1]) for s in shards]
+    if any(os.path.realpath(out / n) in inputs for n in names):
+        print(f"error: --out {args.out!r} would overwrite the input shards", file=sys.stderr)
+        return 2
+    if len(set(names)) != len(names):
+        print("error: input shards with the same file name cannot be merged into one directory", file=sys.stderr)
+        return 2
+    rank, world_size, _ = world()
+    if not args.merge:
+        summary = process(cfg, shards, out, rank=rank, world_size=world_size, retry_failed=args.retry_failed)
+        print(f"rank {rank}/{world_size}: {summary['done']} clips processed ({summary['ok']} ok, {summary['failed']} "
+              f"failed), {summary['skipped']} already finished, {summary['seconds']:.1f} s", file=sys.stderr)
+        if args.no_merge or rank != 0:
+            return 0
+        missing = wait_for_ranks(out, world_size, cfg.run.merge_timeout_s, since=started - LAUNCH_SKEW_S)
+        if missing:
+            print(f"error: ranks {missing} did not finish within run.merge_timeout_s; rerun them, then --merge",
+                  file=sys.stderr)
+            return 1
+    report = merge(cfg, shards, out)
+    c = report["counts"]
+    print(f"trajectories: kept {c['kept']} of {c['clips']} clips ({c['failed']} failed the stages or quality, "
+          f"{c['bad']} bad samples, {c['not_processed']} not processed); report {out / REPORT}", file=sys.stderr)
+    return 0 if c["kept"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

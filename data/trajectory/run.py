@@ -1,0 +1,218 @@
+"""The run: clips split across ranks, one resumable result per clip, then the merge into shards.
+
+Work unit: one shard sample (a clip of an ingested episode), numbered in shard order; rank r of
+world w takes the samples i with i % w == r (RANK / WORLD_SIZE as `accelerate launch` and torchrun
+set them; LOCAL_RANK picks the GPU). Each clip's result goes to OUT/clips/<quoted key>.json (status,
+reasons, statistics) and, when kept, .npz (objects float32 [F, 1, 9], the packed agent mask), each
+written to a temporary name and renamed, the .json last: a clip whose .json exists is finished and a
+rerun skips it (`--retry-failed` redoes the failed ones). No process group is needed: rank 0, once
+done, waits for every rank's marker (OUT/clips/rank-RRR-of-WWW.json) and merges.
+
+The merge writes OUT/<input shard name> for every input shard, holding the kept clips with
+objects.npy and mask.mp4 replaced (every other member byte for byte as it was; meta.json gains a
+`trajectory` summary), and OUT/trajectory-report.json: counts, every clip's status and statistics,
+and the clips left out with the reason (failed quality, failed stage, bad sample, not processed).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+from urllib.parse import quote
+
+import numpy as np
+import torch
+import webdataset as wds
+
+from data.ingest import TAR_MTIME
+from data.schema import KEY, MASK, META, OBJECTS, SampleError, _encode_mp4, _encode_npy, decode_sample
+from data.tarindex import index_shard, is_local, iter_raw_samples, read_sample
+from data.trajectory.config import TrajectoryConfig
+from data.trajectory.pipeline import ClipResult, load_models, process_clip
+from train.config_io import to_dict
+
+CLIPS = "clips"
+REPORT = "trajectory-report.json"
+
+
+def world() -> tuple[int, int, int]:
+    """(rank, world size, local rank) from the launcher's environment; (0, 1, 0) without one."""
+    env = os.environ
+    return int(env.get("RANK", 0)), int(env.get("WORLD_SIZE", 1)), int(env.get("LOCAL_RANK", 0))
+
+
+def device_of(cfg: TrajectoryConfig, local_rank: int) -> torch.device:
+    if cfg.run.device != "auto":
+        return torch.device(cfg.run.device)
+    return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
+
+
+def iter_samples(shards: list[str], *, positions=None):
+    """(global index, shard, raw sample) in shard order; `positions(i)` False skips reading sample i."""
+    offset = 0
+    for url in shards:
+        if is_local(url):
+            index = index_shard(url)
+            with open(url, "rb") as f:
+                for i in range(len(index)):
+                    if positions is None or positions(offset + i):
+                        yield offset + i, url, read_sample(index, i, f)
+            offset += len(index)
+        else:
+            count = 0
+            for i, raw in iter_raw_samples(url):
+                count = i + 1
+                if positions is None or positions(offset + i):
+                    yield offset + i, url, raw
+            offset += count
+
+
+def result_paths(out: Path, key: str) -> tuple[Path, Path]:
+    name = quote(key, safe="")
+    return out / CLIPS / f"{name}.json", out / CLIPS / f"{name}.npz"
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def save_result(out: Path, shard: str, result: ClipResult, seconds: float) -> None:
+    json_path, npz_path = result_paths(out, result.key)
+    if result.ok:
+        buffer = io.BytesIO()
+        np.savez(buffer, objects=result.objects, mask=np.packbits(result.mask, axis=-1),
+                 mask_shape=np.array(result.mask.shape))
+        _write_atomic(npz_path, buffer.getvalue())
+    record = {"key": result.key, "shard": shard, "status": "ok" if result.ok else "failed", "reasons": result.reasons,
+              "stats": result.stats, "seconds": round(seconds, 3)}
+    _write_atomic(json_path, json.dumps(record, indent=1).encode("utf-8"))
+
+
+def load_arrays(out: Path, key: str) -> tuple[np.ndarray, np.ndarray]:
+    with np.load(result_paths(out, key)[1]) as data:
+        shape = tuple(data["mask_shape"])
+        mask = np.unpackbits(data["mask"], axis=-1, count=shape[-1]).astype(bool).reshape(shape)
+        return data["objects"], mask
+
+
+def process(cfg: TrajectoryConfig, shards: list[str], out: Path, *, rank: int = 0, world_size: int = 1,
+            retry_failed: bool = False, log=None) -> dict:
+    """This rank's clips; the models load only when a clip needs them (a finished rerun loads nothing)."""
+    log = log if log is not None else sys.stderr
+    (out / CLIPS).mkdir(parents=True, exist_ok=True)
+    counts = {"done": 0, "ok": 0, "failed": 0, "skipped": 0}
+    models, device = None, device_of(cfg, world()[2])
+    t0 = time.perf_counter()
+    for _, shard, raw in iter_samples(shards, positions=lambda i: i % world_size == rank):
+        key = str(raw.get(KEY))
+        json_path, _ = result_paths(out, key)
+        if json_path.exists():
+            if not retry_failed or json.loads(json_path.read_text())["status"] == "ok":
+                counts["skipped"] += 1
+                continue
+        start = time.perf_counter()
+        try:
+            sample = decode_sample(raw)
+        except SampleError as exc:
+            result = ClipResult(key=key, ok=False, reasons=[f"bad sample: {exc.problem} ({exc.member})"])
+        else:
+            if models is None:
+                models = load_models(cfg, device)
+            try:
+                result = process_clip(sample, models, cfg)
+            except Exception as exc:  # noqa: BLE001 - one clip's crash is that clip's failure, with the traceback logged
+                traceback.print_exc(file=log)
+                result = ClipResult(key=key, ok=False, reasons=[f"error: {type(exc).__name__}: {exc}"])
+        save_result(out, shard, result, time.perf_counter() - start)
+        counts["done"] += 1
+        counts["ok" if result.ok else "failed"] += 1
+        print(f"rank {rank}: {key}: {'ok' if result.ok else 'failed: ' + result.reasons[0]}", file=log, flush=True)
+    summary = dict(rank=rank, world_size=world_size, seconds=round(time.perf_counter() - t0, 3), **counts)
+    _write_atomic(out / CLIPS / f"rank-{rank:03d}-of-{world_size:03d}.json", json.dumps(summary).encode("utf-8"))
+    return summary
+
+
+def wait_for_ranks(out: Path, world_size: int, timeout_s: float, *, since: float, poll_s: float = 5.0) -> list[int]:
+    """Wait for every rank's marker written after `since` (a time.time(); older ones are from an earlier
+    run); returns the ranks still missing at the timeout."""
+    deadline = time.monotonic() + timeout_s
+
+    def done(r: int) -> bool:
+        marker = out / CLIPS / f"rank-{r:03d}-of-{world_size:03d}.json"
+        return marker.exists() and marker.stat().st_mtime >= since
+
+    while True:
+        missing = [r for r in range(world_size) if not done(r)]
+        if not missing or time.monotonic() >= deadline:
+            return missing
+        time.sleep(poll_s)
+
+
+def _merged_meta(raw_meta: bytes, record: dict) -> bytes:
+    meta = json.loads(bytes(raw_meta).decode("utf-8"))
+    s = record["stats"]
+    meta["trajectory"] = {k: s[k] for k in ("object_phrase", "object_score", "detection_frame", "depth_kind", "anchors",
+                                            "good_fraction", "rms_mm_median") if k in s}
+    if isinstance(meta.get("missing"), list):
+        meta["missing"] = [m for m in meta["missing"] if m not in ("objects", "mask")]
+    if isinstance(meta.get("derived"), dict):
+        meta["derived"]["objects"] = ("data.trajectories: Grounding DINO box, SAM2 mask, Depth Anything depth made "
+                                      "metric from the wrists, trimmed ICP; camera frame, origin the first frame's "
+                                      "cloud centroid, rotation identity at the first frame")
+        meta["derived"]["mask"] = "data.trajectories: SAM2-tracked agent masks, dilated"
+    return json.dumps(meta, sort_keys=True).encode("utf-8")
+
+
+def merge(cfg: TrajectoryConfig, shards: list[str], out: Path, *, log=None) -> dict:
+    """Write the output shards and the report (see the module docstring); returns the report."""
+    log = log if log is not None else sys.stderr
+    names = [os.path.basename(s.rstrip("/").split(" ")[-1]) or "shard.tar" for s in shards]
+    clips, left_out, seen = [], [], set()
+    counts = {"clips": 0, "kept": 0, "failed": 0, "bad": 0, "not_processed": 0, "duplicate": 0}
+    for url, name in zip(shards, names):
+        path = out / name
+        tmp = path.with_name(path.name + ".tmp")
+        kept_here = 0
+        with wds.TarWriter(str(tmp), mtime=TAR_MTIME) as writer:
+            for _, _, raw in iter_samples([url]):
+                key = str(raw.get(KEY))
+                counts["clips"] += 1
+                json_path, _ = result_paths(out, key)
+                if key in seen:
+                    counts["duplicate"] += 1
+                    left_out.append({"key": key, "shard": url, "reason": "duplicate key (an earlier sample has it)"})
+                    continue
+                seen.add(key)
+                if not json_path.exists():
+                    counts["not_processed"] += 1
+                    left_out.append({"key": key, "shard": url, "reason": "not processed (no result file)"})
+                    continue
+                record = json.loads(json_path.read_text())
+                clips.append(record)
+                if record["status"] != "ok":
+                    bad = record["reasons"] and record["reasons"][0].startswith("bad sample")
+                    counts["bad" if bad else "failed"] += 1
+                    left_out.append({"key": key, "shard": url, "reason": "; ".join(record["reasons"][:3])})
+                    continue
+                objects, mask = load_arrays(out, key)
+                sample = {k: v for k, v in raw.items() if not k.startswith("__") or k == KEY}
+                sample[OBJECTS] = _encode_npy(objects)
+                meta = json.loads(bytes(raw[META]).decode("utf-8"))
+                sample[MASK] = _encode_mp4(np.repeat(mask.astype(np.uint8)[..., None] * 255, 3, axis=-1),
+                                           fps=float(meta["fps"]))
+                sample[META] = _merged_meta(raw[META], record)
+                writer.write(sample)
+                kept_here += 1
+        os.replace(tmp, path)
+        counts["kept"] += kept_here
+        print(f"{url}: kept {kept_here} -> {path}", file=log)
+    report = {"counts": counts, "shards": names, "left_out": left_out, "clips": clips, "config": to_dict(cfg)}
+    _write_atomic(out / REPORT, json.dumps(report, indent=1).encode("utf-8"))
+    return report
