@@ -87,6 +87,7 @@ def test_cli_end_to_end_split_resume_and_merge(models, shards, tmp_path, capsys)
     counts = report["counts"]
     assert counts["clips"] == 3 and counts["kept"] + counts["failed"] == 3 and counts["kept"] >= 1
     assert len(report["left_out"]) == counts["failed"] and all(e["reason"] for e in report["left_out"])
+    assert sum(e["kept"] for e in report["episodes"].values()) == counts["kept"] and len(report["episodes"]) == 3
     kept = samples_of(out)
     assert len(kept) == counts["kept"]
     inputs = {s["key"]: s for s in samples_of(shards)}
@@ -111,12 +112,13 @@ def test_cli_end_to_end_split_resume_and_merge(models, shards, tmp_path, capsys)
 
 def test_no_detection_is_reported_and_left_out(models, shards, tmp_path, capsys):
     out = tmp_path / "out"
-    code = main(["--input", str(shards), "--out", str(out), *models, "detection.box_threshold=1.01"])
+    code = main(["--input", str(shards), "--out", str(out), *models, "detection.box_threshold=1.01",
+                 "detection.search_frames=2"])
     assert code == 1  # nothing kept
     report = json.loads((out / REPORT).read_text())
     assert report["counts"] == {"clips": 3, "kept": 0, "failed": 3, "bad": 0, "not_processed": 0, "duplicate": 0}
     for entry in report["left_out"]:
-        assert entry["reason"].startswith("detection: no box for ") and "above box_threshold 1.01" in entry["reason"]
+        assert entry["reason"].startswith("detection: no box for ") and "above box_threshold 1.01 in frames [0, 4]" in entry["reason"]
     assert samples_of(out) == []
     record = json.loads(result_paths(out, report["left_out"][0]["key"])[0].read_text())
     assert record["status"] == "failed" and record["stats"]["object_phrase"] in ("red box", "blue block", "green nut")

@@ -1,8 +1,8 @@
 """Agent masks: the tracked hand / end-effector masks, united and dilated, for VACE to redraw.
 
 The dilation (an elliptic kernel of radius `dilate_px`) covers the tracker's error at the
-silhouette and the agent's shadow-free surroundings: VACE redraws everything under the mask, so a
-mask slightly too large costs little while one too small leaves pieces of the old agent behind.
+silhouette: VACE redraws everything under the mask, so a mask slightly too large costs little
+while one too small leaves pieces of the old agent behind.
 """
 
 from __future__ import annotations

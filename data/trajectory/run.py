@@ -10,8 +10,8 @@ done, waits for every rank's marker (OUT/clips/rank-RRR-of-WWW.json) and merges.
 
 The merge writes OUT/<input shard name> for every input shard, holding the kept clips with
 objects.npy and mask.mp4 replaced (every other member byte for byte as it was; meta.json gains a
-`trajectory` summary), and OUT/trajectory-report.json: counts, every clip's status and statistics,
-and the clips left out with the reason (failed quality, failed stage, bad sample, not processed).
+`trajectory` summary), and OUT/trajectory-report.json: counts, clips kept per episode, every clip's status and statistics, and
+the clips left out with the reason (failed quality, failed stage, bad sample, not processed).
 """
 
 from __future__ import annotations
@@ -213,6 +213,12 @@ def merge(cfg: TrajectoryConfig, shards: list[str], out: Path, *, log=None) -> d
         os.replace(tmp, path)
         counts["kept"] += kept_here
         print(f"{url}: kept {kept_here} -> {path}", file=log)
-    report = {"counts": counts, "shards": names, "left_out": left_out, "clips": clips, "config": to_dict(cfg)}
+    episodes: dict[str, dict] = {}  # a key is <episode>/<clip start>
+    for record in clips:
+        entry = episodes.setdefault(record["key"].rsplit("/", 1)[0], {"clips": 0, "kept": 0})
+        entry["clips"] += 1
+        entry["kept"] += record["status"] == "ok"
+    report = {"counts": counts, "shards": names, "episodes": episodes, "left_out": left_out, "clips": clips,
+              "config": to_dict(cfg)}
     _write_atomic(out / REPORT, json.dumps(report, indent=1).encode("utf-8"))
     return report
