@@ -23,7 +23,7 @@ from pathlib import Path
 from data.reader import list_shards
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.run import REPORT, merge, process, wait_for_ranks, world
-from train.config_io import ConfigError, load_config
+from train.config_io import ConfigError, field_help, load_config
 
 
 # Rank markers older than this process by more than the launch skew are from an earlier run.
@@ -32,7 +32,10 @@ LAUNCH_SKEW_S = 60.0
 
 def main(argv: list[str] | None = None) -> int:
     started = time.time()
-    parser = argparse.ArgumentParser(prog="python -m data.trajectories", description=__doc__.split("\n\n")[0])
+    settings = "\n".join(f"  {key}: {text}" for key, text in field_help(TrajectoryConfig).items() if text)
+    parser = argparse.ArgumentParser(prog="python -m data.trajectories", description=__doc__.split("\n\n")[0],
+                                     epilog=f"settings (--config FILE, dotted.key=value):\n{settings}",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--input", required=True, help="raw shards: a directory, glob or brace pattern")
     parser.add_argument("--out", required=True, help="output directory (shards, clips/, trajectory-report.json)")
     parser.add_argument("--merge", action="store_true", help="only merge the finished clips into shards")

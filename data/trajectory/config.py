@@ -52,7 +52,8 @@ class DepthConfig:
 @dataclass(kw_only=True)
 class CameraConfig:
     intrinsics: list[list[float]] | None = doc(
-        None, "3x3 K at the stored frame size for clips whose meta.intrinsics is null (PH2D); none = such clips fail")
+        None, "3x3 K at the stored frame size for clips whose meta.intrinsics is null (PH2D, whose head-frame wrist "
+              "poses are then taken as camera-frame); none = such clips fail")
     anchor_offset_m: float = doc(
         0.01, "depth of the wrist joint behind the hand's visible surface (subtracted from the anchor depth)")
     anchor_window_px: int = doc(2, "half side of the window whose median depth is read at a projected wrist")

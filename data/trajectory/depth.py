@@ -18,7 +18,9 @@ projected with the intrinsics; the median aligned prediction in a small window a
 projection, against the wrist's depth minus `anchor_offset_m` (the wrist joint sits behind the
 visible skin), gives (d, 1/z) pairs over the whole clip, fitted robustly as 1/z = a d + b (or with
 b = 0). A metric model gets one scale factor from the same anchors. Clips without anchors (no hand
-in view, no intrinsics) fail with a reason instead of guessing.
+in view, no intrinsics) fail with a reason instead of guessing. EgoDex's and the synthetic set's
+motion is in the camera frame; PH2D's is in its head frame, which this takes as the camera's (the
+ZED sits on the head; an offset of a few centimetres biases the scale by that much over the depth).
 """
 
 from __future__ import annotations
