@@ -18,4 +18,5 @@ train:
   name: demo
   max_steps: 40
   device: cpu
-  log_every: 5
+logging:
+  every: 5

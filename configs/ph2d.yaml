@@ -48,7 +48,9 @@ train:
   name: ph2d
   max_steps: 10000
   device: cuda
-  log_every: 10
-wandb:
-  mode: online
-  project: xembody
+logging:
+  every: 10
+  wandb:
+    mode: online
+    project: xembody
+    tags: [ph2d]

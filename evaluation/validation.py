@@ -5,19 +5,32 @@ their first one as padding (excluded from every metric), so every rank runs the 
 calls and the sharded model's collectives never wait on a rank that has finished: a set that does not
 divide does not hang. Reconstruction PSNR/SSIM are summed over each rank's real clips and all-reduced;
 the embeddings are gathered for the probes, the cross-correlation and the CLUB bound.
+
+With a media directory, rank 0 also writes comparison videos of its first clips (source | masked
+context | generated | target) and the latent-space pictures of the whole set (evaluation/media.py).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 import torch.distributed as dist
 
 from data.stream import ShardStream
+from evaluation import media as media_files
 from evaluation import metrics as M
 from evaluation.sampling import decode, sample_latents
 from train import distributed as dist_utils
+
+
+@dataclass
+class ValidationResult:
+    metrics: dict[str, float]
+    images: dict[str, Path] = field(default_factory=dict)  # written by rank 0 only
+    videos: dict[str, Path] = field(default_factory=dict)
 
 
 class Validator:
@@ -41,8 +54,12 @@ class Validator:
         self.local = [(clip, True) for clip in mine] + [(mine[0] if mine else clips[0], False)] * (per_rank - len(mine))
 
     @torch.no_grad()
-    def run(self, model, frozen, club, device: torch.device) -> dict[str, float]:
-        """Validation metrics (the same on every rank); a collective: every rank must call it."""
+    def run(self, model, frozen, club, device: torch.device, *, media_dir: Path | None = None, videos: int = 0,
+            plots: bool = False, fps: float = 15.0) -> ValidationResult:
+        """Validation metrics (the same on every rank) and, on rank 0 with `media_dir`, the media files;
+        a collective: every rank must call it."""
+        write_media = media_dir is not None and dist_utils.rank() == 0
+        result = ValidationResult(metrics={})
         from train.trainer import model_inputs  # the trainer's own feature path
 
         was_training = model.training
@@ -57,9 +74,13 @@ class Validator:
                                      z_task=z_task, z_emb=z_emb, steps=self.steps, seed=self.seed)
             if not real:
                 continue
-            fake = decode(frozen, latents).float().cpu() / 255
-            target = clip["video"].float() / 255
+            generated = decode(frozen, latents).cpu()
+            fake, target = generated.float() / 255, clip["video"].float() / 255
             sums += torch.tensor([M.psnr(fake, target), M.ssim(fake, target), 1.0], dtype=torch.float64, device=device)
+            if write_media and len(result.videos) < videos:
+                name = f"video_{len(result.videos)}"
+                result.videos[name] = media_files.write_video(
+                    media_dir / f"{name}.mp4", media_files.comparison_panels(clip, generated[0]), fps)
             rows.append((z_task.float().cpu(), z_emb.float().cpu(), clip["meta"][0]["task"], clip["meta"][0]["embodiment"]))
         if was_training:
             model.train()
@@ -78,4 +99,7 @@ class Validator:
                 for name, labels in (("task", tasks), ("embodiment", embs)):
                     if len(set(labels)) > 1:
                         out[f"val_probe_{name}_from_{space}"] = M.linear_probe(z, labels, seed=self.seed)["accuracy"]
-        return out
+        if write_media and plots and len(rows) >= 4:
+            result.images = media_files.latent_figures(zt, ze, tasks, embs, media_dir, seed=self.seed)
+        result.metrics = out
+        return result

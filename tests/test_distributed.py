@@ -33,7 +33,7 @@ pytestmark = pytest.mark.slow
 def _args(shards, out, *extra) -> list[str]:
     return [
         "--config", str(ROOT / "configs" / "demo.yaml"), f"data.shards={shards}", "data.num_frames=5",
-        "data.height=32", "data.width=32", "data.batch_size=2", f"train.max_steps={STEPS}", "train.log_every=1",
+        "data.height=32", "data.width=32", "data.batch_size=2", f"train.max_steps={STEPS}", "logging.every=1",
         "club.main_every=2", "train.record_keys=true", "optim.lr=1e-3", "optim.warmup_steps=2",
         "optim.schedule=cosine", f"train.output_dir={out}", *extra,
     ]
@@ -321,11 +321,11 @@ def test_non_finite_steps_are_skipped_then_stop_the_run(tiny_shards, tmp_path, m
 def test_resumed_run_continues_the_same_wandb_run(tiny_shards, tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_SILENT", "true")
     out = tmp_path / "run"
-    first = Trainer(_cfg(tiny_shards, out, "wandb.mode=offline", "train.stop_after_steps=2", "train.max_steps=4"))
+    first = Trainer(_cfg(tiny_shards, out, "logging.wandb.mode=offline", "train.stop_after_steps=2", "train.max_steps=4"))
     result = first.run()
     run_id = ckpt.read_meta(result.checkpoint)["wandb_id"]
     assert run_id
-    second = Trainer(_cfg(tiny_shards, out, "wandb.mode=offline", "train.max_steps=4"))
+    second = Trainer(_cfg(tiny_shards, out, "logging.wandb.mode=offline", "train.max_steps=4"))
     assert second.wandb_id == run_id
     second.run()
     assert ckpt.read_meta(ckpt.complete_checkpoints(out)[-1].path)["wandb_id"] == run_id

@@ -31,7 +31,7 @@ ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore", ACCELERATE_
 def _args(shards, out) -> list[str]:
     return [
         "--config", "configs/demo.yaml", f"data.shards={shards}", "data.num_frames=5", "data.height=32",
-        "data.width=32", "data.batch_size=2", f"train.max_steps={STEPS}", "train.log_every=1", "club.main_every=2",
+        "data.width=32", "data.batch_size=2", f"train.max_steps={STEPS}", "logging.every=1", "club.main_every=2",
         "train.record_keys=true", "optim.lr=1e-3", f"train.output_dir={out}",
     ]
 

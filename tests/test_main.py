@@ -33,7 +33,7 @@ def _tiny_args(shards: Path, out: Path, *extra: str) -> list[str]:
     return [
         "--config", str(CONFIGS / "demo.yaml"),
         f"data.shards={shards}", "data.num_frames=5", "data.height=32", "data.width=32", "data.batch_size=6",
-        f"train.output_dir={out}", "train.max_steps=3", "train.log_every=1", *extra,
+        f"train.output_dir={out}", "train.max_steps=3", "logging.every=1", *extra,
     ]
 
 

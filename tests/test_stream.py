@@ -254,7 +254,7 @@ def test_training_on_planted_bad_data_runs_to_the_end(planted, tmp_path):
     cfg = load_config(Config, [
         "--config", str(ROOT / "configs" / "demo.yaml"), f"data.shards={Path(shards[0]).parent}",
         "data.num_frames=5", "data.height=32", "data.width=32", "data.batch_size=7", "data.chunk_size=8",
-        "data.max_bad_fraction=0.5", "train.max_steps=4", "train.log_every=1", f"train.output_dir={out}",
+        "data.max_bad_fraction=0.5", "train.max_steps=4", "logging.every=1", f"train.output_dir={out}",
     ])
     train(cfg)  # 4 steps of 7 = all 28 planned samples: every bad one is met
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]

@@ -114,7 +114,6 @@ class TrainRunConfig:
     max_steps: int = doc(40, "optimizer steps to run")
     seed: int = doc(0, "seed of data order, noise and sigma sampling")
     device: Literal["auto", "cpu", "cuda"] = doc("auto", "where to train; auto = cuda when available")
-    log_every: int = doc(5, "print and record metrics every this many steps")
     max_nonfinite: int = doc(3, "stop after this many consecutive steps with a non-finite loss or gradient")
     grad_accum: int = doc(1, "micro-batches per optimizer step (gradient accumulation)")
     resume: str = doc("auto", "auto = newest complete checkpoint of this run, never, or a checkpoint directory")
@@ -156,17 +155,32 @@ class EvalConfig:
     every_steps: int = doc(0, "validate every this many steps (0 = never)")
     max_clips: int = doc(16, "held-out clips per validation (split across ranks)")
     steps: int = doc(10, "denoising steps when validating (the paper samples with 50)")
+    videos: int = doc(2, "held-out clips whose videos (source | masked context | generated | target) are logged")
+    plots: bool = doc(True, "also log the latent-space pictures of the held-out set (t-SNE, correlation heatmap)")
 
     def __post_init__(self):
-        if self.every_steps < 0 or self.max_clips < 1 or self.steps < 1:
-            raise ValueError("eval.every_steps must be >= 0, eval.max_clips and eval.steps >= 1")
+        if self.every_steps < 0 or self.max_clips < 1 or self.steps < 1 or self.videos < 0:
+            raise ValueError("eval.every_steps and eval.videos must be >= 0, eval.max_clips and eval.steps >= 1")
 
 
 @dataclass(kw_only=True)
 class WandbConfig:
-    mode: Literal["disabled", "offline", "online"] = doc("disabled", "wandb mode; the API key is read from WANDB_API_KEY only")
+    mode: Literal["disabled", "offline", "online"] = doc(
+        "disabled", "wandb mode; the API key is read from the environment (WANDB_API_KEY) only, never from a config")
     project: str = doc("xembody", "wandb project")
     entity: str | None = doc(None, "wandb entity (team)")
+    tags: list[str] = doc(factory=list, help="wandb run tags")
+
+
+@dataclass(kw_only=True)
+class LoggingConfig:
+    every: int = doc(5, "record the step's scalars (console, metrics.jsonl, wandb) every this many steps")
+    progress: bool = doc(True, "a progress bar on rank 0's console (step, loss, samples/s, ETA)")
+    wandb: WandbConfig = doc(factory=WandbConfig, help="experiment tracking")
+
+    def __post_init__(self):
+        if self.every < 1:
+            raise ValueError(f"logging.every: must be >= 1, got {self.every}")
 
 
 @dataclass(kw_only=True)
@@ -179,12 +193,12 @@ class Config:
     train: TrainRunConfig = doc(factory=TrainRunConfig, help="the run")
     checkpoint: CheckpointConfig = doc(factory=CheckpointConfig, help="checkpoints and resume")
     eval: EvalConfig = doc(factory=EvalConfig, help="periodic validation")
-    wandb: WandbConfig = doc(factory=WandbConfig, help="experiment tracking")
+    logging: LoggingConfig = doc(factory=LoggingConfig, help="metrics, console and wandb")
 
 
 # Settings a resumed run may change; every other key must match the checkpoint's run (config hash).
 RESUMABLE_CHANGES = (
-    "train.max_steps", "train.resume", "train.stop_after_steps", "train.log_every", "train.device",
+    "train.max_steps", "train.resume", "train.stop_after_steps", "train.device",
     "train.max_nonfinite", "train.record_keys", "train.peak_tflops", "data.num_workers", "data.shards", "model.pretrained", "model.image_encoder",
-    "checkpoint", "eval", "wandb",
+    "checkpoint", "eval", "logging",
 )

@@ -142,13 +142,23 @@ def any_true_each(flags: list[bool], device: torch.device) -> list[bool]:
 
 def mean_across_ranks(values: dict, device: torch.device) -> dict[str, float]:
     """Floats (or 0-d tensors) averaged over the ranks, as floats; a collective when distributed."""
+    return _reduce_floats(values, device, dist.ReduceOp.SUM, mean=True)
+
+
+def max_across_ranks(values: dict, device: torch.device) -> dict[str, float]:
+    """Floats (or 0-d tensors) maximised over the ranks, as floats; a collective when distributed."""
+    return _reduce_floats(values, device, dist.ReduceOp.MAX, mean=False)
+
+
+def _reduce_floats(values: dict, device: torch.device, op, *, mean: bool) -> dict[str, float]:
     values = {k: float(v) for k, v in values.items()}
     if not is_distributed() or not values:
         return values
     keys = sorted(values)
     t = torch.tensor([float(values[k]) for k in keys], device=device, dtype=torch.float64)
-    dist.all_reduce(t)
-    t /= dist.get_world_size()
+    dist.all_reduce(t, op=op)
+    if mean:
+        t /= dist.get_world_size()
     return dict(zip(keys, t.tolist()))
 
 

@@ -139,3 +139,20 @@ def supcon_loss(features: torch.Tensor, labels: torch.Tensor, *, temperature: fl
         return features.float().sum() * 0.0
     mean_log_prob_pos = torch.where(positives, log_prob, 0.0).sum(dim=1)[has_pos] / num_pos[has_pos]
     return -mean_log_prob_pos.mean()
+
+
+@torch.no_grad()
+def contrastive_top1(features: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """InfoNCE top-1 accuracy as (hits, anchors): an anchor counts when it has a positive in the batch (as in
+    `supcon_loss`), and hits when its most similar other sample (cosine) shares its label. Summed over
+    micro-batches and divided when logged, so a batch without positives adds nothing instead of a NaN."""
+    labels = torch.as_tensor(labels, device=features.device).reshape(-1)
+    n = features.shape[0]
+    with torch.autocast(device_type=features.device.type, enabled=False):
+        z = F.normalize(features.float(), dim=1)
+        sims = z @ z.T
+    self_mask = torch.eye(n, dtype=torch.bool, device=features.device)
+    nearest = sims.masked_fill(self_mask, float("-inf")).argmax(dim=1)
+    has_pos = ((labels[:, None] == labels[None, :]) & ~self_mask).any(dim=1)
+    hits = (labels[nearest] == labels) & has_pos
+    return hits.sum().float(), has_pos.sum().float()

@@ -23,6 +23,7 @@ and stop at the next step boundary (train/preemption.py).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -49,6 +50,7 @@ from train.frozen import FrozenModels, build_frozen, cast_frozen, freeze
 from train.metrics import MetricsLog
 from train.model import ConditionedVACE
 from train.preemption import PreemptionFlag
+from train.progress import Progress
 
 
 class TrainingError(RuntimeError):
@@ -215,6 +217,8 @@ class Trainer:
         # The global RNGs (anything else random) are reseeded per rank and checkpointed.
         torch.manual_seed(cfg.train.seed * 1_000_003 + self.rank)
         self._flops_per_sample: float | None = None  # from train/flops.py, at the first batch's shapes
+        self._tokens_per_sample: int | None = None  # latent tokens the DiT attends over, likewise
+        self._data_wait_s = 0.0  # host time blocked on the data stream since the last log
         self.peak_tflops = cfg.train.peak_tflops or (
             flop_model.peak_tflops_of(torch.cuda.get_device_name(self.device)) if self.device.type == "cuda" else None
         )
@@ -287,44 +291,43 @@ class Trainer:
     # ------------------------------------------------------------------ loop
     def run(self) -> TrainResult:
         cfg = self.cfg
-        log = MetricsLog(self.run_dir, cfg, enabled=self.rank == 0, resume_id=self.wandb_id)
+        progress = Progress(total=cfg.train.max_steps, initial=self.step, enabled=self.rank == 0 and cfg.logging.progress)
+        log = MetricsLog(self.run_dir, cfg, enabled=self.rank == 0, resume_id=self.wandb_id, echo=progress.write)
         self.wandb_id = self.wandb_id or log.run_id
+        n = sum(p.numel() for p in self.params)  # a DTensor's numel is its global size
         if self.rank == 0:
-            n = sum(p.numel() for p in self.params)  # a DTensor's numel is its global size
-            print(f"run directory: {self.run_dir}  trainable parameters: {n:,}  device: {self.device}  "
-                  f"processes: {self.world} ({self.parallelism})", flush=True)
+            progress.write(f"run directory: {self.run_dir}  trainable parameters: {n:,}  device: {self.device}  "
+                           f"processes: {self.world} ({self.parallelism})")
         batches = iter(self.stream)
         self.model.train()
         metrics: dict = {}
         start = self.step
         t_last, step_last = time.perf_counter(), self.step - 1
+        self._data_wait_s = 0.0
         stopped, checkpoint = False, None
         last_save = time.monotonic()
-        with PreemptionFlag() as flag:
+        with PreemptionFlag() as flag, contextlib.closing(progress):  # the bar ends before any error is shown
             while self.step < cfg.train.max_steps:
                 step_metrics = self.train_step(batches)
                 self.step += 1
                 step = self.step - 1
-                if step % cfg.train.log_every == 0 or self.step == cfg.train.max_steps:
+                if step % cfg.logging.every == 0 or self.step == cfg.train.max_steps:
                     now = time.perf_counter()
-                    metrics = dist_utils.mean_across_ranks({k: float(v) for k, v in step_metrics.items()}, self.device)
-                    step_time = (now - t_last) / (step - step_last)
-                    samples = cfg.data.batch_size * cfg.train.grad_accum  # per device
-                    tflops = (self._flops_per_sample or 0.0) * samples / step_time / 1e12
-                    if self.peak_tflops:
-                        metrics["mfu"] = tflops / self.peak_tflops
-                    metrics.update(
-                        tflops_per_device=tflops, samples_per_s=samples * self.world / step_time,
-                        gate_abs_mean=self.gate_abs_mean(), lr=self.sched.get_last_lr()[0], club_lr=self.club_sched.get_last_lr()[0],
-                        step_time_s=step_time, skipped_steps=self.num_skipped,
-                        epoch=self.stream.epoch, bad_samples=self.stream.stats.bad,
-                        bad_shards=self.stream.stats.bad_shards,
-                    )
+                    metrics = self._log_metrics(step_metrics, elapsed=now - t_last, steps=step - step_last)
                     t_last, step_last = now, step
                     log.log(step, metrics)
+                    progress.update(self.step, loss=metrics["loss"], samples_per_s=metrics["samples_per_s"])
+                else:
+                    progress.update(self.step)
                 if self.validator is not None and self.step % cfg.eval.every_steps == 0:
                     model = self.engine.module if self.engine is not None else self.model
-                    log.log(step, self.validator.run(model, self.frozen, self.club, self.device))
+                    e, t_val = cfg.eval, time.perf_counter()
+                    val = self.validator.run(model, self.frozen, self.club, self.device, videos=e.videos, plots=e.plots,
+                                             media_dir=self.run_dir / "media" / f"step-{step:08d}", fps=cfg.data.fps)
+                    log.log(step, val.metrics)
+                    log.log_media(step, {f"val/{k}": v for k, v in val.images.items()},
+                                  {f"val/{k}": v for k, v in val.videos.items()})
+                    t_last += time.perf_counter() - t_val  # validation time is not training throughput
                 # One all-reduce: a signal on any rank, and rank 0's clock for timed checkpoints.
                 minutes = cfg.checkpoint.every_minutes
                 time_due = self.rank == 0 and minutes > 0 and time.monotonic() - last_save >= minutes * 60
@@ -341,7 +344,7 @@ class Trainer:
                         reason = f"signal {flag.signal}" if preempted else "train.stop_after_steps"
                         (self.run_dir / "preempted.json").write_text(json.dumps(
                             dict(step=self.step, checkpoint=str(checkpoint), reason=reason)))
-                        print(f"stopped at step {self.step} ({reason}); checkpoint: {checkpoint}", flush=True)
+                        progress.write(f"stopped at step {self.step} ({reason}); checkpoint: {checkpoint}")
                     break
         ckpt.finish(self._pending_save)
         self._pending_save = None
@@ -354,6 +357,42 @@ class Trainer:
         return TrainResult(run_dir=self.run_dir, export_dir=export_dir, num_steps=self.step, metrics=metrics,
                            stopped_early=stopped, checkpoint=checkpoint)
 
+    def _log_metrics(self, step_metrics: dict, *, elapsed: float, steps: int) -> dict[str, float]:
+        """The logged scalars of the step just done, plus throughput over the `steps` since the last log
+        (collectives: every rank calls this on the same steps)."""
+        cfg = self.cfg
+        step_metrics = dict(step_metrics)
+        # Top-1 counts come from the globally gathered embeddings: the same on every rank, not averaged.
+        top1 = {k: float(step_metrics.pop(k)) for k in [k for k in step_metrics if k.startswith("top1_")]}
+        step_metrics["data_wait_fraction"] = self._data_wait_s / max(elapsed, 1e-9)
+        self._data_wait_s = 0.0
+        metrics = dist_utils.mean_across_ranks(step_metrics, self.device)
+        metrics.update(dist_utils.max_across_ranks(dict(peak_memory_gib=peak_memory_gib(self.device)), self.device))
+        for space in ("task", "emb"):
+            if top1[f"top1_{space}_anchors"] > 0:
+                metrics[f"infonce_top1_{space}"] = top1[f"top1_{space}_hits"] / top1[f"top1_{space}_anchors"]
+        # The estimator's mean log q(z_emb | z_task) of the true pairs, in nats (its loss drops the constant).
+        metrics["club_log_likelihood"] = -metrics["club_learning_loss"] - cfg.model.embed_dim / 2 * math.log(2 * math.pi)
+        step_time = elapsed / steps
+        samples = cfg.data.batch_size * cfg.train.grad_accum  # per device
+        tflops = (self._flops_per_sample or 0.0) * samples / step_time / 1e12
+        if self.peak_tflops:
+            metrics["mfu"] = tflops / self.peak_tflops
+        metrics.update(
+            tflops_per_device=tflops, samples_per_s=samples * self.world / step_time,
+            latent_tokens_per_s=(self._tokens_per_sample or 0) * samples * self.world / step_time,
+            gate_abs_mean=self.gate_abs_mean(), lr=self.sched.get_last_lr()[0], club_lr=self.club_sched.get_last_lr()[0],
+            step_time_s=step_time, skipped_steps=self.num_skipped, epoch=self.stream.epoch,
+            bad_samples=self.stream.stats.bad, bad_shards=self.stream.stats.bad_shards,
+        )
+        return metrics
+
+    def _next_batch(self, batches) -> dict:
+        t = time.perf_counter()
+        batch = next(batches)
+        self._data_wait_s += time.perf_counter() - t
+        return batch
+
     def train_step(self, batches) -> dict:
         """One optimizer step of both optimizers over grad_accum micro-batches; returns float metrics."""
         cfg, lc = self.cfg, self.cfg.loss
@@ -365,7 +404,7 @@ class Trainer:
         self.club_opt.zero_grad(set_to_none=True)
         totals: dict[str, torch.Tensor] = {}
         for micro in range(accum):
-            batch = next(batches)
+            batch = self._next_batch(batches)
             self._record_keys(batch, micro)
             parts = self.micro_step(batch, apply_dis=apply_dis, scale=1.0 / accum, micro=micro)
             for k, v in parts.items():  # kept on the device: no host sync until the step's one check
@@ -375,7 +414,8 @@ class Trainer:
         grad_norm = torch.nn.utils.clip_grad_norm_(self.params, clip)
         grad_norm = grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm
         # The step's one host sync: were the losses and the gradient norm finite on every rank?
-        finite = torch.stack([torch.isfinite(v).all() for v in totals.values()] + [torch.isfinite(grad_norm)]).all()
+        losses_only = [v for k, v in totals.items() if not k.startswith("top1_")]
+        finite = torch.stack([torch.isfinite(v).all() for v in losses_only] + [torch.isfinite(grad_norm)]).all()
         applied = dist_utils.all_true(bool(finite), self.device)
         if applied:
             self.opt.step()
@@ -404,11 +444,12 @@ class Trainer:
     def _deepspeed_step(self, batches, apply_dis: bool) -> dict:
         """The DeepSpeed engine's step: it reduces, clips and applies the gradients itself, so a
         non-finite loss (checked on every rank first) skips the backward and the step altogether."""
-        batch = next(batches)
+        batch = self._next_batch(batches)
         self._record_keys(batch, 0)
         self.club_opt.zero_grad(set_to_none=True)
         parts, loss = self.forward_losses(batch, apply_dis=apply_dis, micro=0)
-        applied = dist_utils.all_true(all(bool(torch.isfinite(v)) for v in parts.values()), self.device)
+        applied = dist_utils.all_true(all(bool(torch.isfinite(v)) for k, v in parts.items() if not k.startswith("top1_")),
+                                      self.device)
         grad_norm = float("nan")
         if applied:
             self.engine.backward(loss)
@@ -442,6 +483,10 @@ class Trainer:
         )
         return flop_model.step_flops(dims).model
 
+    def _patch_size(self) -> tuple[int, int, int]:
+        model = self.engine.module if self.engine is not None else self.model
+        return tuple(model.backbone.config.patch_size)
+
     def noise_and_sigmas(self, latents: torch.Tensor, micro: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-sample noise and sigma from (seed, step, the sample's index in the step's global batch), the
         index counting micro-batch by micro-batch, rank by rank: one process with batch 4, or 2 micro-batches
@@ -471,6 +516,8 @@ class Trainer:
         latents = inputs.pop("latents")
         if self._flops_per_sample is None:
             self._flops_per_sample = self._count_flops(latents, inputs)
+            pf, ph, pw = self._patch_size()
+            self._tokens_per_sample = latents.shape[2] // pf * (latents.shape[3] // ph) * (latents.shape[4] // pw)
         noise, sigmas = self.noise_and_sigmas(latents, micro)
         # A bf16 backbone runs under autocast: float32 trainable weights are cast per op; their gradients
         # and optimizer state stay float32.
@@ -497,7 +544,19 @@ class Trainer:
         parts = dict(loss=loss.detach(), loss_fm=fm.detach(), loss_task_contrast=task_c.detach(),
                      loss_emb_contrast=emb_c.detach(), loss_disentangle=dis.detach(),
                      club_learning_loss=club_loss.detach())
+        for space, z, labels in (("task", z_task, task_labels), ("emb", z_emb, emb_labels)):
+            # Summed over micro-batches like the losses (then / accum): the ratio is unchanged.
+            parts[f"top1_{space}_hits"], parts[f"top1_{space}_anchors"] = losses.contrastive_top1(z.detach(), labels)
         return parts, loss
+
+
+def peak_memory_gib(device: torch.device) -> float:
+    """Peak memory of this process: allocated CUDA memory on a GPU, the peak resident set size on a CPU."""
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**30
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
 
 
 def train(cfg: Config) -> TrainResult:
