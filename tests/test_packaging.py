@@ -67,3 +67,22 @@ def test_dockerfile_copies_what_exists_and_runs_the_entry_point():
         assert (ROOT / path).is_file(), path
     ignored = (ROOT / ".dockerignore").read_text().split()
     assert ".venv" in ignored and "runs" in ignored
+
+
+def test_dockerfile_installs_every_package_and_a_torch_within_range():
+    text = (ROOT / "Dockerfile").read_text()
+    copied = {src for line in text.splitlines() if line.startswith("COPY ") for src in shlex.split(line)[1:-1]}
+    packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    for pattern in packages:
+        assert pattern.rstrip("*") in copied, f"pyproject packages {pattern}, but the Dockerfile does not copy it"
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert {"pyproject.toml", "constraints.txt", project["readme"]} <= copied  # what `pip install .` reads
+    assert {"configs", "launch"} <= copied  # what the entry point and the SLURM scripts read
+    # The base image's PyTorch (a build argument) must satisfy pyproject's range.
+    version = re.search(r"^ARG PYTORCH_VERSION=([\d.]+)$", text, re.M).group(1)
+    torch_spec = next(s for s in project["dependencies"] if _requirement_name(s) == "torch")
+    for op, bound in re.findall(r"(>=|<=|<|>|==)\s*([\d.]+)", torch_spec):
+        v, b = tuple(map(int, version.split("."))), tuple(map(int, bound.split(".")))
+        assert {"<": v < b, "<=": v <= b, ">": v > b, ">=": v >= b, "==": v == b}[op], (version, torch_spec)
+    assert "${PYTORCH_VERSION}-cuda${CUDA_VERSION}" in text
+    assert re.search(r'^ENTRYPOINT \["accelerate", "launch"\]', text, re.M) and '"train/main.py"' in text
