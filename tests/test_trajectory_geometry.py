@@ -110,6 +110,15 @@ def test_trimmed_icp_converges_under_outliers_where_plain_icp_does_not():
     assert plain.rms_m > 3 * trimmed.rms_m
 
 
+def test_point_to_plane_option_recovers_an_unoccluded_motion():
+    seq = render(num_frames=2, noise_m=0.001, occluder=False)
+    source, target = clouds_of(seq)
+    result = icp(source, target, options=IcpOptions(point_to_plane=True))
+    wrong = result.transform @ np.linalg.inv(motion_between(seq, 0, 1))
+    assert result.converged and np.degrees(rotation_angle(wrong[:3, :3])) < 0.5
+    assert np.linalg.norm(apply(wrong, seq.positions[:1])[0] - seq.positions[0]) < 0.001
+
+
 def test_frames_without_enough_points_hold_the_pose_and_are_flagged():
     seq = render(num_frames=5, noise_m=0.0, occluder=False)
     clouds = clouds_of(seq)

@@ -108,6 +108,9 @@ def test_cli_end_to_end_split_resume_and_merge(models, shards, tmp_path, capsys)
     err = capsys.readouterr().err
     assert "0 clips processed" in err and "3 already finished" in err
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert main(args + ["--retry-failed"]) == 0  # only the failed clips run again
+    err = capsys.readouterr().err
+    assert f"{counts['failed']} clips processed" in err and f"{counts['kept']} already finished" in err
 
 
 def test_no_detection_is_reported_and_left_out(models, shards, tmp_path, capsys):

@@ -73,6 +73,11 @@ def rotation_angle(rotation: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0)))
 
 
+def _distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Rotation angle plus translation distance between two rigid transforms."""
+    return rotation_angle(a[:3, :3].T @ b[:3, :3]) + float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+
+
 def normals(points: np.ndarray, *, k: int = 16) -> np.ndarray:
     """Unit normals [N, 3] by PCA of each point's k nearest neighbours (sign arbitrary)."""
     _, index = cKDTree(points).query(points, k=min(k, len(points)))
@@ -121,12 +126,14 @@ def icp(source: np.ndarray, target: np.ndarray | Target, *, init: np.ndarray | N
 
     Each iteration matches every moved source point [N, 3] to its nearest target point, keeps the closest pairs (`trimmed`) and solves for the rigid update. It stops when an
     update moves no point of a 1 m sphere by more than `tolerance` metres (rotation angle +
-    translation), or after max_iterations (then `converged` is False).
+    translation) or the estimate comes back to one of the last eight (the kept set alternating
+    between a few choices), or after max_iterations (then `converged` is False).
     """
     index = target if isinstance(target, Target) else Target(target, options)
     goal = index.points
     transform = np.eye(4) if init is None else np.array(init, dtype=np.float64)
     converged, iterations, rms = False, 0, float("inf")
+    history: list[np.ndarray] = []  # the last few estimates, to notice a cycle
     for iterations in range(1, options.max_iterations + 1):
         moved = apply(transform, source)
         distance, match = index.tree.query(moved)
@@ -140,9 +147,11 @@ def icp(source: np.ndarray, target: np.ndarray | Target, *, init: np.ndarray | N
             update = kabsch(p, q)
             rms = float(np.sqrt(np.mean(np.sum((apply(update, p) - q) ** 2, 1))))
         transform = update @ transform
-        if rotation_angle(update[:3, :3]) + np.linalg.norm(update[:3, 3]) < options.tolerance:
-            converged = True
+        if rotation_angle(update[:3, :3]) + np.linalg.norm(update[:3, 3]) < options.tolerance or any(
+                _distance(transform, seen) < options.tolerance for seen in history):
+            converged = True  # a fixed point, or a cycle: trimming can alternate between a few kept sets
             break
+        history = [*history[-7:], transform]
     distance, _ = index.tree.query(apply(transform, source))
     return IcpResult(transform=transform, rms_m=rms, inlier_fraction=float(np.mean(distance < options.inlier_distance_m)),
                      iterations=iterations, converged=converged)
