@@ -1,7 +1,8 @@
 """Training-step benchmark: step time, throughput, achieved TFLOP/s, MFU, peak memory, attention backend.
 
     python -m bench.train [--preset tiny|wan2.1-vace-1.3b] [--frames 17 --height 64 --width 64]
-                          [--batch 1,2] [--steps 5] [--warmup 2] [--compile] [--checkpointing] [--dtype bf16]
+                          [--batch 1,2] [--steps 5] [--warmup 2] [--compile] [--checkpointing none|full|selective]
+                          [--dtype bf16]
 
 Builds the conditioned model at the preset with random weights (no downloads; the frozen backbone and
 the trainable parts exactly as training has them), feeds it random inputs of the shapes the frozen
@@ -45,7 +46,7 @@ class _AttentionOps(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-def build(preset: str, device: torch.device, dtype: torch.dtype, checkpointing: bool) -> tuple[ConditionedVACE, CLUBEstimator]:
+def build(preset: str, device: torch.device, dtype: torch.dtype, checkpointing: str) -> tuple[ConditionedVACE, CLUBEstimator]:
     config = presets.TINY_TRANSFORMER if preset == "tiny" else presets.WAN_VACE_1_3B
     from diffusers import WanVACETransformer3DModel
 
@@ -54,7 +55,7 @@ def build(preset: str, device: torch.device, dtype: torch.dtype, checkpointing: 
         backbone = WanVACETransformer3DModel(**config)
         model = ConditionedVACE(backbone, text_dim=TEXT[preset][1], image_dim=IMAGE[preset][1])
     cast_frozen(model.backbone, dtype)
-    model.gradient_checkpointing = checkpointing
+    model.activation_checkpointing = checkpointing
     with torch.device(device):
         club = CLUBEstimator(x_dim=64, y_dim=64)
     return model.train(), club
@@ -126,8 +127,9 @@ def main(argv=None) -> None:
     parser.add_argument("--batch", default="1,2", help="comma-separated batch sizes")
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--compile", action="store_true", help="torch.compile each DiT and adapter block")
-    parser.add_argument("--checkpointing", action="store_true", help="activation checkpointing per block")
+    parser.add_argument("--compile", action="store_true", help="torch.compile per block (model.compile)")
+    parser.add_argument("--checkpointing", default="none", choices=["none", "full", "selective"],
+                        help="activation checkpointing per block (model.activation_checkpointing)")
     parser.add_argument("--dtype", default=None, choices=["bf16", "fp32"], help="backbone dtype (default: bf16 on CUDA)")
     parser.add_argument("--peak-tflops", type=float, default=None, help="peak for MFU (default: from the device name)")
     parser.add_argument("--no-data", action="store_true", help="skip the data-stream line")
@@ -140,8 +142,7 @@ def main(argv=None) -> None:
     peak = args.peak_tflops or (flop_model.peak_tflops_of(name) if device.type == "cuda" else None)
     model, club = build(args.preset, device, dtype, args.checkpointing)
     if args.compile:
-        for block in list(model.backbone.blocks) + list(model.vace_blocks):
-            block.compile()
+        model.compile_blocks()  # what model.compile=true does in training
     params = [p for _, p in model.trainable_named_parameters()]
     opt = torch.optim.AdamW(params, lr=1e-5, fused=device.type == "cuda")
     club_opt = torch.optim.AdamW(club.parameters(), lr=1e-4)

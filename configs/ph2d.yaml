@@ -19,7 +19,7 @@ model:
   vace_scale: 1.0
   max_text_len: 512
   backbone_dtype: bfloat16
-  gradient_checkpointing: true
+  activation_checkpointing: full
 data:
   shards: null  # required: PH2D shards written by the ingest
   batch_size: 5  # per GPU; 8 GPUs -> global batch 40

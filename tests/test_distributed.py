@@ -239,7 +239,7 @@ def test_fsdp_and_single_process_agree_on_the_first_steps(tiny_shards, tmp_path)
     it = iter(stream)
     torch.save([next(it) for _ in range(3)], tmp_path / "batches.pt")
     # The two-process side also recomputes every block in backward (activation checkpointing under FSDP2).
-    args = _args(tiny_shards, tmp_path / "run", "data.batch_size=2", "model.gradient_checkpointing=true")
+    args = _args(tiny_shards, tmp_path / "run", "data.batch_size=2", "model.activation_checkpointing=full")
     torchrun = str(Path(sys.executable).with_name("torchrun"))
     _checked([torchrun, "--standalone", "--nproc_per_node", "2", str(_script(tmp_path)), json.dumps(args), str(tmp_path)])
     single = _args(tiny_shards, tmp_path / "run1", "data.batch_size=4", "train.device=cpu")

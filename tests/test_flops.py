@@ -46,7 +46,7 @@ def tiny():
 def test_analytical_count_matches_flop_counter(tiny, frames, size, checkpointing):
     backbone, _ = tiny
     model = ConditionedVACE(copy.deepcopy(backbone), text_dim=32, image_dim=32, embed_dim=64, num_cond_tokens=4)
-    model.gradient_checkpointing = checkpointing
+    model.activation_checkpointing = "full" if checkpointing else "none"
     g = torch.Generator().manual_seed(0)
     inputs = dict(
         latents=torch.randn(1, 16, frames, size, size, generator=g),

@@ -183,21 +183,65 @@ def test_one_step_frozen_bit_identical_trainable_finite_grads(tiny_shards, tmp_p
     assert any(not torch.equal(v, before_club[k]) for k, v in _snapshot(club).items())
 
 
-def test_gradient_checkpointing_gives_same_gradients(tiny):
+@pytest.mark.parametrize("policy", ["full", "selective"])
+def test_activation_checkpointing_gives_same_gradients(tiny, policy):
     plain, frozen = tiny
     x = _model_inputs(plain, batch=1)
     grads = []
-    for ckpt in (False, True):
+    for ckpt in ("none", policy):
         model = _conditioned(copy.deepcopy(plain), frozen)
         for attn in model.cond_attn:
             attn.gate.data.fill_(0.1)
-        model.gradient_checkpointing = ckpt
+        model.activation_checkpointing = ckpt
         tokens = torch.randn(1, 8, 32, generator=torch.Generator().manual_seed(5))
         model.denoise(**x, cond_tokens=tokens).square().mean().backward()
         grads.append({n: p.grad.clone() for n, p in model.trainable_named_parameters() if p.grad is not None})
     assert grads[0].keys() == grads[1].keys() and grads[0]
     for n in grads[0]:
         torch.testing.assert_close(grads[0][n], grads[1][n], rtol=1e-5, atol=1e-7)
+
+
+def test_selective_checkpointing_keeps_matmuls_and_recomputes_the_rest(tiny, monkeypatch):
+    from train import model as model_module
+
+    decisions = []
+    policy = model_module._selective_policy
+
+    def recording(ctx, op, *args, **kwargs):
+        decision = policy(ctx, op, *args, **kwargs)
+        decisions.append((op, decision.name))
+        return decision
+
+    monkeypatch.setattr(model_module, "_selective_policy", recording)
+    plain, frozen = tiny
+    model = _conditioned(copy.deepcopy(plain), frozen)
+    model.activation_checkpointing = "selective"
+    x = _model_inputs(plain, batch=1)
+    model.denoise(**x, cond_tokens=torch.zeros(1, 8, 32)).square().mean().backward()
+    saved = {str(op) for op, d in decisions if d == "MUST_SAVE"}
+    recomputed = {str(op) for op, d in decisions if d == "PREFER_RECOMPUTE"}
+    assert any("mm" in op for op in saved) and any("scaled_dot_product" in op for op in saved), saved
+    assert recomputed and not any("mm" in op.split(".")[-2] for op in recomputed if "." in op), recomputed
+
+
+@pytest.mark.slow
+def test_compiled_blocks_match_eager(tiny):
+    plain, frozen = tiny
+    x = _model_inputs(plain, batch=1)
+    results = []
+    for compiled in (False, True):
+        model = _conditioned(copy.deepcopy(plain), frozen)
+        for attn in model.cond_attn:
+            attn.gate.data.fill_(0.1)
+        if compiled:
+            model.compile_blocks()
+        tokens = torch.randn(1, 8, 32, generator=torch.Generator().manual_seed(5))
+        out = model.denoise(**x, cond_tokens=tokens)
+        out.square().mean().backward()
+        results.append((out.detach(), {n: p.grad.clone() for n, p in model.trainable_named_parameters() if p.grad is not None}))
+    torch.testing.assert_close(results[1][0], results[0][0], rtol=1e-4, atol=1e-5)
+    for n, g in results[0][1].items():
+        torch.testing.assert_close(results[1][1][n], g, rtol=1e-3, atol=1e-6)
 
 
 def test_real_loading_path_adapter_equals_saved_vace_blocks(tmp_path):

@@ -27,7 +27,10 @@ class ModelConfig:
     vace_scale: float = doc(1.0, "scale of the adapter hints added to the DiT blocks (paper: 1.0)")
     max_text_len: int | None = doc(None, "UMT5 prompt length; none = 512 (real) or 16 (tiny)")
     backbone_dtype: Literal["float32", "bfloat16"] = doc("float32", "dtype of the frozen backbone and encoders")
-    gradient_checkpointing: bool = doc(False, "recompute each block in backward (activation checkpointing)")
+    activation_checkpointing: Literal["none", "full", "selective"] = doc(
+        "none", "per block: full = recompute the whole block in backward; selective = keep the matmul and "
+        "attention outputs, recompute the rest (norms, modulation, activations)")
+    compile: bool = doc(False, "torch.compile each DiT block and each adapter block's attention and MLP")
 
     def __post_init__(self):
         if self.preset not in PRESETS:

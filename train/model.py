@@ -17,6 +17,7 @@ The frozen backbone lives under `backbone.*` and is never part of an export.
 from __future__ import annotations
 
 import copy
+import functools
 import types
 from dataclasses import dataclass
 
@@ -142,7 +143,7 @@ class ConditionedVACE(nn.Module):
         dim = backbone.config.num_attention_heads * backbone.config.attention_head_dim
         self.vace_layers = list(backbone.config.vace_layers)
         self.vace_scale = vace_scale
-        self.gradient_checkpointing = False
+        self.activation_checkpointing = "none"  # "none", "full" or "selective" (see `_run`)
 
         # Copy the VACE branch out of the backbone, then drop it there: the adapter replaces it.
         self.vace_patch_embedding = copy.deepcopy(backbone.vace_patch_embedding).float()
@@ -175,9 +176,23 @@ class ConditionedVACE(nn.Module):
         return z_task, self.embodiment_encoder(image_features.float())
 
     def _run(self, fn, *args):
-        if self.gradient_checkpointing and torch.is_grad_enabled():
+        policy = self.activation_checkpointing
+        if policy == "none" or not torch.is_grad_enabled():
+            return fn(*args)
+        if policy == "full":
             return checkpoint(fn, *args, use_reentrant=False)
-        return fn(*args)
+        if policy == "selective":
+            return checkpoint(fn, *args, use_reentrant=False, context_fn=_selective_contexts)
+        raise ValueError(f"activation_checkpointing: {policy!r} is not none, full or selective")
+
+    def compile_blocks(self, **options) -> None:
+        """torch.compile in place: each frozen DiT block whole, and the attention and MLP modules of each adapter
+        block (the adapter block itself is an FSDP2 unit whose hooks stay outside the compiled code)."""
+        for block in self.backbone.blocks:
+            block.compile(**options)
+        for block, cond_attn in zip(self.vace_blocks, self.cond_attn):
+            for module in (block.attn1, block.attn2, block.ffn, cond_attn):
+                module.compile(**options)
 
     def denoise(
         self,
@@ -257,6 +272,29 @@ class ConditionedVACE(nn.Module):
             vace_scale=vace_scale,
         )
         return ModelOutput(pred=pred, z_task=z_task, z_emb=z_emb)
+
+
+@functools.cache
+def _saved_ops() -> frozenset:
+    """The ops whose outputs selective checkpointing keeps: the matmuls and fused attention kernels (the
+    FLOPs); everything else in a block is cheap to recompute and expensive to keep."""
+    aten = torch.ops.aten
+    names = ["mm", "addmm", "bmm", "baddbmm", "_scaled_dot_product_flash_attention",
+             "_scaled_dot_product_efficient_attention", "_scaled_dot_product_cudnn_attention",
+             "_scaled_dot_product_flash_attention_for_cpu", "_flash_attention_forward", "_efficient_attention_forward"]
+    return frozenset(getattr(aten, n).default for n in names if hasattr(aten, n))
+
+
+def _selective_policy(ctx, op, *args, **kwargs):
+    from torch.utils.checkpoint import CheckpointPolicy
+
+    return CheckpointPolicy.MUST_SAVE if op in _saved_ops() else CheckpointPolicy.PREFER_RECOMPUTE
+
+
+def _selective_contexts():
+    from torch.utils.checkpoint import create_selective_checkpoint_contexts
+
+    return create_selective_checkpoint_contexts(_selective_policy)
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -101,7 +101,9 @@ def build_models(cfg: Config, device: torch.device, *, encoders: bool = True) ->
         num_cond_tokens=m.num_cond_tokens,
         vace_scale=m.vace_scale,
     )
-    model.gradient_checkpointing = m.gradient_checkpointing
+    model.activation_checkpointing = m.activation_checkpointing
+    if m.compile:
+        model.compile_blocks()
     dtype = getattr(torch, m.backbone_dtype)
     cast_frozen(model.backbone, dtype)  # the trainable parts stay float32 (master weights)
     for module in frozen.modules().values():
