@@ -87,14 +87,13 @@ def encode_sample(
         raise ValueError(f"key {key!r}: video must be uint8, got {video.dtype}")
     if video.shape[1] % 2 or video.shape[2] % 2:
         raise ValueError(f"key {key!r}: mp4 needs even frame sizes, got {video.shape[1:3]}")
-    mask_frames = np.repeat((np.asarray(mask) > 0.5).astype(np.uint8)[..., None] * 255, 3, axis=-1)
     fps = float(meta["fps"])
     return {
         KEY: key,
         VIDEO: _encode_mp4(video, fps=fps),
-        MASK: _encode_mp4(mask_frames, fps=fps),
-        MOTION: _encode_npy(motion),
-        OBJECTS: _encode_npy(objects),
+        MASK: encode_mask(mask, fps=fps),
+        MOTION: encode_array(motion),
+        OBJECTS: encode_array(objects),
         EMBODIMENT: _encode_png(embodiment_image),
         META: json.dumps(meta, sort_keys=True).encode("utf-8"),
     }
@@ -298,6 +297,17 @@ def _decode_mp4(data: bytes, *, grey: bool = False) -> np.ndarray | None:
     for i, frame in enumerate(frames):
         cv2.cvtColor(frame, cv2.COLOR_BGR2RGB, dst=out[i])
     return out
+
+
+def encode_mask(mask: np.ndarray, *, fps: float) -> bytes:
+    """A bool/0-1 [F, H, W] mask as the mask.mp4 member (0/255 grey frames; decode re-binarises at 0.5)."""
+    frames = np.repeat((np.asarray(mask) > 0.5).astype(np.uint8)[..., None] * 255, 3, axis=-1)
+    return _encode_mp4(frames, fps=fps)
+
+
+def encode_array(array: np.ndarray) -> bytes:
+    """An array as an .npy member (motion.npy, objects.npy)."""
+    return _encode_npy(array)
 
 
 def _encode_npy(array: np.ndarray) -> bytes:

@@ -30,7 +30,7 @@ import torch
 import webdataset as wds
 
 from data.ingest import TAR_MTIME
-from data.schema import KEY, MASK, META, OBJECTS, SampleError, _encode_mp4, _encode_npy, decode_sample
+from data.schema import KEY, MASK, META, OBJECTS, SampleError, decode_sample, encode_array, encode_mask
 from data.tarindex import index_shard, is_local, iter_raw_samples, read_sample
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.pipeline import ClipResult, load_models, process_clip
@@ -203,10 +203,9 @@ def merge(cfg: TrajectoryConfig, shards: list[str], out: Path, *, log=None) -> d
                     continue
                 objects, mask = load_arrays(out, key)
                 sample = {k: v for k, v in raw.items() if not k.startswith("__") or k == KEY}
-                sample[OBJECTS] = _encode_npy(objects)
+                sample[OBJECTS] = encode_array(objects)
                 meta = json.loads(bytes(raw[META]).decode("utf-8"))
-                sample[MASK] = _encode_mp4(np.repeat(mask.astype(np.uint8)[..., None] * 255, 3, axis=-1),
-                                           fps=float(meta["fps"]))
+                sample[MASK] = encode_mask(mask, fps=float(meta["fps"]))
                 sample[META] = _merged_meta(raw[META], record)
                 writer.write(sample)
                 kept_here += 1
