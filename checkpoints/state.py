@@ -17,11 +17,13 @@ one whose config hash differs from the run's is refused.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
 import re
 import shutil
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,6 +54,13 @@ class Found:
     path: Path
     step: int
 
+
+@contextlib.contextmanager
+def _single_process_quiet():
+    """DCP warns on every save and load without a process group, which one process is meant to do (no_dist)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="torch.distributed is disabled, unavailable or uninitialized")
+        yield
 
 def root(run_dir: str | Path) -> Path:
     return Path(run_dir) / "checkpoints"
@@ -193,7 +202,8 @@ def save(run_dir: str | Path, step: int, *, model, opt, club, club_opt, meta: di
     if async_group is not None and dist_utils.is_distributed():
         future = dcp.async_save(state, checkpoint_id=str(tmp / "dcp"), process_group=async_group)
         return _Pending(future, tmp, final, meta, keep, run_dir)
-    dcp.save(state, checkpoint_id=str(tmp / "dcp"), no_dist=not dist_utils.is_distributed())
+    with _single_process_quiet():
+        dcp.save(state, checkpoint_id=str(tmp / "dcp"), no_dist=not dist_utils.is_distributed())
     _complete(tmp, final, meta, keep, run_dir)
     return final
 
@@ -249,7 +259,8 @@ def load(path: Path, *, model, opt, club, club_opt, engine=None) -> dict:
         raise CheckpointError(f"checkpoint {path}: a DeepSpeed ZeRO checkpoint of {meta['world_size']} ranks cannot "
                               f"resume on {dist_utils.world_size()} (FSDP2 checkpoints can)")
     state = tensor_state(model, opt, club, club_opt, engine)
-    dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=not dist_utils.is_distributed())
+    with _single_process_quiet():
+        dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=not dist_utils.is_distributed())
     if engine is None:
         _set_trainable(model, state["model"], path)
         set_optimizer_state_dict(model, opt, state["optim"], options=_options())
@@ -278,5 +289,6 @@ def load_trainable_weights(path: Path, model) -> None:
         _set_trainable(model, {k: v.float() for k, v in module.items() if not k.startswith("backbone.")}, path)
         return
     state = {"model": get_model_state_dict(model, options=_options())}
-    dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=True)
+    with _single_process_quiet():
+        dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=True)
     _set_trainable(model, state["model"], path)
