@@ -10,7 +10,10 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader ||
 git rev-parse --short HEAD 2>/dev/null || true
 date -u
 REAL="--preset wan2.1-vace-1.3b --steps 3 --warmup 2"
-timeout 150 $PY -m bench.train $REAL --checkpointing full --frames 81 --height 480 --width 832 --batch 1,2 --no-data
-timeout 100 $PY -m bench.train $REAL --checkpointing selective --frames 81 --height 480 --width 832 --batch 1 --no-data
-timeout 160 $PY -m bench.train $REAL --checkpointing full --frames 81 --height 480 --width 832 --batch 1 --compile --no-data
-timeout 60 $PY -m bench.train $REAL --checkpointing full --frames 33 --height 480 --width 832 --batch 1,2
+timeout 130 $PY -m bench.train $REAL --checkpointing full --frames 81 --height 480 --width 832 --batch 1,2 --no-data
+timeout 80 $PY -m bench.train $REAL --checkpointing selective --frames 81 --height 480 --width 832 --batch 1 --no-data
+timeout 150 $PY -m bench.train $REAL --checkpointing full --frames 81 --height 480 --width 832 --batch 1 --compile --no-data
+if $PY -c "import flash_attn_interface" 2>/dev/null; then  # FlashAttention 3, when the image has it
+    timeout 60 $PY -m bench.train $REAL --checkpointing full --attention-backend _flash_3 --frames 81 --height 480 --width 832 --batch 1 --no-data
+fi
+timeout 40 $PY -m bench.train $REAL --checkpointing full --frames 33 --height 480 --width 832 --batch 1,2

@@ -130,6 +130,8 @@ def main(argv=None) -> None:
     parser.add_argument("--compile", action="store_true", help="torch.compile per block (model.compile)")
     parser.add_argument("--checkpointing", default="none", choices=["none", "full", "selective"],
                         help="activation checkpointing per block (model.activation_checkpointing)")
+    parser.add_argument("--attention-backend", default=None,
+                        help="diffusers attention backend (model.attention_backend), e.g. _flash_3; default: SDPA")
     parser.add_argument("--dtype", default=None, choices=["bf16", "fp32"], help="backbone dtype (default: bf16 on CUDA)")
     parser.add_argument("--peak-tflops", type=float, default=None, help="peak for MFU (default: from the device name)")
     parser.add_argument("--no-data", action="store_true", help="skip the data-stream line")
@@ -141,6 +143,8 @@ def main(argv=None) -> None:
     name = torch.cuda.get_device_name() if device.type == "cuda" else f"CPU ({os.cpu_count()} cores)"
     peak = args.peak_tflops or (flop_model.peak_tflops_of(name) if device.type == "cuda" else None)
     model, club = build(args.preset, device, dtype, args.checkpointing)
+    if args.attention_backend:
+        model.set_attention_backend(args.attention_backend)
     if args.compile:
         model.compile_blocks()  # what model.compile=true does in training
     params = [p for _, p in model.trainable_named_parameters()]
@@ -148,7 +152,8 @@ def main(argv=None) -> None:
     club_opt = torch.optim.AdamW(club.parameters(), lr=1e-4)
     shape = f"{args.frames}x{args.height}x{args.width}"
     print(f"device: {name}  torch {torch.__version__}  preset {args.preset}  backbone {dtype}  "
-          f"compile {args.compile}  checkpointing {args.checkpointing}  peak {peak or '-'} TFLOP/s")
+          f"compile {args.compile}  checkpointing {args.checkpointing}  attention backend "
+          f"{args.attention_backend or 'sdpa'}  peak {peak or '-'} TFLOP/s")
     header = (f"{'shape':<12} {'batch':>5} {'tokens':>7} {'step s (med)':>12} {'samples/s':>9} "
               f"{'TFLOP/s':>8} {'MFU':>6} {'peak GiB':>8}  attention")
     print(header)

@@ -54,7 +54,7 @@ def frozen_settings(cfg: Config) -> dict:
     return dict(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder, seed=m.seed,
                 max_text_len=m.max_text_len, dtype=m.backbone_dtype,
                 hash=config_hash(m, exclude=("embed_dim", "encoder_heads", "num_cond_tokens", "vace_scale",
-                                             "activation_checkpointing", "compile")))
+                                             "activation_checkpointing", "compile", "attention_backend")))
 
 
 def load_frozen(cfg: Config, device: torch.device) -> FrozenModels:

@@ -315,3 +315,24 @@ def test_real_preset_parameter_counts_on_meta():
     )
     assert trainable == pytest.approx(0.878e9, rel=0.01)
     assert count_parameters(model.backbone) == total - vace
+
+
+def test_attention_backend_applies_to_every_attention_and_keeps_the_output(tiny):
+    plain, frozen = tiny
+    x = _model_inputs(plain, batch=1)
+    tokens = torch.randn(1, 8, 32, generator=torch.Generator().manual_seed(5))
+    outputs = []
+    for backend in (None, "_native_math"):
+        model = _conditioned(copy.deepcopy(plain), frozen)
+        for attn in model.cond_attn:
+            attn.gate.data.fill_(0.1)
+        if backend:
+            model.set_attention_backend(backend)
+            backends = {str(m.processor._attention_backend) for m in model.modules()
+                        if hasattr(getattr(m, "processor", None), "_attention_backend")}
+            assert backends == {"AttentionBackendName._NATIVE_MATH"}
+        with torch.no_grad():
+            outputs.append(model.denoise(**x, cond_tokens=tokens))
+    torch.testing.assert_close(outputs[1], outputs[0], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="attention backend 'nonesuch'"):
+        model.set_attention_backend("nonesuch")

@@ -31,6 +31,9 @@ class ModelConfig:
         "none", "per block: full = recompute the whole block in backward; selective = keep the matmul and "
         "attention outputs, recompute the rest (norms, modulation, activations)")
     compile: bool = doc(False, "torch.compile each DiT block and each adapter block's attention and MLP")
+    attention_backend: str | None = doc(
+        None, "diffusers attention backend of every attention (e.g. _flash_3 for FlashAttention 3, _native_cudnn, "
+        "flash); none = PyTorch SDPA, which picks its flash / cuDNN / efficient kernel itself")
 
     def __post_init__(self):
         if self.preset not in PRESETS:

@@ -185,6 +185,16 @@ class ConditionedVACE(nn.Module):
             return checkpoint(fn, *args, use_reentrant=False, context_fn=_selective_contexts)
         raise ValueError(f"activation_checkpointing: {policy!r} is not none, full or selective")
 
+    def set_attention_backend(self, name: str) -> None:
+        """One diffusers attention backend (attention_dispatch.AttentionBackendName) for the backbone, the
+        adapter and the decoupled cross-attentions; raises ValueError naming what is unknown or missing."""
+        from diffusers.models.modeling_utils import ModelMixin
+
+        try:  # ModelMixin's method only walks self.modules(), which a plain nn.Module has too
+            ModelMixin.set_attention_backend(self, name)
+        except (ValueError, RuntimeError, ImportError) as e:
+            raise ValueError(f"attention backend {name!r}: {' '.join(str(e).split())}") from None
+
     def compile_blocks(self, **options) -> None:
         """torch.compile in place: each frozen DiT block whole, and the attention and MLP modules of each adapter
         block (the adapter block itself is an FSDP2 unit whose hooks stay outside the compiled code)."""

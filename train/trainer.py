@@ -102,6 +102,11 @@ def build_models(cfg: Config, device: torch.device, *, encoders: bool = True) ->
         vace_scale=m.vace_scale,
     )
     model.activation_checkpointing = m.activation_checkpointing
+    if m.attention_backend:
+        try:
+            model.set_attention_backend(m.attention_backend)
+        except ValueError as e:
+            raise ConfigError(f"model.attention_backend: {e}") from None
     if m.compile:
         model.compile_blocks()
     dtype = getattr(torch, m.backbone_dtype)
