@@ -119,7 +119,7 @@ def test_sbatch_preempted_requeued_and_resumed_equals_an_uninterrupted_run(slurm
         if job.get("JobState") == "PENDING":
             subprocess.run(["scontrol", "update", f"JobId={job_id}", "StartTime=now"], check=True)
         job = _wait_job(job_id, lambda j: j.get("JobState") in ("COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"), "end")
-        text = log.read_text()
+        text = log.read_text(errors="replace")
         assert job["JobState"] == "COMPLETED" and job["Restarts"] == "1", (job, text[-4000:])
     finally:
         subprocess.run(["scancel", job_id], capture_output=True)

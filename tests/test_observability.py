@@ -125,5 +125,6 @@ def test_progress_bar_on_rank_0(tiny_shards, tmp_path, capsys):
         f"train.output_dir={tmp_path / 'run'}",
     ])
     Trainer(cfg).run()
-    err = capsys.readouterr().err
-    assert "train: 100%" in err and "3/3" in err and "loss=" in err and "samples/s=" in err, err[-2000:]
+    out = capsys.readouterr().out  # the bar shares stdout with the metric lines (ASCII when not a terminal)
+    assert "train: 100%" in out and "3/3" in out and "loss=" in out and "samples/s=" in out, out[-2000:]
+    assert out.isascii()

@@ -1,7 +1,8 @@
 """The console progress bar of rank 0: step, loss, samples/s and ETA (tqdm).
 
-On a terminal it redraws in place; into a log file (SLURM, nohup) it writes one line every 30 s instead
-of a stream of carriage returns. Other console lines go through `write` so that they do not break the bar.
+On a terminal it redraws in place; into a log file (SLURM, nohup) it writes an ASCII bar every 30 s instead
+of a stream of redraws. The bar and the other console lines (`write`) share stdout, so that a log that
+merges stdout and stderr never interleaves them mid-line.
 The bar appears with the first finished step, so that an error before it is the only thing printed.
 """
 
@@ -21,9 +22,9 @@ class Progress:
         if self.bar is None:
             from tqdm import tqdm
 
-            tty = sys.stderr.isatty()
+            tty = sys.stdout.isatty()
             self.bar = tqdm(total=self.total, initial=self.initial, desc="train", unit="step", dynamic_ncols=tty,
-                            mininterval=0.5 if tty else 30.0, smoothing=0.1)
+                            mininterval=0.5 if tty else 30.0, smoothing=0.1, file=sys.stdout, ascii=not tty)
         self.bar.update(step - self.bar.n)
         post = {}
         if loss is not None:
@@ -37,7 +38,7 @@ class Progress:
         if self.bar is None:
             print(line, flush=True)
         else:
-            self.bar.write(line)
+            self.bar.write(line, file=sys.stdout)
 
     def close(self) -> None:
         if self.bar is not None:
