@@ -1,12 +1,18 @@
 """A small synthetic benchmark of the method: tasks x embodiments, rendered with OpenCV.
 
 Each clip shows one agent (a hand or one of two parallel grippers) doing one task on one object
-(lift, push, rotate, carry). The task fixes the object, its trajectory and the prompt; the
-embodiment fixes the agent's look and, on purpose, part of its motion (approach height, speed
-profile, closing speed, wrist tilt), so that the motion signal carries embodiment information the
-disentanglement loss has to remove. Every array stored is the true value used to render.
+(lift, push, rotate, carry). The task fixes the object and its trajectory; the embodiment fixes the
+agent's look and, on purpose, part of its motion (approach height, speed profile, closing speed,
+wrist tilt), so that the motion signal carries embodiment information the disentanglement loss has
+to remove. Every array stored is the true value used to render.
 
-    python -m data.synthetic --out DIR --num-clips 48 --seed 0
+The prompt either names the task ("named", the default: "pick up the red box") or is one of a few
+task-free phrasings drawn at random ("generic": "manipulate the object on the table", ...). With
+named prompts the task is readable from the prompt features alone, so any task encoder separates
+the tasks and the task contrast has nothing to add; with generic prompts the task must be read from
+the motion and object trajectories, which is what the ablations measure (evaluation/ablations.py).
+
+    python -m data.synthetic --out DIR --num-clips 48 --seed 0 [--prompts generic]
 
 writes DIR/shard-000000.tar, ... and DIR/manifest.json; the same seed gives byte-identical tars.
 
@@ -67,6 +73,14 @@ TASKS = (
     Task("rotate", "rotate the green nut in place", (40, 160, 70), "prism", (0.04, 0.035, 6)),
     Task("carry", "carry the yellow can along an arc to the right", (225, 195, 40), "prism", (0.028, 0.08, 8)),
 )
+# Task-free prompts (PROMPT_MODES "generic"): none names the task, the object or its colour.
+GENERIC_PROMPTS = (
+    "manipulate the object on the table",
+    "do the task shown in the demonstration",
+    "interact with the object in front of you",
+    "handle the item on the table",
+)
+PROMPT_MODES = ("named", "generic")
 EMBODIMENTS = (
     Embodiment("human_hand", 0.08, 0.40, 0.18, 0.75, "min_jerk", 18.0, 0.003),
     Embodiment("gripper_grey", 0.16, 0.32, 0.05, 1.0, "linear", 0.0, 0.0005),
@@ -325,8 +339,11 @@ def embodiment_image(*, embodiment: Embodiment, size: int, rng: np.random.Genera
     return image
 
 
-def make_clip(*, index: int, seed: int, frames: int, height: int, width: int, fps: float, image_size: int) -> Clip:
+def make_clip(*, index: int, seed: int, frames: int, height: int, width: int, fps: float, image_size: int,
+              prompts: str = "named") -> Clip:
     """Render clip `index`; its randomness comes from a Generator seeded by (seed, index) only."""
+    if prompts not in PROMPT_MODES:
+        raise ValueError(f"prompts must be one of {PROMPT_MODES}, got {prompts!r}")
     rng = np.random.default_rng([seed, index])
     task, emb = clip_assignment(index)
     K = intrinsics(height=height, width=width)
@@ -356,8 +373,11 @@ def make_clip(*, index: int, seed: int, frames: int, height: int, width: int, fp
     motion = np.concatenate([agent_pos, matrix_to_rotation_6d(agent_rot), grip[:, None]], -1)[:, None]
     objects = np.concatenate([obj_pos, matrix_to_rotation_6d(obj_rot)], -1)[:, None]
     episode = f"synthetic-s{seed}-{index:06d}"
+    image = embodiment_image(embodiment=emb, size=image_size, rng=rng)
+    # Drawn last, so that every other value of the clip is the same in both modes.
+    prompt = task.prompt if prompts == "named" else GENERIC_PROMPTS[int(rng.integers(len(GENERIC_PROMPTS)))]
     meta = {
-        "prompt": task.prompt,
+        "prompt": prompt,
         "task": task.name,
         "embodiment": emb.name,
         "fps": fps,
@@ -375,20 +395,22 @@ def make_clip(*, index: int, seed: int, frames: int, height: int, width: int, fp
         agent_pixels=agent_pixels.astype(bool),
         motion=motion.astype(np.float32),
         objects=objects.astype(np.float32),
-        embodiment_image=embodiment_image(embodiment=emb, size=image_size, rng=rng),
+        embodiment_image=image,
         meta=meta,
     )
 
 
 def write_dataset(
     *, out: str, num_clips: int, seed: int, frames: int = 17, height: int = 64, width: int = 64,
-    fps: float = 15.0, image_size: int = 64, clips_per_shard: int = 16,
+    fps: float = 15.0, image_size: int = 64, clips_per_shard: int = 16, prompts: str = "named",
 ) -> dict:
     """Write the shards and manifest.json into `out`; returns the manifest."""
     if num_clips < 1 or clips_per_shard < 1 or frames < 1:
         raise ValueError("num_clips, clips_per_shard and frames must be positive")
     if height % 2 or width % 2:
         raise ValueError(f"mp4 needs even frame sizes, got {height}x{width}")
+    if prompts not in PROMPT_MODES:
+        raise ValueError(f"prompts must be one of {PROMPT_MODES}, got {prompts!r}")
     os.makedirs(out, exist_ok=True)
     shards, counts = [], {"per_task": {}, "per_embodiment": {}, "per_pair": {}}
     writer = None
@@ -399,7 +421,7 @@ def write_dataset(
             shards.append(f"shard-{index // clips_per_shard:06d}.tar")
             writer = wds.TarWriter(os.path.join(out, shards[-1]), mtime=TAR_MTIME)
         clip = make_clip(index=index, seed=seed, frames=frames, height=height, width=width, fps=fps,
-                         image_size=image_size)
+                         image_size=image_size, prompts=prompts)
         writer.write(encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion,
                                    objects=clip.objects, embodiment_image=clip.embodiment_image, meta=clip.meta))
         task, emb = clip.meta["task"], clip.meta["embodiment"]
@@ -409,12 +431,13 @@ def write_dataset(
     manifest = {
         "source": "synthetic",
         "tasks": [{"name": t.name, "prompt": t.prompt, "colour": list(t.colour), "shape": t.shape} for t in TASKS],
+        "prompts": list(GENERIC_PROMPTS) if prompts == "generic" else "named",
         "embodiments": [e.name for e in EMBODIMENTS],
         "counts": {"clips": num_clips, "shards": len(shards), **counts},
         "shards": shards,
         "intrinsics": intrinsics(height=height, width=width).tolist(),
         "args": {"num_clips": num_clips, "seed": seed, "frames": frames, "height": height, "width": width,
-                 "fps": fps, "image_size": image_size, "clips_per_shard": clips_per_shard},
+                 "fps": fps, "image_size": image_size, "clips_per_shard": clips_per_shard, "prompts": prompts},
     }
     with open(os.path.join(out, "manifest.json"), "w") as f:
         json.dump(manifest, f, indent=2, sort_keys=True)
@@ -432,10 +455,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--fps", type=float, default=15.0)
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--clips-per-shard", type=int, default=16)
+    parser.add_argument("--prompts", choices=PROMPT_MODES, default="named",
+                        help="named: the prompt names the task; generic: a task-free phrasing (the task only in the trajectories)")
     args = parser.parse_args(argv)
     manifest = write_dataset(out=args.out, num_clips=args.num_clips, seed=args.seed, frames=args.frames,
                              height=args.height, width=args.width, fps=args.fps, image_size=args.image_size,
-                             clips_per_shard=args.clips_per_shard)
+                             clips_per_shard=args.clips_per_shard, prompts=args.prompts)
     print(f"wrote {manifest['counts']['clips']} clips in {manifest['counts']['shards']} shards to {args.out}",
           file=sys.stderr)
 

@@ -19,11 +19,11 @@ NUM_CLIPS = 12  # len(TASKS) * len(EMBODIMENTS): every pair exactly once
 CLIPS_PER_SHARD = 5
 
 
-def _cli(out, *, seed, num_clips=NUM_CLIPS):
+def _cli(out, *, seed, num_clips=NUM_CLIPS, extra=()):
     args = [sys.executable, "-m", "data.synthetic", "--out", str(out), "--num-clips", str(num_clips),
             "--seed", str(seed), "--frames", str(SIZE["frames"]), "--height", str(SIZE["height"]),
             "--width", str(SIZE["width"]), "--image-size", str(SIZE["image_size"]),
-            "--clips-per-shard", str(CLIPS_PER_SHARD)]
+            "--clips-per-shard", str(CLIPS_PER_SHARD), *extra]
     done = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     return done
@@ -61,7 +61,7 @@ def test_cli_writes_shards_and_manifest(datasets):
     assert manifest["embodiments"] == [e.name for e in synthetic.EMBODIMENTS]
     assert [t["name"] for t in manifest["tasks"]] == [t.name for t in synthetic.TASKS]
     assert manifest["args"] == {"num_clips": NUM_CLIPS, "seed": 0, "fps": 15.0,
-                                "clips_per_shard": CLIPS_PER_SHARD, **SIZE}
+                                "clips_per_shard": CLIPS_PER_SHARD, "prompts": "named", **SIZE}
     np.testing.assert_allclose(manifest["intrinsics"], synthetic.intrinsics(height=32, width=32))
 
 
@@ -177,6 +177,28 @@ def test_make_clip_is_deterministic_and_index_local():
     for name in ("video", "mask", "motion", "objects", "embodiment_image"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     assert a.meta == b.meta and a.key != c.key
+
+
+def test_generic_prompts_name_no_task_and_change_nothing_else(tmp_path):
+    """--prompts generic: task-free phrasings drawn per clip; every other value as with named prompts."""
+    words = {w for t in synthetic.TASKS for w in t.prompt.split()} - {"the", "to", "in", "along", "an", "a"}
+    prompts = set()
+    for index in range(NUM_CLIPS):
+        named = synthetic.make_clip(index=index, seed=0, fps=15.0, **SIZE)
+        generic = synthetic.make_clip(index=index, seed=0, fps=15.0, prompts="generic", **SIZE)
+        assert generic.meta["prompt"] in synthetic.GENERIC_PROMPTS
+        assert not words & set(generic.meta["prompt"].split()), generic.meta["prompt"]
+        assert {k: v for k, v in generic.meta.items() if k != "prompt"} == {k: v for k, v in named.meta.items() if k != "prompt"}
+        for name in ("video", "mask", "motion", "objects", "embodiment_image"):
+            np.testing.assert_array_equal(getattr(named, name), getattr(generic, name))
+        prompts.add(generic.meta["prompt"])
+    assert len(prompts) > 1
+    _cli(tmp_path / "g", seed=0, extra=["--prompts", "generic"])
+    manifest = json.loads((tmp_path / "g" / "manifest.json").read_text())
+    assert manifest["args"]["prompts"] == "generic" and manifest["prompts"] == list(synthetic.GENERIC_PROMPTS)
+    assert all(s["meta"]["prompt"] in synthetic.GENERIC_PROMPTS for s in _samples(tmp_path / "g"))
+    with pytest.raises(ValueError, match="prompts"):
+        synthetic.make_clip(index=0, seed=0, fps=15.0, prompts="task", **SIZE)
 
 
 def test_write_dataset_rejects_bad_arguments(tmp_path):
