@@ -7,7 +7,7 @@
 - `frechet_distance`: ||mu1 - mu2||^2 + Tr(S1 + S2 - 2 (S1^1/2 S2 S1^1/2)^1/2), the FVD/FID formula,
   computed in float64 with symmetric eigendecompositions (no scipy).
 - `linear_probe`: a multinomial logistic regression (L-BFGS, L2) fit on a training split of embeddings
-  and scored on the held-out rest: how much of a label an embedding carries.
+  and scored on the held-out rest (or k-fold cross-validated): how much of a label an embedding carries.
 - `cross_correlation`: the mean absolute Pearson correlation between the dimensions of two spaces.
 """
 
@@ -77,20 +77,13 @@ def frechet_distance_of_features(a: torch.Tensor, b: torch.Tensor) -> float:
     return frechet_distance(a.mean(0), torch.cov(a.T), b.mean(0), torch.cov(b.T))
 
 
-def linear_probe(z: torch.Tensor, labels: list, *, train_fraction: float = 2 / 3, seed: int = 0,
-                 weight_decay: float = 1e-2) -> dict:
-    """Held-out accuracy of a linear classifier of `labels` from embeddings `z` [N, D]."""
-    names = sorted(set(labels))
-    y = torch.tensor([names.index(v) for v in labels])
-    n = len(y)
-    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
-    cut = max(1, min(n - 1, int(round(n * train_fraction))))
-    train, test = perm[:cut], perm[cut:]
-    z = z.detach().double()
+def _fit_and_score(z: torch.Tensor, y: torch.Tensor, train: torch.Tensor, test: torch.Tensor, num_classes: int,
+                   weight_decay: float) -> int:
+    """Number of `test` rows a logistic regression fit on the `train` rows classifies correctly."""
     mean, std = z[train].mean(0), z[train].std(0).clamp_min(1e-6)
     z = (z - mean) / std
-    w = torch.zeros(z.shape[1], len(names), dtype=torch.float64, requires_grad=True)
-    b = torch.zeros(len(names), dtype=torch.float64, requires_grad=True)
+    w = torch.zeros(z.shape[1], num_classes, dtype=torch.float64, requires_grad=True)
+    b = torch.zeros(num_classes, dtype=torch.float64, requires_grad=True)
     opt = torch.optim.LBFGS([w, b], max_iter=300, line_search_fn="strong_wolfe")
 
     def closure():
@@ -101,9 +94,35 @@ def linear_probe(z: torch.Tensor, labels: list, *, train_fraction: float = 2 / 3
 
     opt.step(closure)
     with torch.no_grad():
-        accuracy = float(((z[test] @ w + b).argmax(1) == y[test]).double().mean())
-    counts = torch.bincount(y[test], minlength=len(names))
-    return dict(accuracy=accuracy, chance=float(counts.max()) / len(test), classes=len(names), test_samples=len(test))
+        return int(((z[test] @ w + b).argmax(1) == y[test]).sum())
+
+
+def linear_probe(z: torch.Tensor, labels: list, *, train_fraction: float = 2 / 3, folds: int | None = None,
+                 seed: int = 0, weight_decay: float = 1e-2) -> dict:
+    """Held-out accuracy of a linear classifier of `labels` from embeddings `z` [N, D].
+
+    One split (a `train_fraction` of a seeded permutation to fit, the rest to test), or with `folds`
+    k-fold cross-validation over the permutation: every sample is tested once, by a probe fit on the
+    other folds, which gives the accuracy over all N samples (less noise from a small held-out set).
+    """
+    names = sorted(set(labels))
+    y = torch.tensor([names.index(v) for v in labels])
+    n = len(y)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    if folds is None:
+        cut = max(1, min(n - 1, int(round(n * train_fraction))))
+        splits = [(perm[:cut], perm[cut:])]
+    else:
+        if not 2 <= folds <= n:
+            raise ValueError(f"folds must be in [2, {n}], got {folds}")
+        parts = [perm[k::folds] for k in range(folds)]
+        splits = [(torch.cat(parts[:k] + parts[k + 1:]), parts[k]) for k in range(folds)]
+    z = z.detach().double()
+    correct = sum(_fit_and_score(z, y, train, test, len(names), weight_decay) for train, test in splits)
+    tested = torch.cat([test for _, test in splits])
+    counts = torch.bincount(y[tested], minlength=len(names))
+    return dict(accuracy=correct / len(tested), chance=float(counts.max()) / len(tested), classes=len(names),
+                test_samples=len(tested), folds=folds or 1)
 
 
 def cross_correlation(a: torch.Tensor, b: torch.Tensor) -> tuple[float, torch.Tensor]:

@@ -61,6 +61,12 @@ def test_linear_probe_reads_what_an_embedding_carries():
     noise = torch.randn(90, 8, generator=g)
     result = linear_probe(noise, labels)
     assert result["accuracy"] < 0.6 and result["classes"] == 3 and result["test_samples"] == 30
+    # k-fold: every sample tested once, by a probe that did not see it.
+    cv = linear_probe(z, labels, folds=5)
+    assert cv["accuracy"] > 0.95 and cv["test_samples"] == 90 and cv["folds"] == 5
+    assert linear_probe(noise, labels, folds=5)["accuracy"] < 0.6
+    with pytest.raises(ValueError, match="folds"):
+        linear_probe(z, labels, folds=1)
 
 
 def test_cross_correlation_of_independent_and_dependent_spaces():
@@ -99,6 +105,19 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert (out / "videos" / "reconstruction-000.mp4").stat().st_size > 0
     assert any(p.name.startswith("transfer-") for p in (out / "videos").iterdir())
     assert {p.name for p in (out / "plots").iterdir()} >= {"tsne-z_task-by-task.png", "correlation-task-embodiment.png"}
+
+    # With LPIPS weights in the official on-disk format (random values here) LPIPS is computed.
+    from tests.test_lpips import write_random_weights
+
+    weights = write_random_weights(tmp_path / "lpips")
+    code = evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "eval-lpips"),
+                          "--steps", "1", "--max-clips", "2", "--videos", "0", "--num-frames", "5", "--height", "32",
+                          "--width", "32", "--lpips-weights", str(weights)])
+    assert code == 0
+    m = json.loads((tmp_path / "eval-lpips" / "metrics.json").read_text())
+    assert m["reconstruction"]["lpips"] > 0 and "lpips" not in m["unavailable"]
+    assert evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "eval-bad"),
+                          "--lpips-weights", str(tmp_path / "no-such-dir")]) == 2
 
 
 def test_sampling_is_seeded_and_decodes_to_video():

@@ -10,11 +10,13 @@ named in metrics.json under "unavailable" with the reason, never faked. Exit sta
 evaluation ran.
 
 - Reconstruction: each clip re-rendered from its own z_task and z_emb with its VACE context: PSNR,
-  SSIM (evaluation/metrics.py), LPIPS (needs --lpips-weights), FVD (needs --i3d, the TorchScript I3D of
-  the standard FVD, called as detector(videos, rescale=False, resize=True, return_features=True)).
+  SSIM (evaluation/metrics.py), LPIPS (needs --lpips-weights; evaluation/lpips.py says which files), FVD
+  (needs --i3d, the TorchScript I3D of the standard FVD, called as detector(videos, rescale=False,
+  resize=True, return_features=True)).
 - Cross-embodiment: each clip's task rendered with the z_emb of a clip of another embodiment.
-- Disentanglement: held-out linear-probe accuracy of task and embodiment from each space, the mean
-  absolute cross-correlation of the two spaces, and the CLUB bound.
+- Disentanglement: held-out linear-probe accuracy of task and embodiment from each space (k-fold
+  cross-validated over the held-out clips, so each is tested once), the mean absolute
+  cross-correlation of the two spaces, and the CLUB bound.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from checkpoints.export import load_exported
 from data.stream import ShardStream
 from evaluation import metrics as M
 from evaluation import plots
+from evaluation.lpips import load_lpips, lpips_video
 from evaluation.sampling import decode, sample_latents
 from train.frozen import conditioning_video, pixels
 from train.trainer import model_inputs
@@ -60,6 +63,7 @@ def evaluate(args) -> dict:
     out = Path(args.out)
     (out / "videos").mkdir(parents=True, exist_ok=True)
     (out / "plots").mkdir(parents=True, exist_ok=True)
+    lpips_model = load_lpips(args.lpips_weights) if args.lpips_weights else None  # a bad path fails before sampling
     model, club, frozen = load_exported(args.export)
     model.eval()
     if not frozen.loaded:
@@ -107,10 +111,14 @@ def evaluate(args) -> dict:
     real, fake = torch.stack(targets), torch.stack(generated)
     result["reconstruction"] = dict(psnr=M.psnr(fake.float() / 255, real.float() / 255),
                                     ssim=M.ssim(fake.float() / 255, real.float() / 255))
-    if args.lpips_weights:
-        unavailable["lpips"] = "LPIPS needs its AlexNet/VGG backbone from torchvision, which this install lacks"
+    if lpips_model is not None:
+        try:
+            result["reconstruction"]["lpips"] = lpips_video(lpips_model, fake, real)
+        except ValueError as exc:  # frames too small for the AlexNet trunk
+            unavailable["lpips"] = str(exc)
     else:
-        unavailable["lpips"] = "no --lpips-weights given (the LPIPS backbone and linear-layer weights, a local path)"
+        unavailable["lpips"] = ("no --lpips-weights given (LPIPS v0.1 AlexNet: the lpips package's alex.pth and "
+                                "torchvision's alexnet-owt-7be5be79.pth, a local path; see evaluation/lpips.py)")
     if args.i3d:
         result["reconstruction"]["fvd"] = _fvd(args.i3d, real, fake)
     else:
@@ -128,7 +136,8 @@ def evaluate(args) -> dict:
         transfers += 1
     result["cross_embodiment"] = dict(videos=transfers)
     if transfers == 0:
-        unavailable["cross_embodiment"] = "the held-out clips have a single embodiment"
+        unavailable["cross_embodiment"] = ("--videos 0" if args.videos <= 0 else
+                                           "the held-out clips have a single embodiment")
 
     zt = torch.cat([r["z_task"] for r in records])
     ze = torch.cat([r["z_emb"] for r in records])
@@ -137,7 +146,8 @@ def evaluate(args) -> dict:
     for space, z in (("z_task", zt), ("z_emb", ze)):
         for name, labels in (("task", tasks), ("embodiment", embs)):
             if len(set(labels)) > 1 and len(records) >= 6:
-                probes[f"{name}_from_{space}"] = M.linear_probe(z, labels, seed=args.seed)
+                probes[f"{name}_from_{space}"] = M.linear_probe(z, labels, folds=min(args.probe_folds, len(records)),
+                                                                seed=args.seed)
     if not probes:
         unavailable["probes"] = "fewer than 6 clips or a single label"
     corr_mean, corr = M.cross_correlation(zt, ze)
@@ -165,7 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--shards", required=True, help="held-out raw shards")
     parser.add_argument("--out", required=True)
     parser.add_argument("--i3d", default=None, help="TorchScript I3D for FVD (local path)")
-    parser.add_argument("--lpips-weights", default=None, help="LPIPS weights (local path)")
+    parser.add_argument("--lpips-weights", default=None,
+                        help="LPIPS v0.1 AlexNet weights: a directory with alex.pth and alexnet-owt-7be5be79.pth, or one "
+                             "file with both (local path; evaluation/lpips.py)")
     parser.add_argument("--steps", type=int, default=50, help="denoising steps (paper: 50)")
     parser.add_argument("--guidance", type=float, default=1.0)
     parser.add_argument("--max-clips", type=int, default=64)
@@ -175,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--width", type=int, default=64)
     parser.add_argument("--fps", type=float, default=15.0)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--probe-folds", type=int, default=4,
+                        help="k-fold cross-validation of the linear probes over the held-out clips (each tested once)")
     args = parser.parse_args(argv)
     try:
         result = evaluate(args)
