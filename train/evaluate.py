@@ -26,26 +26,15 @@ import json
 import sys
 from pathlib import Path
 
-import cv2
-import numpy as np
 import torch
 
 from checkpoints.export import load_exported
 from data.stream import ShardStream
+from evaluation import media
 from evaluation import metrics as M
-from evaluation import plots
 from evaluation.lpips import load_lpips, lpips_video
 from evaluation.sampling import decode, sample_latents
-from train.frozen import conditioning_video, pixels
 from train.trainer import model_inputs
-
-
-def _write_video(path: Path, panels: list[np.ndarray], fps: float) -> None:
-    frames = np.concatenate(panels, axis=2)  # side by side: [F, H, sum W, 3]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (frames.shape[2], frames.shape[1]))
-    for frame in frames:
-        writer.write(np.ascontiguousarray(frame[..., ::-1]))
-    writer.release()
 
 
 def _fvd(i3d_path: str, real: torch.Tensor, fake: torch.Tensor) -> float:
@@ -104,10 +93,8 @@ def evaluate(args) -> dict:
         generated.append(fake)
         targets.append(target)
         if i < args.videos:
-            video, mask = pixels(r["batch"], device=device, dtype=torch.float32)
-            masked = ((conditioning_video(video, mask)[0].permute(1, 2, 3, 0) + 1) * 127.5).round().to(torch.uint8)
-            _write_video(out / "videos" / f"reconstruction-{i:03d}.mp4",
-                         [target.numpy(), masked.numpy(), fake.numpy(), target.numpy()], args.fps)
+            media.write_video(out / "videos" / f"reconstruction-{i:03d}.mp4", media.comparison_panels(r["batch"], fake),
+                              args.fps)
     real, fake = torch.stack(targets), torch.stack(generated)
     result["reconstruction"] = dict(psnr=M.psnr(fake.float() / 255, real.float() / 255),
                                     ssim=M.ssim(fake.float() / 255, real.float() / 255))
@@ -131,8 +118,8 @@ def evaluate(args) -> dict:
         if other is None or transfers >= args.videos:
             continue
         fake = render(r, other["z_emb"])
-        _write_video(out / "videos" / f"transfer-{i:03d}-to-{other['embodiment']}.mp4",
-                     [r["batch"]["video"][0].numpy(), fake.numpy()], args.fps)
+        media.write_video(out / "videos" / f"transfer-{i:03d}-to-{other['embodiment']}.mp4",
+                          [r["batch"]["video"][0].numpy(), fake.numpy()], args.fps)
         transfers += 1
     result["cross_embodiment"] = dict(videos=transfers)
     if transfers == 0:
@@ -155,13 +142,7 @@ def evaluate(args) -> dict:
         bound = float(club.bound(zt, ze))
     result["disentanglement"] = dict(probes=probes, mean_abs_cross_correlation=corr_mean, club_bound=bound)
     if len(records) >= 4:
-        for space, z in (("z_task", zt), ("z_emb", ze)):
-            points = plots.tsne(z, seed=args.seed)
-            for name, labels in (("task", tasks), ("embodiment", embs)):
-                plots.scatter_png(points, labels, out / "plots" / f"tsne-{space}-by-{name}.png",
-                                  title=f"t-SNE of {space}, coloured by {name}")
-        plots.heatmap_png(corr, out / "plots" / "correlation-task-embodiment.png",
-                          title="|corr| z_task (rows) x z_emb (columns)")
+        media.latent_figures(zt, ze, tasks, embs, out / "plots", seed=args.seed)
     else:
         unavailable["plots"] = "fewer than 4 clips"
     result["unavailable"] = unavailable
