@@ -1,15 +1,21 @@
 """The synthetic benchmark of the method: the full objective and the three ablations, same seed and steps.
 
-    python -m evaluation.ablations [--out runs/ablations] [--steps 40] [--clips 48] [--held-out 24]
+    python -m evaluation.ablations [--out runs/ablations] [--steps 200] [--clips 96] [--held-out 96]
+                                   [--frames 9 --size 32 --batch-size 12] [--lpips-weights PATH]
 
-Writes training shards (seed 0) and held-out shards (seed 1) with data.synthetic, trains
-configs/demo.yaml with each objective, evaluates each export with train.evaluate, and prints (and
-writes to OUT/table.md) one markdown table of probe accuracies and fidelity metrics.
+Writes training shards (data seed 0) and held-out shards (data seed 1) with data.synthetic and
+generic prompts (the prompt does not name the task, so the task must come from the hand motion and
+object trajectories), trains configs/demo.yaml with each objective from the same seed for the same
+number of steps, evaluates each export with train.evaluate (probes k-fold cross-validated over the
+held-out clips), and prints (and writes to OUT/table.md) one markdown table of probe accuracies and
+fidelity metrics. tests/test_ablations.py runs the same functions at a smaller size.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import shutil
 from pathlib import Path
@@ -20,6 +26,7 @@ from train.config_io import load_config
 from train.evaluate import main as evaluate_main
 from train.trainer import train
 
+ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = {  # run directory: (table row, overrides of configs/demo.yaml)
     "full": ("full objective", []),
     "no_disentangle": ("w/o L_disentangle", ["loss.lambda_dis=0"]),
@@ -30,40 +37,67 @@ COLUMNS = [("task_from_z_task", "task <- z_task"), ("embodiment_from_z_task", "e
            ("embodiment_from_z_emb", "emb <- z_emb"), ("task_from_z_emb", "task <- z_emb")]
 
 
+def write_benchmark(out: Path, *, clips: int, held_out: int, frames: int, size: int,
+                    prompts: str = "generic") -> tuple[Path, Path]:
+    """(training shards of data seed 0, held-out shards of data seed 1) under `out`."""
+    kw = dict(frames=frames, height=size, width=size, image_size=32, prompts=prompts)
+    train_data, held = out / "train-data", out / "held-out"
+    write_dataset(out=str(train_data), num_clips=clips, seed=0, **kw)
+    write_dataset(out=str(held), num_clips=held_out, seed=1, **kw)
+    return train_data, held
+
+
+def train_variant(run: Path, overrides: list[str], *, train_data: Path, steps: int, seed: int, frames: int, size: int,
+                  batch_size: int, quiet: bool = False) -> Path:
+    """Train configs/demo.yaml with `overrides` afresh in `run`; returns the export directory."""
+    shutil.rmtree(run, ignore_errors=True)  # a fresh run each time
+    cfg = load_config(Config, [
+        "--config", str(ROOT / "configs" / "demo.yaml"), f"data.shards={train_data}", f"data.num_frames={frames}",
+        f"data.height={size}", f"data.width={size}", f"data.batch_size={batch_size}", f"train.max_steps={steps}",
+        f"train.seed={seed}", f"train.output_dir={run}", "train.resume=never", *overrides])
+    with contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext():
+        return train(cfg).export_dir
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="runs/ablations")
-    parser.add_argument("--steps", type=int, default=40)
-    parser.add_argument("--clips", type=int, default=48)
-    parser.add_argument("--held-out", type=int, default=24)
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--clips", type=int, default=96, help="training clips (data seed 0)")
+    parser.add_argument("--held-out", type=int, default=96, help="held-out clips (data seed 1)")
+    parser.add_argument("--frames", type=int, default=9)
+    parser.add_argument("--size", type=int, default=32, help="frame height and width")
+    parser.add_argument("--batch-size", type=int, default=12)
+    parser.add_argument("--prompts", choices=("generic", "named"), default="generic")
     parser.add_argument("--sample-steps", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="training seed (weights, order, noise), the same for every variant")
+    parser.add_argument("--lpips-weights", default=None, help="passed to train.evaluate")
     args = parser.parse_args(argv)
     out = Path(args.out)
-    train_data, held_out = out / "train-data", out / "held-out"
-    write_dataset(out=str(train_data), num_clips=args.clips, seed=0)
-    write_dataset(out=str(held_out), num_clips=args.held_out, seed=1)
+    train_data, held_out = write_benchmark(out, clips=args.clips, held_out=args.held_out, frames=args.frames,
+                                           size=args.size, prompts=args.prompts)
     rows = []
     for slug, (name, overrides) in VARIANTS.items():
         run = out / slug
-        shutil.rmtree(run, ignore_errors=True)  # a fresh run each time
-        cfg = load_config(Config, ["--config", "configs/demo.yaml", f"data.shards={train_data}", f"train.max_steps={args.steps}",
-                                   f"train.seed={args.seed}", f"train.output_dir={run}", "train.resume=never", *overrides])
-        export = train(cfg).export_dir
+        export = train_variant(run, overrides, train_data=train_data, steps=args.steps, seed=args.seed,
+                               frames=args.frames, size=args.size, batch_size=args.batch_size)
         evaluate_main(["--export", str(export), "--shards", str(held_out), "--out", str(run / "eval"),
                        "--steps", str(args.sample_steps), "--max-clips", str(args.held_out), "--videos", "2",
-                       "--seed", str(args.seed)])
+                       "--seed", str(args.seed), "--num-frames", str(args.frames), "--height", str(args.size),
+                       "--width", str(args.size), *(["--lpips-weights", args.lpips_weights] if args.lpips_weights else [])])
         m = json.loads((run / "eval" / "metrics.json").read_text())
-        probes = m["disentanglement"]["probes"]
+        probes, rec = m["disentanglement"]["probes"], m["reconstruction"]
         rows.append([name] + [f"{probes[k]['accuracy']:.2f}" if k in probes else "-" for k, _ in COLUMNS]
                     + [f"{m['disentanglement']['mean_abs_cross_correlation']:.3f}", f"{m['disentanglement']['club_bound']:.3f}",
-                       f"{m['reconstruction']['psnr']:.2f}", f"{m['reconstruction']['ssim']:.3f}"])
-    header = ["objective"] + [c for _, c in COLUMNS] + ["|corr|", "CLUB bound", "PSNR", "SSIM"]
+                       f"{rec['psnr']:.2f}", f"{rec['ssim']:.3f}", f"{rec['lpips']:.3f}" if "lpips" in rec else "-"])
+    header = ["objective"] + [c for _, c in COLUMNS] + ["|corr|", "CLUB bound", "PSNR", "SSIM", "LPIPS"]
     table = "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows])
-    chance = f"(held-out probes on {args.held_out} clips, a third of them as the test split)"
-    (out / "table.md").write_text(table + "\n\n" + chance + "\n")
+    note = (f"{args.clips} training clips, {args.steps} steps of {args.batch_size}, seed {args.seed}, {args.frames}x{args.size}x"
+            f"{args.size}, {args.prompts} prompts; probes 4-fold cross-validated over {args.held_out} held-out clips; "
+            f"{args.sample_steps} sampling steps")
+    (out / "table.md").write_text(table + "\n\n" + note + "\n")
     print(table)
-    print(chance)
+    print(note)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ from data.stream import ShardStream
 from evaluation import media
 from evaluation import metrics as M
 from evaluation.lpips import load_lpips, lpips_video
+from evaluation.probes import Embeddings, probe_accuracies
 from evaluation.sampling import decode, sample_latents
 from train.trainer import model_inputs
 
@@ -130,11 +131,8 @@ def evaluate(args) -> dict:
     ze = torch.cat([r["z_emb"] for r in records])
     tasks, embs = [r["task"] for r in records], [r["embodiment"] for r in records]
     probes = {}
-    for space, z in (("z_task", zt), ("z_emb", ze)):
-        for name, labels in (("task", tasks), ("embodiment", embs)):
-            if len(set(labels)) > 1 and len(records) >= 6:
-                probes[f"{name}_from_{space}"] = M.linear_probe(z, labels, folds=min(args.probe_folds, len(records)),
-                                                                seed=args.seed)
+    if len(records) >= 6:
+        probes = probe_accuracies(Embeddings(zt, ze, tasks, embs), folds=args.probe_folds, seed=args.seed)
     if not probes:
         unavailable["probes"] = "fewer than 6 clips or a single label"
     corr_mean, corr = M.cross_correlation(zt, ze)
