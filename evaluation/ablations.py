@@ -90,7 +90,7 @@ def main(argv=None) -> None:
         rows.append([name] + [f"{probes[k]['accuracy']:.2f}" if k in probes else "-" for k, _ in COLUMNS]
                     + [f"{m['disentanglement']['mean_abs_cross_correlation']:.3f}", f"{m['disentanglement']['club_bound']:.3f}",
                        f"{rec['psnr']:.2f}", f"{rec['ssim']:.3f}", f"{rec['lpips']:.3f}" if "lpips" in rec else "-"])
-    header = ["objective"] + [c for _, c in COLUMNS] + ["|corr|", "CLUB bound", "PSNR", "SSIM", "LPIPS"]
+    header = ["objective"] + [c for _, c in COLUMNS] + ["\\|corr\\|", "CLUB bound", "PSNR", "SSIM", "LPIPS"]
     table = "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows])
     note = (f"{args.clips} training clips, {args.steps} steps of {args.batch_size}, seed {args.seed}, {args.frames}x{args.size}x"
             f"{args.size}, {args.prompts} prompts; probes 4-fold cross-validated over {args.held_out} held-out clips; "

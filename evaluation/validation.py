@@ -22,6 +22,7 @@ import torch.distributed as dist
 from data.stream import ShardStream
 from evaluation import media as media_files
 from evaluation import metrics as M
+from evaluation.probes import Embeddings, probe_accuracies
 from evaluation.sampling import decode, sample_latents
 from train import distributed as dist_utils
 
@@ -94,11 +95,9 @@ class Validator:
         tasks, embs = [r[2] for r in rows], [r[3] for r in rows]
         out["val_cross_correlation"] = M.cross_correlation(zt, ze)[0]
         out["val_club_bound"] = float(club.bound(zt.to(device), ze.to(device)))
-        if len(rows) >= 6:
-            for space, z in (("z_task", zt), ("z_emb", ze)):
-                for name, labels in (("task", tasks), ("embodiment", embs)):
-                    if len(set(labels)) > 1:
-                        out[f"val_probe_{name}_from_{space}"] = M.linear_probe(z, labels, seed=self.seed)["accuracy"]
+        if len(rows) >= 6:  # 4-fold cross-validated, as train.evaluate reports them
+            for name, probe in probe_accuracies(Embeddings(zt, ze, tasks, embs), seed=self.seed).items():
+                out[f"val_probe_{name}"] = probe["accuracy"]
         if write_media and plots and len(rows) >= 4:
             result.images = media_files.latent_figures(zt, ze, tasks, embs, media_dir, seed=self.seed)
         result.metrics = out
