@@ -17,8 +17,9 @@ install: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m data.synthetic --out runs/demo-data --num-clips 48 --seed 0
+	$(PY) -m data.synthetic --out runs/demo-heldout --num-clips 12 --seed 1
 	rm -rf runs/demo  # a fresh run each time (a kept run directory would resume: train.resume=auto)
-	$(PY) train/main.py --config configs/demo.yaml
+	$(PY) train/main.py --config configs/demo.yaml eval.shards=runs/demo-heldout eval.every_steps=20
 
 test: $(STAMP)
 	$(PY) -m pytest -q
