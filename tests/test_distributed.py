@@ -400,3 +400,16 @@ def test_validation_over_a_set_that_does_not_divide_across_ranks(tiny_shards, tm
                      "eval.steps=2", "train.max_steps=2"))
     val = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if "val_psnr" in line]
     assert len(val) == 1 and val[0]["val_clips"] == 5  # 3 + 2 real clips; rank 1 padded, no hang
+
+
+def test_a_signal_that_came_before_the_loop_stops_after_the_first_step(tiny_shards, tmp_path):
+    """train/main.py installs the handler at start-up: a SIGUSR1 during model loading is kept, not lost."""
+    from train.preemption import PreemptionFlag
+
+    flag = PreemptionFlag()
+    flag.requested, flag.signal = True, int(signal.SIGUSR1)
+    out = tmp_path / "run"
+    result = Trainer(_cfg(tiny_shards, out)).run(flag)
+    assert result.stopped_early and result.num_steps == 1
+    assert json.loads((out / "preempted.json").read_text())["reason"] == "signal 10"
+    assert ckpt.complete_checkpoints(out)[-1].step == 1

@@ -14,11 +14,13 @@ from train.config import Config
 from train.config_io import field_help, run_cli
 from checkpoints.state import CheckpointError
 from data.stream import DataError
+from train.preemption import PreemptionFlag
 from train.trainer import TrainingError, train
 
 
 def _run(cfg: Config) -> None:
-    result = train(cfg)
+    with PreemptionFlag() as preemption:  # from start-up: a SIGUSR1/SIGTERM while the models load is kept
+        result = train(cfg, preemption)
     rank = dist_utils.rank()
     dist_utils.shutdown()
     if rank != 0:

@@ -296,7 +296,14 @@ class Trainer:
         return out_dir
 
     # ------------------------------------------------------------------ loop
-    def run(self) -> TrainResult:
+    def run(self, preemption: PreemptionFlag | None = None) -> TrainResult:
+        """Train to cfg.train.max_steps; `preemption`, a flag installed earlier (train/main.py installs one at
+        start-up, so a signal during model loading is not lost), or one installed for the loop."""
+        with contextlib.ExitStack() as stack:
+            flag = preemption if preemption is not None else stack.enter_context(PreemptionFlag())
+            return self._run(flag)
+
+    def _run(self, flag: PreemptionFlag) -> TrainResult:
         cfg = self.cfg
         progress = Progress(total=cfg.train.max_steps, initial=self.step, enabled=self.rank == 0 and cfg.logging.progress)
         log = MetricsLog(self.run_dir, cfg, enabled=self.rank == 0, resume_id=self.wandb_id, echo=progress.write)
@@ -313,7 +320,7 @@ class Trainer:
         self._data_wait_s = 0.0
         stopped, checkpoint = False, None
         last_save = time.monotonic()
-        with PreemptionFlag() as flag, contextlib.closing(progress):  # the bar ends before any error is shown
+        with contextlib.closing(progress):  # the bar ends before any error is shown
             while self.step < cfg.train.max_steps:
                 step_metrics = self.train_step(batches)
                 self.step += 1
@@ -566,5 +573,5 @@ def peak_memory_gib(device: torch.device) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
 
 
-def train(cfg: Config) -> TrainResult:
-    return Trainer(cfg).run()
+def train(cfg: Config, preemption: PreemptionFlag | None = None) -> TrainResult:
+    return Trainer(cfg).run(preemption)
