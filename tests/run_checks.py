@@ -1,9 +1,11 @@
-"""Comparisons of finished training runs, shared by the multi-process tests: the final checkpoint's state
-(trainable and CLUB weights, both optimizers), the exported weights and the clip keys each rank trained on."""
+"""Shared by the multi-process tests: a free rendezvous port, and comparisons of finished training runs (the
+final checkpoint's state: trainable and CLUB weights, both optimizers; the exported weights; the clip keys each
+rank trained on)."""
 
 from __future__ import annotations
 
 import json
+import socket
 from pathlib import Path
 
 import torch
@@ -11,6 +13,13 @@ from safetensors.torch import load_file
 from torch.distributed.checkpoint.format_utils import dcp_to_torch_save
 
 from checkpoints import state as ckpt
+
+
+def free_port() -> int:
+    """A port of its own per launch: a previous job's rendezvous port may still be held while it shuts down."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def keys(run: Path) -> dict[int, list]:

@@ -22,7 +22,7 @@ from train.config import Config
 from train.config_io import load_config
 from train.trainer import Trainer
 
-from tests.run_checks import assert_same_run, keys
+from tests.run_checks import assert_same_run, free_port, keys
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 8  # 3 steps per epoch at 2 ranks x 2 clips over 12 clips: the runs cross two epoch boundaries
@@ -39,21 +39,13 @@ def _args(shards, out, *extra) -> list[str]:
     ]
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _command(nproc: int, args: list[str]) -> list[str]:
     if nproc == 1:
         return [sys.executable, "train/main.py", *args]
     accelerate = str(Path(sys.executable).with_name("accelerate"))
     # A port of its own per launch: a previous job's rendezvous port may still be held while it shuts down.
     return [accelerate, "launch", "--config_file", "launch/accelerate/cpu.yaml", "--num_processes", str(nproc),
-            "--main_process_port", str(_free_port()), "train/main.py", *args]
+            "--main_process_port", str(free_port()), "train/main.py", *args]
 
 
 ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")

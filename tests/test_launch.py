@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from checkpoints import state as ckpt
-from tests.run_checks import assert_same_run
+from tests.run_checks import assert_same_run, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 40  # ~0.2 s a step here: long enough for a signal to land mid-run
@@ -34,14 +34,6 @@ def _args(shards, out) -> list[str]:
         "data.width=32", "data.batch_size=2", f"train.max_steps={STEPS}", "logging.every=1", "club.main_every=2",
         "train.record_keys=true", "optim.lr=1e-3", f"train.output_dir={out}",
     ]
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _node(args: list[str], *, env: dict, prefix: tuple[str, ...] = ()) -> subprocess.Popen:
@@ -65,7 +57,7 @@ def reference(tiny_shards, tmp_path_factory) -> Path:
     """One host, two processes, no interruption."""
     out = tmp_path_factory.mktemp("reference") / "run"
     env = dict(ENV, NUM_MACHINES="1", MACHINE_RANK="0", PROCS_PER_NODE="2", MAIN_PROCESS_IP="127.0.0.1",
-               MAIN_PROCESS_PORT=str(_free_port()))
+               MAIN_PROCESS_PORT=str(free_port()))
     _finish(_node(_args(tiny_shards, out) + ["train.resume=never"], env=env))
     return out
 
@@ -195,7 +187,7 @@ def _workers(run: Path) -> dict[int, str]:
 
 def test_two_hosts_over_network_namespaces_equal_one_host(two_hosts, reference, tiny_shards, tmp_path):
     run = tmp_path / "run"
-    port = str(_free_port())
+    port = str(free_port())
     procs = []
     for rank, (ns, dev, _) in enumerate(two_hosts):
         env = dict(ENV, NUM_MACHINES="2", MACHINE_RANK=str(rank), PROCS_PER_NODE="1",

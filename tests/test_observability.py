@@ -5,7 +5,6 @@ progress bar, and the InfoNCE top-1 diagnostic."""
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import pytest
@@ -101,7 +100,7 @@ def test_metrics_jsonl_carries_the_same_scalars(offline_run):
         wandb_scalars = {k: v for k, v in row.items() if not k.startswith(("_", "val/"))}
         assert wandb_scalars.keys() == scalars[step].keys(), step
         for k, v in wandb_scalars.items():
-            assert v == pytest.approx(scalars[step][k], rel=1e-12, nan_ok=True) or (math.isnan(v) and math.isnan(scalars[step][k])), k
+            assert v == pytest.approx(scalars[step][k], rel=1e-12, nan_ok=True), k
     assert sorted(media) == [1, 3]
     for step, files in media.items():
         assert sorted(files) == sorted([f"val/{n}" for n in FIGURES] + ["val/video_0"])

@@ -123,14 +123,6 @@ def all_true(flag: bool, device: torch.device) -> bool:
     return int(t.item()) == 0
 
 
-def any_true(flag: bool, device: torch.device) -> bool:
-    if not is_distributed():
-        return flag
-    t = torch.tensor([1 if flag else 0], device=device)
-    dist.all_reduce(t)
-    return int(t.item()) > 0
-
-
 def any_true_each(flags: list[bool], device: torch.device) -> list[bool]:
     """For each flag, whether it is set on any rank (one all-reduce for all of them)."""
     if not is_distributed():
@@ -155,7 +147,7 @@ def _reduce_floats(values: dict, device: torch.device, op, *, mean: bool) -> dic
     if not is_distributed() or not values:
         return values
     keys = sorted(values)
-    t = torch.tensor([float(values[k]) for k in keys], device=device, dtype=torch.float64)
+    t = torch.tensor([values[k] for k in keys], device=device, dtype=torch.float64)
     dist.all_reduce(t, op=op)
     if mean:
         t /= dist.get_world_size()

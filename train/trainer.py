@@ -375,16 +375,15 @@ class Trainer:
         """The logged scalars of the step just done, plus throughput over the `steps` since the last log
         (collectives: every rank calls this on the same steps)."""
         cfg = self.cfg
-        step_metrics = dict(step_metrics)
-        # Top-1 counts come from the globally gathered embeddings: the same on every rank, not averaged.
-        top1 = {k: float(step_metrics.pop(k)) for k in [k for k in step_metrics if k.startswith("top1_")]}
-        step_metrics["data_wait_fraction"] = self._data_wait_s / max(elapsed, 1e-9)
+        step_metrics = dict(step_metrics, data_wait_fraction=self._data_wait_s / max(elapsed, 1e-9))
         self._data_wait_s = 0.0
         metrics = dist_utils.mean_across_ranks(step_metrics, self.device)
         metrics.update(dist_utils.max_across_ranks(dict(peak_memory_gib=peak_memory_gib(self.device)), self.device))
         for space in ("task", "emb"):
-            if top1[f"top1_{space}_anchors"] > 0:
-                metrics[f"infonce_top1_{space}"] = top1[f"top1_{space}_hits"] / top1[f"top1_{space}_anchors"]
+            # Counts over the globally gathered embeddings: the same on every rank, so the mean is the value.
+            hits, anchors = metrics.pop(f"top1_{space}_hits"), metrics.pop(f"top1_{space}_anchors")
+            if anchors > 0:
+                metrics[f"infonce_top1_{space}"] = hits / anchors
         # The estimator's mean log q(z_emb | z_task) of the true pairs, in nats (its loss drops the constant).
         metrics["club_log_likelihood"] = -metrics["club_learning_loss"] - cfg.model.embed_dim / 2 * math.log(2 * math.pi)
         step_time = elapsed / steps
@@ -428,8 +427,7 @@ class Trainer:
         grad_norm = torch.nn.utils.clip_grad_norm_(self.params, clip)
         grad_norm = grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm
         # The step's one host sync: were the losses and the gradient norm finite on every rank?
-        losses_only = [v for k, v in totals.items() if not k.startswith("top1_")]
-        finite = torch.stack([torch.isfinite(v).all() for v in losses_only] + [torch.isfinite(grad_norm)]).all()
+        finite = torch.stack([torch.isfinite(v).all() for v in totals.values()] + [torch.isfinite(grad_norm)]).all()
         applied = dist_utils.all_true(bool(finite), self.device)
         if applied:
             self.opt.step()
@@ -462,8 +460,7 @@ class Trainer:
         self._record_keys(batch, 0)
         self.club_opt.zero_grad(set_to_none=True)
         parts, loss = self.forward_losses(batch, apply_dis=apply_dis, micro=0)
-        applied = dist_utils.all_true(all(bool(torch.isfinite(v)) for k, v in parts.items() if not k.startswith("top1_")),
-                                      self.device)
+        applied = dist_utils.all_true(all(bool(torch.isfinite(v)) for v in parts.values()), self.device)
         grad_norm = float("nan")
         if applied:
             self.engine.backward(loss)
@@ -487,19 +484,15 @@ class Trainer:
         gates = [g.full_tensor() if hasattr(g, "full_tensor") else g for g in gates]
         return float(torch.cat([g.abs().reshape(-1) for g in gates]).mean())
 
-    def _count_flops(self, latents: torch.Tensor, inputs: dict) -> float:
+    def _count_flops(self, latents: torch.Tensor, inputs: dict) -> flop_model.Dims:
+        """The FLOP model's dimensions at this batch's shapes (video tokens included)."""
         model = self.engine.module if self.engine is not None else self.model
-        dims = flop_model.dims_from_model(
+        return flop_model.dims_from_model(
             model, latent_frames=latents.shape[2], latent_height=latents.shape[3], latent_width=latents.shape[4],
             text_tokens=inputs["text_features"].shape[1], image_tokens=inputs["image_features"].shape[1],
             motion_tokens=inputs["motion"].shape[1] * inputs["motion"].shape[2],
             object_tokens=inputs["objects"].shape[1] * inputs["objects"].shape[2], club_hidden=self.cfg.club.hidden_dim,
         )
-        return flop_model.step_flops(dims).model
-
-    def _patch_size(self) -> tuple[int, int, int]:
-        model = self.engine.module if self.engine is not None else self.model
-        return tuple(model.backbone.config.patch_size)
 
     def noise_and_sigmas(self, latents: torch.Tensor, micro: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-sample noise and sigma from (seed, step, the sample's index in the step's global batch), the
@@ -529,9 +522,8 @@ class Trainer:
         inputs = model_inputs(batch, self.frozen, device)
         latents = inputs.pop("latents")
         if self._flops_per_sample is None:
-            self._flops_per_sample = self._count_flops(latents, inputs)
-            pf, ph, pw = self._patch_size()
-            self._tokens_per_sample = latents.shape[2] // pf * (latents.shape[3] // ph) * (latents.shape[4] // pw)
+            dims = self._count_flops(latents, inputs)
+            self._flops_per_sample, self._tokens_per_sample = flop_model.step_flops(dims).model, dims.tokens
         noise, sigmas = self.noise_and_sigmas(latents, micro)
         # A bf16 backbone runs under autocast: float32 trainable weights are cast per op; their gradients
         # and optimizer state stay float32.
@@ -559,7 +551,7 @@ class Trainer:
                      loss_emb_contrast=emb_c.detach(), loss_disentangle=dis.detach(),
                      club_learning_loss=club_loss.detach())
         for space, z, labels in (("task", z_task, task_labels), ("emb", z_emb, emb_labels)):
-            # Summed over micro-batches like the losses (then / accum): the ratio is unchanged.
+            # Counts (always finite): summed over micro-batches like the losses (then / accum), ratio unchanged.
             parts[f"top1_{space}_hits"], parts[f"top1_{space}_anchors"] = losses.contrastive_top1(z.detach(), labels)
         return parts, loss
 
