@@ -111,7 +111,14 @@ def test_sbatch_preempted_requeued_and_resumed_equals_an_uninterrupted_run(slurm
         preempted = json.loads((run / "preempted.json").read_text())
         assert 1 <= preempted["step"] < STEPS and preempted["reason"] == "signal 10", preempted
         # SLURM holds a requeued job for two minutes (BeginTime); on a cluster that is fine, here it is waiting.
+        # Released only once the node is idle and a few seconds have passed: slurmd revokes the old attempt's
+        # credential at requeue and, comparing whole seconds, refuses a launch in that same second.
         if job.get("JobState") == "PENDING":
+            deadline = time.time() + 60
+            while time.time() < deadline and subprocess.run(["sinfo", "-h", "-o", "%t"], capture_output=True,
+                                                            text=True).stdout.strip() != "idle":
+                time.sleep(0.5)
+            time.sleep(3)
             subprocess.run(["scontrol", "update", f"JobId={job_id}", "StartTime=now"], check=True)
         job = _wait_job(job_id, lambda j: j.get("JobState") in ("COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"), "end")
         text = log.read_text(errors="replace")
