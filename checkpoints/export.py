@@ -75,7 +75,8 @@ def write_export(
         format_version=FORMAT_VERSION,
         backbone=dict(backbone, transformer_config=_public_config(model.backbone.config)),
         model=model_settings(model),
-        club=dict(x_dim=club.mu[0].in_features, y_dim=club.mu[-1].out_features, hidden_dim=club.mu[0].out_features),
+        club=dict(x_dim=club.mu[0].in_features, y_dim=club.mu[-1].out_features, hidden_dim=club.mu[0].out_features,
+                  standardize=club.standardize),
         training=training,
     )
     (tmp / "config.json").write_text(json.dumps(config, indent=2, default=str))
@@ -156,7 +157,8 @@ def load_exported(
     if missing or unexpected:
         raise ValueError(f"{export_dir}/model.safetensors: missing {missing[:5]}, unexpected {unexpected[:5]}")
     model.load_state_dict(weights, strict=False)
-    club = CLUBEstimator(**config["club"])
+    # Exports written before club.standardize existed came from an estimator on raw embeddings.
+    club = CLUBEstimator(**{"standardize": False, **config["club"]})
     club.load_state_dict(load_file(export_dir / "club.safetensors"))
     cast_frozen(model.backbone, dtype)
     frozen.to(device=device, dtype=dtype)
@@ -191,7 +193,8 @@ def main(argv: list[str] | None = None) -> int:
 
     model, frozen = build_models(cfg, torch.device("cpu"))
     ckpt.load_trainable_weights(path, model)
-    club = CLUBEstimator(x_dim=cfg.model.embed_dim, y_dim=cfg.model.embed_dim, hidden_dim=cfg.club.hidden_dim)
+    club = CLUBEstimator(x_dim=cfg.model.embed_dim, y_dim=cfg.model.embed_dim, hidden_dim=cfg.club.hidden_dim,
+                         standardize=cfg.club.standardize)
     from torch.distributed.checkpoint import load as dcp_load
 
     club_state = {"club": club.state_dict()}

@@ -1,4 +1,6 @@
-"""CLUB: the bound's arithmetic, the estimator's gradient isolation, and known-MI Gaussians."""
+"""CLUB: the bound's arithmetic, the estimator's gradient isolation, known-MI Gaussians (on raw
+embeddings, the reference's form), and what standardisation changes: a bound that rescaling cannot
+lower, and an estimator that learns from embeddings whose spread is small against their mean."""
 
 import math
 
@@ -91,23 +93,26 @@ def test_estimator_shapes_and_logvar_range():
     assert isinstance(est.logvar[-1], torch.nn.Tanh)
 
 
-def test_bound_grads_reach_inputs_not_estimator():
+@pytest.mark.parametrize("standardize", [True, False])
+def test_bound_grads_reach_inputs_not_estimator(standardize):
     torch.manual_seed(0)
-    est = CLUBEstimator(x_dim=4, y_dim=3, hidden_dim=16)
+    est = CLUBEstimator(x_dim=4, y_dim=3, hidden_dim=16, standardize=standardize)
     x = torch.randn(10, 4, requires_grad=True)
     y = torch.randn(10, 3, requires_grad=True)
     bound = est.bound(x, y)
     with torch.no_grad():
-        torch.testing.assert_close(bound, club_bound(*est(x), y))
+        xs, ys = est.inputs(x, y)
+        torch.testing.assert_close(bound, club_bound(*est(xs), ys))
     bound.backward()
     assert x.grad is not None and x.grad.abs().sum() > 0
     assert y.grad is not None and y.grad.abs().sum() > 0
     assert all(p.grad is None for p in est.parameters())
 
 
-def test_bound_leaves_estimator_grads_from_learning_loss_untouched():
+@pytest.mark.parametrize("standardize", [True, False])
+def test_bound_leaves_estimator_grads_from_learning_loss_untouched(standardize):
     torch.manual_seed(0)
-    est = CLUBEstimator(x_dim=4, y_dim=3, hidden_dim=16)
+    est = CLUBEstimator(x_dim=4, y_dim=3, hidden_dim=16, standardize=standardize)
     x = torch.randn(10, 4, requires_grad=True)
     y = torch.randn(10, 3, requires_grad=True)
     est.learning_loss(x, y).backward()
@@ -118,18 +123,23 @@ def test_bound_leaves_estimator_grads_from_learning_loss_untouched():
         torch.testing.assert_close(p.grad, g, rtol=0, atol=0)
 
 
-def _trained_bound(*, rho, d=4, steps=300, batch=256, seed=0):
-    """Fit q by Adam (lr 1e-3) on fresh batches each step, then evaluate the bound on 8192 fresh pairs."""
-    torch.manual_seed(seed)
-    g = torch.Generator().manual_seed(1000 + seed)
-    est = CLUBEstimator(x_dim=d, y_dim=d)
+def _fit(est, sample, *, steps=300, batch=256):
+    """Adam (lr 1e-3) on the learning loss, a fresh batch from `sample(n)` each step."""
     opt = torch.optim.Adam(est.parameters(), lr=1e-3)
     for _ in range(steps):
-        x, y = _correlated(batch, d, rho, g)
-        loss = est.learning_loss(x, y)
+        loss = est.learning_loss(*sample(batch))
         opt.zero_grad()
         loss.backward()
         opt.step()
+    return est
+
+
+def _trained_bound(*, rho, d=4, steps=300, batch=256, seed=0):
+    """Fit q on raw embeddings (the reference's form) on fresh batches, then evaluate the bound on 8192 fresh pairs."""
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(1000 + seed)
+    est = _fit(CLUBEstimator(x_dim=d, y_dim=d, standardize=False), lambda n: _correlated(n, d, rho, g),
+               steps=steps, batch=batch)
     x, y = _correlated(8192, d, rho, g)
     with torch.no_grad():
         return est.bound(x, y).item()
@@ -152,3 +162,46 @@ def test_trained_club_upper_bounds_mi_and_matches_closed_form(rho, rel, abs_):
 def test_trained_club_near_zero_for_independent_variables():
     # For independent x, y the expected bound is 0 for any q; 10 seeds gave |bound| <= 0.002.
     assert abs(_trained_bound(rho=0.0)) < 0.01
+
+
+def _embodiment_like(n, generator, *, spread=0.01, d=16, classes=3):
+    """Like z_task and z_emb early in training: three classes; x carries its class in a spread of
+    `spread` around a shared mean of norm ~4 (plus as much noise); y is the class's direction plus noise."""
+    torch.manual_seed(0)  # the same class directions and mean for every call
+    mean, x_dirs, y_dirs = torch.randn(1, d), torch.randn(classes, d), torch.randn(classes, d)
+    label = torch.randint(classes, (n,), generator=generator)
+    x = mean + spread * (x_dirs[label] + torch.randn(n, d, generator=generator))
+    y = y_dirs[label] + 0.3 * torch.randn(n, d, generator=generator)
+    return x, y
+
+
+def test_standardised_estimator_finds_the_class_in_a_small_spread():
+    # z_task's spread across clips starts near 0.01 of its mean (measured on the synthetic benchmark);
+    # standardised, the estimator reads the class from it like from any other x.
+    g = torch.Generator().manual_seed(0)
+    est = _fit(CLUBEstimator(x_dim=16, y_dim=16), lambda n: _embodiment_like(n, g))
+    with torch.no_grad():
+        x, y = _embodiment_like(4096, g)
+        assert est.bound(x, y).item() > 1.0
+        torch.testing.assert_close(est.bound(x, y), est.bound(100 * (x - x.mean(0)), y), rtol=1e-4, atol=1e-4)
+
+
+def test_standardised_bound_cannot_be_lowered_by_rescaling():
+    # The raw bound falls with the scale of z_emb (the encoders lowered it that way, README); the
+    # standardised one does not change under an affine map of z_task or a rescaling of z_emb.
+    g = torch.Generator().manual_seed(0)
+    x, y = _embodiment_like(2048, g, spread=1.0)
+    for standardize in (True, False):
+        est = _fit(CLUBEstimator(x_dim=16, y_dim=16, standardize=standardize), lambda n: _embodiment_like(n, g, spread=1.0))
+        scale = torch.tensor(1.0, requires_grad=True)
+        bound = est.bound(x, scale * y)
+        bound.backward()
+        with torch.no_grad():
+            moved, shrunk = est.bound(3.0 * x - 7.0, 0.1 * y).item(), est.bound(x, 0.1 * y).item()
+        if standardize:
+            assert bound.item() > 1.0
+            assert moved == pytest.approx(bound.item(), rel=1e-4)
+            assert abs(scale.grad.item()) < 1e-3 * bound.item()
+        else:
+            assert scale.grad.item() > 0.5 * bound.item()  # d bound / d scale: shrinking z_emb lowers it
+            assert shrunk < 0.3 * bound.item()

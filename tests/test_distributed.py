@@ -353,9 +353,10 @@ def test_deepspeed_zero2_stop_and_resume_is_bit_identical(tiny_shards, tmp_path)
 
 def test_gradient_accumulation_equals_the_larger_batch(tiny_shards, tmp_path):
     """2 micro-batches of 2 = one batch of 4 (same samples, same per-sample noise): same update for the
-    per-sample terms (FM, the estimator's likelihood). The contrastive losses and the CLUB bound see each
-    micro-batch's global batch, not the accumulated one, so they are off here (and documented as such)."""
-    per_sample = ["loss.lambda_task=0", "loss.lambda_emb=0", "loss.lambda_dis=0"]
+    per-sample terms (FM, and the estimator's likelihood on raw embeddings). The contrastive losses, the CLUB
+    bound and the standardised estimator see each micro-batch's global batch, not the accumulated one, so
+    they are off here (and documented as such)."""
+    per_sample = ["loss.lambda_task=0", "loss.lambda_emb=0", "loss.lambda_dis=0", "club.standardize=false"]
     big = Trainer(_cfg(tiny_shards, tmp_path / "big", "data.batch_size=4", "train.grad_accum=1", *per_sample))
     acc = Trainer(_cfg(tiny_shards, tmp_path / "acc", "data.batch_size=2", "train.grad_accum=2", *per_sample))
     # The batch-4 stream and the batch-2 stream read the same samples in the same order.

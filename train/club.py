@@ -2,6 +2,15 @@
 
 Trained by its own optimizer on detached embeddings (`learning_loss`); the main model minimises
 `bound`, whose gradient reaches the encoders but never the estimator (DESIGN.md section 3).
+
+With `standardize` (the default, `club.standardize`) the estimator reads z_task standardised per
+dimension over the batch and predicts the L2-normalised z_emb, the direction the embodiment
+contrast shapes. Both maps are taken with gradient, so the bound does not change when either
+embedding is rescaled, as the mutual information does not. On raw embeddings (`standardize=False`,
+the CLUB reference's form) two things went wrong on the synthetic benchmark (README, "Evaluation"):
+z_task's spread across clips starts near 0.01 of its mean, too small for the estimator to learn
+from at any learning rate it keeps stable, and the encoders lowered the bound by shrinking z_emb
+instead of removing what z_task knows of the embodiment.
 """
 
 from __future__ import annotations
@@ -33,8 +42,9 @@ class CLUBEstimator(nn.Module):
     (not sharded) across ranks.
     """
 
-    def __init__(self, *, x_dim: int, y_dim: int, hidden_dim: int = 128):
+    def __init__(self, *, x_dim: int, y_dim: int, hidden_dim: int = 128, standardize: bool = True):
         super().__init__()
+        self.standardize = standardize
         self.mu = _mlp(x_dim, hidden_dim, y_dim)
         self.logvar = nn.Sequential(_mlp(x_dim, hidden_dim, y_dim), nn.Tanh())
 
@@ -43,14 +53,30 @@ class CLUBEstimator(nn.Module):
         x = x.to(self.mu[0].weight.dtype)
         return self.mu(x), self.logvar(x)
 
+    def inputs(self, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(estimator input, target) from z_task [N, x_dim] and z_emb [N, y_dim] of one batch.
+
+        Standardised: x per dimension by the batch's mean and (population) standard deviation, y to
+        unit length, in float32. A dimension constant over the batch maps to 0; a batch of one
+        gives an all-zero x, and a zero bound.
+        """
+        if not self.standardize:
+            return x, y
+        x, y = x.float(), y.float()
+        centred = x - x.mean(dim=0, keepdim=True)
+        scale = centred.pow(2).mean(dim=0, keepdim=True).add(1e-12).sqrt()
+        return centred / scale, nn.functional.normalize(y, dim=-1)
+
     def learning_loss(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Negative log-likelihood of the true pairs; trains the estimator only.
 
         x and y are detached here as well: maximising the likelihood w.r.t. the encoders would
-        push them towards more, not less, mutual information.
+        push them towards more, not less, mutual information. Standardisation uses this batch's
+        statistics, so the estimator must learn from the same batches the bound is taken over.
         """
-        mu, logvar = self(x.detach())
-        return club_learning_loss(mu, logvar, y.detach())
+        x, y = self.inputs(x.detach(), y.detach())
+        mu, logvar = self(x)
+        return club_learning_loss(mu, logvar, y)
 
     def bound(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """All-pairs CLUB upper bound on I(x; y); gradients reach x and y, never the estimator.
@@ -59,6 +85,7 @@ class CLUBEstimator(nn.Module):
         main model's backward leaves every `.grad` of the estimator untouched (None if never set),
         and the estimator's optimizer only ever sees `learning_loss` gradients.
         """
+        x, y = self.inputs(x, y)
         params = {name: p.detach() for name, p in self.named_parameters()}
         mu, logvar = functional_call(self, params, (x,))
         return club_bound(mu, logvar, y)

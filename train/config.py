@@ -96,11 +96,17 @@ class ClubConfig:
     weight_decay: float = doc(0.0, "AdamW weight decay of the estimator")
     hidden_dim: int = doc(128, "hidden width of the estimator's mean and log-variance heads")
     main_every: int = doc(10, "the main model gets lambda_dis * L_disentangle every this many steps (paper: 10)")
+    estimator_steps: int = doc(10, "AdamW steps of the estimator per training step, on the step's embeddings "
+                                   "(DESIGN.md: 1; one is too few for the bound's gradient to remove anything, README)")
+    standardize: bool = doc(True, "the estimator reads batch-standardised z_task and predicts L2-normalised z_emb, "
+                                  "so the bound is scale-free; false = raw embeddings, as in the CLUB reference")
     warmup_steps: int = doc(0, "linear warm-up of the estimator's learning rate")
 
     def __post_init__(self):
         if self.main_every < 1:
             raise ValueError(f"club.main_every: must be >= 1, got {self.main_every}")
+        if self.estimator_steps < 1:
+            raise ValueError(f"club.estimator_steps: must be >= 1, got {self.estimator_steps}")
 
 
 @dataclass(kw_only=True)

@@ -58,6 +58,7 @@ class Dims:
     motion_tokens: int  # frames x hands
     object_tokens: int  # frames x objects
     club_hidden: int
+    club_steps: int = 1  # the estimator's learning passes per sample (club.estimator_steps)
 
 
 @dataclass
@@ -122,7 +123,7 @@ def step_flops(d: Dims, *, checkpointing: bool = False) -> StepFlops:
     fw["encoders"] = enc_proj + enc_lin + enc_core + fuse
     h, e = d.club_hidden, d.embed_dim
     club_head = _lin(1, e, h) + _lin(1, h, h) + _lin(1, h, e)
-    fw["club"] = 2 * (2 * club_head)  # learning loss and bound, two heads each
+    fw["club"] = (d.club_steps + 1) * (2 * club_head)  # learning loss (each estimator step) and bound, two heads each
 
     # Backward. The frozen DiT blocks after the first hint: input gradients of their linears except the
     # text k/v (input and weights frozen), both products' gradients.
@@ -136,7 +137,8 @@ def step_flops(d: Dims, *, checkpointing: bool = False) -> StepFlops:
     bw["output_projection"] = _lin(n, c, d.out_channels * d.patch)  # input gradients only
     bw["condition_tokens"] = 2 * fw["condition_tokens"]
     bw["encoders"] = enc_proj + 2 * (enc_lin + fuse) + 2 * enc_core  # first projections: weights only
-    bw["club"] = 2 * (2 * club_head) - 2 * _lin(1, e, h) + 2 * club_head  # learning: no input grad; bound: input grads
+    # learning: weight gradients only, no input gradient; bound: input gradients only
+    bw["club"] = d.club_steps * (2 * (2 * club_head) - 2 * _lin(1, e, h)) + 2 * club_head
     out.attention = d.layers * dit_core + adapter_core + 2 * (n_back * dit_core + adapter_core)
     out.attention_recompute = 0.5 * (n_back * dit_core + adapter_core + enc_core)
     if checkpointing:
@@ -145,7 +147,8 @@ def step_flops(d: Dims, *, checkpointing: bool = False) -> StepFlops:
 
 
 def dims_from_model(model, *, latent_frames: int, latent_height: int, latent_width: int, text_tokens: int,
-                    image_tokens: int, motion_tokens: int, object_tokens: int, club_hidden: int = 128) -> Dims:
+                    image_tokens: int, motion_tokens: int, object_tokens: int, club_hidden: int = 128,
+                    club_steps: int = 1) -> Dims:
     """Dims of a ConditionedVACE (its backbone config and encoder sizes) at a latent shape."""
     cfg = model.backbone.config
     p_t, p_h, p_w = cfg.patch_size
@@ -169,6 +172,7 @@ def dims_from_model(model, *, latent_frames: int, latent_height: int, latent_wid
         motion_tokens=motion_tokens,
         object_tokens=object_tokens,
         club_hidden=club_hidden,
+        club_steps=club_steps,
     )
 
 

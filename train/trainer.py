@@ -8,12 +8,14 @@ two optimizers -> metrics / checkpoints / export. Per optimizer step (DESIGN.md 
    (the CLUB bound through the estimator as it stands at the start of the step) on steps 0,
    club.main_every, 2 * club.main_every, ...; the contrastive losses and the bound see the global
    batch (all ranks' embeddings, gathered with gradient);
-2. the CLUB estimator learns q(z_emb | z_task) from the step's detached embeddings, its gradients
-   averaged across ranks, and takes its own AdamW step, every step.
+2. the CLUB estimator learns q(z_emb | z_task) from the step's detached embeddings (gathered from all
+   ranks, the batches the bound is taken over) and takes club.estimator_steps AdamW steps on them,
+   every step: the bound's gradient only removes information while the estimator keeps up with the
+   encoders (README, "Evaluation").
 
-With gradient accumulation the per-sample terms (FM, the estimator's likelihood) add up to exactly the
-larger batch's; the contrastive losses and the bound are computed per micro-batch (over all ranks), so
-their batch is data.batch_size x processes, not the accumulated global batch.
+With gradient accumulation FM adds up to exactly the larger batch's; the contrastive losses, the bound
+and the estimator's likelihood are computed per micro-batch (over all ranks), so their batch is
+data.batch_size x processes, not the accumulated global batch.
 
 A step whose loss or gradient is not finite on any rank is skipped on every rank, counted and logged;
 `train.max_nonfinite` in a row stop the run. Checkpoints (checkpoints/state.py) hold everything needed
@@ -200,7 +202,9 @@ class Trainer:
         encoders = self.stream.kind != "precomputed" or self.validator is not None  # validation reads raw clips
         self.model, self.frozen = build_models(cfg, self.device, encoders=encoders)
         m = cfg.model
-        self.club = CLUBEstimator(x_dim=m.embed_dim, y_dim=m.embed_dim, hidden_dim=cfg.club.hidden_dim).to(self.device)
+        self.club = CLUBEstimator(x_dim=m.embed_dim, y_dim=m.embed_dim, hidden_dim=cfg.club.hidden_dim,
+                                  standardize=cfg.club.standardize).to(self.device)
+        self._club_batches: list[tuple[torch.Tensor, torch.Tensor]] = []  # this step's, for the estimator
         if self.parallelism == "fsdp":
             bf16_compute = self.device.type == "cuda" and m.backbone_dtype == "bfloat16"
             dist_utils.parallelize(self.model, device=self.device, bf16_compute=bf16_compute)
@@ -416,6 +420,7 @@ class Trainer:
         self.opt.zero_grad(set_to_none=True)
         self.club_opt.zero_grad(set_to_none=True)
         totals: dict[str, torch.Tensor] = {}
+        self._club_batches = []
         for micro in range(accum):
             batch = self._next_batch(batches)
             self._record_keys(batch, micro)
@@ -432,8 +437,20 @@ class Trainer:
         if applied:
             self.opt.step()
             self.club_opt.step()
+            self._more_estimator_steps()
         self._after_step(applied)
         return dict(totals, grad_norm=grad_norm.detach(), disentangle_applied=float(apply_dis), applied=float(applied))
+
+    def _more_estimator_steps(self) -> None:
+        """The estimator's steps 2..club.estimator_steps, on the embeddings its first step learned from
+        (each micro-batch weighted 1 / grad_accum, as in the first)."""
+        for _ in range(self.cfg.club.estimator_steps - 1):
+            self.club_opt.zero_grad(set_to_none=True)
+            for z_task, z_emb in self._club_batches:
+                (self.club.learning_loss(z_task, z_emb) / len(self._club_batches)).backward()
+            dist_utils.average_gradients(self.club)
+            self.club_opt.step()
+        self._club_batches = []
 
     def _after_step(self, applied: bool) -> None:
         cfg = self.cfg
@@ -459,6 +476,7 @@ class Trainer:
         batch = self._next_batch(batches)
         self._record_keys(batch, 0)
         self.club_opt.zero_grad(set_to_none=True)
+        self._club_batches = []
         parts, loss = self.forward_losses(batch, apply_dis=apply_dis, micro=0)
         applied = dist_utils.all_true(all(bool(torch.isfinite(v)) for v in parts.values()), self.device)
         grad_norm = float("nan")
@@ -470,6 +488,7 @@ class Trainer:
         if applied:
             dist_utils.average_gradients(self.club)
             self.club_opt.step()
+            self._more_estimator_steps()
         self._after_step(applied)
         return dict(parts, grad_norm=grad_norm, disentangle_applied=float(apply_dis), applied=float(applied))
 
@@ -492,6 +511,7 @@ class Trainer:
             text_tokens=inputs["text_features"].shape[1], image_tokens=inputs["image_features"].shape[1],
             motion_tokens=inputs["motion"].shape[1] * inputs["motion"].shape[2],
             object_tokens=inputs["objects"].shape[1] * inputs["objects"].shape[2], club_hidden=self.cfg.club.hidden_dim,
+            club_steps=self.cfg.club.estimator_steps,
         )
 
     def noise_and_sigmas(self, latents: torch.Tensor, micro: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -532,8 +552,11 @@ class Trainer:
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             out = model(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **inputs)
 
-        # The estimator's learning signal: this rank's detached embeddings (gradients averaged later).
-        club_loss = self.club.learning_loss(out.z_task, out.z_emb)
+        # The estimator's learning signal: the detached embeddings of all ranks, the batch the bound sees
+        # (its standardisation uses the batch's statistics); every rank computes the same loss.
+        club_batch = (dist_utils.gather(out.z_task.detach()), dist_utils.gather(out.z_emb.detach()))
+        self._club_batches.append(club_batch)
+        club_loss = self.club.learning_loss(*club_batch)
         (club_loss * club_scale).backward()
 
         z_task, z_emb = dist_utils.gather_with_grad(out.z_task), dist_utils.gather_with_grad(out.z_emb)
