@@ -1,14 +1,17 @@
 """The synthetic benchmark of the method: the full objective and the three ablations, same seed and steps.
 
-    python -m evaluation.ablations [--out runs/ablations] [--steps 200] [--clips 96] [--held-out 96]
+    python -m evaluation.ablations [--out runs/ablations] [--steps 40,200] [--clips 96] [--held-out 96]
                                    [--frames 9 --size 32 --batch-size 12] [--lpips-weights PATH]
 
 Writes training shards (data seed 0) and held-out shards (data seed 1) with data.synthetic and
 generic prompts (the prompt does not name the task, so the task must come from the hand motion and
-object trajectories), trains configs/demo.yaml with each objective from the same seed for the same
-number of steps, evaluates each export with train.evaluate (probes k-fold cross-validated over the
-held-out clips), and prints (and writes to OUT/table.md) one markdown table of probe accuracies and
-fidelity metrics. tests/test_ablations.py runs the same functions at a smaller size.
+object trajectories), trains configs/demo.yaml with each objective from the same seed, evaluates its
+export with train.evaluate (probes k-fold cross-validated over the held-out clips) at each step count
+of --steps (a run is resumed from its checkpoint to the next count, which continues it exactly), and
+prints (and writes to OUT/table.md) one markdown table of probe accuracies and fidelity metrics.
+Two step counts, because on this balanced benchmark the task contrast alone also removes the
+embodiment from z_task given time; L_disentangle removes it sooner (README, "Evaluation").
+tests/test_ablations.py runs the same functions at a smaller size.
 """
 
 from __future__ import annotations
@@ -48,13 +51,15 @@ def write_benchmark(out: Path, *, clips: int, held_out: int, frames: int, size: 
 
 
 def train_variant(run: Path, overrides: list[str], *, train_data: Path, steps: int, seed: int, frames: int, size: int,
-                  batch_size: int, quiet: bool = False) -> Path:
-    """Train configs/demo.yaml with `overrides` afresh in `run`; returns the export directory."""
-    shutil.rmtree(run, ignore_errors=True)  # a fresh run each time
+                  batch_size: int, quiet: bool = False, resume: bool = False) -> Path:
+    """Train configs/demo.yaml with `overrides` in `run` to `steps`, afresh or (`resume`) on from the run's
+    newest checkpoint; returns the export directory (rewritten at each call)."""
+    if not resume:
+        shutil.rmtree(run, ignore_errors=True)
     cfg = load_config(Config, [
         "--config", str(ROOT / "configs" / "demo.yaml"), f"data.shards={train_data}", f"data.num_frames={frames}",
         f"data.height={size}", f"data.width={size}", f"data.batch_size={batch_size}", f"train.max_steps={steps}",
-        f"train.seed={seed}", f"train.output_dir={run}", "train.resume=never", *overrides])
+        f"train.seed={seed}", f"train.output_dir={run}", f"train.resume={'auto' if resume else 'never'}", *overrides])
     with contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext():
         return train(cfg).export_dir
 
@@ -62,7 +67,7 @@ def train_variant(run: Path, overrides: list[str], *, train_data: Path, steps: i
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="runs/ablations")
-    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--steps", default="40,200", help="comma-separated step counts to evaluate at, increasing")
     parser.add_argument("--clips", type=int, default=96, help="training clips (data seed 0)")
     parser.add_argument("--held-out", type=int, default=96, help="held-out clips (data seed 1)")
     parser.add_argument("--frames", type=int, default=9)
@@ -73,31 +78,41 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=0, help="training seed (weights, order, noise), the same for every variant")
     parser.add_argument("--lpips-weights", default=None, help="passed to train.evaluate")
     args = parser.parse_args(argv)
+    steps = [int(s) for s in args.steps.split(",")]
+    if steps != sorted(set(steps)) or steps[0] < 1:
+        parser.error(f"--steps: increasing positive step counts, got {args.steps!r}")
     out = Path(args.out)
     train_data, held_out = write_benchmark(out, clips=args.clips, held_out=args.held_out, frames=args.frames,
                                            size=args.size, prompts=args.prompts)
     rows = []
-    for slug, (name, overrides) in VARIANTS.items():
-        run = out / slug
-        export = train_variant(run, overrides, train_data=train_data, steps=args.steps, seed=args.seed,
-                               frames=args.frames, size=args.size, batch_size=args.batch_size)
-        evaluate_main(["--export", str(export), "--shards", str(held_out), "--out", str(run / "eval"),
-                       "--steps", str(args.sample_steps), "--max-clips", str(args.held_out), "--videos", "2",
-                       "--seed", str(args.seed), "--num-frames", str(args.frames), "--height", str(args.size),
-                       "--width", str(args.size), *(["--lpips-weights", args.lpips_weights] if args.lpips_weights else [])])
-        m = json.loads((run / "eval" / "metrics.json").read_text())
-        probes, rec = m["disentanglement"]["probes"], m["reconstruction"]
-        rows.append([name] + [f"{probes[k]['accuracy']:.2f}" if k in probes else "-" for k, _ in COLUMNS]
-                    + [f"{m['disentanglement']['mean_abs_cross_correlation']:.3f}", f"{m['disentanglement']['club_bound']:.3f}",
-                       f"{rec['psnr']:.2f}", f"{rec['ssim']:.3f}", f"{rec['lpips']:.3f}" if "lpips" in rec else "-"])
-    header = ["objective"] + [c for _, c in COLUMNS] + ["\\|corr\\|", "CLUB bound", "PSNR", "SSIM", "LPIPS"]
+    for count in steps:
+        for slug, (name, overrides) in VARIANTS.items():
+            rows.append([name, str(count)] + evaluate_variant(out / slug, overrides, count, resume=count != steps[0],
+                                                              train_data=train_data, held_out=held_out, args=args))
+    header = ["objective", "steps"] + [c for _, c in COLUMNS] + ["\\|corr\\|", "CLUB bound", "PSNR", "SSIM", "LPIPS"]
     table = "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows])
-    note = (f"{args.clips} training clips, {args.steps} steps of {args.batch_size}, seed {args.seed}, {args.frames}x{args.size}x"
+    note = (f"{args.clips} training clips, steps of {args.batch_size}, seed {args.seed}, {args.frames}x{args.size}x"
             f"{args.size}, {args.prompts} prompts; probes 4-fold cross-validated over {args.held_out} held-out clips; "
             f"{args.sample_steps} sampling steps")
     (out / "table.md").write_text(table + "\n\n" + note + "\n")
     print(table)
     print(note)
+
+
+def evaluate_variant(run: Path, overrides: list[str], steps: int, *, resume: bool, train_data: Path, held_out: Path,
+                     args) -> list[str]:
+    """Train `run` to `steps` (on from its checkpoint if `resume`), evaluate its export; the table cells."""
+    export = train_variant(run, overrides, train_data=train_data, steps=steps, seed=args.seed, frames=args.frames,
+                           size=args.size, batch_size=args.batch_size, resume=resume)
+    evaluate_main(["--export", str(export), "--shards", str(held_out), "--out", str(run / f"eval-step-{steps}"),
+                   "--steps", str(args.sample_steps), "--max-clips", str(args.held_out), "--videos", "2",
+                   "--seed", str(args.seed), "--num-frames", str(args.frames), "--height", str(args.size),
+                   "--width", str(args.size), *(["--lpips-weights", args.lpips_weights] if args.lpips_weights else [])])
+    m = json.loads((run / f"eval-step-{steps}" / "metrics.json").read_text())
+    probes, rec = m["disentanglement"]["probes"], m["reconstruction"]
+    return ([f"{probes[k]['accuracy']:.2f}" if k in probes else "-" for k, _ in COLUMNS]
+            + [f"{m['disentanglement']['mean_abs_cross_correlation']:.3f}", f"{m['disentanglement']['club_bound']:.3f}",
+               f"{rec['psnr']:.2f}", f"{rec['ssim']:.3f}", f"{rec['lpips']:.3f}" if "lpips" in rec else "-"])
 
 
 if __name__ == "__main__":
