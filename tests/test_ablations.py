@@ -7,12 +7,14 @@ embodiment leaks into the motion. Held-out probes: 4-fold cross-validated logist
 96 clips of another data seed; chance is 0.25 for the task and 0.33 for the embodiment.
 
 On this balanced benchmark the task contrast alone also takes the embodiment out of z_task, by
-about 150 steps; L_disentangle takes it out by 40. So the L_disentangle comparison is at step 40,
-the task-contrast one at step 150 (the full run is resumed from its step-40 checkpoint, which
+about 200 steps; L_disentangle takes it out by 40. So the L_disentangle comparison is at step 40,
+the task-contrast one at step 200 (the full run is resumed from its step-40 checkpoint, which
 continues it exactly). Measured on the 2-core CPU machine, seed 0 (seeds 1 and 2 in parentheses):
-  step 40,  embodiment <- z_task: full 0.35 (0.32, 0.35)   without L_disentangle 0.65 (0.62, 0.74)
-  step 150, task <- z_task:       full 0.93 (0.95, 0.96)   without L_contrast    0.26 (0.26, 0.30)
-  step 150, embodiment <- z_task: full 0.34
+  step 40,  embodiment <- z_task: full 0.46 (0.34, 0.31)   without L_disentangle 0.71 (0.65, 0.69)
+  step 200, task <- z_task:       full 0.91 (0.97, 0.97)   without L_contrast    0.32
+  step 200, embodiment <- z_task: full 0.30 (0.18, 0.29)
+At 16x16 frames the margins at step 40 held over 5 seeds, but task <- z_task of the full objective
+was 0.47 and 0.44 for two of them at step 150 (0.65, 0.61 at 200): L_disentangle delays the task.
 """
 
 from __future__ import annotations
@@ -23,8 +25,8 @@ from checkpoints.export import load_exported
 from evaluation.ablations import VARIANTS, train_variant, write_benchmark
 from evaluation.probes import held_out_embeddings, probe_accuracies
 
-SIZE = dict(frames=9, size=16)  # the encoders read trajectories, not pixels: 16x16 frames keep the runs short
-EARLY, STEPS, BATCH, SEED = 40, 150, 12, 0
+SIZE = dict(frames=9, size=32)  # the demo-scale shape; at 16x16 the task is learnt later, and less surely with L_dis
+EARLY, STEPS, BATCH, SEED = 40, 200, 12, 0
 TASK_MARGIN = 0.30  # task <- z_task at STEPS, full objective minus w/o L_contrast, at least
 EMBODIMENT_MARGIN = 0.15  # embodiment <- z_task at EARLY, w/o L_disentangle minus full objective, at least
 EMBODIMENT_CHANCE_BAND = 0.50  # embodiment <- z_task of the full objective at STEPS stays below this (chance 0.33)

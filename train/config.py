@@ -100,6 +100,8 @@ class ClubConfig:
                                    "(DESIGN.md: 1; one is too few for the bound's gradient to remove anything, README)")
     standardize: bool = doc(True, "the estimator reads batch-standardised z_task and predicts L2-normalised z_emb, "
                                   "so the bound is scale-free; false = raw embeddings, as in the CLUB reference")
+    hinge: bool = doc(True, "the main model minimises max(bound, 0): no gradient from a bound below 0, where the "
+                            "estimator is fooled (README, Evaluation); false = the bound itself, as in the paper")
     warmup_steps: int = doc(0, "linear warm-up of the estimator's learning rate")
 
     def __post_init__(self):

@@ -569,7 +569,9 @@ class Trainer:
             dis = self.club.bound(z_task, z_emb)
         loss = fm + lc.lambda_task * task_c + lc.lambda_emb * emb_c
         if apply_dis:
-            loss = loss + lc.lambda_dis * dis
+            # A negative bound means the estimator, frozen for this step, predicts worse than the marginal:
+            # its gradient would push z_task to anti-predict z_emb, not to forget it (club.hinge).
+            loss = loss + lc.lambda_dis * (dis.clamp(min=0) if self.cfg.club.hinge else dis)
         parts = dict(loss=loss.detach(), loss_fm=fm.detach(), loss_task_contrast=task_c.detach(),
                      loss_emb_contrast=emb_c.detach(), loss_disentangle=dis.detach(),
                      club_learning_loss=club_loss.detach())
