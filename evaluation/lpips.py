@@ -29,7 +29,6 @@ import re
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 LIN_FILE = "alex.pth"
