@@ -7,10 +7,10 @@ With `standardize` (the default, `club.standardize`) the estimator reads z_task 
 dimension over the batch and predicts the L2-normalised z_emb, the direction the embodiment
 contrast shapes. Both maps are taken with gradient, so the bound does not change when either
 embedding is rescaled, as the mutual information does not. On raw embeddings (`standardize=False`,
-the CLUB reference's form) two things went wrong on the synthetic benchmark (README, "Evaluation"):
-z_task's spread across clips starts near 0.01 of its mean, too small for the estimator to learn
-from at any learning rate it keeps stable, and the encoders lowered the bound by shrinking z_emb
-instead of removing what z_task knows of the embodiment.
+the CLUB reference's form) the bound can be lowered by shrinking z_emb, which the encoders did
+instead of removing what z_task knows of the embodiment. On the synthetic benchmark L_disentangle
+lowered the embodiment probe on z_task only with both maps; with either alone, or neither, it did
+not (README, "Evaluation").
 """
 
 from __future__ import annotations

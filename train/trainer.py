@@ -450,7 +450,6 @@ class Trainer:
                 (self.club.learning_loss(z_task, z_emb) / len(self._club_batches)).backward()
             dist_utils.average_gradients(self.club)
             self.club_opt.step()
-        self._club_batches = []
 
     def _after_step(self, applied: bool) -> None:
         cfg = self.cfg
@@ -552,14 +551,13 @@ class Trainer:
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             out = model(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **inputs)
 
-        # The estimator's learning signal: the detached embeddings of all ranks, the batch the bound sees
+        z_task, z_emb = dist_utils.gather_with_grad(out.z_task), dist_utils.gather_with_grad(out.z_emb)
+        # The estimator's learning signal: the same gathered embeddings, detached, the batch the bound sees
         # (its standardisation uses the batch's statistics); every rank computes the same loss.
-        club_batch = (dist_utils.gather(out.z_task.detach()), dist_utils.gather(out.z_emb.detach()))
+        club_batch = (z_task.detach(), z_emb.detach())
         self._club_batches.append(club_batch)
         club_loss = self.club.learning_loss(*club_batch)
         (club_loss * club_scale).backward()
-
-        z_task, z_emb = dist_utils.gather_with_grad(out.z_task), dist_utils.gather_with_grad(out.z_emb)
         task_labels = dist_utils.gather(batch["task_label"].to(device))
         emb_labels = dist_utils.gather(batch["embodiment_label"].to(device))
         fm = losses.flow_matching_loss(out.pred, losses.flow_matching_target(latents, noise))
