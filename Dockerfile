@@ -26,6 +26,8 @@ RUN apt-get update \
 
 WORKDIR /opt/xembody
 COPY pyproject.toml constraints.txt README.md ./
+COPY core ./core
+COPY model ./model
 COPY train ./train
 COPY data ./data
 COPY checkpoints ./checkpoints

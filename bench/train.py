@@ -2,19 +2,22 @@
 
     python -m bench.train [--preset tiny|wan2.1-vace-1.3b] [--frames 17 --height 64 --width 64]
                           [--batch 1,2] [--steps 5] [--warmup 2] [--compile] [--checkpointing none|full|selective]
-                          [--dtype bf16]
+                          [--dtype bf16] [key=value ...]
 
-Builds the conditioned model at the preset with random weights (no downloads; the frozen backbone and
-the trainable parts exactly as training has them), feeds it random inputs of the shapes the frozen
-models would produce (the precomputed path: latents, VACE context, UMT5 and CLIP features), and times
-full training steps (forward, FM + contrastive + CLUB losses, backward, both AdamW steps) with device
-events after warm-up. FLOPs come from train/flops.py. Prints one table, plus the data stream's rate at
-the same shape (bench/data.py). Runs on CPU (tiny shapes) and CUDA.
+Times the trainer's own step (train/step.py, built by train/setup.py's `training_step`, as a run builds
+it): forward, FM + contrastive + CLUB losses with the embeddings gathered, backward, the main AdamW, and
+the CLUB estimator's `club.estimator_steps` AdamW steps, with the run's config (defaults, then
+`key=value` overrides, e.g. `club.estimator_steps=1`). The conditioned model is built at the preset with
+random weights (no downloads; the frozen backbone and the trainable parts exactly as training has them)
+and fed random batches of the precomputed kind (latents, VACE context, UMT5 and CLIP features), timed
+with device events after warm-up. FLOPs come from model/flops.py. Prints one table, plus the data
+stream's rate at the same shape (bench/data.py). Runs on CPU (tiny shapes) and CUDA.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import statistics
 import time
@@ -22,14 +25,16 @@ import time
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from train import flops as flop_model
-from train import losses, presets
-from train.club import CLUBEstimator
-from train.frozen import cast_frozen
-from train.model import ConditionedVACE
+from core.config import REAL_PRESET, Config
+from core.config_io import load_config
+from model import build, presets
+from model import flops as flop_model
+from model.frozen import FrozenModels
+from train import setup
+from train.step import TrainStep
 
-TEXT = {"tiny": (presets.TINY_MAX_TEXT_LEN, presets.TINY_TRANSFORMER["text_dim"]), presets.REAL_PRESET: (512, 4096)}
-IMAGE = {"tiny": (17, presets.TINY_CLIP["hidden_size"]), presets.REAL_PRESET: (257, 1280)}
+TEXT = {"tiny": (presets.TINY_MAX_TEXT_LEN, presets.TINY_TRANSFORMER["text_dim"]), REAL_PRESET: (512, 4096)}
+IMAGE = {"tiny": (17, presets.TINY_CLIP["hidden_size"]), REAL_PRESET: (257, 1280)}
 
 
 class _AttentionOps(TorchDispatchMode):
@@ -46,23 +51,34 @@ class _AttentionOps(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-def build(preset: str, device: torch.device, dtype: torch.dtype, checkpointing: str) -> tuple[ConditionedVACE, CLUBEstimator]:
-    config = presets.TINY_TRANSFORMER if preset == "tiny" else presets.WAN_VACE_1_3B
-    from diffusers import WanVACETransformer3DModel
+def bench_config(args, batch: int) -> Config:
+    """The run config the step is built from: the shape, batch and model settings of the command line."""
+    dtype = "bfloat16" if args.bf16 else "float32"
+    overrides = [f"data.batch_size={batch}", f"data.num_frames={args.frames}", f"data.height={args.height}",
+                 f"data.width={args.width}", f"model.backbone_dtype={dtype}", f"model.compile={str(args.compile).lower()}",
+                 f"model.activation_checkpointing={args.checkpointing}", "data.shards=unused"]
+    if args.attention_backend:
+        overrides.append(f"model.attention_backend={args.attention_backend}")
+    cfg = load_config(Config, [*overrides, *args.overrides])
+    cfg.model.preset = args.preset  # random weights at the preset's dimensions: no model.pretrained needed
+    return cfg
 
+
+def build_step(cfg: Config, device: torch.device) -> TrainStep:
+    """The trainer's step around a conditioned model with random weights at cfg.model.preset's dimensions."""
+    preset = cfg.model.preset
     torch.manual_seed(0)
-    with torch.device(device):  # random weights made on the device itself
-        backbone = WanVACETransformer3DModel(**config)
-        model = ConditionedVACE(backbone, text_dim=TEXT[preset][1], image_dim=IMAGE[preset][1])
-    cast_frozen(model.backbone, dtype)
-    model.activation_checkpointing = checkpointing
-    with torch.device(device):
-        club = CLUBEstimator(x_dim=64, y_dim=64)
-    return model.train(), club
+    frozen = FrozenModels.widths_only(text_dim=TEXT[preset][1], image_dim=IMAGE[preset][1],
+                                      max_text_len=TEXT[preset][0])
+    model = build.conditioned_model(cfg.model, presets.random_backbone(preset, device), frozen, device)
+    return setup.training_step(cfg, model.train(), frozen, device)
 
 
-def inputs(batch: int, frames: int, height: int, width: int, preset: str, device, dtype) -> dict:
-    t, h, w = (frames - 1) // 4 + 1, height // 8, width // 8
+def random_batches(cfg: Config, device, dtype):
+    """Endless precomputed-kind batches of cfg's shape (the same batch each time)."""
+    d, preset = cfg.data, cfg.model.preset
+    batch, frames = d.batch_size, d.num_frames
+    t, h, w = (frames - 1) // 4 + 1, d.height // 8, d.width // 8
     g = torch.Generator(device=device).manual_seed(0)
     L, td = TEXT[preset]
     n_img, idim = IMAGE[preset]
@@ -70,33 +86,13 @@ def inputs(batch: int, frames: int, height: int, width: int, preset: str, device
     def rnd(*shape, dt=dtype):
         return torch.randn(*shape, generator=g, device=device).to(dt)
 
-    return dict(latents=rnd(batch, 16, t, h, w, dt=torch.float32), vace_context=rnd(batch, 96, t, h, w),
-                text_features=rnd(batch, L, td), text_mask=torch.ones(batch, L, dtype=torch.bool, device=device),
-                image_features=rnd(batch, n_img, idim), motion=rnd(batch, frames, 2, 10, dt=torch.float32),
-                objects=rnd(batch, frames, 1, 9, dt=torch.float32))
-
-
-def step_fn(model, club, opt, club_opt, x, device, bf16: bool):
-    labels = torch.arange(x["latents"].shape[0], device=device) % 2
-
-    def step():
-        latents = x["latents"]
-        noise = torch.randn_like(latents)
-        sigmas = torch.full((latents.shape[0],), 0.5, device=device)
-        rest = {k: v for k, v in x.items() if k != "latents"}
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-            out = model(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **rest)
-        club_opt.zero_grad(set_to_none=True)
-        club.learning_loss(out.z_task, out.z_emb).backward()
-        club_opt.step()
-        loss = losses.flow_matching_loss(out.pred, losses.flow_matching_target(latents, noise))
-        loss = loss + 0.5 * losses.supcon_loss(out.z_task, labels) + 0.5 * losses.supcon_loss(out.z_emb, labels)
-        loss = loss + club.bound(out.z_task, out.z_emb)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
-    return step
+    features = dict(latents=rnd(batch, 16, t, h, w, dt=torch.float32), vace_context=rnd(batch, 96, t, h, w),
+                    text_features=rnd(batch, L, td), text_mask=torch.ones(batch, L, dtype=torch.bool, device=device),
+                    image_features=rnd(batch, n_img, idim), motion=rnd(batch, frames, 2, 10, dt=torch.float32),
+                    objects=rnd(batch, frames, 1, 9, dt=torch.float32))
+    labels = torch.arange(batch) % 2
+    return itertools.repeat(dict(features=features, task_label=labels, embodiment_label=labels,
+                                 key=[f"bench/{i}" for i in range(batch)]))
 
 
 def measure(step, device, warmup: int, steps: int) -> list[float]:
@@ -135,55 +131,49 @@ def main(argv=None) -> None:
     parser.add_argument("--dtype", default=None, choices=["bf16", "fp32"], help="backbone dtype (default: bf16 on CUDA)")
     parser.add_argument("--peak-tflops", type=float, default=None, help="peak for MFU (default: from the device name)")
     parser.add_argument("--no-data", action="store_true", help="skip the data-stream line")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help="run-config overrides (core/config.py)")
     args = parser.parse_args(argv)
 
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    bf16 = (args.dtype or ("bf16" if device.type == "cuda" else "fp32")) == "bf16"
-    dtype = torch.bfloat16 if bf16 else torch.float32
+    args.bf16 = (args.dtype or ("bf16" if device.type == "cuda" else "fp32")) == "bf16"
+    dtype = torch.bfloat16 if args.bf16 else torch.float32
     name = torch.cuda.get_device_name() if device.type == "cuda" else f"CPU ({os.cpu_count()} cores)"
     peak = args.peak_tflops or (flop_model.peak_tflops_of(name) if device.type == "cuda" else None)
-    model, club = build(args.preset, device, dtype, args.checkpointing)
-    if args.attention_backend:
-        model.set_attention_backend(args.attention_backend)
-    if args.compile:
-        model.compile_blocks()  # what model.compile=true does in training
-    params = [p for _, p in model.trainable_named_parameters()]
-    opt = torch.optim.AdamW(params, lr=1e-5, fused=device.type == "cuda")
-    club_opt = torch.optim.AdamW(club.parameters(), lr=1e-4)
     shape = f"{args.frames}x{args.height}x{args.width}"
+    first = bench_config(args, 1)
     print(f"device: {name}  torch {torch.__version__}  preset {args.preset}  backbone {dtype}  "
           f"compile {args.compile}  checkpointing {args.checkpointing}  attention backend "
-          f"{args.attention_backend or 'sdpa'}  peak {peak or '-'} TFLOP/s")
+          f"{args.attention_backend or 'sdpa'}  estimator steps {first.club.estimator_steps}  peak {peak or '-'} TFLOP/s")
     header = (f"{'shape':<12} {'batch':>5} {'tokens':>7} {'step s (med)':>12} {'samples/s':>9} "
               f"{'TFLOP/s':>8} {'MFU':>6} {'peak GiB':>8}  attention")
     print(header)
     for batch in [int(b) for b in args.batch.split(",")]:
-        x = inputs(batch, args.frames, args.height, args.width, args.preset, device, dtype)
-        dims = flop_model.dims_from_model(
-            model, latent_frames=x["latents"].shape[2], latent_height=x["latents"].shape[3],
-            latent_width=x["latents"].shape[4], text_tokens=x["text_features"].shape[1],
-            image_tokens=x["image_features"].shape[1], motion_tokens=args.frames * 2, object_tokens=args.frames)
+        cfg = bench_config(args, batch)
+        stepper = build_step(cfg, device)
+        batches = random_batches(cfg, device, dtype)
+        x = next(batches)["features"]
+        dims = stepper.flop_dims(x["latents"], x)
         per_sample = flop_model.step_flops(dims).model
-        step = step_fn(model, club, opt, club_opt, x, device, bf16)
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats()
         ops = _AttentionOps()
         with ops:
-            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-                model.denoise(latents=x["latents"][:1], timestep=torch.tensor([500.0], device=device),
-                              text_features=x["text_features"][:1], vace_context=x["vace_context"][:1],
-                              cond_tokens=torch.zeros(1, 8, dims.dim, device=device))
+            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
+                stepper.model.denoise(latents=x["latents"][:1], timestep=torch.tensor([500.0], device=device),
+                                      text_features=x["text_features"][:1], vace_context=x["vace_context"][:1],
+                                      cond_tokens=torch.zeros(1, 8, dims.dim, device=device))
+        counter = itertools.count()
         try:
-            times = measure(step, device, args.warmup, args.steps)
+            times = measure(lambda: stepper(batches, next(counter)), device, args.warmup, args.steps)
         except torch.OutOfMemoryError:
             print(f"{shape:<12} {batch:>5} {dims.tokens:>7}  out of memory", flush=True)
-            opt.zero_grad(set_to_none=True)
+            del stepper
             torch.cuda.empty_cache()
             continue
         med = statistics.median(times)
         achieved = per_sample * batch / med / 1e12
         mem = torch.cuda.max_memory_allocated() / 2**30 if device.type == "cuda" else float("nan")
-        mfu = f"{achieved / peak:.1%}" if peak else "-"
+        mfu = f"{flop_model.mfu(achieved * 1e12, peak):.1%}" if peak else "-"
         print(f"{shape:<12} {batch:>5} {dims.tokens:>7} {med:>12.4f} {batch / med:>9.2f} {achieved:>8.2f} "
               f"{mfu:>6} {mem:>8.2f}  {','.join(sorted(ops.seen)) or '-'}", flush=True)
     if not args.no_data:

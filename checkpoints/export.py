@@ -14,16 +14,17 @@ Written into a temporary sibling directory and renamed when complete, so a reade
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
 
-from train.club import CLUBEstimator
-from train.frozen import FrozenModels, build_frozen, cast_frozen
-from train.model import ConditionedVACE
+from core.atomic import atomic_dir
+from core.config import ModelConfig
+from model import build
+from model.club import CLUBEstimator
+from model.conditioned import ConditionedVACE
+from model.frozen import FrozenModels
 
 FORMAT = "xembody-export"
 FORMAT_VERSION = 1
@@ -61,15 +62,10 @@ def write_export(
     checkpoints.state.full_trainable_weights); by default they are read from the model.
     """
     out_dir = Path(out_dir)
-    tmp = out_dir.with_name(out_dir.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
     if weights is None:
         weights = model.trainable_state_dict()
     weights = {k: v.detach().float().contiguous().cpu() for k, v in weights.items()}
-    save_file(weights, tmp / "model.safetensors", metadata={"format": FORMAT})
     club_weights = {k: v.detach().float().contiguous().cpu() for k, v in club.state_dict().items()}
-    save_file(club_weights, tmp / "club.safetensors", metadata={"format": FORMAT})
     config = dict(
         format=FORMAT,
         format_version=FORMAT_VERSION,
@@ -79,12 +75,18 @@ def write_export(
                   standardize=club.standardize),
         training=training,
     )
-    (tmp / "config.json").write_text(json.dumps(config, indent=2, default=str))
-    (tmp / "README.md").write_text(_model_card(config, weights))
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    os.replace(tmp, out_dir)
+    with atomic_dir(out_dir) as tmp:
+        save_file(weights, tmp / "model.safetensors", metadata={"format": FORMAT})
+        save_file(club_weights, tmp / "club.safetensors", metadata={"format": FORMAT})
+        (tmp / "config.json").write_text(json.dumps(config, indent=2, default=str))
+        (tmp / "README.md").write_text(_model_card(config, weights))
     return out_dir
+
+
+def backbone_record(m: ModelConfig, frozen: FrozenModels) -> dict:
+    """What an export records of the frozen backbone it was trained against (`write_export`'s `backbone`)."""
+    return dict(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder, seed=m.seed,
+                max_text_len=frozen.max_text_len)
 
 
 def _model_card(config: dict, weights: dict) -> str:
@@ -138,19 +140,22 @@ def load_exported(
     """
     export_dir = Path(export_dir)
     config = read_export_config(export_dir)
-    bb = config["backbone"]
-    backbone, frozen = build_frozen(
-        preset=bb["preset"],
-        pretrained=pretrained or bb.get("pretrained"),
-        image_encoder=image_encoder or bb.get("image_encoder"),
-        max_text_len=bb.get("max_text_len"),
-        seed=bb.get("seed", 0),
-    )
+    bb, settings = config["backbone"], config["model"]
+    m = ModelConfig(preset=bb["preset"], pretrained=pretrained or bb.get("pretrained"),
+                    image_encoder=image_encoder or bb.get("image_encoder"), max_text_len=bb.get("max_text_len"),
+                    seed=bb.get("seed", 0), backbone_dtype=str(dtype).removeprefix("torch."),
+                    embed_dim=settings["embed_dim"], encoder_heads=settings["encoder_heads"],
+                    num_cond_tokens=settings["num_cond_tokens"], vace_scale=settings["vace_scale"])
+    backbone, frozen = build.frozen_models(m, torch.device(device))
     expected, actual = bb["transformer_config"], _public_config(backbone.config)
     diff = sorted(k for k in expected.keys() | actual.keys() if expected.get(k) != actual.get(k))
     if diff:
         raise ValueError(f"{export_dir}: the backbone differs from the one trained against in {diff}")
-    model = ConditionedVACE(backbone, **config["model"])
+    dims = dict(text_dim=frozen.text_dim, image_dim=frozen.image_dim)
+    if dims != {k: settings[k] for k in dims}:
+        raise ValueError(f"{export_dir}: trained with encoder widths {dict((k, settings[k]) for k in dims)}, "
+                         f"the frozen encoders give {dims}")
+    model = build.conditioned_model(m, backbone, frozen, torch.device(device))
     weights = load_file(export_dir / "model.safetensors")
     expected_keys = set(model.trainable_state_dict())
     missing, unexpected = sorted(expected_keys - set(weights)), sorted(set(weights) - expected_keys)
@@ -160,9 +165,7 @@ def load_exported(
     # Exports written before club.standardize existed came from an estimator on raw embeddings.
     club = CLUBEstimator(**{"standardize": False, **config["club"]})
     club.load_state_dict(load_file(export_dir / "club.safetensors"))
-    cast_frozen(model.backbone, dtype)
-    frozen.to(device=device, dtype=dtype)
-    return model.to(device), club.to(device), frozen
+    return model, club.to(device), frozen
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -171,8 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     import sys
 
     from checkpoints import state as ckpt
-    from train.config import Config
-    from train.config_io import load_config
+    from core.config import Config
+    from core.config_io import load_config
 
     parser = argparse.ArgumentParser(prog="python -m checkpoints.export", description=main.__doc__)
     parser.add_argument("source", help="a run directory (its newest complete checkpoint) or a step-N directory")
@@ -189,21 +192,12 @@ def main(argv: list[str] | None = None) -> int:
         path = found[-1].path
     meta = ckpt.read_meta(path)
     cfg = load_config(Config, ["--config", str(path / "config.yaml")])
-    from train.trainer import build_models
-
-    model, frozen = build_models(cfg, torch.device("cpu"))
+    model, frozen = build.build(cfg.model, torch.device("cpu"))
     ckpt.load_trainable_weights(path, model)
-    club = CLUBEstimator(x_dim=cfg.model.embed_dim, y_dim=cfg.model.embed_dim, hidden_dim=cfg.club.hidden_dim,
-                         standardize=cfg.club.standardize)
-    from torch.distributed.checkpoint import load as dcp_load
-
-    club_state = {"club": club.state_dict()}
-    dcp_load(club_state, checkpoint_id=str(path / "dcp"), no_dist=True)
-    club.load_state_dict(club_state["club"])
+    club = build.club_estimator(cfg.model, cfg.club)
+    ckpt.load_estimator_weights(path, club)
     out = write_export(
-        args.out, model=model, club=club,
-        backbone=dict(preset=cfg.model.preset, pretrained=cfg.model.pretrained, image_encoder=cfg.model.image_encoder,
-                      seed=cfg.model.seed, max_text_len=frozen.max_text_len),
+        args.out, model=model, club=club, backbone=backbone_record(cfg.model, frozen),
         training=dict(num_steps=meta["step"], checkpoint=str(path), samples_seen=meta.get("samples_seen")),
     )
     print(f"exported weights: {out}")

@@ -1,13 +1,22 @@
-"""Training checkpoints: everything a run needs to continue exactly, written so that a reader never sees half.
+"""Training checkpoints: a dict of named Stateful parts, written so that a reader never sees half.
+
+A checkpoint holds `Parts`: named objects with `state_dict()` / `load_state_dict()` (torchtitan's
+Stateful), in two kinds. `tensors` (the trainable weights, the main optimizer, the objective with its
+CLUB estimator, its AdamW and schedule) go through torch.distributed.checkpoint, sharded where they are
+and loadable on any number of ranks; `records` (the main LR schedule, the data stream's position on every
+rank, the step and counters) are small JSON states rank 0 writes into meta.json. Adding state to a run is
+one more entry in one of them.
 
     <run>/checkpoints/step-00000040/
-        dcp/             torch.distributed.checkpoint: trainable weights (FSDP2-sharded or not), the main
-                         AdamW state, the CLUB estimator and its AdamW state; loadable on any number of ranks
+        dcp/             torch.distributed.checkpoint: one key per tensor part
         rng-rank-00000.pt  one per rank: python, numpy, torch (CPU and CUDA) RNG states
                          (torch.save of tensors, ints and lists: weights_only loads it)
-        meta.json        step, samples seen, both LR schedulers, the data stream's position (all ranks),
-                         counters, the wandb run id, the config hash and the resolved config; written last
+        meta.json        the records, the config hash, the world size, the format; written last
+        config.yaml      the resolved config
     <run>/checkpoints/latest   the name of the newest complete checkpoint, updated after it is complete
+
+Format 1 (before the parts) had the estimator under the DCP keys `club` / `club_optim` and the schedules,
+stream and counters at the top of meta.json; `load` reads it into today's parts (`_V1`).
 
 Every rank writes into `step-N.tmp/`; when all are done rank 0 writes meta.json and renames the directory,
 then updates `latest`, then deletes the oldest complete checkpoints beyond `keep` (never before the new
@@ -19,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import random
 import re
 import shutil
@@ -38,10 +46,11 @@ from torch.distributed.checkpoint.state_dict import (
     set_optimizer_state_dict,
 )
 
-from train import distributed as dist_utils
+from core import atomic
+from core import distributed as dist_utils
 
 FORMAT = "xembody-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 _NAME = re.compile(r"^step-(\d{8})$")
 
 
@@ -134,14 +143,41 @@ def _set_trainable(model, weights: dict, where: Path) -> None:
         raise CheckpointError(f"checkpoint {where}: missing {missing[:5]}, unexpected {list(result.unexpected_keys)[:5]}")
 
 
-def tensor_state(model, opt, club, club_opt, engine=None) -> dict:
-    """The DCP part of a checkpoint: sharded where the model is, keyed by parameter names. Under DeepSpeed
-    the engine writes the model and its optimizer itself (deepspeed/), and DCP holds the estimator only."""
-    state = {"club": get_model_state_dict(club), "club_optim": get_optimizer_state_dict(club, club_opt)}
-    if engine is None:
-        state["model"] = get_model_state_dict(model, options=_options())
-        state["optim"] = get_optimizer_state_dict(model, opt, options=_options())
-    return state
+class TrainableWeights:
+    """Stateful: the conditioned model's trainable weights (sharded under FSDP2), keyed by parameter names."""
+
+    def __init__(self, model, where: str = "checkpoint"):
+        self.model, self.where = model, where
+
+    def state_dict(self) -> dict:
+        return get_model_state_dict(self.model, options=_options())
+
+    def load_state_dict(self, state: dict) -> None:
+        _set_trainable(self.model, state, Path(self.where))
+
+
+class OptimizerState:
+    """Stateful: an optimizer's state, keyed by the parameter names of its model (resharded by DCP)."""
+
+    def __init__(self, model, opt):
+        self.model, self.opt = model, opt
+
+    def state_dict(self) -> dict:
+        return get_optimizer_state_dict(self.model, self.opt, options=_options())
+
+    def load_state_dict(self, state: dict) -> None:
+        set_optimizer_state_dict(self.model, self.opt, state, options=_options())
+
+
+@dataclass
+class Parts:
+    """The named Stateful parts of a checkpoint: `tensors` through DCP, `records` as JSON in meta.json.
+    Under DeepSpeed the engine writes the model and its optimizer itself (`deepspeed/`), so they are not
+    among the tensors then."""
+
+    tensors: dict
+    records: dict
+    engine: object = None
 
 
 def full_trainable_weights(model, engine=None) -> dict[str, torch.Tensor]:
@@ -174,17 +210,18 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def save(run_dir: str | Path, step: int, *, model, opt, club, club_opt, meta: dict, keep: int,
-         config_yaml: str = "", async_group=None, engine=None):
+def save(run_dir: str | Path, step: int, parts: Parts, *, meta: dict, keep: int, config_yaml: str = "",
+         async_group=None):
     """Write checkpoint `step` collectively; returns its path (after the rename) on every rank.
 
-    With `async_group` (a process group of its own, so that the writer thread's collectives never
-    interleave with training's) the tensor files are written by a background thread once the state
-    is staged in host memory, and a pending save is returned: `finish(pending)` (collective) waits for
-    it and completes the rename; call it before the next save and before exit.
+    `meta` (the config hash, the wandb run id, ...) is stored beside the records. With `async_group` (a
+    process group of its own, so that the writer thread's collectives never interleave with training's)
+    the tensor files are written by a background thread once the state is staged in host memory, and a
+    pending save is returned: `finish(pending)` (collective) waits for it and completes the rename; call it
+    before the next save and before exit.
     """
     final = step_dir(run_dir, step)
-    tmp = final.with_name(final.name + ".tmp")
+    tmp = atomic.tmp_sibling(final)
     if dist_utils.rank() == 0:
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
@@ -193,11 +230,13 @@ def save(run_dir: str | Path, step: int, *, model, opt, club, club_opt, meta: di
     torch.save(rng_state(), tmp / f"rng-rank-{r:05d}.pt")
     if r == 0 and config_yaml:
         (tmp / "config.yaml").write_text(config_yaml)
-    state = tensor_state(model, opt, club, club_opt, engine)
+    state = {name: part.state_dict() for name, part in parts.tensors.items()}
+    records = {name: part.state_dict() for name, part in parts.records.items()}  # may be collectives
     meta = dict(meta, format=FORMAT, format_version=FORMAT_VERSION, step=step, world_size=dist_utils.world_size(),
-                engine="deepspeed" if engine is not None else "dcp")
-    if engine is not None:
-        engine.save_checkpoint(str(tmp / "deepspeed"), tag="state", save_latest=False, exclude_frozen_parameters=True)
+                engine="deepspeed" if parts.engine is not None else "dcp", records=records)
+    if parts.engine is not None:
+        parts.engine.save_checkpoint(str(tmp / "deepspeed"), tag="state", save_latest=False,
+                                     exclude_frozen_parameters=True)
         async_group = None
     if async_group is not None and dist_utils.is_distributed():
         future = dcp.async_save(state, checkpoint_id=str(tmp / "dcp"), process_group=async_group)
@@ -232,25 +271,58 @@ def _complete(tmp: Path, final: Path, meta: dict, keep: int, run_dir) -> None:
     dist_utils.barrier()
     if dist_utils.rank() == 0:
         (tmp / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-        latest = root(run_dir) / "latest"
-        latest_tmp = latest.with_name("latest.tmp")
-        latest_tmp.write_text(final.name + "\n")
-        os.replace(latest_tmp, latest)
+        atomic.replace(tmp, final)
+        atomic.write_text(root(run_dir) / "latest", final.name + "\n")
         for old in complete_checkpoints(run_dir)[:-keep]:
             shutil.rmtree(old.path, ignore_errors=True)
     dist_utils.barrier()
 
 
-def load(path: Path, *, model, opt, club, club_opt, engine=None) -> dict:
-    """Load a checkpoint into the (already parallelized) model and optimizers; returns its meta.
+# Format 1: DCP key of a part's entry -> (the part, the entry of its state dict); meta.json key of a record.
+_V1_TENSORS = {"model": ("model", None), "optim": ("optim", None), "club": ("objective", "estimator"),
+               "club_optim": ("objective", "optim")}
+
+
+def _v1_records(meta: dict) -> dict:
+    return dict(schedule=meta["schedulers"]["main"], stream=meta["stream"],
+                train_state=dict(step=meta["step"], samples_seen=meta.get("samples_seen"),
+                                 skipped_steps=meta["counters"]["skipped_steps"],
+                                 nonfinite_in_a_row=meta["counters"]["nonfinite_in_a_row"],
+                                 wandb_id=meta.get("wandb_id")))
+
+
+def _load_tensors(path: Path, parts: Parts, meta: dict) -> None:
+    """Read the tensor parts in place (DCP reshards them onto this run's ranks), then hand them over."""
+    states = {name: part.state_dict() for name, part in parts.tensors.items()}
+    if meta.get("format_version", 1) >= 2:
+        with _single_process_quiet():
+            dcp.load(states, checkpoint_id=str(path / "dcp"), no_dist=not dist_utils.is_distributed())
+    else:
+        old = {}
+        for key, (name, entry) in _V1_TENSORS.items():
+            if name in states:
+                old[key] = states[name] if entry is None else states[name][entry]
+        with _single_process_quiet():
+            dcp.load(old, checkpoint_id=str(path / "dcp"), no_dist=not dist_utils.is_distributed())
+        for key, (name, entry) in _V1_TENSORS.items():
+            if key in old and entry is not None:
+                states[name][entry] = old[key]
+            elif key in old:
+                states[name] = old[key]
+        if "objective" in states:
+            states["objective"]["schedule"] = meta["schedulers"]["club"]
+    for name, part in parts.tensors.items():
+        part.load_state_dict(states[name])
+
+
+def load(path: Path, parts: Parts) -> dict:
+    """Load a checkpoint into the (already parallelized) parts; returns its meta.
 
     Weights and optimizer state load on any number of ranks (DCP reshards). RNG states are per rank:
     a rank that has no file in the checkpoint (the run grew) keeps its fresh seeding.
     """
     meta = read_meta(path)
+    engine = parts.engine
     written_by = meta.get("engine", "dcp")
     if written_by != ("deepspeed" if engine is not None else "dcp"):
         raise CheckpointError(f"checkpoint {path}: written by the {written_by} path, this run uses the "
@@ -258,17 +330,13 @@ def load(path: Path, *, model, opt, club, club_opt, engine=None) -> dict:
     if engine is not None and meta["world_size"] != dist_utils.world_size():
         raise CheckpointError(f"checkpoint {path}: a DeepSpeed ZeRO checkpoint of {meta['world_size']} ranks cannot "
                               f"resume on {dist_utils.world_size()} (FSDP2 checkpoints can)")
-    state = tensor_state(model, opt, club, club_opt, engine)
-    with _single_process_quiet():
-        dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=not dist_utils.is_distributed())
-    if engine is None:
-        _set_trainable(model, state["model"], path)
-        set_optimizer_state_dict(model, opt, state["optim"], options=_options())
-    else:
+    _load_tensors(path, parts, meta)
+    if engine is not None:
         engine.load_checkpoint(str(path / "deepspeed"), tag="state", load_optimizer_states=True,
                                load_lr_scheduler_states=False, load_module_strict=False)
-    set_model_state_dict(club, state["club"])
-    set_optimizer_state_dict(club, club_opt, state["club_optim"])
+    records = meta["records"] if meta.get("format_version", 1) >= 2 else _v1_records(meta)
+    for name, part in parts.records.items():
+        part.load_state_dict(records[name])
     rng_file = path / f"rng-rank-{dist_utils.rank():05d}.pt"
     if meta["world_size"] == dist_utils.world_size() and rng_file.is_file():
         set_rng_state(torch.load(rng_file, weights_only=True))
@@ -292,3 +360,14 @@ def load_trainable_weights(path: Path, model) -> None:
     with _single_process_quiet():
         dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=True)
     _set_trainable(model, state["model"], path)
+
+
+def load_estimator_weights(path: Path, club) -> None:
+    """Load only the CLUB estimator's weights of a checkpoint (for export), of either format."""
+    if read_meta(path).get("format_version", 1) >= 2:
+        state = {"objective": {"estimator": get_model_state_dict(club)}}
+    else:
+        state = {"club": get_model_state_dict(club)}
+    with _single_process_quiet():
+        dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=True)
+    set_model_state_dict(club, state["objective"]["estimator"] if "objective" in state else state["club"])

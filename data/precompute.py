@@ -34,9 +34,10 @@ from data.clips import make_clip
 from data.reader import collate, list_shards
 from data.schema import SampleError, decode_sample, encode_precomputed
 from data.tarindex import iter_raw_samples
-from train.config import Config
-from train.config_io import ConfigError, config_hash, load_config
-from train.frozen import FrozenModels, build_frozen, freeze
+from core.config import Config
+from core.config_io import ConfigError, config_hash, load_config
+from model import build
+from model.frozen import FrozenModels
 
 
 def clip_rng(key: str, seed: int) -> np.random.Generator:
@@ -55,15 +56,6 @@ def frozen_settings(cfg: Config) -> dict:
                 max_text_len=m.max_text_len, dtype=m.backbone_dtype,
                 hash=config_hash(m, exclude=("embed_dim", "encoder_heads", "num_cond_tokens", "vace_scale",
                                              "activation_checkpointing", "compile", "attention_backend")))
-
-
-def load_frozen(cfg: Config, device: torch.device) -> FrozenModels:
-    m = cfg.model
-    _, frozen = build_frozen(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder,
-                             max_text_len=m.max_text_len, seed=m.seed)
-    for module in frozen.modules().values():
-        freeze(module)
-    return frozen.to(device=device, dtype=getattr(torch, m.backbone_dtype))
 
 
 def features_of(samples: list[dict], frozen: FrozenModels, device: torch.device) -> list[dict]:
@@ -124,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     state = PartialState(cpu=cfg.train.device == "cpu")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    frozen = load_frozen(cfg, state.device)
+    _, frozen = build.frozen_models(cfg.model, state.device)
     mine = [s for i, s in enumerate(shards) if i % state.num_processes == state.process_index]
     reports, t0 = [], time.perf_counter()
     for url in mine:

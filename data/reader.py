@@ -70,7 +70,7 @@ def collate(samples: list[dict]) -> dict:
     """Decoded samples (`decode_sample` output) -> the batch dict the trainer consumes.
 
     video uint8 [B, F, H, W, 3] RGB and mask bool [B, F, H, W], as decoded (the frozen models' side,
-    train/frozen.py, moves them to the device first and converts there: 4x fewer bytes to copy than
+    model/frozen.py, moves them to the device first and converts there: 4x fewer bytes to copy than
     float32 channels-first), motion [B, F, hands, 10], objects [B, F, objects, 9], embodiment_image
     uint8 [B, h, w, 3], task_label / embodiment_label int64 [B], key / prompt / meta lists.
     """

@@ -10,7 +10,7 @@ The prompt either names the task ("named", the default: "pick up the red box") o
 task-free phrasings drawn at random ("generic": "manipulate the object on the table", ...). With
 named prompts the task is readable from the prompt features alone, so any task encoder separates
 the tasks and the task contrast has nothing to add; with generic prompts the task must be read from
-the motion and object trajectories, which is what the ablations measure (evaluation/ablations.py).
+the motion and object trajectories, which is what the ablations measure (bench/ablations.py).
 
     python -m data.synthetic --out DIR --num-clips 48 --seed 0 [--prompts generic]
 

@@ -23,7 +23,7 @@ from pathlib import Path
 from data.reader import list_shards
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.run import REPORT, merge, process, wait_for_ranks, world
-from train.config_io import ConfigError, field_help, load_config
+from core.config_io import ConfigError, field_help, load_config
 
 
 # Rank markers older than this process by more than the launch skew are from an earlier run.

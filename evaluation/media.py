@@ -1,4 +1,4 @@
-"""Files a person looks at, written the same way by `train.evaluate` and by validation inside a run:
+"""Files a person looks at, written the same way by `evaluation.evaluate` and by validation inside a run:
 side-by-side comparison videos and the latent-space pictures of the paper's Figure 4."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import torch
 
 from evaluation import metrics as M
 from evaluation import plots
-from train.frozen import conditioning_video, pixels
+from model.frozen import conditioning_video, pixels
 
 
 def write_video(path: Path, panels: list[np.ndarray], fps: float) -> Path:

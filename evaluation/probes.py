@@ -2,7 +2,7 @@
 
 `held_out_embeddings` runs only what z_task and z_emb need (UMT5 on the prompt, CLIP on the
 end-effector image, the two encoders); `probe_accuracies` fits the four held-out linear probes
-(task and embodiment from each space, k-fold cross-validated). train.evaluate and the ablation test
+(task and embodiment from each space, k-fold cross-validated). evaluation.evaluate and the ablation test
 (tests/test_ablations.py) both use them.
 """
 

@@ -11,8 +11,7 @@ from __future__ import annotations
 import torch
 from diffusers import FlowMatchEulerDiscreteScheduler
 
-from train.frozen import FrozenModels
-from train.model import ConditionedVACE
+from model.conditioned import ConditionedVACE
 
 
 @torch.no_grad()
@@ -50,11 +49,3 @@ def sample_latents(
             pred = uncond + guidance * (pred - uncond)
         latents = scheduler.step(pred.float(), timestep, latents, return_dict=False)[0]
     return latents
-
-
-@torch.no_grad()
-def decode(frozen: FrozenModels, latents: torch.Tensor) -> torch.Tensor:
-    """Normalised latents -> uint8 video [B, F, H, W, 3] (the inverse of FrozenModels.encode_video)."""
-    mean, inv_std = frozen._latent_norm(latents.device)
-    video = frozen.vae.decode((latents / inv_std + mean).to(frozen.vae.dtype)).sample  # [B, 3, F, H, W] in [-1, 1]
-    return ((video.float().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 2, 3, 4, 1)

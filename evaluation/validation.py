@@ -23,8 +23,8 @@ from data.stream import ShardStream
 from evaluation import media as media_files
 from evaluation import metrics as M
 from evaluation.probes import Embeddings, probe_accuracies
-from evaluation.sampling import decode, sample_latents
-from train import distributed as dist_utils
+from evaluation.sampling import sample_latents
+from core import distributed as dist_utils
 
 
 @dataclass
@@ -61,21 +61,20 @@ class Validator:
         a collective: every rank must call it."""
         write_media = media_dir is not None and dist_utils.rank() == 0
         result = ValidationResult(metrics={})
-        from train.trainer import model_inputs  # the trainer's own feature path
 
         was_training = model.training
         model.eval()
         sums = torch.zeros(3, dtype=torch.float64, device=device)  # psnr, ssim, count
         rows = []
         for clip, real in self.local:
-            x = model_inputs(clip, frozen, device)
+            x = frozen.inputs(clip, device)  # the trainer's own feature path
             z_task, z_emb = model.encode(text_features=x["text_features"], text_mask=x["text_mask"],
                                          motion=x["motion"], objects=x["objects"], image_features=x["image_features"])
             latents = sample_latents(model, vace_context=x["vace_context"], text_features=x["text_features"],
                                      z_task=z_task, z_emb=z_emb, steps=self.steps, seed=self.seed)
             if not real:
                 continue
-            generated = decode(frozen, latents).cpu()
+            generated = frozen.decode_video(latents).cpu()
             fake, target = generated.float() / 255, clip["video"].float() / 255
             sums += torch.tensor([M.psnr(fake, target), M.ssim(fake, target), 1.0], dtype=torch.float64, device=device)
             if write_media and len(result.videos) < videos:
@@ -95,7 +94,7 @@ class Validator:
         tasks, embs = [r[2] for r in rows], [r[3] for r in rows]
         out["val_cross_correlation"] = M.cross_correlation(zt, ze)[0]
         out["val_club_bound"] = float(club.bound(zt.to(device), ze.to(device)))
-        if len(rows) >= 6:  # 4-fold cross-validated, as train.evaluate reports them
+        if len(rows) >= 6:  # 4-fold cross-validated, as evaluation.evaluate reports them
             for name, probe in probe_accuracies(Embeddings(zt, ze, tasks, embs), seed=self.seed).items():
                 out[f"val_probe_{name}"] = probe["accuracy"]
         if write_media and plots and len(rows) >= 4:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import pytest
 
 from checkpoints.export import load_exported
-from evaluation.ablations import VARIANTS, train_variant, write_benchmark
+from bench.ablations import VARIANTS, train_variant, write_benchmark
 from evaluation.probes import held_out_embeddings, probe_accuracies
 
 SIZE = dict(frames=9, size=32)  # the demo-scale shape; at 16x16 the task is learnt later, and less surely with L_dis

@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from train.club import CLUBEstimator
-from train.losses import club_bound, club_learning_loss
+from model.club import CLUBEstimator
+from model.club import club_bound, club_learning_loss
 
 
 def _naive_club_bound(mu, logvar, y):

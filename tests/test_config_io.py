@@ -6,7 +6,7 @@ from typing import Literal, Optional
 
 import pytest
 
-from train.config_io import (
+from core.config_io import (
     ConfigError,
     config_hash,
     doc,

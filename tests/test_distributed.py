@@ -18,8 +18,8 @@ from safetensors.torch import load_file
 from checkpoints import state as ckpt
 from checkpoints.export import load_exported
 from checkpoints.export import main as export_main
-from train.config import Config
-from train.config_io import load_config
+from core.config import Config
+from core.config_io import load_config
 from train.trainer import Trainer
 
 from tests.run_checks import assert_same_run, free_port, keys
@@ -198,10 +198,10 @@ def test_no_disentangle_gradient_when_lambda_is_zero(tiny_shards, tmp_path):
 
 FSDP_SCRIPT = """
 import json, sys, torch
-from train.config import Config
-from train.config_io import load_config
+from core.config import Config
+from core.config_io import load_config
 from train.trainer import Trainer
-from train import distributed as du
+from core import distributed as du
 args, out = json.loads(sys.argv[1]), sys.argv[2]
 trainer = Trainer(load_config(Config, args))
 batches = torch.load(out + "/batches.pt", weights_only=False)
@@ -265,9 +265,8 @@ def test_export_from_checkpoint_and_load_exported_prediction(tiny_shards, tmp_pa
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     model, _, frozen = load_exported(tmp_path / "from-ckpt")
     batch = next(iter(trainer.stream))
-    from train.trainer import model_inputs
 
-    inputs = model_inputs(batch, frozen, torch.device("cpu"))
+    inputs = frozen.inputs(batch, torch.device("cpu"))
     latents = inputs.pop("latents")
     t = torch.full((latents.shape[0],), 500.0)
     with torch.no_grad():

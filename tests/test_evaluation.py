@@ -81,9 +81,9 @@ def test_cross_correlation_of_independent_and_dependent_spaces():
 def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards, tmp_path):
     import json
 
-    from train.config import Config
-    from train.config_io import load_config
-    from train.evaluate import main as evaluate_main
+    from core.config import Config
+    from core.config_io import load_config
+    from evaluation.evaluate import main as evaluate_main
     from train.trainer import train
 
     root = __import__("pathlib").Path(__file__).resolve().parents[1]
@@ -121,9 +121,9 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
 
 
 def test_sampling_is_seeded_and_decodes_to_video():
-    from evaluation.sampling import decode, sample_latents
-    from train.frozen import build_frozen
-    from train.model import ConditionedVACE
+    from evaluation.sampling import sample_latents
+    from model.frozen import build_frozen
+    from model.conditioned import ConditionedVACE
 
     backbone, frozen = build_frozen(preset="tiny", pretrained=None, image_encoder=None, max_text_len=None, seed=0)
     model = ConditionedVACE(backbone, text_dim=32, image_dim=32).eval()
@@ -136,5 +136,5 @@ def test_sampling_is_seeded_and_decodes_to_video():
         sample_latents(model, **kw, guidance=3.0)
     guided = sample_latents(model, **kw, guidance=3.0, negative_text_features=torch.zeros(1, 16, 32))
     assert not torch.equal(guided, a)
-    video = decode(frozen, a)
+    video = frozen.decode_video(a)
     assert video.dtype == torch.uint8 and video.shape == (1, 5, 32, 32, 3)

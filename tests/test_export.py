@@ -10,10 +10,10 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from checkpoints.export import load_exported, read_export_config, write_export
-from train import presets
-from train.club import CLUBEstimator
-from train.frozen import build_frozen
-from train.model import ConditionedVACE
+from model import presets
+from model.club import CLUBEstimator
+from model.frozen import build_frozen
+from model.conditioned import ConditionedVACE
 
 BACKBONE = dict(preset="tiny", pretrained=None, image_encoder=None, seed=0, max_text_len=16)
 

@@ -8,9 +8,9 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
-from train.flops import dims_from_model, paper_setting, step_flops
-from train.frozen import build_frozen
-from train.model import ConditionedVACE
+from model.flops import dims_from_model, paper_setting, step_flops
+from model.frozen import build_frozen
+from model.conditioned import ConditionedVACE
 
 
 def _cpu_sdpa(query, key, value, *args, out_shape=None, **kwargs) -> int:

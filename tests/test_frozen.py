@@ -10,7 +10,7 @@ import pytest
 import torch
 from diffusers import FlowMatchEulerDiscreteScheduler, WanVACEPipeline
 
-from train.frozen import build_frozen, conditioning_video
+from model.frozen import build_frozen, conditioning_video
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +92,7 @@ def test_image_features_are_penultimate_clip_layer(parts):
 
 
 def test_pixels_converts_uint8_channels_last_on_the_device():
-    from train.frozen import pixels
+    from model.frozen import pixels
 
     video = torch.zeros(2, 5, 4, 6, 3, dtype=torch.uint8)
     video[0, 1, 2, 3] = torch.tensor([0, 255, 51], dtype=torch.uint8)

@@ -13,8 +13,8 @@ import torch
 import yaml
 
 from checkpoints.export import load_exported
-from train.config import Config
-from train.config_io import load_config
+from core.config import Config
+from core.config_io import load_config
 from train.main import main
 from train.trainer import train
 

@@ -17,12 +17,13 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from train import presets
-from train.config import Config
-from train.frozen import build_frozen
-from train.model import ConditionedVACE, count_parameters
-from train.config_io import load_config
-from train.trainer import Trainer, build_models
+from model import presets
+from core.config import Config
+from model.frozen import build_frozen
+from model.conditioned import ConditionedVACE, count_parameters
+from core.config_io import load_config
+from model.build import build
+from train.trainer import Trainer
 
 
 def _model_inputs(backbone, *, batch=2, frames=2, size=8, text_len=presets.TINY_MAX_TEXT_LEN, seed=0):
@@ -202,7 +203,7 @@ def test_activation_checkpointing_gives_same_gradients(tiny, policy):
 
 
 def test_selective_checkpointing_keeps_matmuls_and_recomputes_the_rest(tiny, monkeypatch):
-    from train import model as model_module
+    from model import conditioned as model_module
 
     decisions = []
     policy = model_module._selective_policy
@@ -283,7 +284,7 @@ def test_trainer_loads_pretrained_directories(tmp_path):
     wan, clip = presets.save_tiny_pretrained(tmp_path, seed=3)
     cfg = Config()
     cfg.model.pretrained, cfg.model.image_encoder = str(wan), str(clip)
-    model, _ = build_models(cfg, torch.device("cpu"))
+    model, _ = build(cfg.model, torch.device("cpu"))
     saved = load_file(wan / "transformer" / "diffusion_pytorch_model.safetensors")
     assert torch.equal(model.vace_blocks[0].attn1.to_q.weight, saved["vace_blocks.0.attn1.to_q.weight"])
 

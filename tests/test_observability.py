@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from train import losses
-from train.config import Config
-from train.config_io import load_config
+from core.config import Config
+from core.config_io import load_config
 from train.trainer import Trainer
 from tests.wandb_records import history
 

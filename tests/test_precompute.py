@@ -15,9 +15,9 @@ from data.schema import decode_precomputed, decode_sample
 from data.stream import DataError, ShardStream
 from data.tarindex import index_shard, read_sample
 from train import losses
-from train.config import Config
-from train.config_io import load_config
-from train.trainer import build_models, model_inputs
+from core.config import Config
+from core.config_io import load_config
+from model.build import build
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = ["data.num_frames=5", "data.height=32", "data.width=32", "train.device=cpu"]
@@ -58,16 +58,16 @@ def test_stream_reads_precomputed_and_refuses_other_settings(precomputed):
 def test_flow_matching_loss_equals_online_features(tiny_shards, precomputed):
     cfg = load_config(Config, ["--config", str(ROOT / "configs" / "demo.yaml"), *SIZE])
     torch.manual_seed(0)
-    model, frozen = build_models(cfg, torch.device("cpu"))
+    model, frozen = build(cfg.model, torch.device("cpu"))
     model.eval()
     shard = sorted(Path(tiny_shards).glob("*.tar"))[0]
     index = index_shard(str(shard))
     raw = decode_sample(read_sample(index, 2))
     clip = make_clip(raw, num_frames=5, fps=15.0, height=32, width=32, rng=clip_rng(raw["key"], cfg.train.seed))
-    online = model_inputs(collate([clip]), frozen, torch.device("cpu"))
+    online = frozen.inputs(collate([clip]), torch.device("cpu"))
 
     pre_index = index_shard(str(precomputed / shard.name))
-    pre = model_inputs(collate([decode_precomputed(read_sample(pre_index, 2))]), frozen, torch.device("cpu"))
+    pre = frozen.inputs(collate([decode_precomputed(read_sample(pre_index, 2))]), torch.device("cpu"))
     assert set(pre) == set(online)
 
     def fm(inputs):

@@ -245,8 +245,8 @@ def test_pipe_shards_read_sequentially_give_the_same_batches(uneven):
 
 
 def test_training_on_planted_bad_data_runs_to_the_end(planted, tmp_path):
-    from train.config import Config
-    from train.config_io import load_config
+    from core.config import Config
+    from core.config_io import load_config
     from train.trainer import train
 
     shards, bad = planted

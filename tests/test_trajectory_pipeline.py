@@ -25,7 +25,7 @@ from data.trajectory.detect import Detector
 from data.trajectory.run import CLIPS, REPORT, iter_samples, merge, process, result_paths
 from data.trajectory.tiny import save_tiny_models
 from data.trajectory.track import Tracker
-from train.config_io import load_config
+from core.config_io import load_config
 
 FRAMES, SIZE = 5, 32
 # Random weights: every box passes a zero threshold, every pixel a very low mask logit, any fit the quality bar.

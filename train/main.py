@@ -1,17 +1,18 @@
 """Entry point: `python train/main.py --config FILE [dotted.key=value ...]`, or the same under `accelerate launch`.
 
-    train/config.py    what can be set (defaults, help)     train/trainer.py   the loop
-    train/model.py     the conditioned Wan2.1-VACE model    train/losses.py    FM, CLUB, SupCon
-    data/reader.py     shards -> batches                    checkpoints/       export format
+    core/config.py          what can be set (defaults, help)   train/trainer.py     the loop and its stop policy
+    model/conditioned.py    the conditioned Wan2.1-VACE model  train/step.py        one optimizer step
+    model/build.py          how it is built from the config    train/objective.py   FM, SupCon, CLUB + its AdamW
+    data/stream.py          shards -> batches, resumable       checkpoints/         checkpoints, export format
 """
 
 from __future__ import annotations
 
 import sys
 
-from train import distributed as dist_utils
-from train.config import Config
-from train.config_io import field_help, run_cli
+from core import distributed as dist_utils
+from core.config import Config
+from core.config_io import field_help, run_cli
 from checkpoints.state import CheckpointError
 from data.stream import DataError
 from train.preemption import PreemptionFlag

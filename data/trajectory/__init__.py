@@ -10,7 +10,7 @@ One module per stage, each a function or a class with one call, arrays in and ou
     agent.py     agent masks -> their union, dilated -> bool [F, H, W]
     pipeline.py  one decoded sample through all of them -> ClipResult (objects [F, 1, 9], mask, statistics)
     run.py       rank split, resumable per-clip results, merge into shards, quality report
-    config.py    the settings (TrajectoryConfig), loaded by train/config_io.py
+    config.py    the settings (TrajectoryConfig), loaded by core/config_io.py
     synthetic.py RGB-D sequences with known rigid motion, for checking lifting and registration
     tiny.py      tiny random-weight twins of the three models, saved in the published layout
 """

@@ -1,6 +1,6 @@
 """The trajectory pipeline's configuration: defaults <- YAML (`--config FILE`) <- `dotted.key=value`.
 
-Loaded by train/config_io.py like the training config, so unknown keys, wrong types and
+Loaded by core/config_io.py like the training config, so unknown keys, wrong types and
 impossible values are refused with one line naming the key (exit status 2).
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from train.config_io import doc
+from core.config_io import doc
 
 
 @dataclass(kw_only=True)

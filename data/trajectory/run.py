@@ -34,7 +34,7 @@ from data.schema import KEY, MASK, META, OBJECTS, SampleError, decode_sample, en
 from data.tarindex import index_shard, is_local, iter_raw_samples, read_sample
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.pipeline import ClipResult, load_models, process_clip
-from train.config_io import to_dict
+from core.config_io import to_dict
 
 CLIPS = "clips"
 REPORT = "trajectory-report.json"

@@ -1,4 +1,4 @@
-# 8 GPUs on one node, FSDP2 applied by the trainer's own parallelize function (train/distributed.py:
+# 8 GPUs on one node, FSDP2 applied by the trainer's own parallelize function (core/distributed.py:
 # fully_shard per adapter block, bf16 compute, fp32 master weights, reduce and optimizer state; the frozen
 # backbone replicated in bf16). accelerate only launches the processes and owns the NCCL process group,
 # so its distributed_type is MULTI_GPU: its own FSDP plugin would take one model and pair optimizer i

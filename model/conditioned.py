@@ -28,7 +28,7 @@ from diffusers.models.transformers.transformer_wan_vace import WanVACETransforme
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from train.encoders import EmbodimentEncoder, TaskEncoder
+from model.encoders import EmbodimentEncoder, TaskEncoder
 
 TRAINABLE_PREFIXES = ("vace_patch_embedding.", "vace_blocks.", "cond_attn.", "cond_tokens.", "task_encoder.", "embodiment_encoder.")
 

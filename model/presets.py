@@ -28,9 +28,7 @@ try:  # transformers >= 5: the PIL/numpy processor (same pixels with or without 
 except ImportError:  # transformers 4.x: CLIPImageProcessor is that processor
     from transformers import CLIPImageProcessor
 
-REAL_PRESET = "wan2.1-vace-1.3b"
-TINY_PRESET = "tiny"
-PRESETS = (TINY_PRESET, REAL_PRESET)
+from core.config import PRESETS, REAL_PRESET, TINY_PRESET  # noqa: F401 (re-exported)
 
 # Wan-AI/Wan2.1-VACE-1.3B-diffusers transformer/config.json.
 WAN_VACE_1_3B = dict(
@@ -141,11 +139,16 @@ def save_tiny_pretrained(root: str | Path, *, seed: int = 0) -> tuple[Path, Path
     return wan, clip
 
 
-def backbone_on_meta(preset: str = REAL_PRESET) -> WanVACETransformer3DModel:
-    """The backbone at its real dimensions without allocating weights (parameter counts, FLOPs, FSDP plans)."""
+def random_backbone(preset: str = REAL_PRESET, device: str | torch.device = "meta") -> WanVACETransformer3DModel:
+    """The backbone at a preset's dimensions with random weights made on `device` (no download); on `meta`
+    nothing is allocated (parameter counts, FLOPs, FSDP plans)."""
     config = WAN_VACE_1_3B if preset == REAL_PRESET else TINY_TRANSFORMER
-    with torch.device("meta"):
+    with torch.device(device):
         return WanVACETransformer3DModel(**config)
+
+
+def backbone_on_meta(preset: str = REAL_PRESET) -> WanVACETransformer3DModel:
+    return random_backbone(preset, "meta")
 
 
 if __name__ == "__main__":

@@ -1,12 +1,12 @@
 """The synthetic benchmark of the method: the full objective and the three ablations, same seed and steps.
 
-    python -m evaluation.ablations [--out runs/ablations] [--steps 40,200] [--clips 96] [--held-out 96]
+    python -m bench.ablations [--out runs/ablations] [--steps 40,200] [--clips 96] [--held-out 96]
                                    [--frames 9 --size 32 --batch-size 12] [--lpips-weights PATH]
 
 Writes training shards (data seed 0) and held-out shards (data seed 1) with data.synthetic and
 generic prompts (the prompt does not name the task, so the task must come from the hand motion and
 object trajectories), trains configs/demo.yaml with each objective from the same seed, evaluates its
-export with train.evaluate (probes k-fold cross-validated over the held-out clips) at each step count
+export with evaluation.evaluate (probes k-fold cross-validated over the held-out clips) at each step count
 of --steps (a run is resumed from its checkpoint to the next count, which continues it exactly), and
 prints (and writes to OUT/table.md) one markdown table of probe accuracies and fidelity metrics.
 Two step counts, because on this balanced benchmark the task contrast alone also removes the
@@ -24,9 +24,9 @@ import shutil
 from pathlib import Path
 
 from data.synthetic import write_dataset
-from train.config import Config
-from train.config_io import load_config
-from train.evaluate import main as evaluate_main
+from core.config import Config
+from core.config_io import load_config
+from evaluation.evaluate import main as evaluate_main
 from train.trainer import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,7 +76,7 @@ def main(argv=None) -> None:
     parser.add_argument("--prompts", choices=("generic", "named"), default="generic")
     parser.add_argument("--sample-steps", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0, help="training seed (weights, order, noise), the same for every variant")
-    parser.add_argument("--lpips-weights", default=None, help="passed to train.evaluate")
+    parser.add_argument("--lpips-weights", default=None, help="passed to evaluation.evaluate")
     args = parser.parse_args(argv)
     steps = [int(s) for s in args.steps.split(",")]
     if steps != sorted(set(steps)) or steps[0] < 1:

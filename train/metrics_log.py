@@ -12,8 +12,8 @@ import os
 from pathlib import Path
 from typing import Callable
 
-from train.config import Config
-from train.config_io import to_dict
+from core.config import Config
+from core.config_io import to_dict
 
 
 class MetricsLog:

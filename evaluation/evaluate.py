@@ -1,6 +1,6 @@
 """Evaluate an export on held-out clips: fidelity, cross-embodiment transfer, disentanglement.
 
-    python -m train.evaluate --export DIR --shards DIR --out DIR [--i3d PATH] [--lpips-weights PATH]
+    python -m evaluation.evaluate --export DIR --shards DIR --out DIR [--i3d PATH] [--lpips-weights PATH]
                              [--steps 50] [--guidance 1.0] [--max-clips 64] [--num-frames 17 --height 64 --width 64]
 
 Writes OUT/metrics.json, OUT/videos/*.mp4 (source | masked context | generated | target, and the
@@ -34,8 +34,7 @@ from evaluation import media
 from evaluation import metrics as M
 from evaluation.lpips import load_lpips, lpips_video
 from evaluation.probes import Embeddings, probe_accuracies
-from evaluation.sampling import decode, sample_latents
-from train.trainer import model_inputs
+from evaluation.sampling import sample_latents
 
 
 def _fvd(i3d_path: str, real: torch.Tensor, fake: torch.Tensor) -> float:
@@ -70,7 +69,7 @@ def evaluate(args) -> dict:
             break
         if "features" in batch:
             raise RuntimeError("evaluation needs raw shards (videos to compare against), not precomputed ones")
-        x = model_inputs(batch, frozen, device)
+        x = frozen.inputs(batch, device)
         with torch.no_grad():
             z_task, z_emb = model.encode(text_features=x["text_features"], text_mask=x["text_mask"], motion=x["motion"],
                                          objects=x["objects"], image_features=x["image_features"])
@@ -85,7 +84,7 @@ def evaluate(args) -> dict:
         lat = sample_latents(model, vace_context=r["x"]["vace_context"], text_features=r["x"]["text_features"],
                              z_task=r["z_task"], z_emb=z_emb, steps=args.steps, guidance=args.guidance,
                              negative_text_features=negative, seed=args.seed)
-        return decode(frozen, lat)[0]
+        return frozen.decode_video(lat)[0]
 
     generated, targets = [], []
     for i, r in enumerate(records):
@@ -149,7 +148,7 @@ def evaluate(args) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m train.evaluate", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m evaluation.evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--export", required=True)
     parser.add_argument("--shards", required=True, help="held-out raw shards")
     parser.add_argument("--out", required=True)

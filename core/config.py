@@ -1,7 +1,7 @@
 """The run configuration: dataclass defaults <- YAML (`--config FILE`) <- `dotted.key=value` overrides.
 
 Each field's help text is its documentation (`python train/main.py --help` lists them). Loading
-and type checking live in `train/config_io.py`; this file is only the schema.
+and type checking live in `core/config_io.py`; this file is only the schema.
 """
 
 from __future__ import annotations
@@ -9,8 +9,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from train.config_io import doc
-from train.presets import PRESETS
+from core.config_io import doc
+
+# The model presets (model/presets.py builds them): the real dimensions, and a tiny twin built in code.
+REAL_PRESET = "wan2.1-vace-1.3b"
+TINY_PRESET = "tiny"
+PRESETS = (TINY_PRESET, REAL_PRESET)
 
 
 @dataclass(kw_only=True)

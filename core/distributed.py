@@ -1,15 +1,8 @@
-"""Process group, sharding and collectives of the training step.
+"""Process-group helpers and the collectives of the training step (no model, no data).
 
-accelerate launches the processes and owns the process group (NCCL on GPUs, gloo on CPUs); the model
-is sharded here, by our own parallelize function, so that the CPU tests run the same FSDP2 code as
-the GPUs (accelerate's FSDP plugin does not apply on CPU):
-
-- `fully_shard` on each adapter block and each decoupled cross-attention, then on the VACE patch
-  embedding, the condition tokens and each encoder.
-  Parameters stay float32 (master weights; AdamW state is float32 too); on CUDA the compute copies are
-  bf16 and gradients are reduced in float32 (`MixedPrecisionPolicy(bf16, fp32)`).
-- The frozen backbone is not sharded: it is replicated in bf16, has no gradients and no optimizer state.
-- The CLUB estimator is replicated; its gradients are averaged across ranks by `average_gradients`.
+accelerate launches the processes and owns the process group (NCCL on GPUs, gloo on CPUs); the model is
+sharded by model/parallelize.py. Replicated modules (the CLUB estimator) are made identical with
+`broadcast_module` and their gradients averaged with `average_gradients`.
 
 Contrastive losses and the CLUB bound see the global batch through `gather_with_grad`, whose backward
 sums the gradient of every rank's (identical) loss and keeps this rank's slice, so that FSDP's
@@ -33,29 +26,6 @@ def world_size() -> int:
 
 def rank() -> int:
     return dist.get_rank() if is_distributed() else 0
-
-
-def parallelize(model: nn.Module, *, device: torch.device, bf16_compute: bool) -> nn.Module:
-    """Apply FSDP2 to the trainable parts of a ConditionedVACE in place (no-op in one process)."""
-    if not is_distributed():
-        return model
-    from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
-
-    mesh = dist.device_mesh.init_device_mesh(device.type, (dist.get_world_size(),))
-    policy = MixedPrecisionPolicy(
-        param_dtype=torch.bfloat16 if bf16_compute else torch.float32, reduce_dtype=torch.float32
-    )
-    # Each adapter block and each decoupled cross-attention is a unit (the cross-attention is called
-    # from inside its block's forward, so it gathers and reshards within it); then the small parts.
-    units = [m for pair in zip(model.cond_attn, model.vace_blocks) for m in pair]
-    units += [model.vace_patch_embedding, model.cond_tokens, model.task_encoder, model.embodiment_encoder]
-    for unit in units:
-        fully_shard(unit, mesh=mesh, mp_policy=policy, reshard_after_forward=True)
-    # One root over them all, owning no parameters of its own (the frozen backbone is ignored: replicated),
-    # so that forward, backward and their collectives run in one order on every rank. Without it each
-    # unit would be a root of its own and the ranks' backward collectives could interleave differently.
-    fully_shard(model, mesh=mesh, mp_policy=policy, ignored_params=set(model.backbone.parameters()))
-    return model
 
 
 def broadcast_module(module: nn.Module, src: int = 0) -> None:
@@ -157,33 +127,6 @@ def _reduce_floats(values: dict, device: torch.device, op, *, mean: bool) -> dic
 def barrier() -> None:
     if is_distributed():
         dist.barrier()
-
-
-def init_deepspeed(model: nn.Module, optimizer: torch.optim.Optimizer, cfg, accelerator):
-    """Wrap the conditioned model and its AdamW in a DeepSpeed ZeRO engine (stage 2 unless the launch
-    config's DeepSpeed plugin says otherwise). Only the trainable parameters are in the optimizer; the
-    frozen backbone rides along in the module. The CLUB estimator stays outside (replicated, see above),
-    which is what keeps its own optimizer. Its checkpoints resume on the same number of ranks only (FSDP2's
-    resume on any)."""
-    import deepspeed
-
-    plugin = getattr(accelerator.state, "deepspeed_plugin", None)
-    stage = int(getattr(plugin, "zero_stage", None) or 2)
-    bf16 = accelerator.device.type == "cuda" and cfg.model.backbone_dtype == "bfloat16"
-    config = {
-        "train_micro_batch_size_per_gpu": cfg.data.batch_size,
-        "gradient_accumulation_steps": 1,
-        "gradient_clipping": cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else 0.0,
-        # Not elastic: DeepSpeed's elastic ZeRO-1/2 restore asserts a "step" in the param groups, which
-        # torch's AdamW keeps per parameter; a DeepSpeed checkpoint resumes on the same number of ranks.
-        "zero_optimization": {"stage": stage, "elastic_checkpoint": False, "overlap_comm": accelerator.device.type == "cuda"},
-        "bf16": {"enabled": bf16},
-        "steps_per_print": 10**12,
-        "wall_clock_breakdown": False,
-    }
-    engine, _, _, _ = deepspeed.initialize(model=model, optimizer=optimizer, config=config,
-                                           dist_init_required=False)
-    return engine
 
 
 def shutdown() -> None:

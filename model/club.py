@@ -19,7 +19,36 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from train.losses import club_bound, club_learning_loss
+
+
+def club_bound(mu: torch.Tensor, logvar: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """All-pairs CLUB upper bound on I(x; y) (Cheng et al. 2020, eq. for I_CLUB).
+
+    With q(y | x_i) = N(mu_i, exp(logvar_i)) and rows [N, D]:
+        pos_i = -sum_d (mu_i - y_i)^2 / (2 exp(logvar_i))
+        neg_i = -sum_d mean_j (y_j - mu_i)^2 / (2 exp(logvar_i))      (j over all N, i included)
+        bound = mean_i (pos_i - neg_i)
+    The log-variance and 2*pi terms of log q cancel between pos and neg. The mean over j is taken
+    in O(N D) via mean_j (y_j - mu_i)^2 = var(y) + (mean(y) - mu_i)^2 (population variance), an
+    exact identity with no [N, N, D] tensor and no E[y^2] - E[y]^2 cancellation.
+    """
+    mu, logvar, y = mu.float(), logvar.float(), y.float()
+    inv_var = torch.exp(-logvar)
+    y_mean = y.mean(dim=0, keepdim=True)
+    y_var = (y - y_mean).pow(2).mean(dim=0, keepdim=True)
+    pos = -((mu - y).pow(2) * inv_var).sum(dim=1) / 2
+    neg = -((y_var + (y_mean - mu).pow(2)) * inv_var).sum(dim=1) / 2
+    return (pos - neg).mean()
+
+
+def club_learning_loss(mu: torch.Tensor, logvar: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Negative log-likelihood of the true pairs under q(y | x) = N(mu, exp(logvar)).
+
+    mean_i sum_d [(mu - y)^2 / exp(logvar) + logvar] / 2; the constant D/2 * log(2 pi) is dropped
+    (it has no gradient). The CLUB reference's `learning_loss` is the same without the 1/2.
+    """
+    mu, logvar, y = mu.float(), logvar.float(), y.float()
+    return (((mu - y).pow(2) * torch.exp(-logvar) + logvar).sum(dim=1) / 2).mean()
 
 
 def _mlp(in_dim: int, hidden_dim: int, out_dim: int) -> nn.Sequential:

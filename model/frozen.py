@@ -27,8 +27,8 @@ import torch.nn.functional as F
 from diffusers import AutoencoderKLWan, WanVACETransformer3DModel
 from transformers import AutoTokenizer, CLIPVisionModel, UMT5EncoderModel
 
-from train import presets
-from train.presets import CLIPImageProcessor
+from model import presets
+from model.presets import CLIPImageProcessor
 
 
 def _clean_prompt(text: str) -> str:
@@ -59,6 +59,12 @@ class FrozenModels:
             self.text_dim = self.text_encoder.config.d_model
         if self.image_encoder is not None:
             self.image_dim = self.image_encoder.config.hidden_size
+
+    @classmethod
+    def widths_only(cls, *, text_dim: int, image_dim: int, max_text_len: int) -> "FrozenModels":
+        """No encoders loaded, only their output widths (training from precomputed features, benchmarks)."""
+        return cls(vae=None, text_encoder=None, tokenizer=None, image_encoder=None, image_processor=None,
+                   max_text_len=max_text_len, text_dim=text_dim, image_dim=image_dim)
 
     @property
     def loaded(self) -> bool:
@@ -152,6 +158,20 @@ class FrozenModels:
             objects=batch["objects"].to(device),
         )
 
+    def inputs(self, batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
+        """What the conditioned model reads from a batch: read from a precomputed batch (stored in the frozen
+        models' dtype by data.precompute), or computed here from a raw one (`features`)."""
+        if "features" in batch:
+            return {k: v.to(device) for k, v in batch["features"].items()}
+        return self.features(batch, device=device)
+
+    @torch.no_grad()
+    def decode_video(self, latents: torch.Tensor) -> torch.Tensor:
+        """Normalised latents -> uint8 video [B, F, H, W, 3] (the inverse of `encode_video`)."""
+        mean, inv_std = self._latent_norm(latents.device)
+        video = self.vae.decode((latents / inv_std + mean).to(self.vae.dtype)).sample  # [B, 3, F, H, W] in [-1, 1]
+        return ((video.float().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 2, 3, 4, 1)
+
     def mask_latents(self, mask_b1thw: torch.Tensor) -> torch.Tensor:
         """Binary mask [B, 1, T, H, W] -> [B, s*s, T', H/s, W/s]: 8x8 pixel-unshuffle, nearest-exact in time."""
         t_stride, s = self.latent_stride
@@ -199,10 +219,8 @@ def load_pretrained(
         text_config = AutoConfig.from_pretrained(root / "text_encoder")
         clip_config = AutoConfig.from_pretrained(clip_dir)
         clip_config = getattr(clip_config, "vision_config", clip_config)
-        return transformer.eval(), FrozenModels(
-            vae=None, text_encoder=None, tokenizer=None, image_encoder=None, image_processor=None,
-            max_text_len=max_text_len, text_dim=text_config.d_model, image_dim=clip_config.hidden_size,
-        )
+        return transformer.eval(), FrozenModels.widths_only(
+            text_dim=text_config.d_model, image_dim=clip_config.hidden_size, max_text_len=max_text_len)
     frozen = FrozenModels(
         vae=AutoencoderKLWan.from_pretrained(root, subfolder="vae", **kw).eval(),
         text_encoder=UMT5EncoderModel.from_pretrained(root / "text_encoder", **kw).eval(),
@@ -232,8 +250,8 @@ def build_frozen(
     transformer = parts.pop("transformer")
     frozen = FrozenModels(**parts, max_text_len=max_text_len or presets.TINY_MAX_TEXT_LEN)
     if not encoders:
-        frozen = FrozenModels(vae=None, text_encoder=None, tokenizer=None, image_encoder=None, image_processor=None,
-                              max_text_len=frozen.max_text_len, text_dim=frozen.text_dim, image_dim=frozen.image_dim)
+        frozen = FrozenModels.widths_only(text_dim=frozen.text_dim, image_dim=frozen.image_dim,
+                                          max_text_len=frozen.max_text_len)
     return transformer, frozen
 
 

@@ -26,7 +26,7 @@ numerator) leave out.
 
 At the paper's setting (81 frames at 480x832: 21x30x52 = 32,760 tokens, L = 512) this gives about
 1.2 PFLOP per sample of model FLOPs, three quarters of it in the attention products (`python -m
-train.flops`). tests/test_flops.py checks the count against FlopCounterMode on small shapes.
+model.flops`). tests/test_flops.py checks the count against FlopCounterMode on small shapes.
 """
 
 from __future__ import annotations
@@ -190,7 +190,7 @@ def peak_tflops_of(device_name: str) -> float | None:
 
 def paper_setting() -> Dims:
     """81 frames at 480x832 with Wan2.1-VACE-1.3B, a 512-token prompt, CLIP ViT-H/14 at 224 (257 tokens)."""
-    from train import presets
+    from model import presets
 
     c = presets.WAN_VACE_1_3B
     return Dims(tokens=21 * 30 * 52, text_tokens=512, dim=c["num_attention_heads"] * c["attention_head_dim"],

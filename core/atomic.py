@@ -1,0 +1,68 @@
+"""Writes a reader never sees half of: into a temporary sibling, then one rename.
+
+Every writer of the package goes through here: checkpoints, exports, shards, per-clip results, pointer
+files. A temporary sibling is `<name>.tmp` (a directory or a file) in the same folder, so the final
+`os.replace` is one rename on one file system; a crash leaves only `*.tmp`, which readers ignore and the
+next write replaces.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+
+def tmp_sibling(path: str | Path) -> Path:
+    path = Path(path)
+    return path.with_name(path.name + ".tmp")
+
+
+def replace(tmp: str | Path, final: str | Path) -> Path:
+    """Move a completed `tmp` (file or directory) to `final`, replacing what was there."""
+    tmp, final = Path(tmp), Path(final)
+    if final.is_dir() and not final.is_symlink():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    return final
+
+
+@contextlib.contextmanager
+def atomic_dir(final: str | Path) -> Iterator[Path]:
+    """Yields an empty temporary directory; when the block ends without an error it becomes `final`
+    (replacing an older one), otherwise it is removed and `final` is left as it was."""
+    tmp = tmp_sibling(final)
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    replace(tmp, final)
+
+
+@contextlib.contextmanager
+def atomic_file(final: str | Path) -> Iterator[Path]:
+    """Yields a temporary path to write; it becomes `final` when the block ends without an error."""
+    final = Path(final)
+    tmp = tmp_sibling(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        yield tmp
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    replace(tmp, final)
+
+
+def write_bytes(path: str | Path, data: bytes) -> Path:
+    with atomic_file(path) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    return write_bytes(path, text.encode("utf-8"))

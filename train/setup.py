@@ -1,0 +1,80 @@
+"""What a run settles before its first step: the device, the parallelism, the run directory.
+
+The model, optimizers and objective of a run are built by `training_step` -- the same function the
+benchmark (bench/train.py) builds its step with, so that it times what training runs.
+"""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from core import distributed as dist_utils
+from core.config import Config
+from core.config_io import ConfigError, dump_yaml
+from model import build, parallelize
+from model.conditioned import ConditionedVACE
+from model.frozen import FrozenModels
+from train.objective import Objective
+from train.optim import main_optimizer
+from train.step import TrainStep
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def use_cpu(cfg: Config) -> bool:
+    return cfg.train.device == "cpu" or (cfg.train.device == "auto" and not torch.cuda.is_available())
+
+
+def choose_parallelism(cfg: Config, world: int, *, deepspeed_launch: bool = False) -> str:
+    """fsdp | deepspeed | single for `train.parallelism` and this launch; refuses batch sizes and process
+    counts that do not fit the config."""
+    parallelism = cfg.train.parallelism
+    if parallelism == "auto":
+        parallelism = "deepspeed" if deepspeed_launch else "fsdp" if world > 1 else "single"
+    if parallelism == "single" and world > 1:
+        raise ConfigError(f"train.parallelism: single, but {world} processes were launched")
+    if parallelism == "deepspeed" and cfg.train.grad_accum != 1:
+        raise ConfigError("train.grad_accum: the DeepSpeed path steps once per micro-batch (set 1 and raise "
+                          "data.batch_size, or use FSDP2 for gradient accumulation)")
+    global_batch = cfg.data.batch_size * world * cfg.train.grad_accum
+    if cfg.data.global_batch_size is not None and cfg.data.global_batch_size != global_batch:
+        raise ConfigError(
+            f"data.global_batch_size: {cfg.data.global_batch_size} != data.batch_size {cfg.data.batch_size} x "
+            f"{world} processes x train.grad_accum {cfg.train.grad_accum} = {global_batch}"
+        )
+    return parallelism
+
+
+def prepare_run_dir(cfg: Config, run_dir: Path, *, fresh: bool) -> None:
+    """Rank 0 writes the resolved config; a fresh run removes the records of an earlier attempt (collective)."""
+    if dist_utils.rank() == 0:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        dump_yaml(cfg, run_dir / "config.yaml")
+        if fresh:
+            for old in [run_dir / "metrics.jsonl", *run_dir.glob("keys-rank-*.jsonl")]:
+                old.unlink(missing_ok=True)
+    dist_utils.barrier()
+
+
+def training_step(cfg: Config, model: ConditionedVACE, frozen: FrozenModels, device: torch.device, *,
+                  parallelism: str = "single", accelerator=None) -> TrainStep:
+    """The step of a run around a built model: parallelism applied (activation checkpointing -> compile ->
+    FSDP2), the main AdamW and its schedule (DeepSpeed wraps both), the objective with its CLUB estimator."""
+    bf16_compute = device.type == "cuda" and cfg.model.backbone_dtype == "bfloat16"
+    parallelize.parallelize(model, cfg.model, device=device, fsdp=parallelism == "fsdp", bf16_compute=bf16_compute)
+    objective = Objective(cfg, build.club_estimator(cfg.model, cfg.club), device=device)
+    params = [p for _, p in model.trainable_named_parameters()]
+    opt, sched = main_optimizer(params, cfg.optim, total_steps=cfg.train.max_steps)
+    engine = None
+    if parallelism == "deepspeed":
+        engine = parallelize.init_deepspeed(model, opt, cfg, accelerator)
+    return TrainStep(cfg=cfg, model=model, frozen=frozen, objective=objective, opt=opt, sched=sched, device=device,
+                     engine=engine)

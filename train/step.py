@@ -1,0 +1,137 @@
+"""One optimizer step: the function the trainer runs and the benchmark (bench/train.py) times.
+
+Per optimizer step, over `train.grad_accum` micro-batches of `data.batch_size` clips on each rank: the
+frozen features (or the precomputed ones), noise and sigmas per sample, the conditioned model, the
+objective (train/objective.py), backward; then one check that every rank's losses and gradient norm are
+finite, the main AdamW step and the CLUB estimator's steps -- or, when anything was not finite on any
+rank, no step at all on any rank.
+
+With gradient accumulation FM adds up to exactly the larger batch's; the contrastive losses, the bound
+and the estimator's likelihood are computed per micro-batch (over all ranks), so their batch is
+data.batch_size x processes, not the accumulated global batch. Under DeepSpeed the engine reduces, clips
+and applies the gradients itself, so a non-finite loss (checked on every rank first) skips the backward
+and the step altogether.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+
+from core import distributed as dist_utils
+from core.config import Config
+from model import flops as flop_model
+from model.conditioned import ConditionedVACE
+from model.frozen import FrozenModels
+from train import losses
+from train.objective import Objective
+
+
+@dataclass
+class StepStats:
+    """What the logs need besides the losses: data-wait time since the last log, FLOPs and tokens per sample
+    (from the first batch's shapes)."""
+
+    data_wait_s: float = 0.0
+    flops_per_sample: float | None = None
+    tokens_per_sample: int | None = None
+
+
+@dataclass
+class TrainStep:
+    """Everything one optimizer step touches. `__call__(batches, step)` runs it and returns its metrics
+    (device tensors and floats; `applied` says whether the optimizers stepped)."""
+
+    cfg: Config
+    model: ConditionedVACE
+    frozen: FrozenModels
+    objective: Objective
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LRScheduler
+    device: torch.device
+    engine: object = None  # a DeepSpeed engine around `model` and `opt`, when that is the parallelism
+    on_batch: Callable[[dict, int, int], None] | None = None  # sees (batch, step, micro) as it is read
+    stats: StepStats = field(default_factory=StepStats)
+
+    def __post_init__(self):
+        self.params = [p for _, p in self.model.trainable_named_parameters()]
+
+    def __call__(self, batches, step: int) -> dict:
+        if self.engine is not None:
+            return self._deepspeed_step(batches, step)
+        accum = self.cfg.train.grad_accum
+        apply_dis = self.objective.applies_disentangle(step)
+        self.opt.zero_grad(set_to_none=True)
+        self.objective.begin_step()
+        totals: dict[str, torch.Tensor] = {}
+        for micro in range(accum):
+            parts, loss = self.forward(self.next_batch(batches, step, micro), step=step, micro=micro, apply_dis=apply_dis)
+            (loss * (1.0 / accum)).backward()
+            for k, v in parts.items():  # kept on the device: no host sync until the step's one check
+                totals[k] = totals.get(k, 0.0) + v / accum
+        clip = self.cfg.optim.grad_clip if self.cfg.optim.grad_clip > 0 else float("inf")
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, clip)
+        grad_norm = grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm
+        # The step's one host sync: were the losses and the gradient norm finite on every rank?
+        finite = torch.stack([torch.isfinite(v).all() for v in totals.values()] + [torch.isfinite(grad_norm)]).all()
+        applied = dist_utils.all_true(bool(finite), self.device)
+        if applied:
+            self.opt.step()
+        self._after(applied)
+        return dict(totals, grad_norm=grad_norm.detach(), disentangle_applied=float(apply_dis), applied=float(applied))
+
+    def _deepspeed_step(self, batches, step: int) -> dict:
+        apply_dis = self.objective.applies_disentangle(step)
+        self.objective.begin_step()
+        parts, loss = self.forward(self.next_batch(batches, step, 0), step=step, micro=0, apply_dis=apply_dis)
+        applied = dist_utils.all_true(all(bool(torch.isfinite(v)) for v in parts.values()), self.device)
+        grad_norm = float("nan")
+        if applied:
+            self.engine.backward(loss)
+            self.engine.step()
+            grad_norm = float(self.engine.get_global_grad_norm() or 0.0)
+            applied = bool(getattr(self.engine, "was_step_applied", lambda: True)())
+        self._after(applied)
+        return dict(parts, grad_norm=grad_norm, disentangle_applied=float(apply_dis), applied=float(applied))
+
+    def _after(self, applied: bool) -> None:
+        if applied:
+            self.sched.step()
+        self.objective.estimator_steps(applied)
+
+    def next_batch(self, batches, step: int, micro: int) -> dict:
+        t = time.perf_counter()
+        batch = next(batches)
+        self.stats.data_wait_s += time.perf_counter() - t
+        if self.on_batch is not None:
+            self.on_batch(batch, step, micro)
+        return batch
+
+    def forward(self, batch: dict, *, step: int, micro: int, apply_dis: bool) -> tuple[dict, torch.Tensor]:
+        """(detached losses, the main loss) of one micro-batch: frozen features, noise, model, objective."""
+        inputs = self.frozen.inputs(batch, self.device)
+        latents = inputs.pop("latents")
+        if self.stats.flops_per_sample is None:
+            dims = self.flop_dims(latents, inputs)
+            self.stats.flops_per_sample, self.stats.tokens_per_sample = flop_model.step_flops(dims).model, dims.tokens
+        noise, sigmas = self.objective.noise_and_sigmas(latents, step=step, micro=micro)
+        # A bf16 backbone runs under autocast: float32 trainable weights are cast per op; their gradients
+        # and optimizer state stay float32.
+        bf16 = self.cfg.model.backbone_dtype == "bfloat16"
+        model = self.engine if self.engine is not None else self.model
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16):
+            out = model(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **inputs)
+        return self.objective.losses(out, latents=latents, noise=noise, batch=batch, apply_dis=apply_dis)
+
+    def flop_dims(self, latents: torch.Tensor, inputs: dict) -> flop_model.Dims:
+        """The FLOP model's dimensions at this batch's shapes (video tokens included)."""
+        return flop_model.dims_from_model(
+            self.model, latent_frames=latents.shape[2], latent_height=latents.shape[3], latent_width=latents.shape[4],
+            text_tokens=inputs["text_features"].shape[1], image_tokens=inputs["image_features"].shape[1],
+            motion_tokens=inputs["motion"].shape[1] * inputs["motion"].shape[2],
+            object_tokens=inputs["objects"].shape[1] * inputs["objects"].shape[2],
+            club_hidden=self.cfg.club.hidden_dim, club_steps=self.cfg.club.estimator_steps,
+        )
