@@ -1,0 +1,1 @@
+"""The ground floor: the config schema and loader, process-group helpers, atomic writes (no model, no data)."""
