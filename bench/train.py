@@ -114,6 +114,56 @@ def measure(step, device, warmup: int, steps: int) -> list[float]:
     return times
 
 
+def _row(args, batch: int, device: torch.device, dtype: torch.dtype, peak: float | None) -> str:
+    """Build the step at this batch size, time it, and format its table row."""
+    shape = f"{args.frames}x{args.height}x{args.width}"
+    cfg = bench_config(args, batch)
+    stepper = build_step(cfg, device)
+    batches = random_batches(cfg, device, dtype)
+    x = next(batches)["features"]
+    dims = stepper.flop_dims(x["latents"], x)
+    per_sample = flop_model.step_flops(dims).model
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    ops = _AttentionOps()
+    with ops:
+        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
+            stepper.model.denoise(latents=x["latents"][:1], timestep=torch.tensor([500.0], device=device),
+                                  text_features=x["text_features"][:1], vace_context=x["vace_context"][:1],
+                                  cond_tokens=torch.zeros(1, 8, dims.dim, device=device))
+    counter = itertools.count()
+    try:
+        times = measure(lambda: stepper(batches, next(counter)), device, args.warmup, args.steps)
+    except torch.OutOfMemoryError:
+        del stepper
+        torch.cuda.empty_cache()
+        return f"{shape:<12} {batch:>5} {dims.tokens:>7}  out of memory"
+    med = statistics.median(times)
+    achieved = per_sample * batch / med / 1e12
+    mem = torch.cuda.max_memory_allocated() / 2**30 if device.type == "cuda" else float("nan")
+    mfu = f"{flop_model.mfu(achieved * 1e12, peak):.1%}" if peak else "-"
+    return (f"{shape:<12} {batch:>5} {dims.tokens:>7} {med:>12.4f} {batch / med:>9.2f} {achieved:>8.2f} "
+            f"{mfu:>6} {mem:>8.2f}  {','.join(sorted(ops.seen)) or '-'}")
+
+
+def _data_rates(args) -> None:
+    """The data stream's rate at the same shape, raw and precomputed (bench/data.py), on one core."""
+    import tempfile
+    from pathlib import Path
+
+    from bench import data as data_bench
+
+    shape = f"{args.frames}x{args.height}x{args.width}"
+    size = dict(frames=args.frames, height=args.height, width=args.width, text=TEXT[args.preset],
+                image=IMAGE[args.preset])
+    root = Path(tempfile.mkdtemp(prefix="xembody-bench-"))
+    data_bench.write_raw(root / "raw", size, 4)
+    data_bench.write_precomputed(root / "pre", size, 4)
+    for kind in ("raw", "pre"):
+        rate, _ = data_bench.time_stream(root / kind, size, workers=0, batches=4)
+        print(f"data stream {shape} {'raw clips' if kind == 'raw' else 'precomputed'}: {rate:.2f} samples/s on one core")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", default="tiny", choices=presets.PRESETS)
@@ -139,7 +189,6 @@ def main(argv=None) -> None:
     dtype = torch.bfloat16 if args.bf16 else torch.float32
     name = torch.cuda.get_device_name() if device.type == "cuda" else f"CPU ({os.cpu_count()} cores)"
     peak = args.peak_tflops or (flop_model.peak_tflops_of(name) if device.type == "cuda" else None)
-    shape = f"{args.frames}x{args.height}x{args.width}"
     first = bench_config(args, 1)
     print(f"device: {name}  torch {torch.__version__}  preset {args.preset}  backbone {dtype}  "
           f"compile {args.compile}  checkpointing {args.checkpointing}  attention backend "
@@ -148,48 +197,9 @@ def main(argv=None) -> None:
               f"{'TFLOP/s':>8} {'MFU':>6} {'peak GiB':>8}  attention")
     print(header)
     for batch in [int(b) for b in args.batch.split(",")]:
-        cfg = bench_config(args, batch)
-        stepper = build_step(cfg, device)
-        batches = random_batches(cfg, device, dtype)
-        x = next(batches)["features"]
-        dims = stepper.flop_dims(x["latents"], x)
-        per_sample = flop_model.step_flops(dims).model
-        if device.type == "cuda":
-            torch.cuda.reset_peak_memory_stats()
-        ops = _AttentionOps()
-        with ops:
-            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
-                stepper.model.denoise(latents=x["latents"][:1], timestep=torch.tensor([500.0], device=device),
-                                      text_features=x["text_features"][:1], vace_context=x["vace_context"][:1],
-                                      cond_tokens=torch.zeros(1, 8, dims.dim, device=device))
-        counter = itertools.count()
-        try:
-            times = measure(lambda: stepper(batches, next(counter)), device, args.warmup, args.steps)
-        except torch.OutOfMemoryError:
-            print(f"{shape:<12} {batch:>5} {dims.tokens:>7}  out of memory", flush=True)
-            del stepper
-            torch.cuda.empty_cache()
-            continue
-        med = statistics.median(times)
-        achieved = per_sample * batch / med / 1e12
-        mem = torch.cuda.max_memory_allocated() / 2**30 if device.type == "cuda" else float("nan")
-        mfu = f"{flop_model.mfu(achieved * 1e12, peak):.1%}" if peak else "-"
-        print(f"{shape:<12} {batch:>5} {dims.tokens:>7} {med:>12.4f} {batch / med:>9.2f} {achieved:>8.2f} "
-              f"{mfu:>6} {mem:>8.2f}  {','.join(sorted(ops.seen)) or '-'}", flush=True)
+        print(_row(args, batch, device, dtype, peak), flush=True)
     if not args.no_data:
-        from bench import data as data_bench
-
-        size = dict(frames=args.frames, height=args.height, width=args.width,
-                    text=TEXT[args.preset], image=IMAGE[args.preset])
-        import tempfile
-        from pathlib import Path
-
-        root = Path(tempfile.mkdtemp(prefix="xembody-bench-"))
-        data_bench.write_raw(root / "raw", size, 4)
-        data_bench.write_precomputed(root / "pre", size, 4)
-        for kind in ("raw", "pre"):
-            rate, _ = data_bench.time_stream(root / kind, size, workers=0, batches=4)
-            print(f"data stream {shape} {'raw clips' if kind == 'raw' else 'precomputed'}: {rate:.2f} samples/s on one core")
+        _data_rates(args)
 
 
 if __name__ == "__main__":

@@ -123,7 +123,10 @@ def _mismatch(tp: Any, value: Any, where: str) -> _Mismatch:
 
 
 def _coerce(tp: Any, value: Any, path: str, base: Any = None) -> Any:
-    """Check ``value`` against annotation ``tp`` and return it converted (e.g. int -> float, list -> tuple)."""
+    """Check ``value`` against annotation ``tp`` and return it converted (e.g. int -> float, list -> tuple).
+
+    One branch per kind of annotation the schemas use, read top to bottom like a table; kept as one function
+    (about 70 lines) so that the whole dispatch is in one place."""
     where = path or "<root>"
     origin, args = get_origin(tp), get_args(tp)
     if tp is Any:

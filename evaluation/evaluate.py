@@ -29,11 +29,11 @@ from pathlib import Path
 import torch
 
 from checkpoints.export import load_exported
-from data.stream import ShardStream
 from evaluation import media
 from evaluation import metrics as M
+from evaluation.heldout import Embeddings, embed, held_out_batches, labels
 from evaluation.lpips import load_lpips, lpips_video
-from evaluation.probes import Embeddings, probe_accuracies
+from evaluation.probes import probe_accuracies
 from evaluation.sampling import sample_latents
 
 
@@ -48,70 +48,50 @@ def _fvd(i3d_path: str, real: torch.Tensor, fake: torch.Tensor) -> float:
         return M.frechet_distance_of_features(features(real), features(fake))
 
 
-def evaluate(args) -> dict:
-    out = Path(args.out)
-    (out / "videos").mkdir(parents=True, exist_ok=True)
-    (out / "plots").mkdir(parents=True, exist_ok=True)
-    lpips_model = load_lpips(args.lpips_weights) if args.lpips_weights else None  # a bad path fails before sampling
-    model, club, frozen = load_exported(args.export)
-    model.eval()
-    if not frozen.loaded:
-        raise RuntimeError("the export's frozen encoders could not be loaded")
-    stream = ShardStream(args.shards, batch_size=1, seed=args.seed, num_frames=args.num_frames, height=args.height,
-                         width=args.width, fps=args.fps, shuffle=False)
-    total = min(args.max_clips, sum(stream.counts))
-    it = iter(stream)
+def _records(args, model, frozen) -> list[dict]:
+    """Each held-out clip's batch, frozen features and embeddings (raw shards only: videos to compare against)."""
     records = []
-    device = torch.device("cpu")
-    for _ in range(total):
-        batch = next(it)
-        if batch["epoch"] != 0:
-            break
+    for batch in held_out_batches(args.shards, num_frames=args.num_frames, height=args.height, width=args.width,
+                                  fps=args.fps, max_clips=args.max_clips, seed=args.seed):
         if "features" in batch:
             raise RuntimeError("evaluation needs raw shards (videos to compare against), not precomputed ones")
-        x = frozen.inputs(batch, device)
-        with torch.no_grad():
-            z_task, z_emb = model.encode(text_features=x["text_features"], text_mask=x["text_mask"], motion=x["motion"],
-                                         objects=x["objects"], image_features=x["image_features"])
-        records.append(dict(key=batch["key"][0], task=batch["meta"][0]["task"], embodiment=batch["meta"][0]["embodiment"],
-                            batch=batch, x=x, z_task=z_task, z_emb=z_emb))
-    unavailable, result = {}, dict(clips=len(records), steps=args.steps, guidance=args.guidance, seed=args.seed)
-    negative = None
-    if args.guidance > 1:
-        negative = frozen.encode_text([""])[0]
+        x = frozen.inputs(batch, torch.device("cpu"))
+        z_task, z_emb = embed(model, x)
+        (task,), (embodiment,) = labels(batch)
+        records.append(dict(key=batch["key"][0], task=task, embodiment=embodiment, batch=batch, x=x, z_task=z_task,
+                            z_emb=z_emb))
+    return records
 
-    def render(r, z_emb):
-        lat = sample_latents(model, vace_context=r["x"]["vace_context"], text_features=r["x"]["text_features"],
-                             z_task=r["z_task"], z_emb=z_emb, steps=args.steps, guidance=args.guidance,
-                             negative_text_features=negative, seed=args.seed)
-        return frozen.decode_video(lat)[0]
 
+def _reconstruction(args, records, render, lpips_model, unavailable: dict, out: Path) -> dict:
+    """Each clip re-rendered from its own z_task and z_emb: PSNR, SSIM, LPIPS and FVD against the clip."""
     generated, targets = [], []
     for i, r in enumerate(records):
         fake = render(r, r["z_emb"])
-        target = r["batch"]["video"][0]
         generated.append(fake)
-        targets.append(target)
+        targets.append(r["batch"]["video"][0])
         if i < args.videos:
             media.write_video(out / "videos" / f"reconstruction-{i:03d}.mp4", media.comparison_panels(r["batch"], fake),
                               args.fps)
     real, fake = torch.stack(targets), torch.stack(generated)
-    result["reconstruction"] = dict(psnr=M.psnr(fake.float() / 255, real.float() / 255),
-                                    ssim=M.ssim(fake.float() / 255, real.float() / 255))
+    result = dict(psnr=M.psnr(fake.float() / 255, real.float() / 255), ssim=M.ssim(fake.float() / 255, real.float() / 255))
     if lpips_model is not None:
         try:
-            result["reconstruction"]["lpips"] = lpips_video(lpips_model, fake, real)
+            result["lpips"] = lpips_video(lpips_model, fake, real)
         except ValueError as exc:  # frames too small for the AlexNet trunk
             unavailable["lpips"] = str(exc)
     else:
         unavailable["lpips"] = ("no --lpips-weights given (LPIPS v0.1 AlexNet: the lpips package's alex.pth and "
                                 "torchvision's alexnet-owt-7be5be79.pth, a local path; see evaluation/lpips.py)")
     if args.i3d:
-        result["reconstruction"]["fvd"] = _fvd(args.i3d, real, fake)
+        result["fvd"] = _fvd(args.i3d, real, fake)
     else:
         unavailable["fvd"] = "no --i3d given (the TorchScript I3D of the standard FVD, a local path)"
+    return result
 
-    # Cross-embodiment: each clip's task with the first clip of another embodiment's z_emb.
+
+def _transfers(args, records, render, unavailable: dict, out: Path) -> dict:
+    """Each clip's task rendered with the z_emb of the first clip of another embodiment (videos only)."""
     transfers = 0
     for i, r in enumerate(records):
         other = next((o for o in records if o["embodiment"] != r["embodiment"]), None)
@@ -121,27 +101,53 @@ def evaluate(args) -> dict:
         media.write_video(out / "videos" / f"transfer-{i:03d}-to-{other['embodiment']}.mp4",
                           [r["batch"]["video"][0].numpy(), fake.numpy()], args.fps)
         transfers += 1
-    result["cross_embodiment"] = dict(videos=transfers)
     if transfers == 0:
         unavailable["cross_embodiment"] = ("--videos 0" if args.videos <= 0 else
                                            "the held-out clips have a single embodiment")
+    return dict(videos=transfers)
 
-    zt = torch.cat([r["z_task"] for r in records])
-    ze = torch.cat([r["z_emb"] for r in records])
-    tasks, embs = [r["task"] for r in records], [r["embodiment"] for r in records]
+
+def _disentanglement(args, records, club, unavailable: dict, out: Path) -> dict:
+    """Linear probes (k-fold), the spaces' mean absolute cross-correlation, the CLUB bound; the Figure-4 plots."""
+    e = Embeddings.of([(r["z_task"], r["z_emb"], [r["task"]], [r["embodiment"]]) for r in records])
     probes = {}
     if len(records) >= 6:
-        probes = probe_accuracies(Embeddings(zt, ze, tasks, embs), folds=args.probe_folds, seed=args.seed)
+        probes = probe_accuracies(e, folds=args.probe_folds, seed=args.seed)
     if not probes:
         unavailable["probes"] = "fewer than 6 clips or a single label"
-    corr_mean, corr = M.cross_correlation(zt, ze)
+    corr_mean, _ = M.cross_correlation(e.z_task, e.z_emb)
     with torch.no_grad():
-        bound = float(club.bound(zt, ze))
-    result["disentanglement"] = dict(probes=probes, mean_abs_cross_correlation=corr_mean, club_bound=bound)
+        bound = float(club.bound(e.z_task, e.z_emb))
     if len(records) >= 4:
-        media.latent_figures(zt, ze, tasks, embs, out / "plots", seed=args.seed)
+        media.latent_figures(e.z_task, e.z_emb, e.tasks, e.embodiments, out / "plots", seed=args.seed)
     else:
         unavailable["plots"] = "fewer than 4 clips"
+    return dict(probes=probes, mean_abs_cross_correlation=corr_mean, club_bound=bound)
+
+
+def evaluate(args) -> dict:
+    out = Path(args.out)
+    (out / "videos").mkdir(parents=True, exist_ok=True)
+    (out / "plots").mkdir(parents=True, exist_ok=True)
+    lpips_model = load_lpips(args.lpips_weights) if args.lpips_weights else None  # a bad path fails before sampling
+    model, club, frozen = load_exported(args.export)
+    model.eval()
+    if not frozen.loaded:
+        raise RuntimeError("the export's frozen encoders could not be loaded")
+    records = _records(args, model, frozen)
+    negative = frozen.encode_text([""])[0] if args.guidance > 1 else None
+
+    def render(r, z_emb):
+        lat = sample_latents(model, vace_context=r["x"]["vace_context"], text_features=r["x"]["text_features"],
+                             z_task=r["z_task"], z_emb=z_emb, steps=args.steps, guidance=args.guidance,
+                             negative_text_features=negative, seed=args.seed)
+        return frozen.decode_video(lat)[0]
+
+    unavailable = {}
+    result = dict(clips=len(records), steps=args.steps, guidance=args.guidance, seed=args.seed)
+    result["reconstruction"] = _reconstruction(args, records, render, lpips_model, unavailable, out)
+    result["cross_embodiment"] = _transfers(args, records, render, unavailable, out)
+    result["disentanglement"] = _disentanglement(args, records, club, unavailable, out)
     result["unavailable"] = unavailable
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     return result

@@ -8,48 +8,28 @@ end-effector image, the two encoders); `probe_accuracies` fits the four held-out
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
-from data.stream import ShardStream
 from evaluation import metrics as M
+from evaluation.heldout import Embeddings, embed, held_out_batches, labels
 
 PROBES = ("task_from_z_task", "embodiment_from_z_task", "embodiment_from_z_emb", "task_from_z_emb")
-
-
-@dataclass
-class Embeddings:
-    z_task: torch.Tensor  # [N, D]
-    z_emb: torch.Tensor  # [N, D]
-    tasks: list[str]
-    embodiments: list[str]
 
 
 @torch.no_grad()
 def held_out_embeddings(model, frozen, shards: str, *, num_frames: int, height: int, width: int, fps: float = 15.0,
                         max_clips: int | None = None, batch_size: int = 1) -> Embeddings:
-    """z_task and z_emb of every clip of `shards` (one pass, in shard order), with their labels.
-
-    The stream leaves out the last `clips mod batch_size` clips of an epoch: batch_size 1 (the default,
-    under a second per 100 tiny clips) reads them all."""
+    """z_task and z_emb of every clip of `shards` (one pass, in shard order), with their labels; runs only
+    what the encoders need (UMT5 on the prompt, CLIP on the end-effector image), no VAE."""
     model.eval()
-    stream = ShardStream(shards, batch_size=batch_size, seed=0, num_frames=num_frames, height=height, width=width,
-                         fps=fps, shuffle=False)
-    total = sum(stream.counts) if max_clips is None else min(max_clips, sum(stream.counts))
-    zt, ze, tasks, embs = [], [], [], []
-    for batch in stream:
-        if batch["epoch"] != 0 or len(tasks) >= total:
-            break
-        text_features, text_mask = frozen.encode_text(batch["prompt"])
-        z_task, z_emb = model.encode(text_features=text_features, text_mask=text_mask, motion=batch["motion"],
-                                     objects=batch["objects"], image_features=frozen.encode_image(batch["embodiment_image"]))
-        zt.append(z_task.float().cpu())
-        ze.append(z_emb.float().cpu())
-        tasks += [m["task"] for m in batch["meta"]]
-        embs += [m["embodiment"] for m in batch["meta"]]
-    keep = min(total, len(tasks))
-    return Embeddings(torch.cat(zt)[:keep], torch.cat(ze)[:keep], tasks[:keep], embs[:keep])
+    rows = []
+    for batch in held_out_batches(shards, num_frames=num_frames, height=height, width=width, fps=fps,
+                                  max_clips=max_clips, batch_size=batch_size):
+        z_task, z_emb = embed(model, frozen.encoder_inputs(batch, device=frozen.device))
+        rows.append((z_task.float().cpu(), z_emb.float().cpu(), *labels(batch)))
+    e = Embeddings.of(rows)
+    n = len(e.tasks) if max_clips is None else min(max_clips, len(e.tasks))  # the last batch may run past it
+    return Embeddings(e.z_task[:n], e.z_emb[:n], e.tasks[:n], e.embodiments[:n])
 
 
 def probe_accuracies(e: Embeddings, *, folds: int = 4, seed: int = 0) -> dict[str, dict]:

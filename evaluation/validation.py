@@ -19,10 +19,10 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from data.stream import ShardStream
 from evaluation import media as media_files
 from evaluation import metrics as M
-from evaluation.probes import Embeddings, probe_accuracies
+from evaluation.heldout import Embeddings, embed, held_out_batches, labels
+from evaluation.probes import probe_accuracies
 from evaluation.sampling import sample_latents
 from core import distributed as dist_utils
 
@@ -37,15 +37,8 @@ class ValidationResult:
 class Validator:
     def __init__(self, shards: str, *, max_clips: int, steps: int, num_frames: int, height: int, width: int,
                  fps: float, seed: int):
-        stream = ShardStream(shards, batch_size=1, seed=seed, num_frames=num_frames, height=height, width=width,
-                             fps=fps, shuffle=False)
-        it = iter(stream)
-        clips = []
-        for _ in range(min(max_clips, sum(stream.counts))):
-            batch = next(it)
-            if batch["epoch"] != 0:
-                break
-            clips.append(batch)
+        clips = list(held_out_batches(shards, num_frames=num_frames, height=height, width=width, fps=fps,
+                                      max_clips=max_clips, seed=seed))
         if not clips:
             raise ValueError(f"eval.shards: no usable clip in {shards}")
         self.num_clips, self.steps, self.seed = len(clips), steps, seed
@@ -68,8 +61,7 @@ class Validator:
         rows = []
         for clip, real in self.local:
             x = frozen.inputs(clip, device)  # the trainer's own feature path
-            z_task, z_emb = model.encode(text_features=x["text_features"], text_mask=x["text_mask"],
-                                         motion=x["motion"], objects=x["objects"], image_features=x["image_features"])
+            z_task, z_emb = embed(model, x)
             latents = sample_latents(model, vace_context=x["vace_context"], text_features=x["text_features"],
                                      z_task=z_task, z_emb=z_emb, steps=self.steps, seed=self.seed)
             if not real:
@@ -81,7 +73,7 @@ class Validator:
                 name = f"video_{len(result.videos)}"
                 result.videos[name] = media_files.write_video(
                     media_dir / f"{name}.mp4", media_files.comparison_panels(clip, generated[0]), fps)
-            rows.append((z_task.float().cpu(), z_emb.float().cpu(), clip["meta"][0]["task"], clip["meta"][0]["embodiment"]))
+            rows.append((z_task.float().cpu(), z_emb.float().cpu(), *labels(clip)))
         if was_training:
             model.train()
         if dist_utils.is_distributed():
@@ -90,14 +82,14 @@ class Validator:
             dist.all_gather_object(gathered, rows)
             rows = [r for part in gathered for r in part]
         out = dict(val_psnr=float(sums[0] / sums[2]), val_ssim=float(sums[1] / sums[2]), val_clips=float(sums[2]))
-        zt, ze = torch.cat([r[0] for r in rows]), torch.cat([r[1] for r in rows])
-        tasks, embs = [r[2] for r in rows], [r[3] for r in rows]
-        out["val_cross_correlation"] = M.cross_correlation(zt, ze)[0]
-        out["val_club_bound"] = float(club.bound(zt.to(device), ze.to(device)))
+        e = Embeddings.of(rows)
+        out["val_cross_correlation"] = M.cross_correlation(e.z_task, e.z_emb)[0]
+        out["val_club_bound"] = float(club.bound(e.z_task.to(device), e.z_emb.to(device)))
         if len(rows) >= 6:  # 4-fold cross-validated, as evaluation.evaluate reports them
-            for name, probe in probe_accuracies(Embeddings(zt, ze, tasks, embs), seed=self.seed).items():
+            for name, probe in probe_accuracies(e, seed=self.seed).items():
                 out[f"val_probe_{name}"] = probe["accuracy"]
         if write_media and plots and len(rows) >= 4:
-            result.images = media_files.latent_figures(zt, ze, tasks, embs, media_dir, seed=self.seed)
+            result.images = media_files.latent_figures(e.z_task, e.z_emb, e.tasks, e.embodiments, media_dir,
+                                                       seed=self.seed)
         result.metrics = out
         return result

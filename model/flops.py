@@ -200,7 +200,8 @@ def paper_setting() -> Dims:
                 object_tokens=81, club_hidden=128)
 
 
-if __name__ == "__main__":
+def main() -> None:
+    """python -m model.flops: the paper setting's FLOP count per sample, by part, and its floor per card."""
     s = step_flops(paper_setting(), checkpointing=True)
     print(f"paper setting, per sample: model {s.model / 1e15:.3f} PFLOP (attention products "
           f"{s.attention / s.model:.0%}), with activation-checkpoint recompute {s.hardware / 1e15:.3f} PFLOP")
@@ -208,3 +209,7 @@ if __name__ == "__main__":
         print(f"  {name:<18} forward {s.forward[name] / 1e12:9.1f} TFLOP  backward {s.backward.get(name, 0) / 1e12:9.1f} TFLOP")
     for card, peak in PEAK_TFLOPS.items():
         print(f"  floor on {card:<5} ({peak:.0f} TFLOP/s dense bf16): {s.model / (peak * 1e12):.2f} s per sample at 100% MFU")
+
+
+if __name__ == "__main__":
+    main()

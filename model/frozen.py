@@ -137,26 +137,25 @@ class FrozenModels:
         return torch.cat([inactive, reactive, self.mask_latents(mask_b1thw)], dim=1)
 
     @torch.no_grad()
-    def features(self, batch: dict, *, device: torch.device) -> dict[str, torch.Tensor]:
-        """A raw batch (data/reader.py's format) -> what the conditioned model reads.
-
-        latents [B,16,T',H',W'] (the reconstruction target), vace_context [B,96,T',H',W'],
-        text_features [B,L,D] + text_mask [B,L], image_features [B,N,D'], motion, objects."""
+    def encoder_inputs(self, batch: dict, *, device: torch.device) -> dict[str, torch.Tensor]:
+        """What the task and embodiment encoders read of a raw batch, without the VAE: text_features [B,L,D]
+        + text_mask [B,L], image_features [B,N,D'], motion, objects."""
         if not self.loaded:
             raise RuntimeError("a raw batch, but the frozen encoders were not loaded (the shards were taken for "
                                "precomputed ones); a shard set must be all raw or all precomputed")
-        dtype = self.vae.dtype
-        video, mask = pixels(batch, device=device, dtype=dtype)
         text_features, text_mask = self.encode_text(batch["prompt"])
-        return dict(
-            latents=self.encode_video(video),
-            vace_context=self.vace_context(conditioning_video(video, mask), mask),
-            text_features=text_features,
-            text_mask=text_mask,
-            image_features=self.encode_image(batch["embodiment_image"]),
-            motion=batch["motion"].to(device),
-            objects=batch["objects"].to(device),
-        )
+        return dict(text_features=text_features, text_mask=text_mask,
+                    image_features=self.encode_image(batch["embodiment_image"]),
+                    motion=batch["motion"].to(device), objects=batch["objects"].to(device))
+
+    @torch.no_grad()
+    def features(self, batch: dict, *, device: torch.device) -> dict[str, torch.Tensor]:
+        """A raw batch (data.collate's format) -> what the conditioned model reads: latents [B,16,T',H',W'] (the
+        reconstruction target), vace_context [B,96,T',H',W'] and the encoders' inputs (`encoder_inputs`)."""
+        encoders = self.encoder_inputs(batch, device=device)
+        video, mask = pixels(batch, device=device, dtype=self.vae.dtype)
+        return dict(latents=self.encode_video(video), vace_context=self.vace_context(conditioning_video(video, mask), mask),
+                    **encoders)
 
     def inputs(self, batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
         """What the conditioned model reads from a batch: read from a precomputed batch (stored in the frozen

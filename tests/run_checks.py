@@ -32,7 +32,8 @@ def keys(run: Path) -> dict[int, list]:
 
 
 def final_state(run: Path, steps: int) -> dict[str, torch.Tensor]:
-    """Trainable weights, CLUB weights and both optimizer states of a run's final checkpoint, flattened."""
+    """Trainable weights, the objective (CLUB weights, its optimizer) and the main optimizer state of a run's final
+    checkpoint, flattened."""
     final = ckpt.complete_checkpoints(run)[-1]
     assert final.step == steps
     flat = run / "final.pt"
@@ -48,7 +49,7 @@ def final_state(run: Path, steps: int) -> dict[str, torch.Tensor]:
             out[prefix] = value
 
     walk("", state)
-    assert any(k.startswith("/optim/state") for k in out) and any(k.startswith("/club_optim/state") for k in out)
+    assert any(k.startswith("/optim/state") for k in out) and any(k.startswith("/objective/optim/state") for k in out)
     return out
 
 

@@ -31,7 +31,9 @@ TASK_MARGIN = 0.30  # task <- z_task at STEPS, full objective minus w/o L_contra
 EMBODIMENT_MARGIN = 0.15  # embodiment <- z_task at EARLY, w/o L_disentangle minus full objective, at least
 EMBODIMENT_CHANCE_BAND = 0.50  # embodiment <- z_task of the full objective at STEPS stays below this (chance 0.33)
 
-pytestmark = pytest.mark.slow
+# The module's fixture trains four runs (about 2 min here, idle) before its first test: pytest-timeout counts
+# fixture setup against that test, so the module's limit is sized to the fixture with a 2x-load margin and more.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
 
 
 @pytest.fixture(scope="module")

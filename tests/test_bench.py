@@ -16,3 +16,43 @@ def test_training_step_benchmark_prints_its_table(capsys, checkpointing):
     rows = [line.split() for line in out.splitlines() if line.startswith("5x32x32")]
     assert [r[1] for r in rows] == ["1", "2"], out
     assert all(float(r[3]) > 0 and float(r[4]) > 0 for r in rows), out
+
+
+def test_the_benchmark_times_the_trainers_own_step(monkeypatch, capsys, tiny_shards, tmp_path):
+    """bench.train and the Trainer build their step with the same function and run the same TrainStep, with
+    the config's club.estimator_steps (10 by default) estimator AdamW steps in each timed step."""
+    from core.config import Config
+    from core.config_io import load_config
+    from train import setup
+    from train.step import TrainStep
+    from train.trainer import Trainer
+
+    built, called = [], []
+    real_build, real_call = setup.training_step, TrainStep.__call__
+
+    def build(*args, **kwargs):
+        built.append(real_build(*args, **kwargs))
+        return built[-1]
+
+    def call(self, batches, step):
+        called.append(self)
+        return real_call(self, batches, step)
+
+    monkeypatch.setattr(setup, "training_step", build)
+    monkeypatch.setattr(TrainStep, "__call__", call)
+    for extra, estimator_steps in (([], 10), (["club.estimator_steps=3"], 3)):
+        built.clear(), called.clear()
+        bench_train.main(["--frames", "5", "--height", "32", "--width", "32", "--batch", "2", "--steps", "2",
+                          "--warmup", "1", "--no-data", *extra])
+        assert f"estimator steps {estimator_steps}" in capsys.readouterr().out
+        assert len(built) == 1 and called == [built[0]] * 3  # warm-up + timed steps, all through TrainStep
+        (adam,) = {int(s["step"]) for s in built[0].objective.opt.state.values()}
+        assert adam == estimator_steps * 3
+
+    built.clear()
+    trainer = Trainer(load_config(Config, ["--config", "configs/demo.yaml", f"data.shards={tiny_shards}",
+                                           "data.num_frames=5", "data.height=32", "data.width=32",
+                                           f"train.output_dir={tmp_path / 'run'}"]))
+    assert built == [trainer.stepper]
+    trainer.train_step(iter(trainer.stream))
+    assert called[-1] is trainer.stepper

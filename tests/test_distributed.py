@@ -157,6 +157,52 @@ def test_incomplete_checkpoints_are_skipped_and_foreign_ones_refused(tiny_shards
         Trainer(_cfg(tiny_shards, out, "train.resume=never"))
 
 
+def _as_format_1(path: Path, tmp: Path) -> None:
+    """Rewrite a checkpoint in place the way format 1 laid it out: the estimator and its AdamW under the DCP keys
+    club / club_optim, the schedules, stream, counters and wandb id at the top of meta.json."""
+    import shutil
+
+    import torch.distributed.checkpoint as dcp
+    from torch.distributed.checkpoint.format_utils import dcp_to_torch_save
+
+    dcp_to_torch_save(str(path / "dcp"), str(tmp / "v2.pt"))
+    state = torch.load(tmp / "v2.pt", weights_only=True)
+    objective = state.pop("objective")
+    state.update(club=objective["estimator"], club_optim=objective["optim"])
+    shutil.rmtree(path / "dcp")
+    dcp.save(state, checkpoint_id=str(path / "dcp"), no_dist=True)
+    meta = json.loads((path / "meta.json").read_text())
+    records = meta.pop("records")
+    t = records["train_state"]
+    meta.update(format_version=1, samples_seen=t["samples_seen"], wandb_id=t["wandb_id"], stream=records["stream"],
+                schedulers=dict(main=records["schedule"], club=objective["schedule"]),
+                counters=dict(skipped_steps=t["skipped_steps"], nonfinite_in_a_row=t["nonfinite_in_a_row"]))
+    (path / "meta.json").write_text(json.dumps(meta))
+
+
+def test_format_1_checkpoints_resume_like_todays(tiny_shards, tmp_path):
+    """A checkpoint written before the named Stateful parts continues exactly as today's checkpoint of the same step,
+    and exports the same estimator."""
+    import shutil
+
+    runs = {name: tmp_path / name for name in ("today", "format-1")}
+    Trainer(_cfg(tiny_shards, runs["today"], "train.stop_after_steps=3", "train.max_steps=5")).run()
+    shutil.copytree(runs["today"], runs["format-1"])
+    old = ckpt.complete_checkpoints(runs["format-1"])[-1].path
+    _as_format_1(old, tmp_path)
+    assert ckpt.read_meta(old)["format_version"] == 1
+    for cmd in (["--out", str(tmp_path / "export-today")], ["--out", str(tmp_path / "export-1")]):
+        run = runs["today"] if cmd[1].endswith("today") else runs["format-1"]
+        assert export_main([str(run), *cmd]) == 0
+    a, b = (load_file(tmp_path / f"export-{n}" / "club.safetensors") for n in ("today", "1"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    for run in runs.values():
+        Trainer(_cfg(tiny_shards, run, "train.max_steps=5")).run()
+    for name in ("model.safetensors", "club.safetensors"):
+        a, b = (load_file(run / "export" / name) for run in runs.values())
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
+
+
 def test_keep_deletes_only_older_complete_checkpoints(tiny_shards, tmp_path):
     out = tmp_path / "run"
     Trainer(_cfg(tiny_shards, out, "checkpoint.every_steps=1", "checkpoint.keep=2", "train.max_steps=5")).run()
