@@ -83,12 +83,6 @@ def write_export(
     return out_dir
 
 
-def backbone_record(m: ModelConfig, frozen: FrozenModels) -> dict:
-    """What an export records of the frozen backbone it was trained against (`write_export`'s `backbone`)."""
-    return dict(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder, seed=m.seed,
-                max_text_len=frozen.max_text_len)
-
-
 def _model_card(config: dict, weights: dict) -> str:
     bb, m, t = config["backbone"], config["model"], config["training"]
     copied = sum(v.numel() for k, v in weights.items() if k.startswith(("vace_blocks.", "vace_patch_embedding.")))
@@ -197,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     club = build.club_estimator(cfg.model, cfg.club)
     ckpt.load_estimator_weights(path, club)
     out = write_export(
-        args.out, model=model, club=club, backbone=backbone_record(cfg.model, frozen),
+        args.out, model=model, club=club, backbone=build.backbone_record(cfg.model, frozen),
         training=dict(num_steps=meta["step"], checkpoint=str(path), samples_seen=meta.get("samples_seen")),
     )
     print(f"exported weights: {out}")

@@ -55,3 +55,9 @@ def build(m: ModelConfig, device: torch.device, *, encoders: bool = True) -> tup
 def club_estimator(m: ModelConfig, c: ClubConfig) -> CLUBEstimator:
     """The CLUB estimator q(z_emb | z_task) of a config (float32, on the CPU)."""
     return CLUBEstimator(x_dim=m.embed_dim, y_dim=m.embed_dim, hidden_dim=c.hidden_dim, standardize=c.standardize)
+
+
+def backbone_record(m: ModelConfig, frozen: FrozenModels) -> dict:
+    """What an export records of the frozen models a model was trained against (rebuilt from it by the loader)."""
+    return dict(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder, seed=m.seed,
+                max_text_len=frozen.max_text_len)

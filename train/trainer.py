@@ -25,7 +25,7 @@ from accelerate import Accelerator
 from accelerate.utils import DistributedType
 
 from checkpoints import state as ckpt
-from checkpoints.export import backbone_record, write_export
+from checkpoints.export import write_export
 from core import distributed as dist_utils
 from core.config import RESUMABLE_CHANGES, Config
 from core.config_io import ConfigError, config_hash, yaml_text
@@ -201,7 +201,7 @@ class Trainer:
         if self.rank == 0:
             write_export(
                 out_dir, model=s.model, club=s.objective.club, weights=weights,
-                backbone=backbone_record(self.cfg.model, s.frozen),
+                backbone=build.backbone_record(self.cfg.model, s.frozen),
                 training=dict(num_steps=self.step, skipped_steps=self.num_skipped, run_dir=os.fspath(self.run_dir),
                               world_size=self.world),
             )
