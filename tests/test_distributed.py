@@ -360,12 +360,12 @@ def test_resumed_run_continues_the_same_wandb_run(tiny_shards, tmp_path, monkeyp
     out = tmp_path / "run"
     first = Trainer(_cfg(tiny_shards, out, "logging.wandb.mode=offline", "train.stop_after_steps=2", "train.max_steps=4"))
     result = first.run()
-    run_id = ckpt.read_meta(result.checkpoint)["wandb_id"]
+    run_id = ckpt.read_meta(result.checkpoint)["records"]["train_state"]["wandb_id"]
     assert run_id
     second = Trainer(_cfg(tiny_shards, out, "logging.wandb.mode=offline", "train.max_steps=4"))
-    assert second.wandb_id == run_id
+    assert second.state.wandb_id == run_id
     second.run()
-    assert ckpt.read_meta(ckpt.complete_checkpoints(out)[-1].path)["wandb_id"] == run_id
+    assert ckpt.read_meta(ckpt.complete_checkpoints(out)[-1].path)["records"]["train_state"]["wandb_id"] == run_id
     runs = sorted(p.name for p in (out / "wandb").glob("offline-run-*"))
     assert runs and all(name.endswith(run_id) for name in runs)
 
