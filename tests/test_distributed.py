@@ -181,25 +181,28 @@ def _as_format_1(path: Path, tmp: Path) -> None:
 
 
 def test_format_1_checkpoints_resume_like_todays(tiny_shards, tmp_path):
-    """A checkpoint written before the named Stateful parts continues exactly as today's checkpoint of the same step,
-    and exports the same estimator."""
+    """A checkpoint written before the named Stateful parts continues exactly as today's checkpoint of the same step
+    (the same run directory: its path is part of the run's identity), and exports the same estimator."""
     import shutil
 
-    runs = {name: tmp_path / name for name in ("today", "format-1")}
-    Trainer(_cfg(tiny_shards, runs["today"], "train.stop_after_steps=3", "train.max_steps=5")).run()
-    shutil.copytree(runs["today"], runs["format-1"])
-    old = ckpt.complete_checkpoints(runs["format-1"])[-1].path
-    _as_format_1(old, tmp_path)
-    assert ckpt.read_meta(old)["format_version"] == 1
-    for cmd in (["--out", str(tmp_path / "export-today")], ["--out", str(tmp_path / "export-1")]):
-        run = runs["today"] if cmd[1].endswith("today") else runs["format-1"]
-        assert export_main([str(run), *cmd]) == 0
-    a, b = (load_file(tmp_path / f"export-{n}" / "club.safetensors") for n in ("today", "1"))
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    for run in runs.values():
+    run, kept = tmp_path / "run", tmp_path / "stopped"
+    Trainer(_cfg(tiny_shards, run, "train.stop_after_steps=3", "train.max_steps=5")).run()
+    shutil.copytree(run, kept)
+    results = {}
+    for fmt in (2, 1):
+        shutil.rmtree(run)
+        shutil.copytree(kept, run)
+        stopped = ckpt.complete_checkpoints(run)[-1].path
+        if fmt == 1:
+            _as_format_1(stopped, tmp_path)
+            assert ckpt.read_meta(stopped)["format_version"] == 1
+        assert export_main([str(stopped), "--out", str(tmp_path / f"stopped-{fmt}")]) == 0
         Trainer(_cfg(tiny_shards, run, "train.max_steps=5")).run()
-    for name in ("model.safetensors", "club.safetensors"):
-        a, b = (load_file(run / "export" / name) for run in runs.values())
+        results[fmt] = {f"{where}/{name}": load_file(path / name)
+                        for where, path in (("final", run / "export"), ("stopped", tmp_path / f"stopped-{fmt}"))
+                        for name in ("model.safetensors", "club.safetensors")}
+    for name, a in results[2].items():
+        b = results[1][name]
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
 
 
