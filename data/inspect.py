@@ -2,7 +2,7 @@
 
     python -m data.inspect DIR [--json OUT] [--num-frames N [--fps F]] [--workers W]
 
-DIR is anything `data.reader.list_shards` accepts (a directory of .tar files, a glob, a brace
+DIR is anything `data.shards.list_shards` accepts (a directory of .tar files, a glob, a brace
 pattern). Every local shard is indexed from its tar headers (data/tarindex.py) and each sample is
 read and decoded with `data.schema.decode_sample`, exactly as training would see it (URLs and
 `pipe:` shards are read sequentially instead). The report gives the shard and sample counts, the
@@ -174,7 +174,7 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
     version, spec, ok, num_shards, num_samples (all samples read), num_good, num_bad, num_not_raw,
     num_damaged_shards; per_shard [{shard, samples, good, bad, not_raw, error}]; per_task,
     per_embodiment, per_pair ("task/embodiment", as in synthetic's manifest.json) and per_source,
-    over good samples; label_ids {task: {name: id}, embodiment: {name: id}} (data.reader.label_id);
+    over good samples; label_ids {task: {name: id}, embodiment: {name: id}} (data.collate.label_id);
     frames {min, median, max, histogram [{lo, hi, count}]}; fps {"15": n}; frame_sizes {"HxW": n};
     embodiment_image_sizes {"HxW": n}; hands {"1": n}; objects {"1": n}; members {member: samples
     holding it} over all samples read, extra_members (not in the raw schema) over the raw ones; not_raw
@@ -183,7 +183,7 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
     error, samples}]; clip_check null, or {num_frames, fps, too_short [{shard, key, frames, fps,
     step, needed}], unusable_fps [{shard, key, fps, reason}]}.
     """
-    from data.reader import label_id  # data.reader pulls in torch: only the main process needs it
+    from data.collate import label_id  # data.collate pulls in torch: only the main process needs it
 
     per_shard, good, bad, not_raw, damaged, members, raw_members = [], [], [], [], [], Counter(), Counter()
     keys = Counter()
@@ -382,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
         return usage(f"--workers must be positive, got {args.workers}")
     if args.json and not os.path.isdir(os.path.dirname(os.path.abspath(args.json))):
         return usage(f"--json {args.json}: its directory does not exist")
-    from data.reader import list_shards
+    from data.shards import list_shards
 
     try:
         shards = list_shards(args.shards)

@@ -31,8 +31,9 @@ import torch
 import webdataset as wds
 
 from data.clips import make_clip
-from data.reader import collate, list_shards
+from data.collate import collate
 from data.schema import SampleError, decode_sample, encode_precomputed
+from data.shards import list_shards
 from data.tarindex import iter_raw_samples
 from core.config import Config
 from core.config_io import ConfigError, config_hash, load_config

@@ -45,8 +45,9 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from data.clips import make_clip
-from data.reader import collate, list_shards
+from data.collate import collate
 from data.schema import FEATURES, SampleError, decode_precomputed, decode_sample, is_precomputed
+from data.shards import list_shards
 from data.tarindex import ShardIndex, index_shard, is_local, iter_raw_samples, map_shard, read_sample
 
 log = logging.getLogger(__name__)
@@ -172,7 +173,7 @@ class _ChunkReader(IterableDataset):
 
 
 class ShardStream:
-    """Iterate collated batches (data/reader.py's format) forever, epoch after epoch; see the module doc."""
+    """Iterate collated batches (data/collate.py's format) forever, epoch after epoch; see the module doc."""
 
     def __init__(
         self,

@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from data.reader import list_shards
+from data.shards import list_shards
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.run import REPORT, merge, process, wait_for_ranks, world
 from core.config_io import ConfigError, field_help, load_config

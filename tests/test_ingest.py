@@ -14,7 +14,7 @@ import pytest
 import webdataset as wds
 
 from data import ingest
-from data.reader import iter_batches
+from data.onepass import iter_batches
 from data.rotation import matrix_to_rotation_6d
 from data.schema import decode_sample
 from data.synthetic import rot_x, rot_y, rot_z

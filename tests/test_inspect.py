@@ -12,7 +12,7 @@ import pytest
 
 from data import inspect as data_inspect
 from data import synthetic
-from data.reader import label_id
+from data.collate import label_id
 
 from tests.helpers import encoded_clip, planted_samples, write_tar
 
@@ -172,7 +172,7 @@ def test_patterns_select_shards(good, capsys):
 
 def test_workers_give_the_same_report(planted):
     root = planted[0]
-    from data.reader import list_shards
+    from data.shards import list_shards
 
     shards = list_shards(str(root))
     one = data_inspect.build_report(str(root), data_inspect.inspect_shards(shards, workers=1))

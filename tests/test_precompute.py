@@ -10,7 +10,7 @@ import torch
 
 from data.clips import make_clip
 from data.precompute import clip_rng, main
-from data.reader import collate
+from data.collate import collate
 from data.schema import decode_precomputed, decode_sample
 from data.stream import DataError, ShardStream
 from data.tarindex import index_shard, read_sample

@@ -29,7 +29,7 @@ from checkpoints.export import backbone_record, write_export
 from core import distributed as dist_utils
 from core.config import RESUMABLE_CHANGES, Config
 from core.config_io import ConfigError, config_hash, yaml_text
-from data.reader import list_shards
+from data.shards import list_shards
 from data.stream import ShardStream
 from evaluation.validation import Validator
 from model import build

@@ -1,4 +1,5 @@
-"""Shard reader: shard specs, batch layout, (seed, epoch) determinism, drop_last, skipping bad data."""
+"""One-pass reader (data.onepass), shard specs (data.shards), collation and labels (data.collate):
+batch layout, (seed, epoch) determinism, drop_last, skipping bad data."""
 
 import os
 import shutil
@@ -11,7 +12,9 @@ import torch
 import webdataset as wds
 
 from data import schema, synthetic
-from data.reader import ReaderStats, collate, iter_batches, label_id, list_shards
+from data.collate import collate, label_id
+from data.onepass import ReaderStats, iter_batches
+from data.shards import list_shards
 from data.schema import decode_sample
 
 NUM_CLIPS, PER_SHARD = 12, 4
