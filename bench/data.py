@@ -21,10 +21,10 @@ import time
 from pathlib import Path
 
 import torch
-import webdataset as wds
 
 from data import synthetic
 from data.schema import encode_precomputed
+from data.shards import write_shard
 from data.stream import ShardStream
 
 SIZES = {
@@ -43,7 +43,7 @@ def write_precomputed(out: Path, size: dict, clips: int) -> None:
     t, h, w = (size["frames"] - 1) // 4 + 1, size["height"] // 8, size["width"] // 8
     g = torch.Generator().manual_seed(0)
     bf16 = dict(dtype=torch.bfloat16)
-    with wds.TarWriter(str(out / "shard-000000.tar")) as writer:
+    with write_shard(out / "shard-000000.tar") as writer:
         for i in range(clips):
             feats = dict(
                 latents=torch.randn(16, t, h, w, generator=g).to(**bf16),

@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import glob
-import json
 import multiprocessing
 import os
 import re
@@ -42,14 +41,13 @@ from dataclasses import dataclass, field
 import cv2
 import h5py
 import numpy as np
-import webdataset as wds
 
 from data.rotation import matrix_to_rotation_6d
 from data.schema import encode_sample
+from data.shards import ShardSetWriter, write_manifest
 
 SOURCE_FPS = 30.0  # both PH2D and EgoDex are captured at 30 Hz
 HANDS = ("left", "right")  # the fixed hand order of motion[:, h]
-TAR_MTIME = 1_577_836_800  # fixed member mtime (2020-01-01), as in data/synthetic.py: same input, same tars
 MIB = 1024 * 1024
 
 # Grip from the thumb-index fingertip distance d (metres), 1 = closed as in data/synthetic.py:
@@ -619,26 +617,6 @@ def _work(job: tuple[str, str, Options]) -> EpisodeResult:
         return EpisodeResult(file=rel, problem=f"{type(exc).__name__}: {exc}")
 
 
-class _Shards:
-    """webdataset.ShardWriter opened on the first sample (no empty shard when nothing is written)."""
-
-    def __init__(self, out: str, max_bytes: float):
-        self.pattern = os.path.join(out.replace("%", "%%"), "shard-%06d.tar")
-        self.max_bytes = max_bytes
-        self.writer = None
-        self.names: list[str] = []
-
-    def write(self, sample: dict) -> None:
-        if self.writer is None:
-            self.writer = wds.ShardWriter(self.pattern, maxcount=10**12, maxsize=self.max_bytes, verbose=0,
-                                          post=lambda name: self.names.append(os.path.basename(name)), mtime=TAR_MTIME)
-        self.writer.write(sample)
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
-
-
 def ingest(*, opts: Options, input_dir: str, out: str, shard_size_mb: float = 1024.0, pattern: str | None = None,
            limit: int | None = None, workers: int = 1, log=None) -> dict:
     """Ingest every episode under input_dir into shards in out; returns (and writes) the manifest."""
@@ -648,7 +626,7 @@ def ingest(*, opts: Options, input_dir: str, out: str, shard_size_mb: float = 10
     if limit is not None:
         files = files[:limit]
     os.makedirs(out, exist_ok=True)
-    shards = _Shards(out, shard_size_mb * MIB)
+    shards = ShardSetWriter(out, max_bytes=shard_size_mb * MIB)
     counts = {"per_task": {}, "per_embodiment": {}, "per_pair": {}}
     totals = dict(clips=0, episodes=len(files), episodes_ok=0, episodes_bad=0, episodes_without_clips=0,
                   source_frames=0, dropped_frames=0, dropped_source_frames=0)
@@ -662,40 +640,40 @@ def ingest(*, opts: Options, input_dir: str, out: str, shard_size_mb: float = 10
         results = pool.imap(_work, jobs)  # in order: the shards do not depend on the worker count
     else:
         pool, results = None, map(_work, jobs)
-    try:
-        for result in results:
-            if result.problem is not None:
-                print(f"warning: skipping {os.path.join(input_dir, result.file)}: {result.problem}", file=log)
-                bad.append({"file": result.file, "problem": result.problem})
-                totals["episodes_bad"] += 1
-                continue
-            totals["episodes_ok"] += 1
-            totals["source_frames"] += result.num_source_frames
-            totals["dropped_frames"] += result.dropped_frames
-            totals["dropped_source_frames"] += result.dropped_source_frames
-            for problem in result.skipped_clips:
-                print(f"warning: skipping clip {problem}", file=log)
-                skipped.append(problem)
-            if not result.samples:
-                totals["episodes_without_clips"] += 1
-            for sample in result.samples:
-                shards.write(sample)
-            num = len(result.samples)
-            totals["clips"] += num
-            for group, name in (("per_task", result.task), ("per_embodiment", result.embodiment),
-                                ("per_pair", f"{result.task}/{result.embodiment}")):
-                if num:
-                    counts[group][name] = counts[group].get(name, 0) + num
-            for name in result.missing:
-                missing[name] = missing.get(name, 0) + num
-            for name in result.derived:
-                derived[name] = derived.get(name, 0) + num
-            for kind, num_kind in result.embodiment_images.items():
-                embodiment_images[kind] += num_kind
-    finally:
-        if pool is not None:
-            pool.terminate()
-        shards.close()
+    with shards:
+        try:
+            for result in results:
+                if result.problem is not None:
+                    print(f"warning: skipping {os.path.join(input_dir, result.file)}: {result.problem}", file=log)
+                    bad.append({"file": result.file, "problem": result.problem})
+                    totals["episodes_bad"] += 1
+                    continue
+                totals["episodes_ok"] += 1
+                totals["source_frames"] += result.num_source_frames
+                totals["dropped_frames"] += result.dropped_frames
+                totals["dropped_source_frames"] += result.dropped_source_frames
+                for problem in result.skipped_clips:
+                    print(f"warning: skipping clip {problem}", file=log)
+                    skipped.append(problem)
+                if not result.samples:
+                    totals["episodes_without_clips"] += 1
+                for sample in result.samples:
+                    shards.write(sample)
+                num = len(result.samples)
+                totals["clips"] += num
+                for group, name in (("per_task", result.task), ("per_embodiment", result.embodiment),
+                                    ("per_pair", f"{result.task}/{result.embodiment}")):
+                    if num:
+                        counts[group][name] = counts[group].get(name, 0) + num
+                for name in result.missing:
+                    missing[name] = missing.get(name, 0) + num
+                for name in result.derived:
+                    derived[name] = derived.get(name, 0) + num
+                for kind, num_kind in result.embodiment_images.items():
+                    embodiment_images[kind] += num_kind
+        finally:
+            if pool is not None:
+                pool.terminate()
     manifest = {
         "source": opts.source,
         "counts": {**totals, "shards": len(shards.names), "skipped_clips": len(skipped), **counts},
@@ -711,8 +689,7 @@ def ingest(*, opts: Options, input_dir: str, out: str, shard_size_mb: float = 10
         "args": {**dataclasses.asdict(opts), "input": input_dir, "shard_size_mb": shard_size_mb,
                  "pattern": pattern, "limit": limit},
     }
-    with open(os.path.join(out, "manifest.json"), "w") as f:
-        json.dump(manifest, f, indent=2, sort_keys=True)
+    write_manifest(out, manifest)
     return manifest
 
 

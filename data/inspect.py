@@ -33,6 +33,7 @@ import sys
 from collections import Counter
 from collections.abc import Iterable
 
+from core.atomic import write_text
 from data.clips import frame_step
 from data.schema import MEMBERS, META, VIDEO, SampleError, decode_sample
 from data.tarindex import index_shard, is_local, iter_raw_samples, read_sample
@@ -351,6 +352,15 @@ def inspect_shards(shards: list[str], *, workers: int = 1, progress: bool = Fals
         return [note(i, result) for i, result in enumerate(pool.map(inspect_shard, shards))]
 
 
+def _write_report(path: str, text: str) -> None:
+    """A file (new or regular) is written atomically; anything else (/dev/stdout, a named pipe) is written to."""
+    if os.path.exists(path) and not os.path.isfile(path):
+        with open(path, "w") as f:
+            f.write(text)
+    else:
+        write_text(path, text)
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m data.inspect", description=__doc__.split("\n\n")[0])
     parser.add_argument("shards", metavar="DIR", help="a directory of .tar shards, a glob or a brace pattern")
@@ -392,9 +402,7 @@ def main(argv: list[str] | None = None) -> int:
     report = build_report(args.shards, results, num_frames=args.num_frames, fps=args.fps)
     print(format_report(report))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(report, f, indent=2)
-            f.write("\n")
+        _write_report(args.json, json.dumps(report, indent=2) + "\n")
     return 0 if report["ok"] else 1
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 import zlib
@@ -28,13 +27,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import webdataset as wds
 
 from data.clips import make_clip
 from data.collate import collate
 from data.schema import SampleError, decode_sample, encode_precomputed
-from data.shards import list_shards
+from data.shards import list_shards, shard_name, write_shard
 from data.tarindex import iter_raw_samples
+from core.atomic import write_text
 from core.config import Config
 from core.config_io import ConfigError, config_hash, load_config
 from model import build
@@ -70,7 +69,6 @@ def precompute_shard(url: str, out_path: Path, cfg: Config, frozen: FrozenModels
                      batch_size: int = 4) -> dict:
     clip, fz = clip_settings(cfg), frozen_settings(cfg)
     bad, written, errors = [], 0, []
-    tmp = out_path.with_name(out_path.name + ".tmp")
 
     def flush(pending, writer):
         nonlocal written
@@ -82,7 +80,7 @@ def precompute_shard(url: str, out_path: Path, cfg: Config, frozen: FrozenModels
             written += 1
         pending.clear()
 
-    with wds.TarWriter(str(tmp)) as writer:
+    with write_shard(out_path) as writer:
         pending: list[dict] = []
         for _, raw in iter_raw_samples(url, errors=errors):
             try:
@@ -96,7 +94,6 @@ def precompute_shard(url: str, out_path: Path, cfg: Config, frozen: FrozenModels
             if len(pending) == batch_size:
                 flush(pending, writer)
         flush(pending, writer)
-    os.replace(tmp, out_path)
     return dict(shard=url, out=str(out_path), samples=written, bad=bad, tar_errors=[e[1] for e in errors])
 
 
@@ -121,14 +118,13 @@ def main(argv: list[str] | None = None) -> int:
     mine = [s for i, s in enumerate(shards) if i % state.num_processes == state.process_index]
     reports, t0 = [], time.perf_counter()
     for url in mine:
-        name = os.path.basename(url.rstrip("/").split(" ")[-1]) or "shard.tar"
-        reports.append(precompute_shard(url, out / name, cfg, frozen, state.device, batch_size=args.batch_size))
+        reports.append(precompute_shard(url, out / shard_name(url), cfg, frozen, state.device, batch_size=args.batch_size))
         r = reports[-1]
         print(f"{url}: {r['samples']} samples, {len(r['bad'])} bad -> {r['out']}", flush=True)
     summary = dict(rank=state.process_index, world_size=state.num_processes, clip=clip_settings(cfg),
                    frozen=frozen_settings(cfg), seconds=time.perf_counter() - t0, shards=reports,
                    samples=sum(r["samples"] for r in reports), bad=sum(len(r["bad"]) for r in reports))
-    (out / f"precompute-rank-{state.process_index:03d}.json").write_text(json.dumps(summary, indent=2))
+    write_text(out / f"precompute-rank-{state.process_index:03d}.json", json.dumps(summary, indent=2))
     print(f"rank {state.process_index}: {summary['samples']} samples, {summary['bad']} bad, "
           f"{summary['seconds']:.1f} s", flush=True)
     state.destroy_process_group()

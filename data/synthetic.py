@@ -25,21 +25,18 @@ origin is the grasp point between the fingertips / jaw tips, y points from the w
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import webdataset as wds
 
 from data.rotation import matrix_to_rotation_6d
 from data.schema import encode_sample
+from data.shards import ShardSetWriter, write_manifest
 
 TABLE_Y = 0.25  # table top, metres below the camera centre
 TABLE_BACK_Z = 1.6  # far edge of the table
-TAR_MTIME = 1_577_836_800  # fixed member mtime (2020-01-01) so that tars are reproducible
 MAX_CLIP_START = 4  # each episode has frames + MAX_CLIP_START frames; the clip starts at random
 LIGHT = np.array([-0.4, -0.8, -0.45]) / np.linalg.norm([-0.4, -0.8, -0.45])  # towards the light
 
@@ -411,36 +408,28 @@ def write_dataset(
         raise ValueError(f"mp4 needs even frame sizes, got {height}x{width}")
     if prompts not in PROMPT_MODES:
         raise ValueError(f"prompts must be one of {PROMPT_MODES}, got {prompts!r}")
-    os.makedirs(out, exist_ok=True)
-    shards, counts = [], {"per_task": {}, "per_embodiment": {}, "per_pair": {}}
-    writer = None
-    for index in range(num_clips):
-        if index % clips_per_shard == 0:
-            if writer is not None:
-                writer.close()
-            shards.append(f"shard-{index // clips_per_shard:06d}.tar")
-            writer = wds.TarWriter(os.path.join(out, shards[-1]), mtime=TAR_MTIME)
-        clip = make_clip(index=index, seed=seed, frames=frames, height=height, width=width, fps=fps,
-                         image_size=image_size, prompts=prompts)
-        writer.write(encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion,
-                                   objects=clip.objects, embodiment_image=clip.embodiment_image, meta=clip.meta))
-        task, emb = clip.meta["task"], clip.meta["embodiment"]
-        for group, name in (("per_task", task), ("per_embodiment", emb), ("per_pair", f"{task}/{emb}")):
-            counts[group][name] = counts[group].get(name, 0) + 1
-    writer.close()
+    counts = {"per_task": {}, "per_embodiment": {}, "per_pair": {}}
+    with ShardSetWriter(out, max_count=clips_per_shard) as shards:
+        for index in range(num_clips):
+            clip = make_clip(index=index, seed=seed, frames=frames, height=height, width=width, fps=fps,
+                             image_size=image_size, prompts=prompts)
+            shards.write(encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion,
+                                       objects=clip.objects, embodiment_image=clip.embodiment_image, meta=clip.meta))
+            task, emb = clip.meta["task"], clip.meta["embodiment"]
+            for group, name in (("per_task", task), ("per_embodiment", emb), ("per_pair", f"{task}/{emb}")):
+                counts[group][name] = counts[group].get(name, 0) + 1
     manifest = {
         "source": "synthetic",
         "tasks": [{"name": t.name, "prompt": t.prompt, "colour": list(t.colour), "shape": t.shape} for t in TASKS],
         "prompts": list(GENERIC_PROMPTS) if prompts == "generic" else "named",
         "embodiments": [e.name for e in EMBODIMENTS],
-        "counts": {"clips": num_clips, "shards": len(shards), **counts},
-        "shards": shards,
+        "counts": {"clips": num_clips, "shards": len(shards.names), **counts},
+        "shards": shards.names,
         "intrinsics": intrinsics(height=height, width=width).tolist(),
         "args": {"num_clips": num_clips, "seed": seed, "frames": frames, "height": height, "width": width,
                  "fps": fps, "image_size": image_size, "clips_per_shard": clips_per_shard, "prompts": prompts},
     }
-    with open(os.path.join(out, "manifest.json"), "w") as f:
-        json.dump(manifest, f, indent=2, sort_keys=True)
+    write_manifest(out, manifest)
     return manifest
 
 

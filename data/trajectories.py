@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from data.shards import list_shards
+from data.shards import list_shards, shard_name
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.run import REPORT, merge, process, wait_for_ranks, world
 from core.config_io import ConfigError, field_help, load_config
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.out)
     inputs = {os.path.realpath(s) for s in shards if "://" not in s and not s.startswith("pipe:")}
-    names = [os.path.basename(s.rstrip("/").split(" ")[-1]) for s in shards]
+    names = [shard_name(s) for s in shards]
     if any(os.path.realpath(out / n) in inputs for n in names):
         print(f"error: --out {args.out!r} would overwrite the input shards", file=sys.stderr)
         return 2

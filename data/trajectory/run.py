@@ -4,7 +4,7 @@ Work unit: one shard sample (a clip of an ingested episode), numbered in shard o
 world w takes the samples i with i % w == r (RANK / WORLD_SIZE as `accelerate launch` and torchrun
 set them; LOCAL_RANK picks the GPU). Each clip's result goes to OUT/clips/<quoted key>.json (status,
 reasons, statistics) and, when kept, .npz (objects float32 [F, 1, 9], the packed agent mask), each
-written to a temporary name and renamed, the .json last: a clip whose .json exists is finished and a
+written atomically (core.atomic), the .json last: a clip whose .json exists is finished and a
 rerun skips it (`--retry-failed` redoes the failed ones). No process group is needed: rank 0, once
 done, waits for every rank's marker (OUT/clips/rank-RRR-of-WWW.json) and merges.
 
@@ -27,13 +27,13 @@ from urllib.parse import quote
 
 import numpy as np
 import torch
-import webdataset as wds
 
-from data.ingest import TAR_MTIME
 from data.schema import KEY, MASK, META, OBJECTS, SampleError, decode_sample, encode_array, encode_mask
+from data.shards import shard_name, write_shard
 from data.tarindex import index_shard, is_local, iter_raw_samples, read_sample
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.pipeline import ClipResult, load_models, process_clip
+from core.atomic import write_bytes
 from core.config_io import to_dict
 
 CLIPS = "clips"
@@ -77,22 +77,16 @@ def result_paths(out: Path, key: str) -> tuple[Path, Path]:
     return out / CLIPS / f"{name}.json", out / CLIPS / f"{name}.npz"
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def save_result(out: Path, shard: str, result: ClipResult, seconds: float) -> None:
     json_path, npz_path = result_paths(out, result.key)
     if result.ok:
         buffer = io.BytesIO()
         np.savez(buffer, objects=result.objects, mask=np.packbits(result.mask, axis=-1),
                  mask_shape=np.array(result.mask.shape))
-        _write_atomic(npz_path, buffer.getvalue())
+        write_bytes(npz_path, buffer.getvalue())
     record = {"key": result.key, "shard": shard, "status": "ok" if result.ok else "failed", "reasons": result.reasons,
               "stats": result.stats, "seconds": round(seconds, 3)}
-    _write_atomic(json_path, json.dumps(record, indent=1).encode("utf-8"))
+    write_bytes(json_path, json.dumps(record, indent=1).encode("utf-8"))
 
 
 def load_arrays(out: Path, key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -135,7 +129,7 @@ def process(cfg: TrajectoryConfig, shards: list[str], out: Path, *, rank: int = 
         counts["ok" if result.ok else "failed"] += 1
         print(f"rank {rank}: {key}: {'ok' if result.ok else 'failed: ' + result.reasons[0]}", file=log, flush=True)
     summary = dict(rank=rank, world_size=world_size, seconds=round(time.perf_counter() - t0, 3), **counts)
-    _write_atomic(out / CLIPS / f"rank-{rank:03d}-of-{world_size:03d}.json", json.dumps(summary).encode("utf-8"))
+    write_bytes(out / CLIPS / f"rank-{rank:03d}-of-{world_size:03d}.json", json.dumps(summary).encode("utf-8"))
     return summary
 
 
@@ -173,14 +167,13 @@ def _merged_meta(raw_meta: bytes, record: dict) -> bytes:
 def merge(cfg: TrajectoryConfig, shards: list[str], out: Path, *, log=None) -> dict:
     """Write the output shards and the report (see the module docstring); returns the report."""
     log = log if log is not None else sys.stderr
-    names = [os.path.basename(s.rstrip("/").split(" ")[-1]) or "shard.tar" for s in shards]
+    names = [shard_name(s) for s in shards]
     clips, left_out, seen = [], [], set()
     counts = {"clips": 0, "kept": 0, "failed": 0, "bad": 0, "not_processed": 0, "duplicate": 0}
     for url, name in zip(shards, names):
         path = out / name
-        tmp = path.with_name(path.name + ".tmp")
         kept_here = 0
-        with wds.TarWriter(str(tmp), mtime=TAR_MTIME) as writer:
+        with write_shard(path) as writer:
             for _, _, raw in iter_samples([url]):
                 key = str(raw.get(KEY))
                 counts["clips"] += 1
@@ -209,7 +202,6 @@ def merge(cfg: TrajectoryConfig, shards: list[str], out: Path, *, log=None) -> d
                 sample[META] = _merged_meta(raw[META], record)
                 writer.write(sample)
                 kept_here += 1
-        os.replace(tmp, path)
         counts["kept"] += kept_here
         print(f"{url}: kept {kept_here} -> {path}", file=log)
     episodes: dict[str, dict] = {}  # a key is <episode>/<clip start>
@@ -219,5 +211,5 @@ def merge(cfg: TrajectoryConfig, shards: list[str], out: Path, *, log=None) -> d
         entry["kept"] += record["status"] == "ok"
     report = {"counts": counts, "shards": names, "episodes": episodes, "left_out": left_out, "clips": clips,
               "config": to_dict(cfg)}
-    _write_atomic(out / REPORT, json.dumps(report, indent=1).encode("utf-8"))
+    write_bytes(out / REPORT, json.dumps(report, indent=1).encode("utf-8"))
     return report
