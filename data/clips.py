@@ -40,7 +40,7 @@ def _resize_crop(frames: np.ndarray, height: int, width: int, interpolation: int
     return out
 
 
-def make_clip(sample: dict, *, num_frames: int, fps: float, height: int, width: int, rng: np.random.Generator) -> dict:
+def cut_clip(sample: dict, *, num_frames: int, fps: float, height: int, width: int, rng: np.random.Generator) -> dict:
     """A decoded sample (data/schema.py) -> the same dict cut to the training clip; SampleError if it cannot be."""
     meta = sample["meta"]
     try:

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from data.clips import make_clip
+from data.clips import cut_clip
 from data.collate import collate
 from data.schema import SampleError, decode_sample, encode_precomputed
 from data.shards import list_shards, shard_name, write_shard
@@ -84,8 +84,8 @@ def precompute_shard(url: str, out_path: Path, cfg: Config, frozen: FrozenModels
         pending: list[dict] = []
         for _, raw in iter_raw_samples(url, errors=errors):
             try:
-                sample = make_clip(decode_sample(raw), num_frames=clip["num_frames"], fps=clip["fps"],
-                                   height=clip["height"], width=clip["width"], rng=clip_rng(raw["__key__"], cfg.train.seed))
+                sample = cut_clip(decode_sample(raw), num_frames=clip["num_frames"], fps=clip["fps"],
+                                  height=clip["height"], width=clip["width"], rng=clip_rng(raw["__key__"], cfg.train.seed))
             except SampleError as exc:
                 bad.append(dict(shard=url, key=exc.key, why=str(exc)))
                 print(f"skipping bad sample: {exc}", file=sys.stderr)

@@ -44,7 +44,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from data.clips import make_clip
+from data.clips import cut_clip
 from data.collate import collate
 from data.schema import FEATURES, SampleError, decode_precomputed, decode_sample, is_precomputed
 from data.shards import list_shards
@@ -276,8 +276,8 @@ class ShardStream:
                     if is_precomputed(raw):
                         sample = self._check_precomputed(decode_precomputed(raw))
                     else:
-                        sample = make_clip(decode_sample(raw), num_frames=self.num_frames, fps=self.fps,
-                                           height=self.height, width=self.width, rng=_rng(self.seed, epoch, 2, positions[k]))
+                        sample = cut_clip(decode_sample(raw), num_frames=self.num_frames, fps=self.fps,
+                                          height=self.height, width=self.width, rng=_rng(self.seed, epoch, 2, positions[k]))
                 except SampleError as exc:
                     bad.append((exc.url or "?", exc.key or "?", str(exc)))
             else:

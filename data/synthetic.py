@@ -336,8 +336,8 @@ def embodiment_image(*, embodiment: Embodiment, size: int, rng: np.random.Genera
     return image
 
 
-def make_clip(*, index: int, seed: int, frames: int, height: int, width: int, fps: float, image_size: int,
-              prompts: str = "named") -> Clip:
+def render_clip(*, index: int, seed: int, frames: int, height: int, width: int, fps: float, image_size: int,
+                prompts: str = "named") -> Clip:
     """Render clip `index`; its randomness comes from a Generator seeded by (seed, index) only."""
     if prompts not in PROMPT_MODES:
         raise ValueError(f"prompts must be one of {PROMPT_MODES}, got {prompts!r}")
@@ -411,8 +411,8 @@ def write_dataset(
     counts = {"per_task": {}, "per_embodiment": {}, "per_pair": {}}
     with ShardSetWriter(out, max_count=clips_per_shard) as shards:
         for index in range(num_clips):
-            clip = make_clip(index=index, seed=seed, frames=frames, height=height, width=width, fps=fps,
-                             image_size=image_size, prompts=prompts)
+            clip = render_clip(index=index, seed=seed, frames=frames, height=height, width=width, fps=fps,
+                               image_size=image_size, prompts=prompts)
             shards.write(encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion,
                                        objects=clip.objects, embodiment_image=clip.embodiment_image, meta=clip.meta))
             task, emb = clip.meta["task"], clip.meta["embodiment"]

@@ -14,7 +14,7 @@ from data.schema import encode_sample
 
 def encoded_clip(index: int, *, frames: int = 5, size: int = 32, fps: float = 15.0) -> dict:
     """Synthetic clip `index` (seed 0) as the member bytes of one shard sample."""
-    clip = synthetic.make_clip(index=index, seed=0, frames=frames, height=size, width=size, fps=fps, image_size=32)
+    clip = synthetic.render_clip(index=index, seed=0, frames=frames, height=size, width=size, fps=fps, image_size=32)
     return encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion, objects=clip.objects,
                          embodiment_image=clip.embodiment_image, meta=clip.meta)
 

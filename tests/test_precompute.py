@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from data.clips import make_clip
+from data.clips import cut_clip
 from data.precompute import clip_rng, main
 from data.collate import collate
 from data.schema import decode_precomputed, decode_sample
@@ -63,7 +63,7 @@ def test_flow_matching_loss_equals_online_features(tiny_shards, precomputed):
     shard = sorted(Path(tiny_shards).glob("*.tar"))[0]
     index = index_shard(str(shard))
     raw = decode_sample(read_sample(index, 2))
-    clip = make_clip(raw, num_frames=5, fps=15.0, height=32, width=32, rng=clip_rng(raw["key"], cfg.train.seed))
+    clip = cut_clip(raw, num_frames=5, fps=15.0, height=32, width=32, rng=clip_rng(raw["key"], cfg.train.seed))
     online = frozen.inputs(collate([clip]), torch.device("cpu"))
 
     pre_index = index_shard(str(precomputed / shard.name))

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from data import synthetic
-from data.clips import make_clip
+from data.clips import cut_clip
 from data.stream import DataError, ShardStream
 
 from tests.helpers import encoded_clip, planted_samples, write_tar
@@ -224,10 +224,10 @@ def test_too_much_bad_data_stops_with_a_clear_message(planted):
 
 
 def test_clip_sampling_steps_frames_and_resizes():
-    clip = synthetic.make_clip(index=0, seed=0, frames=11, height=32, width=48, fps=30.0, image_size=32)
+    clip = synthetic.render_clip(index=0, seed=0, frames=11, height=32, width=48, fps=30.0, image_size=32)
     sample = dict(key=clip.key, url="u", video=clip.video, mask=clip.mask, motion=clip.motion, objects=clip.objects,
                   embodiment_image=clip.embodiment_image, meta=clip.meta)
-    out = make_clip(sample, num_frames=5, fps=15.0, height=16, width=16, rng=np.random.default_rng(0))
+    out = cut_clip(sample, num_frames=5, fps=15.0, height=16, width=16, rng=np.random.default_rng(0))
     step, start = out["meta"]["frame_step"], out["meta"]["clip_start"]
     assert step == 2 and 0 <= start <= 11 - 9
     assert out["video"].shape == (5, 16, 16, 3) and out["mask"].shape == (5, 16, 16)

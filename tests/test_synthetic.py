@@ -118,10 +118,10 @@ def test_clip_assignment_is_balanced():
         assert len(pairs) == n
 
 
-def test_samples_match_make_clip(samples):
+def test_samples_match_render_clip(samples):
     """What is stored is what was rendered: arrays exact (video within mp4 loss) for the same (seed, index)."""
     for s in samples[:4]:
-        clip = synthetic.make_clip(index=s["meta"]["clip_index"], seed=0, fps=15.0, **SIZE)
+        clip = synthetic.render_clip(index=s["meta"]["clip_index"], seed=0, fps=15.0, **SIZE)
         assert clip.key == s["key"] and clip.meta == s["meta"]
         np.testing.assert_array_equal(clip.motion, s["motion"])
         np.testing.assert_array_equal(clip.objects, s["objects"])
@@ -163,17 +163,17 @@ def test_motion_carries_embodiment(samples):
 
 def test_masks_cover_the_agent():
     for index in range(NUM_CLIPS):
-        clip = synthetic.make_clip(index=index, seed=0, fps=15.0, **SIZE)
+        clip = synthetic.render_clip(index=index, seed=0, fps=15.0, **SIZE)
         assert clip.agent_pixels.any(axis=(1, 2)).all(), clip.key  # the agent is in every frame
         assert not (clip.agent_pixels & ~clip.mask).any(), clip.key  # mask is a dilation of it
         assert clip.mask.sum() > clip.agent_pixels.sum()
         assert clip.mask.mean() < 0.6  # ... but not the whole frame
 
 
-def test_make_clip_is_deterministic_and_index_local():
-    a = synthetic.make_clip(index=7, seed=3, fps=15.0, **SIZE)
-    b = synthetic.make_clip(index=7, seed=3, fps=15.0, **SIZE)
-    c = synthetic.make_clip(index=8, seed=3, fps=15.0, **SIZE)
+def test_render_clip_is_deterministic_and_index_local():
+    a = synthetic.render_clip(index=7, seed=3, fps=15.0, **SIZE)
+    b = synthetic.render_clip(index=7, seed=3, fps=15.0, **SIZE)
+    c = synthetic.render_clip(index=8, seed=3, fps=15.0, **SIZE)
     for name in ("video", "mask", "motion", "objects", "embodiment_image"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     assert a.meta == b.meta and a.key != c.key
@@ -184,8 +184,8 @@ def test_generic_prompts_name_no_task_and_change_nothing_else(tmp_path):
     words = {w for t in synthetic.TASKS for w in t.prompt.split()} - {"the", "to", "in", "along", "an", "a"}
     prompts = set()
     for index in range(NUM_CLIPS):
-        named = synthetic.make_clip(index=index, seed=0, fps=15.0, **SIZE)
-        generic = synthetic.make_clip(index=index, seed=0, fps=15.0, prompts="generic", **SIZE)
+        named = synthetic.render_clip(index=index, seed=0, fps=15.0, **SIZE)
+        generic = synthetic.render_clip(index=index, seed=0, fps=15.0, prompts="generic", **SIZE)
         assert generic.meta["prompt"] in synthetic.GENERIC_PROMPTS
         assert not words & set(generic.meta["prompt"].split()), generic.meta["prompt"]
         assert {k: v for k, v in generic.meta.items() if k != "prompt"} == {k: v for k, v in named.meta.items() if k != "prompt"}
@@ -198,7 +198,7 @@ def test_generic_prompts_name_no_task_and_change_nothing_else(tmp_path):
     assert manifest["args"]["prompts"] == "generic" and manifest["prompts"] == list(synthetic.GENERIC_PROMPTS)
     assert all(s["meta"]["prompt"] in synthetic.GENERIC_PROMPTS for s in _samples(tmp_path / "g"))
     with pytest.raises(ValueError, match="prompts"):
-        synthetic.make_clip(index=0, seed=0, fps=15.0, prompts="task", **SIZE)
+        synthetic.render_clip(index=0, seed=0, fps=15.0, prompts="task", **SIZE)
 
 
 def test_write_dataset_rejects_bad_arguments(tmp_path):

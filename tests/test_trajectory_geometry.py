@@ -169,7 +169,7 @@ def test_dilated_agent_mask_covers_the_synthetic_agent():
     by 3 px covers 100% of the true agent pixels of data/synthetic.py's clips (at 192x192, where the thinnest jaw
     is a few pixels wide; the default agent.dilate_px is 8 at the paper's 480x832)."""
     for index in range(6):  # every embodiment, several tasks
-        clip = synthetic.make_clip(index=index * 5, seed=0, frames=5, height=192, width=192, fps=15.0, image_size=32)
+        clip = synthetic.render_clip(index=index * 5, seed=0, frames=5, height=192, width=192, fps=15.0, image_size=32)
         truth = clip.agent_pixels
         assert truth.any()
         tracked = np.stack([cv2.erode(f.astype(np.uint8), np.ones((3, 3), np.uint8)) for f in truth]).astype(bool)
