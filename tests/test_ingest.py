@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 import webdataset as wds
 
-from data import ingest
+from data.ingest import egodex, episode
+from data.ingest.run import main as ingest_main
 from data.onepass import iter_batches
 from data.rotation import matrix_to_rotation_6d
 from data.schema import decode_sample
@@ -36,7 +37,7 @@ def frame_rgb(i):
 
 
 def expected_grip(d):
-    return np.clip((ingest.GRIP_OPEN_M - d) / (ingest.GRIP_OPEN_M - ingest.GRIP_CLOSED_M), 0, 1)
+    return np.clip((episode.GRIP_OPEN_M - d) / (episode.GRIP_OPEN_M - episode.GRIP_CLOSED_M), 0, 1)
 
 
 def read_samples(out):
@@ -113,7 +114,7 @@ def ph2d_run(ph2d_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("ph2d-out")
     log = io.StringIO()
     with contextlib.redirect_stderr(log):
-        rc = ingest.main(["ph2d", "--input", str(root), "--out", str(out), "--frames", str(FRAMES),
+        rc = ingest_main(["ph2d", "--input", str(root), "--out", str(out), "--frames", str(FRAMES),
                           "--image-size", str(IMAGE)])
     return rc, out, log.getvalue(), planted
 
@@ -190,7 +191,7 @@ def test_ph2d_reads_back_through_the_reader_and_resizes(ph2d_run, ph2d_dir, tmp_
     # --height 24 halves both sides (width by aspect); a tiny size target gives one shard per clip.
     root, _ = ph2d_dir
     small = tmp_path / "small"
-    rc = ingest.main(["ph2d", "--input", str(root), "--out", str(small), "--frames", str(FRAMES), "--height", "24",
+    rc = ingest_main(["ph2d", "--input", str(root), "--out", str(small), "--frames", str(FRAMES), "--height", "24",
                       "--image-size", str(IMAGE), "--shard-size-mb", "0.001"])
     assert rc == 0
     manifest, samples = read_samples(small)
@@ -198,8 +199,8 @@ def test_ph2d_reads_back_through_the_reader_and_resizes(ph2d_run, ph2d_dir, tmp_
     assert {s["video"].shape for s in samples.values()} == {(FRAMES, 24, 32, 3)}
     assert {s["mask"].shape for s in samples.values()} == {(FRAMES, 24, 32)}
     # an output directory with shards is not silently mixed into
-    assert ingest.main(["ph2d", "--input", str(root), "--out", str(small), "--frames", str(FRAMES)]) == 2
-    assert ingest.main(["ph2d", "--input", str(root), "--out", str(small), "--frames", str(FRAMES),
+    assert ingest_main(["ph2d", "--input", str(root), "--out", str(small), "--frames", str(FRAMES)]) == 2
+    assert ingest_main(["ph2d", "--input", str(root), "--out", str(small), "--frames", str(FRAMES),
                         "--image-size", str(IMAGE), "--overwrite"]) == 0
     assert json.loads((small / "manifest.json").read_text())["counts"]["shards"] == 1
 
@@ -214,9 +215,9 @@ def test_cli_exits_2_on_a_missing_input_dir(tmp_path):
 
 def test_grip_mapping():
     d = np.array([0.0, 0.02, 0.06, 0.10, 0.2])
-    np.testing.assert_allclose(ingest.grip_from_distance(d), [1.0, 1.0, 0.5, 0.0, 0.0])
+    np.testing.assert_allclose(episode.grip_from_distance(d), [1.0, 1.0, 0.5, 0.0, 0.0])
     with pytest.raises(ValueError):
-        ingest.grip_from_distance(d, open_m=0.02, closed_m=0.05)
+        episode.grip_from_distance(d, open_m=0.02, closed_m=0.05)
 
 
 def test_square_crop_centres_the_region():
@@ -224,20 +225,20 @@ def test_square_crop_centres_the_region():
     image[30:40, 50:58] = (0, 0, 255)
     region = np.zeros((48, 64), bool)
     region[30:40, 50:58] = True
-    crop = ingest.square_crop(image, region, 16)
+    crop = episode.square_crop(image, region, 16)
     assert crop.shape == (16, 16, 3) and crop[..., 2].mean() > 0.5 * 255
-    crop = ingest.square_crop(image, np.pad(np.ones((2, 2), bool), ((0, 46), (0, 62))), 8)  # at the corner: padded
+    crop = episode.square_crop(image, np.pad(np.ones((2, 2), bool), ((0, 46), (0, 62))), 8)  # at the corner: padded
     assert crop.shape == (8, 8, 3)
-    assert ingest.letterbox(image, 32).shape == (32, 32, 3)
+    assert episode.letterbox(image, 32).shape == (32, 32, 3)
 
 
 def test_plan_and_sizes():
-    indices, clips, dropped = ingest.plan_clips(23, stride=2, frames=5)
+    indices, clips, dropped = episode.plan_clips(23, stride=2, frames=5)
     assert list(indices) == list(range(0, 23, 2)) and (clips, dropped) == (2, 2)
-    assert ingest.plan_clips(8, stride=2, frames=5)[1:] == (0, 4)
-    assert ingest.output_size(1080, 1920, 480) == (480, 854)
-    assert ingest.output_size(240, 320, None) == (240, 320) and ingest.output_size(240, 320, 480) == (240, 320)
-    assert ingest.output_size(241, 321, None) == (240, 320)
+    assert episode.plan_clips(8, stride=2, frames=5)[1:] == (0, 4)
+    assert episode.output_size(1080, 1920, 480) == (480, 854)
+    assert episode.output_size(240, 320, None) == (240, 320) and episode.output_size(240, 320, 480) == (240, 320)
+    assert episode.output_size(241, 321, None) == (240, 320)
 
 
 # --- EgoDex ----------------------------------------------------------------------------------
@@ -298,7 +299,7 @@ def write_egodex(h5_path, *, n, attrs, n_video=None, seed=0, arkit=False, video=
     if intrinsic:
         return cam, dist, K
     # EgoDex's constant intrinsics belong to 1920x1080: scaled to the video
-    return cam, dist, np.diag([W / 1920, H / 1080, 1.0]) @ ingest.EGODEX_DEFAULT_K
+    return cam, dist, np.diag([W / 1920, H / 1080, 1.0]) @ egodex.EGODEX_DEFAULT_K
 
 
 REVERSIBLE = {"llm_type": "reversible", "llm_description": "put the lid on the jar",
@@ -324,7 +325,7 @@ def egodex_dir(tmp_path_factory):
 def run_egodex(root, out, *extra):
     log = io.StringIO()
     with contextlib.redirect_stderr(log):
-        rc = ingest.main(["egodex", "--input", str(root), "--out", str(out), "--frames", str(FRAMES),
+        rc = ingest_main(["egodex", "--input", str(root), "--out", str(out), "--frames", str(FRAMES),
                           "--image-size", str(IMAGE), *extra])
     return rc, log.getvalue()
 
@@ -339,15 +340,15 @@ def egodex_run(egodex_dir, tmp_path_factory):
 
 def test_egodex_prompt_rules():
     second, first = ("take the lid off the jar", "llm_description2"), ("put the lid on the jar", "llm_description")
-    assert ingest.egodex_prompt({**REVERSIBLE, "which_llm_description": "2"}) == second
-    assert ingest.egodex_prompt({**REVERSIBLE, "which_llm_description": b"1"}) == first
-    assert ingest.egodex_prompt({**REVERSIBLE, "which_llm_description": np.int64(2)})[1] == "llm_description2"
+    assert egodex.egodex_prompt({**REVERSIBLE, "which_llm_description": "2"}) == second
+    assert egodex.egodex_prompt({**REVERSIBLE, "which_llm_description": b"1"}) == first
+    assert egodex.egodex_prompt({**REVERSIBLE, "which_llm_description": np.int64(2)})[1] == "llm_description2"
     not_reversible = {**REVERSIBLE, "llm_type": "not_reversible", "which_llm_description": "2"}
-    assert ingest.egodex_prompt(not_reversible) == ("put the lid on the jar", "llm_description")
+    assert egodex.egodex_prompt(not_reversible) == ("put the lid on the jar", "llm_description")
     no_second = {"llm_type": "reversible", "llm_description": "a", "which_llm_description": "2"}
-    assert ingest.egodex_prompt(no_second) == ("a", "llm_description")
-    assert ingest.egodex_prompt({"description": " old style "}) == ("old style", "description")
-    assert ingest.egodex_prompt({}) == (None, None)
+    assert egodex.egodex_prompt(no_second) == ("a", "llm_description")
+    assert egodex.egodex_prompt({"description": " old style "}) == ("old style", "description")
+    assert egodex.egodex_prompt({}) == (None, None)
 
 
 def test_egodex_manifest_and_bad_episodes(egodex_run):
