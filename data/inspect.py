@@ -353,8 +353,9 @@ def inspect_shards(shards: list[str], *, workers: int = 1, progress: bool = Fals
 
 
 def _write_report(path: str, text: str) -> None:
-    """A file (new or regular) is written atomically; anything else (/dev/stdout, a named pipe) is written to."""
-    if os.path.exists(path) and not os.path.isfile(path):
+    """A new or regular file is written atomically; a symlink (/dev/stdout) or anything else (a named pipe)
+    is written through, since replacing it would replace the link or device itself."""
+    if os.path.islink(path) or (os.path.exists(path) and not os.path.isfile(path)):
         with open(path, "w") as f:
             f.write(text)
     else:

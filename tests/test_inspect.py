@@ -102,6 +102,17 @@ def test_json_keys_are_stable(good, tmp_path, capsys):
     assert report["clip_check"] == {"num_frames": 3, "fps": None, "too_short": [], "unusable_fps": []}
 
 
+def test_json_is_written_atomically_and_through_a_symlink(good, tmp_path, capsys):
+    out, _ = good
+    assert _run(capsys, out, "--json", tmp_path / "r.json")[0] == 0
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]  # no temporary file left
+    target, link = tmp_path / "target.json", tmp_path / "link.json"
+    target.write_text("old")
+    link.symlink_to(target)  # like /dev/stdout: replacing the link would replace the link itself
+    assert _run(capsys, out, "--json", link)[0] == 0
+    assert link.is_symlink() and json.loads(target.read_text())["ok"] is True
+
+
 def test_every_planted_fault_is_named_with_its_reason(planted, tmp_path, capsys):
     root, bad, short_key, extra_key, not_raw_key, damaged = planted
     code, text, _ = _run(capsys, root, "--json", tmp_path / "r.json")
