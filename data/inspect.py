@@ -168,24 +168,9 @@ def _clip_check(good: list[tuple[str, dict]], num_frames: int, fps: float | None
     return {"num_frames": num_frames, "fps": fps, "too_short": too_short, "unusable_fps": unusable_fps}
 
 
-def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None = None,
-                 fps: float | None = None) -> dict:
-    """The JSON-able report of `inspect_shard` results, in list order. Keys (stable):
-
-    version, spec, ok, num_shards, num_samples (all samples read), num_good, num_bad, num_not_raw,
-    num_damaged_shards; per_shard [{shard, samples, good, bad, not_raw, error}]; per_task,
-    per_embodiment, per_pair ("task/embodiment", as in synthetic's manifest.json) and per_source,
-    over good samples; label_ids {task: {name: id}, embodiment: {name: id}} (data.collate.label_id);
-    frames {min, median, max, histogram [{lo, hi, count}]}; fps {"15": n}; frame_sizes {"HxW": n};
-    embodiment_image_sizes {"HxW": n}; hands {"1": n}; objects {"1": n}; members {member: samples
-    holding it} over all samples read, extra_members (not in the raw schema) over the raw ones; not_raw
-    {count, members, per_task, per_embodiment, samples [{shard, key, members}]}; duplicate_keys
-    [{key, count}]; bad_samples [{shard, key, member, problem, reason}]; damaged_shards [{shard,
-    error, samples}]; clip_check null, or {num_frames, fps, too_short [{shard, key, frames, fps,
-    step, needed}], unusable_fps [{shard, key, fps, reason}]}.
-    """
-    from data.collate import label_id  # data.collate pulls in torch: only the main process needs it
-
+def _gather(shard_results: list[dict]) -> tuple:
+    """`inspect_shard` results -> (per_shard rows, good [(shard, record)], bad rows, not_raw [(shard, record)],
+    damaged rows, members seen, members of raw samples, key counts)."""
     per_shard, good, bad, not_raw, damaged, members, raw_members = [], [], [], [], [], Counter(), Counter()
     keys = Counter()
     for result in shard_results:
@@ -207,6 +192,38 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
                             "reason": r["reason"]})
             else:
                 not_raw.append((shard, r))
+    return per_shard, good, bad, not_raw, damaged, members, raw_members, keys
+
+
+def _not_raw_summary(not_raw: list[tuple[str, dict]]) -> dict:
+    return {
+        "count": len(not_raw),
+        "members": _counts(m for _, r in not_raw for m in r["members"]),
+        "per_task": _counts(r["task"] for _, r in not_raw if r.get("task") is not None),
+        "per_embodiment": _counts(r["embodiment"] for _, r in not_raw if r.get("embodiment") is not None),
+        "samples": [{"shard": s, "key": r["key"], "members": r["members"]} for s, r in not_raw],
+    }
+
+
+def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None = None,
+                 fps: float | None = None) -> dict:
+    """The JSON-able report of `inspect_shard` results, in list order. Keys (stable):
+
+    version, spec, ok, num_shards, num_samples (all samples read), num_good, num_bad, num_not_raw,
+    num_damaged_shards; per_shard [{shard, samples, good, bad, not_raw, error}]; per_task,
+    per_embodiment, per_pair ("task/embodiment", as in synthetic's manifest.json) and per_source,
+    over good samples; label_ids {task: {name: id}, embodiment: {name: id}} (data.collate.label_id);
+    frames {min, median, max, histogram [{lo, hi, count}]}; fps {"15": n}; frame_sizes {"HxW": n};
+    embodiment_image_sizes {"HxW": n}; hands {"1": n}; objects {"1": n}; members {member: samples
+    holding it} over all samples read, extra_members (not in the raw schema) over the raw ones; not_raw
+    {count, members, per_task, per_embodiment, samples [{shard, key, members}]}; duplicate_keys
+    [{key, count}]; bad_samples [{shard, key, member, problem, reason}]; damaged_shards [{shard,
+    error, samples}]; clip_check null, or {num_frames, fps, too_short [{shard, key, frames, fps,
+    step, needed}], unusable_fps [{shard, key, fps, reason}]}.
+    """
+    from data.collate import label_id  # data.collate pulls in torch: only the main process needs it
+
+    per_shard, good, bad, not_raw, damaged, members, raw_members, keys = _gather(shard_results)
     goods = [r for _, r in good]
     lengths = [r["frames"] for r in goods]
     tasks = _counts(r["task"] for r in goods)
@@ -240,13 +257,7 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
         "objects": _counts(str(r["objects"]) for r in goods),
         "members": _counts(members.elements()),
         "extra_members": _counts(m for m in raw_members.elements() if m not in MEMBERS),
-        "not_raw": {
-            "count": len(not_raw),
-            "members": _counts(m for _, r in not_raw for m in r["members"]),
-            "per_task": _counts(r["task"] for _, r in not_raw if r.get("task") is not None),
-            "per_embodiment": _counts(r["embodiment"] for _, r in not_raw if r.get("embodiment") is not None),
-            "samples": [{"shard": s, "key": r["key"], "members": r["members"]} for s, r in not_raw],
-        },
+        "not_raw": _not_raw_summary(not_raw),
         "duplicate_keys": [{"key": k, "count": n} for k, n in sorted(keys.items(), key=lambda kv: str(kv[0])) if n > 1],
         "bad_samples": bad,
         "damaged_shards": damaged,
@@ -312,6 +323,14 @@ def format_report(report: dict) -> str:
             lines += ["  per task (from meta.json):", *_table(nr["per_task"], "    ")]
         if nr["per_embodiment"]:
             lines += ["  per embodiment (from meta.json):", *_table(nr["per_embodiment"], "    ")]
+    lines += _problem_lines(r)
+    lines += ["", "OK" if r["ok"] else "PROBLEMS FOUND (see above)"]
+    return "\n".join(lines)
+
+
+def _problem_lines(r: dict) -> list[str]:
+    """Duplicate keys, bad samples, damaged shards and the clip check, where there are any."""
+    lines = []
     if r["duplicate_keys"]:
         lines += ["", f"keys seen more than once: {len(r['duplicate_keys'])}"]
         lines += [f"  {d['key']} x{d['count']}" for d in r["duplicate_keys"]]
@@ -329,8 +348,7 @@ def format_report(report: dict) -> str:
         lines += [f"  shard {t['shard']}: key {t['key']!r}: {t['frames']} frames at {_fps_name(t['fps'])} fps, "
                   f"needs {t['needed']}" for t in c["too_short"]]
         lines += [f"  shard {t['shard']}: key {t['key']!r}: {t['reason']}" for t in c["unusable_fps"]]
-    lines += ["", "OK" if r["ok"] else "PROBLEMS FOUND (see above)"]
-    return "\n".join(lines)
+    return lines
 
 
 # --- command line -----------------------------------------------------------------------------------

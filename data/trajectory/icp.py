@@ -241,13 +241,7 @@ def register_sequence(clouds: list[np.ndarray], *, options: IcpOptions = IcpOpti
         if refined.converged and refined.inlier_fraction >= model_overlap:
             motion[t], result = np.linalg.inv(refined.transform), refined
         rms[t], inliers[t], converged[t] = result.rms_m, result.inlier_fraction, result.converged
-        problems = []
-        if not result.converged:
-            problems.append(f"ICP did not converge in {result.iterations} iterations")
-        if result.rms_m > max_rms_m:
-            problems.append(f"RMS {result.rms_m * 1000:.1f} mm > {max_rms_m * 1000:.1f} mm")
-        if result.inlier_fraction < min_inlier_fraction:
-            problems.append(f"inlier fraction {result.inlier_fraction:.2f} < {min_inlier_fraction:.2f}")
+        problems = _fit_problems(result, max_rms_m=max_rms_m, min_inlier_fraction=min_inlier_fraction)
         good[t] = not problems
         if problems:
             reasons.append(f"frame {t}: " + ", ".join(problems))
@@ -261,6 +255,18 @@ def register_sequence(clouds: list[np.ndarray], *, options: IcpOptions = IcpOpti
     rotations = motion[:, :3, :3].copy()
     positions = np.einsum("fij,j->fi", rotations, origin) + motion[:, :3, 3]
     return Trajectory(rotations, positions, rms, inliers, converged, counts, good, reasons)
+
+
+def _fit_problems(result: IcpResult, *, max_rms_m: float, min_inlier_fraction: float) -> list[str]:
+    """Why a registration does not count as a good fit (none: it does)."""
+    problems = []
+    if not result.converged:
+        problems.append(f"ICP did not converge in {result.iterations} iterations")
+    if result.rms_m > max_rms_m:
+        problems.append(f"RMS {result.rms_m * 1000:.1f} mm > {max_rms_m * 1000:.1f} mm")
+    if result.inlier_fraction < min_inlier_fraction:
+        problems.append(f"inlier fraction {result.inlier_fraction:.2f} < {min_inlier_fraction:.2f}")
+    return problems
 
 
 def _root(transform: np.ndarray, n: int) -> np.ndarray:

@@ -17,8 +17,8 @@ import torch
 from data.trajectory.agent import agent_mask
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.depth import DepthError, DepthEstimator, hand_anchors, metric_scale, temporally_align
-from data.trajectory.detect import Detector, iou, object_phrase
-from data.trajectory.icp import IcpOptions, register_sequence
+from data.trajectory.detect import Detection, Detector, iou, object_phrase
+from data.trajectory.icp import IcpOptions, Trajectory, register_sequence
 from data.trajectory.lift import backproject
 from data.trajectory.track import Tracker
 
@@ -67,16 +67,12 @@ def icp_options(cfg: TrajectoryConfig) -> IcpOptions:
                       tolerance=c.tolerance_m, inlier_distance_m=c.inlier_distance_m, point_to_plane=c.point_to_plane)
 
 
-def process_clip(sample: dict, models: Models, cfg: TrajectoryConfig) -> ClipResult:
-    key, video, motion, meta = sample["key"], sample["video"], sample["motion"], sample["meta"]
-    num_frames, height, width = video.shape[:3]
-    stats: dict = {"frames": num_frames}
-    K = intrinsics_of(meta, cfg)
-    if K is None:
-        return _fail(key, stats, "camera: meta.intrinsics is null and camera.intrinsics is not set")
-
-    # Detection: the object on the first of `search_frames` evenly spaced frames that shows it, the agent there too.
-    phrase = cfg.detection.object_text or object_phrase(str(meta.get("prompt", "")))
+def _detect(video: np.ndarray, prompt: str, models: Models, cfg: TrajectoryConfig,
+            stats: dict) -> tuple[int, Detection, list[Detection]] | str:
+    """The object on the first of `search_frames` evenly spaced frames that shows it, and the agents in that
+    frame: (frame index, object, agents), or why detection failed."""
+    num_frames = video.shape[0]
+    phrase = cfg.detection.object_text or object_phrase(prompt)
     stats["object_phrase"] = phrase
     tried = sorted({int(round(x)) for x in np.linspace(0, num_frames - 1, min(cfg.detection.search_frames, num_frames))})
     found = None
@@ -86,16 +82,43 @@ def process_clip(sample: dict, models: Models, cfg: TrajectoryConfig) -> ClipRes
             found = frame_idx, objects[0]
             break
     if found is None:
-        return _fail(key, stats, f"detection: no box for {phrase!r} above box_threshold {cfg.detection.box_threshold} "
-                                 f"in frames {tried}")
+        return f"detection: no box for {phrase!r} above box_threshold {cfg.detection.box_threshold} in frames {tried}"
     frame_idx, target = found
     agents = [a for a in models.detector(video[frame_idx], cfg.detection.agent_text, max_boxes=cfg.detection.max_agents)
               if iou(a.box, target.box) < 0.7]  # the object itself answering to the agent's phrase
     stats.update(detection_frame=frame_idx, object_box=[round(float(x), 1) for x in target.box],
                  object_score=round(target.score, 4), agent_scores=[round(a.score, 4) for a in agents])
     if not agents:
-        return _fail(key, stats, f"detection: no agent box for {cfg.detection.agent_text!r} above box_threshold "
-                                 f"{cfg.detection.box_threshold} in frame {frame_idx}")
+        return (f"detection: no agent box for {cfg.detection.agent_text!r} above box_threshold "
+                f"{cfg.detection.box_threshold} in frame {frame_idx}")
+    return frame_idx, target, agents
+
+
+def _registration_stats(traj: Trajectory) -> dict:
+    """Per-frame points, fit and convergence of a registered trajectory, rounded for the report."""
+    registered = np.isfinite(traj.rms_m)
+    return dict(
+        points=[int(n) for n in traj.num_points], good_frames=int(traj.good.sum()),
+        good_fraction=round(float(traj.good.mean()), 4),
+        rms_mm=[None if not np.isfinite(r) else round(float(r) * 1000, 3) for r in traj.rms_m],
+        rms_mm_median=round(float(np.median(traj.rms_m[registered])) * 1000, 3) if registered.any() else None,
+        inlier_fraction=[round(float(x), 4) for x in traj.inlier_fraction],
+        converged=[bool(c) for c in traj.converged])
+
+
+def process_clip(sample: dict, models: Models, cfg: TrajectoryConfig) -> ClipResult:
+    key, video, motion, meta = sample["key"], sample["video"], sample["motion"], sample["meta"]
+    num_frames, height, width = video.shape[:3]
+    stats: dict = {"frames": num_frames}
+    K = intrinsics_of(meta, cfg)
+    if K is None:
+        return _fail(key, stats, "camera: meta.intrinsics is null and camera.intrinsics is not set")
+
+    # Detection: the object from the prompt, then the agents in the same frame.
+    detected = _detect(video, str(meta.get("prompt", "")), models, cfg, stats)
+    if isinstance(detected, str):
+        return _fail(key, stats, detected)
+    frame_idx, target, agents = detected
 
     # Tracking: object id first, then the agents.
     masks = models.tracker(video, [target.box] + [a.box for a in agents], frame_idx)
@@ -125,13 +148,7 @@ def process_clip(sample: dict, models: Models, cfg: TrajectoryConfig) -> ClipRes
                              min_inlier_fraction=q.min_inlier_fraction, model_overlap=cfg.icp.model_overlap,
                              voxel_m=cfg.icp.voxel_m)
     good_fraction = float(traj.good.mean())
-    registered = np.isfinite(traj.rms_m)
-    stats.update(
-        points=[int(n) for n in traj.num_points], good_frames=int(traj.good.sum()), good_fraction=round(good_fraction, 4),
-        rms_mm=[None if not np.isfinite(r) else round(float(r) * 1000, 3) for r in traj.rms_m],
-        rms_mm_median=round(float(np.median(traj.rms_m[registered])) * 1000, 3) if registered.any() else None,
-        inlier_fraction=[round(float(x), 4) for x in traj.inlier_fraction],
-        converged=[bool(c) for c in traj.converged])
+    stats.update(_registration_stats(traj))
     if good_fraction < q.min_good_fraction:
         return ClipResult(key=key, ok=False, stats=stats, reasons=[
             f"registration: {int(traj.good.sum())} of {num_frames} frames good ({good_fraction:.2f} < "
