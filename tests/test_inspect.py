@@ -12,7 +12,7 @@ import pytest
 
 from data import inspect as data_inspect
 from data import synthetic
-from data.reader import label_id
+from data.collate import label_id
 
 from tests.helpers import encoded_clip, planted_samples, write_tar
 
@@ -102,6 +102,17 @@ def test_json_keys_are_stable(good, tmp_path, capsys):
     assert report["clip_check"] == {"num_frames": 3, "fps": None, "too_short": [], "unusable_fps": []}
 
 
+def test_json_is_written_atomically_and_through_a_symlink(good, tmp_path, capsys):
+    out, _ = good
+    assert _run(capsys, out, "--json", tmp_path / "r.json")[0] == 0
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]  # no temporary file left
+    target, link = tmp_path / "target.json", tmp_path / "link.json"
+    target.write_text("old")
+    link.symlink_to(target)  # like /dev/stdout: replacing the link would replace the link itself
+    assert _run(capsys, out, "--json", link)[0] == 0
+    assert link.is_symlink() and json.loads(target.read_text())["ok"] is True
+
+
 def test_every_planted_fault_is_named_with_its_reason(planted, tmp_path, capsys):
     root, bad, short_key, extra_key, not_raw_key, damaged = planted
     code, text, _ = _run(capsys, root, "--json", tmp_path / "r.json")
@@ -172,7 +183,7 @@ def test_patterns_select_shards(good, capsys):
 
 def test_workers_give_the_same_report(planted):
     root = planted[0]
-    from data.reader import list_shards
+    from data.shards import list_shards
 
     shards = list_shards(str(root))
     one = data_inspect.build_report(str(root), data_inspect.inspect_shards(shards, workers=1))
