@@ -46,8 +46,14 @@ def atomic_dir(final: str | Path) -> Iterator[Path]:
 
 @contextlib.contextmanager
 def atomic_file(final: str | Path) -> Iterator[Path]:
-    """Yields a temporary path to write; it becomes `final` when the block ends without an error."""
+    """Yields a temporary path to write; it becomes `final` when the block ends without an error.
+
+    A `final` that is a symlink or not a regular file (/dev/stdout, a named pipe) is yielded itself and written
+    through: replacing it would replace the link or the device."""
     final = Path(final)
+    if final.is_symlink() or (final.exists() and not final.is_file()):
+        yield final
+        return
     tmp = tmp_sibling(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     try:

@@ -370,16 +370,6 @@ def inspect_shards(shards: list[str], *, workers: int = 1, progress: bool = Fals
         return [note(i, result) for i, result in enumerate(pool.map(inspect_shard, shards))]
 
 
-def _write_report(path: str, text: str) -> None:
-    """A new or regular file is written atomically; a symlink (/dev/stdout) or anything else (a named pipe)
-    is written through, since replacing it would replace the link or device itself."""
-    if os.path.islink(path) or (os.path.exists(path) and not os.path.isfile(path)):
-        with open(path, "w") as f:
-            f.write(text)
-    else:
-        write_text(path, text)
-
-
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m data.inspect", description=__doc__.split("\n\n")[0])
     parser.add_argument("shards", metavar="DIR", help="a directory of .tar shards, a glob or a brace pattern")
@@ -421,7 +411,7 @@ def main(argv: list[str] | None = None) -> int:
     report = build_report(args.shards, results, num_frames=args.num_frames, fps=args.fps)
     print(format_report(report))
     if args.json:
-        _write_report(args.json, json.dumps(report, indent=2) + "\n")
+        write_text(args.json, json.dumps(report, indent=2) + "\n")  # through a symlink such as /dev/stdout
     return 0 if report["ok"] else 1
 
 
