@@ -56,7 +56,8 @@ def write_export(
     training: dict,
     weights: dict[str, torch.Tensor] | None = None,
 ) -> Path:
-    """Write an export; `backbone` holds preset, pretrained, image_encoder, seed, max_text_len.
+    """Write an export; `backbone` holds preset, pretrained, image_encoder, seed, max_text_len (and the
+    revisions and image processor of model.build.backbone_record).
 
     `weights` are the trainable weights when the model's own are sharded (from
     checkpoints.state.full_trainable_weights); by default they are read from the model.
@@ -135,8 +136,14 @@ def load_exported(
     export_dir = Path(export_dir)
     config = read_export_config(export_dir)
     bb, settings = config["backbone"], config["model"]
+    # A path given here replaces the recorded reference with its revision (and, for the image encoder, the
+    # recorded processor override); exports older than the revision keys record none.
     m = ModelConfig(preset=bb["preset"], pretrained=pretrained or bb.get("pretrained"),
-                    image_encoder=image_encoder or bb.get("image_encoder"), max_text_len=bb.get("max_text_len"),
+                    pretrained_revision=None if pretrained else bb.get("pretrained_revision"),
+                    image_encoder=image_encoder or bb.get("image_encoder"),
+                    image_encoder_revision=None if image_encoder else bb.get("image_encoder_revision"),
+                    image_processor=None if image_encoder else bb.get("image_processor"),
+                    max_text_len=bb.get("max_text_len"),
                     seed=bb.get("seed", 0), backbone_dtype=str(dtype).removeprefix("torch."),
                     embed_dim=settings["embed_dim"], encoder_heads=settings["encoder_heads"],
                     num_cond_tokens=settings["num_cond_tokens"], vace_scale=settings["vace_scale"])

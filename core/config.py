@@ -21,9 +21,19 @@ PRESETS = (TINY_PRESET, REAL_PRESET)
 class ModelConfig:
     preset: Literal["tiny", "wan2.1-vace-1.3b"] = doc("tiny", "model dimensions: 'tiny' (built in code) or the real 1.3B")
     pretrained: str | None = doc(
-        None, "diffusers Wan2.1-VACE directory (transformer/, vae/, text_encoder/, tokenizer/); none = tiny preset"
+        None, "diffusers Wan2.1-VACE directory (transformer/, vae/, text_encoder/, tokenizer/) or hub id "
+        "(Wan-AI/Wan2.1-VACE-1.3B-diffusers, read from the hub cache; offline with HF_HUB_OFFLINE=1); none = tiny preset"
     )
-    image_encoder: str | None = doc(None, "CLIPVisionModel directory (with its image processor); required with pretrained")
+    pretrained_revision: str | None = doc(
+        None, "hub revision (branch, tag or commit) of model.pretrained when it is a hub id; none = main (ID@REV says the same)")
+    image_encoder: str | None = doc(
+        None, "CLIPVisionModel directory or hub id: a CLIP vision model with its preprocessor_config.json, the image_encoder/ "
+        "folder of a diffusers image-to-video pipeline (processor from its sibling image_processor/), or that pipeline's "
+        "root (Wan-AI/Wan2.1-I2V-14B-480P-Diffusers); required with pretrained")
+    image_encoder_revision: str | None = doc(None, "hub revision of model.image_encoder when it is a hub id; none = main")
+    image_processor: str | None = doc(
+        None, "CLIPImageProcessor directory or hub id (holds preprocessor_config.json); none = the one next to "
+        "model.image_encoder")
     seed: int = doc(0, "seed of the tiny preset's random weights")
     embed_dim: int = doc(64, "width of the task/embodiment encoders and of z_task, z_emb (paper: 64)")
     encoder_heads: int = doc(4, "attention heads of the encoders' self-attention layer")
@@ -43,9 +53,11 @@ class ModelConfig:
         if self.preset not in PRESETS:
             raise ValueError(f"model.preset: {self.preset!r} is not one of {PRESETS}")
         if self.preset != "tiny" and not self.pretrained:
-            raise ValueError(f"model.pretrained: required for preset {self.preset!r} (the diffusers Wan2.1-VACE directory)")
+            raise ValueError(f"model.pretrained: required for preset {self.preset!r} (the diffusers Wan2.1-VACE "
+                             "directory or hub id)")
         if self.pretrained and not self.image_encoder:
-            raise ValueError("model.image_encoder: required when model.pretrained is set (a CLIPVisionModel directory)")
+            raise ValueError("model.image_encoder: required when model.pretrained is set (a CLIPVisionModel directory "
+                             "or hub id)")
         if self.embed_dim % self.encoder_heads:
             raise ValueError(f"model.embed_dim: {self.embed_dim} is not divisible by encoder_heads={self.encoder_heads}")
 
@@ -218,5 +230,7 @@ class Config:
 RESUMABLE_CHANGES = (
     "train.max_steps", "train.resume", "train.stop_after_steps", "train.device",
     "train.max_nonfinite", "train.record_keys", "train.peak_tflops", "data.num_workers", "data.shards", "model.pretrained", "model.image_encoder",
+    # Where the frozen weights are read from (added later: outside the hash, so older checkpoints still resume).
+    "model.pretrained_revision", "model.image_encoder_revision", "model.image_processor",
     "checkpoint", "eval", "logging",
 )

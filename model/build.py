@@ -25,7 +25,9 @@ def frozen_models(m: ModelConfig, device: torch.device, *, encoders: bool = True
     """(backbone in float32 on the CPU, frozen encoders frozen and cast on `device`); without `encoders`
     only the backbone is loaded (training from precomputed shards)."""
     backbone, frozen = build_frozen(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder,
-                                    max_text_len=m.max_text_len, seed=m.seed, encoders=encoders)
+                                    max_text_len=m.max_text_len, seed=m.seed, encoders=encoders,
+                                    image_processor=m.image_processor, pretrained_revision=m.pretrained_revision,
+                                    image_encoder_revision=m.image_encoder_revision)
     for module in frozen.modules().values():
         freeze(module)
     frozen.to(device=device, dtype=getattr(torch, m.backbone_dtype))
@@ -60,4 +62,5 @@ def club_estimator(m: ModelConfig, c: ClubConfig) -> CLUBEstimator:
 def backbone_record(m: ModelConfig, frozen: FrozenModels) -> dict:
     """What an export records of the frozen models a model was trained against (rebuilt from it by the loader)."""
     return dict(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder, seed=m.seed,
-                max_text_len=frozen.max_text_len)
+                max_text_len=frozen.max_text_len, pretrained_revision=m.pretrained_revision,
+                image_encoder_revision=m.image_encoder_revision, image_processor=m.image_processor)

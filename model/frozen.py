@@ -19,7 +19,6 @@ from __future__ import annotations
 import html
 import re
 from dataclasses import dataclass
-from pathlib import Path
 
 import ftfy
 import torch
@@ -27,8 +26,10 @@ import torch.nn.functional as F
 from diffusers import AutoencoderKLWan, WanVACETransformer3DModel
 from transformers import AutoTokenizer, CLIPVisionModel, UMT5EncoderModel
 
-from model import presets
+from core.config_io import ConfigError
+from model import presets, sources
 from model.presets import CLIPImageProcessor
+from model.sources import Sources
 
 
 def _clean_prompt(text: str) -> str:
@@ -193,39 +194,26 @@ def conditioning_video(video_bcthw: torch.Tensor, mask_b1thw: torch.Tensor) -> t
     return video_bcthw * (mask_b1thw <= 0.5).to(video_bcthw.dtype)
 
 
-def _require_dir(path: str | Path, what: str) -> Path:
-    path = Path(path)
-    if not path.is_dir():
-        raise FileNotFoundError(f"{what}: {path} is not a directory")
-    return path
-
-
 def load_pretrained(
-    *, pretrained: str | Path, image_encoder: str | Path, max_text_len: int, encoders: bool = True
+    src: Sources, *, max_text_len: int, encoders: bool = True
 ) -> tuple[WanVACETransformer3DModel, FrozenModels]:
-    """Load a diffusers Wan2.1-VACE directory (transformer/, vae/, text_encoder/, tokenizer/) and a
-    CLIPVisionModel directory with the real classes. Everything comes back in float32 on CPU; the
-    caller copies what it trains before casting the frozen parts down."""
-    root = _require_dir(pretrained, "model.pretrained")
-    for sub in ("transformer", "vae", "text_encoder", "tokenizer"):
-        _require_dir(root / sub, f"model.pretrained ({sub}/ missing)")
-    clip_dir = _require_dir(image_encoder, "model.image_encoder")
+    """Load checked sources (model/sources.py: a diffusers Wan2.1-VACE directory with transformer/, vae/,
+    text_encoder/, tokenizer/, and a CLIPVisionModel directory with its image processor) with the real
+    classes, from directories only. Everything comes back in float32 on CPU; the caller copies what it
+    trains before casting the frozen parts down."""
     kw = dict(torch_dtype=torch.float32)
-    transformer = WanVACETransformer3DModel.from_pretrained(root, subfolder="transformer", **kw)
+    transformer = WanVACETransformer3DModel.from_pretrained(src.transformer, **kw)
     if not encoders:
-        from transformers import AutoConfig
-
-        text_config = AutoConfig.from_pretrained(root / "text_encoder")
-        clip_config = AutoConfig.from_pretrained(clip_dir)
-        clip_config = getattr(clip_config, "vision_config", clip_config)
+        text_config = sources.read_json(src.text_encoder / "config.json", "model.pretrained")
+        clip_config = sources.clip_vision_config(src.image_encoder)
         return transformer.eval(), FrozenModels.widths_only(
-            text_dim=text_config.d_model, image_dim=clip_config.hidden_size, max_text_len=max_text_len)
+            text_dim=text_config["d_model"], image_dim=clip_config["hidden_size"], max_text_len=max_text_len)
     frozen = FrozenModels(
-        vae=AutoencoderKLWan.from_pretrained(root, subfolder="vae", **kw).eval(),
-        text_encoder=UMT5EncoderModel.from_pretrained(root / "text_encoder", **kw).eval(),
-        tokenizer=AutoTokenizer.from_pretrained(root / "tokenizer"),
-        image_encoder=CLIPVisionModel.from_pretrained(clip_dir, **kw).eval(),
-        image_processor=CLIPImageProcessor.from_pretrained(clip_dir),
+        vae=AutoencoderKLWan.from_pretrained(src.vae, **kw).eval(),
+        text_encoder=UMT5EncoderModel.from_pretrained(src.text_encoder, **kw).eval(),
+        tokenizer=AutoTokenizer.from_pretrained(src.tokenizer),
+        image_encoder=CLIPVisionModel.from_pretrained(src.image_encoder, **kw).eval(),
+        image_processor=CLIPImageProcessor.from_pretrained(src.image_processor),
         max_text_len=max_text_len,
     )
     return transformer.eval(), frozen
@@ -233,18 +221,23 @@ def load_pretrained(
 
 def build_frozen(
     *, preset: str, pretrained: str | None, image_encoder: str | None, max_text_len: int | None, seed: int,
-    encoders: bool = True,
+    encoders: bool = True, image_processor: str | None = None, pretrained_revision: str | None = None,
+    image_encoder_revision: str | None = None,
 ) -> tuple[WanVACETransformer3DModel, FrozenModels]:
-    """The backbone and frozen encoders for a model config: from paths when given, else the tiny preset.
+    """The backbone and frozen encoders for a model config: from directories or hub ids when given (resolved
+    and checked against the preset from their configs before any weight is read), else the tiny preset.
     Without `encoders` only the backbone is loaded (training from precomputed shards)."""
     if pretrained:
         if not image_encoder:
-            raise ValueError("model.image_encoder: a CLIPVisionModel directory is required with model.pretrained")
+            raise ConfigError("model.image_encoder: a CLIPVisionModel directory or hub id is required with model.pretrained")
+        src = sources.checked_sources(preset=preset, pretrained=pretrained, image_encoder=image_encoder,
+                                      image_processor=image_processor, pretrained_revision=pretrained_revision,
+                                      image_encoder_revision=image_encoder_revision)
         default_len = presets.REAL_MAX_TEXT_LEN if preset == presets.REAL_PRESET else presets.TINY_MAX_TEXT_LEN
-        return load_pretrained(pretrained=pretrained, image_encoder=image_encoder,
-                               max_text_len=max_text_len or default_len, encoders=encoders)
+        return load_pretrained(src, max_text_len=max_text_len or default_len, encoders=encoders)
     if preset != presets.TINY_PRESET:
-        raise ValueError(f"model.pretrained: preset {preset!r} has no built-in weights; give the Wan2.1-VACE directory")
+        raise ConfigError(f"model.pretrained: preset {preset!r} has no built-in weights; give the Wan2.1-VACE "
+                          "directory or hub id")
     parts = presets.tiny_components(seed=seed)
     transformer = parts.pop("transformer")
     frozen = FrozenModels(**parts, max_text_len=max_text_len or presets.TINY_MAX_TEXT_LEN)

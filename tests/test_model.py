@@ -21,7 +21,7 @@ from model import presets
 from core.config import Config
 from model.frozen import build_frozen
 from model.conditioned import ConditionedVACE, count_parameters
-from core.config_io import load_config
+from core.config_io import ConfigError, load_config
 from model.build import build
 from train.trainer import Trainer
 
@@ -291,10 +291,10 @@ def test_trainer_loads_pretrained_directories(tmp_path):
 
 def test_missing_pretrained_subdirectory_is_named(tmp_path):
     wan, clip = presets.save_tiny_pretrained(tmp_path)
-    with pytest.raises(FileNotFoundError, match="model.image_encoder"):
+    with pytest.raises(ConfigError, match="model.image_encoder"):
         build_frozen(preset="tiny", pretrained=str(wan), image_encoder=str(tmp_path / "nope"), max_text_len=None, seed=0)
     shutil.rmtree(wan / "vae")
-    with pytest.raises(FileNotFoundError, match="vae"):
+    with pytest.raises(ConfigError, match="vae"):
         build_frozen(preset="tiny", pretrained=str(wan), image_encoder=str(clip), max_text_len=None, seed=0)
 
 
