@@ -139,6 +139,43 @@ def save_tiny_pretrained(root: str | Path, *, seed: int = 0) -> tuple[Path, Path
     return wan, clip
 
 
+# The published repositories the tiny twins are laid out as (their model_index.json, as diffusers writes it).
+VACE_REPO, I2V_REPO = "Wan2.1-VACE-1.3B-diffusers", "Wan2.1-I2V-14B-480P-Diffusers"
+VACE_INDEX = {"_class_name": "WanVACEPipeline", "_diffusers_version": "0.35.0.dev0",
+              "scheduler": ["diffusers", "UniPCMultistepScheduler"], "text_encoder": ["transformers", "UMT5EncoderModel"],
+              "tokenizer": ["transformers", "PreTrainedTokenizerFast"],  # T5TokenizerFast in the published one
+              "transformer": ["diffusers", "WanVACETransformer3DModel"], "vae": ["diffusers", "AutoencoderKLWan"]}
+I2V_INDEX = {"_class_name": "WanImageToVideoPipeline", "_diffusers_version": "0.33.0.dev0",
+             "image_encoder": ["transformers", "CLIPVisionModel"], "image_processor": ["transformers", "CLIPImageProcessor"],
+             "scheduler": ["diffusers", "UniPCMultistepScheduler"], "text_encoder": ["transformers", "UMT5EncoderModel"],
+             "tokenizer": ["transformers", "T5TokenizerFast"], "transformer": ["diffusers", "WanTransformer3DModel"],
+             "vae": ["diffusers", "AutoencoderKLWan"]}
+
+
+def save_tiny_published(root: str | Path, *, seed: int = 0) -> tuple[Path, Path]:
+    """Write the tiny preset as the published repositories are laid out: <root>/Wan2.1-VACE-1.3B-diffusers
+    (model_index.json, transformer/, vae/, text_encoder/, tokenizer/, scheduler/) and
+    <root>/Wan2.1-I2V-14B-480P-Diffusers with its CLIP as two sibling folders, image_encoder/ (CLIPVisionModel)
+    and image_processor/ (preprocessor_config.json), as diffusers' WanImageToVideoPipeline has them (its
+    14B transformer, VAE and text encoder are left out). Returns both roots."""
+    import json
+
+    from diffusers import UniPCMultistepScheduler
+
+    root = Path(root)
+    parts = tiny_components(seed=seed)
+    vace, i2v = root / VACE_REPO, root / I2V_REPO
+    for name in ("transformer", "vae", "text_encoder", "tokenizer"):
+        parts[name].save_pretrained(vace / name)
+    UniPCMultistepScheduler(prediction_type="flow_prediction", use_flow_sigmas=True, flow_shift=3.0).save_pretrained(
+        vace / "scheduler")
+    parts["image_encoder"].save_pretrained(i2v / "image_encoder")
+    parts["image_processor"].save_pretrained(i2v / "image_processor")
+    for folder, index in ((vace, VACE_INDEX), (i2v, I2V_INDEX)):
+        (folder / "model_index.json").write_text(json.dumps(index, indent=2) + "\n")
+    return vace, i2v
+
+
 def random_backbone(preset: str = REAL_PRESET, device: str | torch.device = "meta") -> WanVACETransformer3DModel:
     """The backbone at a preset's dimensions with random weights made on `device` (no download); on `meta`
     nothing is allocated (parameter counts, FLOPs, FSDP plans)."""
@@ -155,8 +192,11 @@ if __name__ == "__main__":
     import argparse
 
     parser = argparse.ArgumentParser(description="Write the tiny preset in the published on-disk layout.")
-    parser.add_argument("--out", required=True, help="directory to create (gets wan/ and clip/)")
+    parser.add_argument("--out", required=True, help=f"directory to create (gets wan/ and clip/, or with --published "
+                                                     f"{VACE_REPO}/ and {I2V_REPO}/)")
+    parser.add_argument("--published", action="store_true", help="lay it out as the published repositories are")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    wan_dir, clip_dir = save_tiny_pretrained(args.out, seed=args.seed)
-    print(f"model.pretrained={wan_dir} model.image_encoder={clip_dir}")
+    save = save_tiny_published if args.published else save_tiny_pretrained
+    wan_dir, clip_dir = save(args.out, seed=args.seed)
+    print(f"model.preset=tiny model.pretrained={wan_dir} model.image_encoder={clip_dir}")
