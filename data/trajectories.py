@@ -22,6 +22,7 @@ from pathlib import Path
 
 from data.reader import list_shards
 from data.trajectory.config import TrajectoryConfig
+from data.trajectory.pipeline import model_dirs
 from data.trajectory.run import REPORT, merge, process, wait_for_ranks, world
 from core.config_io import ConfigError, field_help, load_config
 
@@ -45,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(TrajectoryConfig, rest)
         shards = list_shards(args.input)
+        if not args.merge:
+            model_dirs(cfg)  # every model entry resolves (hub ids offline too) before any clip is read
     except (ConfigError, FileNotFoundError) as exc:
         print(f"error: {' '.join(str(exc).splitlines())}", file=sys.stderr)
         return 2

@@ -21,6 +21,7 @@ from data.trajectory.detect import Detector, iou, object_phrase
 from data.trajectory.icp import IcpOptions, register_sequence
 from data.trajectory.lift import backproject
 from data.trajectory.track import Tracker
+from model import hub
 
 
 @dataclass
@@ -30,13 +31,21 @@ class Models:
     depth: DepthEstimator
 
 
+def model_dirs(cfg: TrajectoryConfig) -> dict[str, str]:
+    """The three model entries (directories or hub ids, ID@REV for a revision) resolved to local directories
+    through the hub cache, as the training models are (model/hub.py); ConfigError naming the entry if one is not."""
+    return {name: str(hub.resolve(getattr(cfg, name).model, what=f"{name}.model", ignore_patterns=hub.OTHER_FRAMEWORKS))
+            for name in ("detection", "tracking", "depth")}
+
+
 def load_models(cfg: TrajectoryConfig, device: torch.device) -> Models:
     dtype = getattr(torch, cfg.run.dtype)
+    dirs = model_dirs(cfg)
     return Models(
-        detector=Detector(cfg.detection.model, device=device, dtype=dtype, box_threshold=cfg.detection.box_threshold,
+        detector=Detector(dirs["detection"], device=device, dtype=dtype, box_threshold=cfg.detection.box_threshold,
                           text_threshold=cfg.detection.text_threshold),
-        tracker=Tracker(cfg.tracking.model, device=device, dtype=dtype, mask_threshold=cfg.tracking.mask_threshold),
-        depth=DepthEstimator(cfg.depth.model, device=device, dtype=dtype, batch_size=cfg.depth.batch_size),
+        tracker=Tracker(dirs["tracking"], device=device, dtype=dtype, mask_threshold=cfg.tracking.mask_threshold),
+        depth=DepthEstimator(dirs["depth"], device=device, dtype=dtype, batch_size=cfg.depth.batch_size),
     )
 
 
