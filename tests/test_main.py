@@ -25,7 +25,9 @@ CONFIGS = ROOT / "configs"
 def _cli(*args: str, cwd: Path = ROOT, timeout: int = 300) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "train/main.py", *args], cwd=cwd, capture_output=True, text=True, timeout=timeout,
-        env=dict(os.environ, PYTHONWARNINGS="ignore"),
+        # The packages of this checkout, whichever checkout the environment was installed from (`python
+        # train/main.py` puts train/, not the repository root, first on sys.path).
+        env=dict(os.environ, PYTHONWARNINGS="ignore", PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))),
     )
 
 

@@ -6,6 +6,7 @@ benchmark (bench/train.py) builds its step with, so that it times what training 
 
 from __future__ import annotations
 
+import os
 import random
 from pathlib import Path
 
@@ -44,13 +45,40 @@ def choose_parallelism(cfg: Config, world: int, *, deepspeed_launch: bool = Fals
     if parallelism == "deepspeed" and cfg.train.grad_accum != 1:
         raise ConfigError("train.grad_accum: the DeepSpeed path steps once per micro-batch (set 1 and raise "
                           "data.batch_size, or use FSDP2 for gradient accumulation)")
-    global_batch = cfg.data.batch_size * world * cfg.train.grad_accum
-    if cfg.data.global_batch_size is not None and cfg.data.global_batch_size != global_batch:
+    batch = global_batch(cfg, world)
+    if cfg.data.global_batch_size is not None and cfg.data.global_batch_size != batch:
         raise ConfigError(
             f"data.global_batch_size: {cfg.data.global_batch_size} != data.batch_size {cfg.data.batch_size} x "
-            f"{world} processes x train.grad_accum {cfg.train.grad_accum} = {global_batch}"
+            f"{world} processes x train.grad_accum {cfg.train.grad_accum} = {batch}"
         )
     return parallelism
+
+
+def check_devices(cfg: Config, *, local_processes: int, visible_gpus: int) -> None:
+    """A CUDA run needs one GPU per process on each node: refuse more processes than this node's visible GPUs.
+    (With none visible a CUDA run is refused by the trainer; a dry run on a login node only notes it.)"""
+    cuda = cfg.train.device == "cuda" or (cfg.train.device == "auto" and visible_gpus > 0)
+    if cuda and visible_gpus and local_processes > visible_gpus:
+        raise ConfigError(
+            f"train.device: {cfg.train.device}, but {local_processes} processes were launched on this node and it has "
+            f"{visible_gpus} visible GPU{'s' * (visible_gpus > 1)} (CUDA_VISIBLE_DEVICES="
+            f"{os.environ.get('CUDA_VISIBLE_DEVICES', 'unset')}); launch at most {visible_gpus} processes per node")
+
+
+def global_batch(cfg: Config, world: int) -> int:
+    return cfg.data.batch_size * world * cfg.train.grad_accum
+
+
+def check_samples(cfg: Config, world: int, samples: int) -> float:
+    """Refuse a shard set smaller than one global batch; return optimizer steps per epoch (data/stream.py: each
+    epoch reads the largest multiple of batch x world samples; accumulation spans epochs)."""
+    batch = global_batch(cfg, world)
+    if samples < batch:
+        raise ConfigError(
+            f"data.shards: {cfg.data.shards} holds {samples} samples, fewer than one global batch of {batch} "
+            f"(data.batch_size {cfg.data.batch_size} x {world} processes x train.grad_accum {cfg.train.grad_accum})")
+    per_rank_batches = samples // (cfg.data.batch_size * world)
+    return per_rank_batches / cfg.train.grad_accum
 
 
 def prepare_run_dir(cfg: Config, run_dir: Path, *, fresh: bool) -> None:

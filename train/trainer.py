@@ -77,6 +77,8 @@ class Trainer:
 
     def __init__(self, cfg: Config):
         self.cfg = cfg
+        setup.check_devices(cfg, local_processes=int(os.environ.get("LOCAL_WORLD_SIZE", 1)),
+                            visible_gpus=torch.cuda.device_count() if torch.cuda.is_available() else 0)
         self.accelerator = Accelerator(cpu=setup.use_cpu(cfg))
         if cfg.train.device == "cuda" and self.accelerator.device.type != "cuda":
             raise ConfigError("train.device: cuda requested but no CUDA device is visible")
@@ -103,6 +105,7 @@ class Trainer:
             width=d.width, fps=d.fps, rank=self.rank, world_size=self.world, num_workers=d.num_workers,
             shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction,
         )
+        setup.check_samples(cfg, self.world, sum(self.stream.counts))
         self.validator = None
         if cfg.eval.shards and cfg.eval.every_steps:
             self.validator = Validator(cfg.eval.shards, max_clips=cfg.eval.max_clips, steps=cfg.eval.steps,
