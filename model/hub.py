@@ -96,6 +96,10 @@ def _snapshot(ref: HubRef, *, what: str, allow_patterns: list[str] | None, ignor
         return Path(snapshot_download(ref.repo_id, revision=ref.revision, cache_dir=cache, local_files_only=is_offline,
                                       allow_patterns=allow_patterns, ignore_patterns=ignore_patterns))
     except getattr(errors, "IncompleteSnapshotError", ()) as e:
+        # A partial download (`hf download ID --include ...`): usable when it holds what the run reads, which
+        # the caller checks file by file (model/sources.py names what is missing).
+        if getattr(e, "snapshot_path", None):
+            return Path(e.snapshot_path)
         raise ConfigError(f"{missing} (the cached snapshot is incomplete: {str(e).split('. ')[0]})") from None
     except errors.LocalEntryNotFoundError:
         raise ConfigError(missing) from None
@@ -139,7 +143,3 @@ def resolve(ref: str | Path, *, what: str, revision: str | None = None, allow_pa
     return _resolve_cached(text, revision, what, tuple(allow_patterns) if allow_patterns else None,
                            tuple(ignore_patterns) if ignore_patterns else None, str(hub_cache_dir()), offline())
 
-
-def is_hub_ref(ref: str | Path) -> bool:
-    """Whether `ref` would be looked up on the hub (it is no existing path and reads as ORG/NAME)."""
-    return not Path(str(ref)).expanduser().exists() and parse_hub_ref(str(ref)) is not None

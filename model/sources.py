@@ -28,7 +28,8 @@ from model import hub, presets
 
 # What a run reads of each repository when it is fetched online (not the 14B transformer of an I2V repo).
 VACE_FILES = ["model_index.json", "transformer/*", "vae/*", "text_encoder/*", "tokenizer/*", "scheduler/*"]
-CLIP_FILES = ["*.json", "*.txt", "model*.safetensors", "*image_encoder/*", "*image_processor/*"]
+CLIP_FILES = ["config.json", "preprocessor_config.json", "model*.safetensors", "model.safetensors.index.json",
+              "model_index.json", "image_encoder/*", "image_processor/*"]
 PROCESSOR_CONFIG = "preprocessor_config.json"
 WEIGHTS = ("*.safetensors", "*.bin")
 TOKENIZER_FILES = ("tokenizer.json", "spiece.model", "tokenizer.model", "vocab.json")

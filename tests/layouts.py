@@ -85,11 +85,21 @@ def _real_vae(folder: Path) -> None:
 
 
 def into_hub_cache(folder: Path, hf_home: Path, repo_id: str, *, commit: str | None = None,
-                   ref: str = "main") -> Path:
-    """Copy `folder` into HF_HOME/hub as a snapshot of `repo_id` (see the module doc); the snapshot directory."""
+                   ref: str = "main", not_fetched: dict[str, int] | None = None) -> Path:
+    """Copy `folder` into HF_HOME/hub as a snapshot of `repo_id` (see the module doc); the snapshot directory.
+
+    With `not_fetched` ({path in the repository: size}), the repository's tree listing is cached too, as
+    huggingface_hub >= 2 caches it (trees/<commit>.json), naming files the download left out: a partial
+    download, as `hf download ID --include ...` makes."""
     commit = commit or hashlib.sha1(repo_id.encode()).hexdigest()
     repo = hf_home / "hub" / f"models--{repo_id.replace('/', '--')}"
     snapshot = repo / "snapshots" / commit
+    if not_fetched is not None:
+        from huggingface_hub._tree_cache import TreeCacheEntry, write_tree_cache
+
+        listed = {str(p.relative_to(folder)): p.stat().st_size for p in folder.rglob("*") if p.is_file()}
+        write_tree_cache(str(repo), commit, {path: TreeCacheEntry(size=size, blob_id=hashlib.sha1(path.encode()).hexdigest())
+                                             for path, size in {**listed, **not_fetched}.items()})
     for path in sorted(p for p in folder.rglob("*") if p.is_file()):
         data = path.read_bytes()
         blob = repo / "blobs" / hashlib.sha256(data).hexdigest()

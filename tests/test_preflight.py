@@ -122,6 +122,24 @@ def test_published_layouts_load_as_hub_ids_offline(published, offline_cache):
     assert build.backbone_record(m, frozen)["pretrained_revision"] == commits[VACE_ID]
 
 
+def test_a_partial_download_serves_what_it_holds(published, tmp_path, monkeypatch):
+    """`hf download I2V --include "image_encoder/*.safetensors" ...` leaves the 14B transformer and the .bin twin
+    of the CLIP weights out; huggingface_hub >= 2 knows it from its cached tree listing and calls the snapshot
+    incomplete (IncompleteSnapshotError): the run goes on when the files it reads are there."""
+    pytest.importorskip("huggingface_hub._tree_cache")
+    _, i2v = published
+    layouts.into_hub_cache(i2v, tmp_path, I2V_ID, not_fetched={"transformer/diffusion_pytorch_model.safetensors": 10**10,
+                                                               "image_encoder/pytorch_model.bin": 10**9})
+    monkeypatch.setenv("HF_HOME", str(tmp_path))
+    monkeypatch.delenv("HF_HUB_CACHE", raising=False)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    encoder, processor = sources.image_encoder_sources(I2V_ID)
+    assert (encoder.name, processor.name) == ("image_encoder", "image_processor")
+    (encoder / "model.safetensors").unlink()  # what the run reads must be there: named in one line
+    with pytest.raises(ConfigError, match=r"model.image_encoder: .*image_encoder holds no weights"):
+        sources.image_encoder_sources(f"{I2V_ID}@main")
+
+
 def test_train_runs_from_hub_ids_offline(offline_cache, tiny_shards, tmp_path):
     from train.trainer import train
 
@@ -199,6 +217,25 @@ def test_dry_run_under_a_launcher_plans_its_world_and_prints_on_rank_0(real_layo
         out = capsys.readouterr().out
         assert (out == "") == (rank == 1)
     assert "of NVIDIA H100 80GB HBM3 (989 TFLOP/s" in out and "40 per step (fsdp)" in out
+
+
+@pytest.mark.slow
+def test_dry_run_under_accelerate_launch(real_layout, paper_shards):
+    """Two processes started by accelerate (torchrun underneath, launch/accelerate/cpu.yaml): both check, rank 0
+    prints the plan of the 2-process run, both exit 0 (about 25 s on 2 cores: two interpreters import torch)."""
+    import subprocess
+    import sys
+
+    vace, i2v = real_layout
+    env = dict(os.environ, PYTHONWARNINGS="ignore",
+               PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+    accelerate = Path(sys.executable).with_name("accelerate")
+    result = subprocess.run([str(accelerate), "launch", "--config_file", str(ROOT / "launch/accelerate/cpu.yaml"),
+                             "train/main.py", *_ph2d(vace, i2v, paper_shards)], cwd=ROOT, env=env, capture_output=True,
+                            text=True, timeout=240)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.count("dry run: the run would start") == 1
+    assert "5 per process x 2 processes x 1 accumulation = 10 per step (fsdp)" in result.stdout
 
 
 def test_wrong_inputs_are_one_line_and_exit_2(real_layout, published, paper_shards, tmp_path, monkeypatch, capsys):
