@@ -51,7 +51,7 @@ def paper_shards(tmp_path_factory):
     from data import synthetic
     from data.schema import encode_sample
 
-    clip = synthetic.make_clip(index=0, seed=0, frames=82, height=480, width=832, fps=15.0, image_size=224)
+    clip = synthetic.render_clip(index=0, seed=0, frames=82, height=480, width=832, fps=15.0, image_size=224)
     sample = encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion, objects=clip.objects,
                            embodiment_image=clip.embodiment_image, meta=clip.meta)
     out = tmp_path_factory.mktemp("paper-shards")

@@ -29,8 +29,8 @@ import torch
 
 from core.config import Config
 from core.config_io import ConfigError
-from data.clips import make_clip
-from data.reader import list_shards
+from data.clips import cut_clip
+from data.shards import list_shards
 from data.schema import SampleError, decode_precomputed, decode_sample, is_precomputed
 from data.stream import ShardStream
 from data.tarindex import iter_raw_samples, read_sample
@@ -126,7 +126,7 @@ def read_one_sample(stream: ShardStream, cfg: Config, facts: ModelFacts) -> Samp
     raw, d = _first_raw(stream), cfg.data
     try:
         if not is_precomputed(raw):
-            clip = make_clip(decode_sample(raw), num_frames=d.num_frames, fps=d.fps, height=d.height, width=d.width,
+            clip = cut_clip(decode_sample(raw), num_frames=d.num_frames, fps=d.fps, height=d.height, width=d.width,
                              rng=np.random.default_rng(0))
             return SampleFacts("raw", clip["key"], None, None, int(np.prod(clip["motion"].shape[:2])),
                                int(np.prod(clip["objects"].shape[:2])))
