@@ -2,7 +2,7 @@
 
     python -m bench.train [--preset tiny|wan2.1-vace-1.3b] [--frames 17 --height 64 --width 64]
                           [--batch 1,2] [--steps 5] [--warmup 2] [--compile] [--checkpointing none|full|selective]
-                          [--dtype bf16] [key=value ...]
+                          [--dtype bf16] [--stream precomputed] [key=value ...]
 
 Times the trainer's own step (train/step.py, built by train/setup.py's `training_step`, as a run builds
 it): forward, FM + contrastive + CLUB losses with the embeddings gathered, backward, the main AdamW, and
@@ -11,7 +11,12 @@ the CLUB estimator's `club.estimator_steps` AdamW steps, with the run's config (
 random weights (no downloads; the frozen backbone and the trainable parts exactly as training has them)
 and fed random batches of the precomputed kind (latents, VACE context, UMT5 and CLIP features), timed
 with device events after warm-up. FLOPs come from model/flops.py. Prints one table, plus the data
-stream's rate at the same shape (bench/data.py). Runs on CPU (tiny shapes) and CUDA.
+stream's rate at the same shape (bench/data.py) and the loader cores that rate needs to keep up with the
+step. With `--stream precomputed` the step reads its batches from the real stream instead (data/stream.py's
+ShardStream over precomputed shards of that shape written to a temporary directory, with the config's
+`data.num_workers`), and the table's last column is the measured data-wait fraction: the time the step spent
+in `next(batches)` (train/step.py's StepStats.data_wait_s) over the timed steps' time. Runs on CPU (tiny
+shapes) and CUDA.
 """
 
 from __future__ import annotations
@@ -95,6 +100,25 @@ def random_batches(cfg: Config, device, dtype):
                                  key=[f"bench/{i}" for i in range(batch)]))
 
 
+def stream_batches(cfg: Config, root):
+    """The real stream (as the trainer builds it) over precomputed shards of cfg's shape, written under `root`
+    once per shape: enough samples for two batches."""
+    from pathlib import Path
+
+    from bench import data as data_bench
+    from data.stream import ShardStream
+
+    d, preset = cfg.data, cfg.model.preset
+    shards = Path(root) / f"pre-{d.num_frames}x{d.height}x{d.width}-{2 * d.batch_size}"
+    if not shards.exists():
+        size = dict(frames=d.num_frames, height=d.height, width=d.width, text=TEXT[preset], image=IMAGE[preset])
+        data_bench.write_precomputed(shards, size, max(4, 2 * d.batch_size))
+    stream = ShardStream(str(shards), batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames,
+                         height=d.height, width=d.width, fps=d.fps, num_workers=d.num_workers, shuffle=d.shuffle,
+                         chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction)
+    return iter(stream)
+
+
 def measure(step, device, warmup: int, steps: int) -> list[float]:
     for _ in range(warmup):
         step()
@@ -119,8 +143,8 @@ def _row(args, batch: int, device: torch.device, dtype: torch.dtype, peak: float
     shape = f"{args.frames}x{args.height}x{args.width}"
     cfg = bench_config(args, batch)
     stepper = build_step(cfg, device)
-    batches = random_batches(cfg, device, dtype)
-    x = next(batches)["features"]
+    x = next(random_batches(cfg, device, dtype))["features"]
+    batches = stream_batches(cfg, args.stream_dir) if args.stream else random_batches(cfg, device, dtype)
     dims = stepper.flop_dims(x["latents"], x)
     per_sample = flop_model.step_flops(dims).model
     if device.type == "cuda":
@@ -132,18 +156,24 @@ def _row(args, batch: int, device: torch.device, dtype: torch.dtype, peak: float
                                   text_features=x["text_features"][:1], vace_context=x["vace_context"][:1],
                                   cond_tokens=torch.zeros(1, 8, dims.dim, device=device))
     counter = itertools.count()
+    step = lambda: stepper(batches, next(counter))  # noqa: E731
     try:
-        times = measure(lambda: stepper(batches, next(counter)), device, args.warmup, args.steps)
+        measure(step, device, args.warmup, 0)
+        waited = stepper.stats.data_wait_s
+        times = measure(step, device, 0, args.steps)
+        waited = stepper.stats.data_wait_s - waited
     except torch.OutOfMemoryError:
         del stepper
         torch.cuda.empty_cache()
         return f"{shape:<12} {batch:>5} {dims.tokens:>7}  out of memory"
     med = statistics.median(times)
+    args.timed.append((batch, med))
     achieved = per_sample * batch / med / 1e12
     mem = torch.cuda.max_memory_allocated() / 2**30 if device.type == "cuda" else float("nan")
     mfu = f"{flop_model.mfu(achieved * 1e12, peak):.1%}" if peak else "-"
+    wait = f"  {waited / sum(times):.2%} (workers {cfg.data.num_workers})" if args.stream else ""
     return (f"{shape:<12} {batch:>5} {dims.tokens:>7} {med:>12.4f} {batch / med:>9.2f} {achieved:>8.2f} "
-            f"{mfu:>6} {mem:>8.2f}  {','.join(sorted(ops.seen)) or '-'}")
+            f"{mfu:>6} {mem:>8.2f}  {','.join(sorted(ops.seen)) or '-'}{wait}")
 
 
 def _data_rates(args) -> None:
@@ -161,7 +191,10 @@ def _data_rates(args) -> None:
     data_bench.write_precomputed(root / "pre", size, 4)
     for kind in ("raw", "pre"):
         rate, _ = data_bench.time_stream(root / kind, size, workers=0, batches=4)
-        print(f"data stream {shape} {'raw clips' if kind == 'raw' else 'precomputed'}: {rate:.2f} samples/s on one core")
+        need = "".join(f"; the step at batch {b} ({b / med:.2f} samples/s) needs {b / med / rate:.2f} such cores"
+                       for b, med in args.timed)
+        print(f"data stream {shape} {'raw clips' if kind == 'raw' else 'precomputed'}: {rate:.2f} samples/s on one "
+              f"core{need}" + (" (plus the frozen encoders' time: raw clips are encoded on the GPU)" if kind == "raw" else ""))
 
 
 def main(argv=None) -> None:
@@ -181,8 +214,15 @@ def main(argv=None) -> None:
     parser.add_argument("--dtype", default=None, choices=["bf16", "fp32"], help="backbone dtype (default: bf16 on CUDA)")
     parser.add_argument("--peak-tflops", type=float, default=None, help="peak for MFU (default: from the device name)")
     parser.add_argument("--no-data", action="store_true", help="skip the data-stream line")
+    parser.add_argument("--stream", default=None, choices=["precomputed"],
+                        help="read the batches from the real stream (precomputed shards) and measure the data wait")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="run-config overrides (core/config.py)")
     args = parser.parse_args(argv)
+    args.timed = []
+    if args.stream:
+        import tempfile
+
+        args.stream_dir = tempfile.mkdtemp(prefix="xembody-bench-stream-")
 
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     args.bf16 = (args.dtype or ("bf16" if device.type == "cuda" else "fp32")) == "bf16"
@@ -194,7 +234,7 @@ def main(argv=None) -> None:
           f"compile {args.compile}  checkpointing {args.checkpointing}  attention backend "
           f"{args.attention_backend or 'sdpa'}  estimator steps {first.club.estimator_steps}  peak {peak or '-'} TFLOP/s")
     header = (f"{'shape':<12} {'batch':>5} {'tokens':>7} {'step s (med)':>12} {'samples/s':>9} "
-              f"{'TFLOP/s':>8} {'MFU':>6} {'peak GiB':>8}  attention")
+              f"{'TFLOP/s':>8} {'MFU':>6} {'peak GiB':>8}  attention" + ("  data wait" if args.stream else ""))
     print(header)
     for batch in [int(b) for b in args.batch.split(",")]:
         print(_row(args, batch, device, dtype, peak), flush=True)

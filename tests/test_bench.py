@@ -56,3 +56,27 @@ def test_the_benchmark_times_the_trainers_own_step(monkeypatch, capsys, tiny_sha
     assert built == [trainer.stepper]
     trainer.train_step(iter(trainer.stream))
     assert called[-1] is trainer.stepper
+
+
+def test_the_step_reads_the_real_stream_and_measures_its_data_wait(capsys):
+    """--stream precomputed: batches come from data/stream.py over precomputed shards of the shape, and the row
+    ends with the measured data-wait fraction (the step's own StepStats.data_wait_s over the timed time)."""
+    bench_train.main(["--frames", "5", "--height", "32", "--width", "32", "--batch", "2", "--steps", "2",
+                      "--warmup", "1", "--stream", "precomputed", "--no-data", "club.estimator_steps=1"])
+    out = capsys.readouterr().out
+    (row,) = [line for line in out.splitlines() if line.startswith("5x32x32")]
+    assert row.endswith("(workers 0)") and 0 <= float(row.split()[-3].rstrip("%")) <= 100, out
+
+
+def test_the_side_by_side_times_diffsynths_step_and_ours_in_one_process(capsys):
+    """bench/diffsynth_step.py at a tiny shape (runs where diffsynth is installed: the device check's offline
+    wheels, `make rehearse-device`; skipped in CI, which does not install it)."""
+    pytest.importorskip("diffsynth")
+    from bench import diffsynth_step
+
+    diffsynth_step.main(["--frames", "5", "--height", "32", "--width", "32", "--batch", "1", "--steps", "1",
+                         "--warmup", "1", "club.estimator_steps=1"])
+    out = capsys.readouterr().out
+    (row,) = [line.split() for line in out.splitlines() if line.startswith("5x32x32")]
+    ours, theirs, ratio = float(row[2]), float(row[3]), float(row[4].rstrip("x"))
+    assert ours > 0 and theirs > 0 and abs(ratio - theirs / ours) < 0.01 * ratio + 0.01, out
