@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test install clean
+.PHONY: demo test install clean rehearse-device
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,25 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The device check rehearsed on this CPU with the GPU hosts' versions (not part of `make test`): a Python 3.12 venv
+# with the image's pins (bench/gpu_image.txt: torch 2.11.0, transformers 5.17.0, accelerate 1.15.0, ...), the
+# packages the image lacks only through the check's own offline install of .whl/ (bench/device_wheels.sh), then
+# `DRY=1 bash bench/device_check.sh` end to end and the fast tests on those versions.
+PYTHON312 ?= python3.12
+GPUVENV := .venv-gpuimage
+GPUSTAMP := $(GPUVENV)/.installed
+GPUSITE := /tmp/xembody-site
+
+$(GPUSTAMP): bench/gpu_image.txt bench/gpu_image_tests.txt
+	test -x $(GPUVENV)/bin/python || $(PYTHON312) -m venv $(GPUVENV)
+	$(GPUVENV)/bin/python -m pip install --quiet -r bench/gpu_image.txt -r bench/gpu_image_tests.txt
+	touch $(GPUSTAMP)
+
+rehearse-device: $(GPUSTAMP)
+	bash bench/device_wheels.sh
+	DRY=1 PY=$(GPUVENV)/bin/python SITE=$(GPUSITE) bash bench/device_check.sh
+	PYTHONPATH=$(CURDIR):$(GPUSITE) WANDB_MODE=disabled $(GPUVENV)/bin/python -m pytest -q -p no:cacheprovider -m "not slow"
 
 clean:
 	rm -rf $(VENV) runs

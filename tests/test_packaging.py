@@ -86,3 +86,38 @@ def test_dockerfile_installs_every_package_and_a_torch_within_range():
         assert {"<": v < b, "<=": v <= b, ">": v > b, ">=": v >= b, "==": v == b}[op], (version, torch_spec)
     assert "${PYTORCH_VERSION}-cuda${CUDA_VERSION}" in text
     assert re.search(r'^ENTRYPOINT \["accelerate", "launch"\]', text, re.M) and '"train/main.py"' in text
+
+
+def _pins(path: Path) -> dict[str, str]:
+    pins = {}
+    for line in path.read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if "==" in line:
+            name, _, version = line.partition("==")
+            pins[_requirement_name(name)] = version
+    return pins
+
+
+def test_pyproject_ranges_admit_the_gpu_image_and_the_carried_wheels():
+    """The GPU hosts' versions (bench/gpu_image.txt) and the wheels the device check carries there
+    (bench/device_wheels.sh) satisfy pyproject's ranges, and Python 3.12 its requires-python."""
+    from packaging.specifiers import SpecifierSet
+    from packaging.version import Version
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert Version("3.12") in SpecifierSet(project["requires-python"])
+    image = _pins(ROOT / "bench" / "gpu_image.txt")
+    assert image["torch"] == "2.11.0" and image["transformers"] == "5.17.0" and image["accelerate"] == "1.15.0"
+    wheels_sh = (ROOT / "bench" / "device_wheels.sh").read_text()
+    listed = wheels_sh.split("WHEELS=(", 1)[1].split(")", 1)[0]
+    carried = {_requirement_name(n): v for n, _, v in (w.partition("==") for w in listed.split())}
+    assert not image.keys() & carried.keys()  # one version of each: the image's or a carried one
+    checked = 0
+    for spec in project["dependencies"]:
+        name = _requirement_name(spec)
+        version = image.get(name) or carried.get(name)
+        if version is None:  # not on the image and not needed by the check (wandb, deepspeed)
+            continue
+        assert Version(version) in SpecifierSet(spec[len(name):].split(";")[0]), f"{spec} excludes {name} {version}"
+        checked += 1
+    assert checked >= 15
