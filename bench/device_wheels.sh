@@ -40,6 +40,6 @@ if [ "$(echo "$names" | wc -l)" -ne "${#WHEELS[@]}" ]; then echo "expected ${#WH
 
 ls -l .whl/*.whl | awk '{printf "%9.2f MiB  %s\n", $5 / 1048576, $9}'
 total=$(du -cb .whl/*.whl | tail -1 | cut -f1)
-printf 'wheels: %d files, %.1f MiB in all (limit here %d MiB), commit %s\n' "${#WHEELS[@]}" \
-    "$(echo "$total / 1048576" | bc -l)" "$LIMIT_MIB" "$(head -1 .whl/COMMIT)"
+echo "wheels: ${#WHEELS[@]} files, $(awk -v t="$total" 'BEGIN { printf "%.1f", t / 1048576 }') MiB in all" \
+    "(limit here $LIMIT_MIB MiB), commit $(head -1 .whl/COMMIT)"
 if [ "$total" -gt $((LIMIT_MIB * 1048576)) ]; then echo "over ${LIMIT_MIB} MiB" >&2; exit 1; fi

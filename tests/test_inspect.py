@@ -210,7 +210,7 @@ def test_histogram_bins_many_lengths():
 def test_cli_exit_codes_through_a_subprocess(good, planted, tmp_path):
     def cli(*argv):
         return subprocess.run([sys.executable, "-m", "data.inspect", *map(str, argv)], cwd=ROOT, capture_output=True,
-                              text=True, timeout=120, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+                              text=True, timeout=120, env=dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))))
 
     ok = cli(good[0], "--json", tmp_path / "r.json")
     assert ok.returncode == 0, ok.stderr

@@ -66,7 +66,7 @@ def save_grounding_dino(path: Path, *, seed: int = 0) -> Path:
 
 
 def save_sam2(path: Path, *, seed: int = 0) -> Path:
-    from transformers import Sam2VideoConfig, Sam2VideoModel
+    from transformers import Sam2VideoConfig, Sam2VideoMaskDecoderConfig, Sam2VideoModel, Sam2VideoPromptEncoderConfig
 
     s = IMAGE_SIZE
     vision = dict(
@@ -77,11 +77,14 @@ def save_sam2(path: Path, *, seed: int = 0) -> Path:
                              num_attention_heads_per_stage=[1, 1, 1, 1], window_size_per_stage=[4, 2, 2, 1],
                              global_attention_blocks=[3], window_positional_embedding_background_size=[2, 2]))
     # The memory width stays 64 (the memory attention hard-codes kv_in_dim=64) and the model width is a larger
-    # multiple of it (transformers 5.27 mis-shapes the object pointers when the two are equal).
+    # multiple of it (transformers 5.27 mis-shapes the object pointers when the two are equal). The sub-configs
+    # are passed built: transformers 5.17.0 builds a mask decoder dict as a prompt encoder config (track.py).
     config = Sam2VideoConfig(
         vision_config=vision, image_size=s,
-        prompt_encoder_config=dict(hidden_size=128, image_size=s, patch_size=16, mask_input_channels=4),
-        mask_decoder_config=dict(hidden_size=128, mlp_dim=32, num_attention_heads=2, iou_head_hidden_dim=16),
+        prompt_encoder_config=Sam2VideoPromptEncoderConfig(hidden_size=128, image_size=s, patch_size=16,
+                                                           mask_input_channels=4),
+        mask_decoder_config=Sam2VideoMaskDecoderConfig(hidden_size=128, mlp_dim=32, num_attention_heads=2,
+                                                       iou_head_hidden_dim=16),
         memory_attention_hidden_size=128, memory_attention_num_layers=1, memory_attention_feed_forward_hidden_size=32,
         memory_attention_rope_feat_sizes=[s // 16, s // 16], memory_encoder_hidden_size=128,
         memory_encoder_output_channels=64, mask_downsampler_embed_dim=128, memory_fuser_embed_dim=128,

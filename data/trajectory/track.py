@@ -9,6 +9,11 @@ becomes two points labelled 2 and 3 in input pixels), and the low-resolution mas
 resized back bilinearly as its `post_process_masks` does: that processor needs torchvision, which
 this package does not depend on. The mean, std and size are read from the model directory's
 (video_)preprocessor_config.json when it has one.
+
+transformers 5.17.0 (the GPU hosts' image) builds `Sam2VideoConfig.mask_decoder_config` from a dict as a
+`Sam2VideoPromptEncoderConfig` (configuration_sam2_video.py), so that every SAM2 video checkpoint fails to
+load ('no attribute num_multimask_outputs'); `sam2_video_config` reads the config with that part rebuilt
+from its config.json, which is the same config on the versions without the bug.
 """
 
 from __future__ import annotations
@@ -36,13 +41,25 @@ def _processor_settings(path: str, image_size: int) -> tuple[int, tuple, tuple]:
     return image_size, IMAGENET_MEAN, IMAGENET_STD
 
 
+def sam2_video_config(path: str):
+    """`Sam2VideoConfig` of a directory or hub id, its mask decoder config built as one (see the module doc)."""
+    from transformers import Sam2VideoConfig, Sam2VideoMaskDecoderConfig
+
+    config = Sam2VideoConfig.from_pretrained(path)
+    if not isinstance(config.mask_decoder_config, Sam2VideoMaskDecoderConfig):
+        raw, _ = Sam2VideoConfig.get_config_dict(path)
+        config.mask_decoder_config = Sam2VideoMaskDecoderConfig(**(raw.get("mask_decoder_config") or {}))
+    return config
+
+
 class Tracker:
     """SAM2 video tracking from a directory or hub id."""
 
     def __init__(self, path: str, *, device: torch.device, dtype: torch.dtype, mask_threshold: float = 0.0):
         from transformers import Sam2VideoModel
 
-        self.model = Sam2VideoModel.from_pretrained(path, dtype=dtype).to(device).eval()
+        config = sam2_video_config(path)
+        self.model = Sam2VideoModel.from_pretrained(path, config=config, dtype=dtype).to(device).eval()
         local = path if os.path.isdir(path) else ""
         self.size, self.mean, self.std = _processor_settings(local, int(self.model.config.image_size))
         self.device, self.dtype, self.mask_threshold = device, dtype, mask_threshold
