@@ -153,16 +153,8 @@ def _free(device):
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--preset", default="tiny", choices=presets.PRESETS)
-    parser.add_argument("--frames", type=int, default=17)
-    parser.add_argument("--height", type=int, default=64)
-    parser.add_argument("--width", type=int, default=64)
-    parser.add_argument("--batch", default="1", help="comma-separated batch sizes")
-    parser.add_argument("--steps", type=int, default=3)
-    parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--compile", action="store_true", help="ours: model.compile; theirs: pipe.compile_pipeline()")
-    parser.add_argument("--checkpointing", default="full", choices=["none", "full", "selective"])
-    parser.add_argument("--dtype", default=None, choices=["bf16", "fp32"], help="default: bf16 on CUDA, fp32 on CPU")
+    bench_train.step_arguments(parser, batch="1", steps=3, checkpointing="full",
+                               compile_help="ours: model.compile; theirs: pipe.compile_pipeline()")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="our run-config overrides")
     args = parser.parse_args(argv)
     args.attention_backend, args.peak_tflops = None, None  # what bench.train's config builder reads

@@ -197,21 +197,27 @@ def _data_rates(args) -> None:
               f"core{need}" + (" (plus the frozen encoders' time: raw clips are encoded on the GPU)" if kind == "raw" else ""))
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def step_arguments(parser: argparse.ArgumentParser, *, batch: str, steps: int, checkpointing: str,
+                   compile_help: str = "torch.compile per block (model.compile)") -> None:
+    """The arguments every step benchmark takes: preset, shape, batch sizes, timing, compile, checkpointing, dtype."""
     parser.add_argument("--preset", default="tiny", choices=presets.PRESETS)
     parser.add_argument("--frames", type=int, default=17)
     parser.add_argument("--height", type=int, default=64)
     parser.add_argument("--width", type=int, default=64)
-    parser.add_argument("--batch", default="1,2", help="comma-separated batch sizes")
-    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--batch", default=batch, help="comma-separated batch sizes")
+    parser.add_argument("--steps", type=int, default=steps)
     parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--compile", action="store_true", help="torch.compile per block (model.compile)")
-    parser.add_argument("--checkpointing", default="none", choices=["none", "full", "selective"],
+    parser.add_argument("--compile", action="store_true", help=compile_help)
+    parser.add_argument("--checkpointing", default=checkpointing, choices=["none", "full", "selective"],
                         help="activation checkpointing per block (model.activation_checkpointing)")
+    parser.add_argument("--dtype", default=None, choices=["bf16", "fp32"], help="backbone dtype (default: bf16 on CUDA)")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    step_arguments(parser, batch="1,2", steps=5, checkpointing="none")
     parser.add_argument("--attention-backend", default=None,
                         help="diffusers attention backend (model.attention_backend), e.g. _flash_3; default: SDPA")
-    parser.add_argument("--dtype", default=None, choices=["bf16", "fp32"], help="backbone dtype (default: bf16 on CUDA)")
     parser.add_argument("--peak-tflops", type=float, default=None, help="peak for MFU (default: from the device name)")
     parser.add_argument("--no-data", action="store_true", help="skip the data-stream line")
     parser.add_argument("--stream", default=None, choices=["precomputed"],
