@@ -184,10 +184,6 @@ def random_backbone(preset: str = REAL_PRESET, device: str | torch.device = "met
         return WanVACETransformer3DModel(**config)
 
 
-def backbone_on_meta(preset: str = REAL_PRESET) -> WanVACETransformer3DModel:
-    return random_backbone(preset, "meta")
-
-
 if __name__ == "__main__":
     import argparse
 

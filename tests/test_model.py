@@ -299,7 +299,7 @@ def test_missing_pretrained_subdirectory_is_named(tmp_path):
 
 
 def test_real_preset_parameter_counts_on_meta():
-    backbone = presets.backbone_on_meta()
+    backbone = presets.random_backbone()  # on meta: nothing allocated
     total = count_parameters(backbone)
     vace = count_parameters(backbone.vace_blocks) + count_parameters(backbone.vace_patch_embedding)
     assert len(backbone.vace_blocks) == 15 and len(backbone.blocks) == 30
