@@ -35,8 +35,9 @@ from data.schema import SampleError, decode_precomputed, decode_sample, is_preco
 from data.stream import ShardStream
 from data.tarindex import iter_raw_samples, read_sample
 from model import flops as flop_model
-from model import memory, presets, sources
+from model import build, memory, presets, sources
 from model.conditioned import ConditionedVACE
+from model.frozen import FrozenModels
 from train import setup
 
 MFU = 0.40  # the utilisation the time estimate assumes (DESIGN.md's target is 50% at the paper's shape)
@@ -173,11 +174,11 @@ def meta_model(cfg: Config, facts: ModelFacts) -> ConditionedVACE:
     """The conditioned model at the configs' dimensions on the meta device (nothing allocated, nothing read)."""
     from diffusers import WanVACETransformer3DModel
 
-    m = cfg.model
-    with torch.device("meta"):
+    meta = torch.device("meta")
+    with meta:
         backbone = WanVACETransformer3DModel.from_config(facts.transformer)
-        return ConditionedVACE(backbone, text_dim=facts.text_dim, image_dim=facts.image_dim, embed_dim=m.embed_dim,
-                               encoder_heads=m.encoder_heads, num_cond_tokens=m.num_cond_tokens, vace_scale=m.vace_scale)
+        widths = FrozenModels.widths_only(text_dim=facts.text_dim, image_dim=facts.image_dim, max_text_len=0)
+        return build.conditioned_model(cfg.model, backbone, widths, meta)  # as training builds it
 
 
 def encoder_parameters(facts: ModelFacts) -> dict[str, int]:
