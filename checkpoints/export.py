@@ -39,6 +39,7 @@ def model_settings(model: ConditionedVACE) -> dict:
         encoder_heads=model.task_encoder.text.layer.self_attn.num_heads,
         num_cond_tokens=model.cond_tokens.num_tokens,
         vace_scale=model.vace_scale,
+        injection=model.injection,
     )
 
 
@@ -97,7 +98,7 @@ vision encoder `{bb.get('image_encoder')}`.
 
 - `model.safetensors`: {copied:,} parameters copied from VACE and trained (`vace_blocks.N.*`,
   `vace_patch_embedding.*`, diffusers' names: they load into a plain `WanVACETransformer3DModel`) and
-  {new:,} new ones (`cond_attn.*` gated decoupled cross-attention, `cond_tokens.*`, `task_encoder.*`,
+  {new:,} new ones (`cond_attn.*` decoupled cross-attention, injected by `{m.get('injection', 'gate')}`, `cond_tokens.*`, `task_encoder.*`,
   `embodiment_encoder.*`).
 - `club.safetensors`: the CLUB estimator q(z_emb | z_task), for diagnostics.
 - `config.json`: the backbone's config and every setting needed to rebuild: embed_dim {m['embed_dim']},
@@ -146,7 +147,8 @@ def load_exported(
                     max_text_len=bb.get("max_text_len"),
                     seed=bb.get("seed", 0), backbone_dtype=str(dtype).removeprefix("torch."),
                     embed_dim=settings["embed_dim"], encoder_heads=settings["encoder_heads"],
-                    num_cond_tokens=settings["num_cond_tokens"], vace_scale=settings["vace_scale"])
+                    num_cond_tokens=settings["num_cond_tokens"], vace_scale=settings["vace_scale"],
+                    injection=settings.get("injection", "gate"))  # exports before model.injection had gates
     backbone, frozen = build.frozen_models(m, torch.device(device))
     expected, actual = bb["transformer_config"], _public_config(backbone.config)
     diff = sorted(k for k in expected.keys() | actual.keys() if expected.get(k) != actual.get(k))

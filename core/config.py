@@ -15,6 +15,8 @@ from core.config_io import doc
 REAL_PRESET = "wan2.1-vace-1.3b"
 TINY_PRESET = "tiny"
 PRESETS = (TINY_PRESET, REAL_PRESET)
+# The trainable parameters' groups (model.conditioned.PARAM_GROUPS says which parameters each holds).
+PARAM_GROUP_NAMES = ("gate", "cond_attn", "cond_tokens", "encoders", "vace")
 
 
 @dataclass(kw_only=True)
@@ -39,6 +41,10 @@ class ModelConfig:
     encoder_heads: int = doc(4, "attention heads of the encoders' self-attention layer")
     num_cond_tokens: int = doc(4, "tokens per embedding fed to the adapter's decoupled cross-attention")
     vace_scale: float = doc(1.0, "scale of the adapter hints added to the DiT blocks (paper: 1.0)")
+    injection: Literal["gate", "channel_gate", "zero_proj"] = doc(
+        "gate", "how the decoupled cross-attention starts closed (the model is pretrained VACE) and opens: gate = its "
+        "output times a zero-initialised scalar, channel_gate = one such gate per channel, zero_proj = a "
+        "zero-initialised output projection (ControlNet); README, Conditioning strength")
     max_text_len: int | None = doc(None, "UMT5 prompt length; none = 512 (real) or 16 (tiny)")
     backbone_dtype: Literal["float32", "bfloat16"] = doc("float32", "dtype of the frozen backbone and encoders")
     activation_checkpointing: Literal["none", "full", "selective"] = doc(
@@ -128,6 +134,18 @@ class ClubConfig:
 
 
 @dataclass(kw_only=True)
+class ParamGroupConfig:
+    lr_scale: float = doc(1.0, "the group's learning rate is optim.lr times this")
+    weight_decay: float | None = doc(None, "the group's AdamW weight decay; none = optim.weight_decay")
+
+    def __post_init__(self):
+        if self.lr_scale <= 0:
+            raise ValueError(f"lr_scale: must be > 0, got {self.lr_scale}")
+        if self.weight_decay is not None and self.weight_decay < 0:
+            raise ValueError(f"weight_decay: must be >= 0, got {self.weight_decay}")
+
+
+@dataclass(kw_only=True)
 class OptimConfig:
     lr: float = doc(1e-5, "AdamW learning rate of encoders and adapter (paper: 1e-5)")
     weight_decay: float = doc(0.01, "AdamW weight decay")
@@ -135,6 +153,16 @@ class OptimConfig:
     warmup_steps: int = doc(0, "linear learning-rate warm-up")
     schedule: Literal["constant", "cosine"] = doc("constant", "learning-rate schedule after warm-up")
     grad_clip: float = doc(1.0, "clip the global gradient norm; 0 = off")
+    groups: dict[str, ParamGroupConfig] = doc(
+        factory=dict, help="per parameter group (gate, cond_attn, cond_tokens, encoders, vace: "
+        "model.conditioned.PARAM_GROUPS), its lr_scale and weight_decay, e.g. optim.groups.gate.lr_scale=100; "
+        "a group not named here trains at optim.lr with optim.weight_decay")
+
+    def __post_init__(self):
+        unknown = sorted(set(self.groups) - set(PARAM_GROUP_NAMES))
+        if unknown:
+            raise ValueError(f"optim.groups: {', '.join(unknown)} names no parameter group; the groups are "
+                             f"{', '.join(PARAM_GROUP_NAMES)}")
 
 
 @dataclass(kw_only=True)

@@ -38,7 +38,8 @@ def conditioned_model(m: ModelConfig, backbone: torch.nn.Module, frozen: FrozenM
                       device: torch.device) -> ConditionedVACE:
     """The conditioned model around `backbone`: trainable parts float32, the backbone cast to its dtype."""
     model = ConditionedVACE(backbone, text_dim=frozen.text_dim, image_dim=frozen.image_dim, embed_dim=m.embed_dim,
-                            encoder_heads=m.encoder_heads, num_cond_tokens=m.num_cond_tokens, vace_scale=m.vace_scale)
+                            encoder_heads=m.encoder_heads, num_cond_tokens=m.num_cond_tokens, vace_scale=m.vace_scale,
+                            injection=m.injection)
     if m.attention_backend:
         try:
             model.set_attention_backend(m.attention_backend)

@@ -5,8 +5,9 @@ Adapter = one `WanVACETransformerBlock` per VACE layer, copied from the pretrain
 `vace_layers[i]`, scaled by `vace_scale`, exactly as in `WanVACETransformer3DModel.forward`.
 z_task and z_emb become `num_cond_tokens` tokens of model width each; every adapter block reads
 them through a decoupled cross-attention (IP-Adapter style; a `WanAttention` initialised from the
-block's text cross-attention) whose output is multiplied by a per-block gate initialised to zero.
-With zero gates the model is pretrained VACE, bit for bit (tests/test_model.py checks it).
+block's text cross-attention) whose output starts at exactly zero: times a gate initialised to zero,
+or through a zero-initialised output projection (`DecoupledCrossAttention`, model.injection). Closed, the
+model is pretrained VACE, bit for bit, for every kind (tests/test_model.py checks it).
 
 State-dict names: the copied parts keep diffusers' names (`vace_blocks.N.*`,
 `vace_patch_embedding.*`) so that they load into a plain `WanVACETransformer3DModel`; the new
@@ -16,6 +17,7 @@ The frozen backbone lives under `backbone.*` and is never part of an export.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import types
@@ -33,13 +35,30 @@ from model.encoders import EmbodimentEncoder, TaskEncoder
 TRAINABLE_PREFIXES = ("vace_patch_embedding.", "vace_blocks.", "cond_attn.", "cond_tokens.", "task_encoder.", "embodiment_encoder.")
 
 
-class DecoupledCrossAttention(nn.Module):
-    """A second cross-attention to the condition tokens, scaled by a gate that starts at zero."""
+INJECTIONS = ("gate", "channel_gate", "zero_proj")
 
-    def __init__(self, text_attn: WanAttention):
+
+class DecoupledCrossAttention(nn.Module):
+    """A second cross-attention to the condition tokens whose output starts at exactly zero.
+
+    `kind` says how it starts closed and how it opens (README, "Conditioning strength"):
+    - "gate": the output times a scalar gate initialised to zero. AdamW moves the gate by about the learning
+      rate per step, so the injection can open no faster than lr x steps.
+    - "channel_gate": a gate per channel of the output, initialised to zero (the same bound per channel).
+    - "zero_proj": no gate; the attention's output projection (to_out) is initialised to zero, the ControlNet
+      way. Each of its dim x dim weights moves by about the learning rate per step, so the output grows with
+      the width, not with one scalar.
+    The attention is otherwise a copy of the block's text cross-attention (IP-Adapter).
+    """
+
+    def __init__(self, text_attn: WanAttention, kind: str = "gate"):
         super().__init__()
+        if kind not in INJECTIONS:
+            raise ValueError(f"injection: {kind!r} is not one of {INJECTIONS}")
+        dim = text_attn.to_out[0].out_features
+        self.kind = kind
         self.attn = WanAttention(
-            dim=text_attn.to_out[0].out_features,
+            dim=dim,
             heads=text_attn.heads,
             dim_head=text_attn.inner_dim // text_attn.heads,
             eps=text_attn.norm_q.eps,
@@ -47,10 +66,22 @@ class DecoupledCrossAttention(nn.Module):
             is_cross_attention=True,
         )
         self.attn.load_state_dict(text_attn.state_dict())
-        self.gate = nn.Parameter(torch.zeros(1))
+        if kind == "zero_proj":
+            nn.init.zeros_(self.attn.to_out[0].weight)
+            nn.init.zeros_(self.attn.to_out[0].bias)
+        else:
+            self.gate = nn.Parameter(torch.zeros(1 if kind == "gate" else dim))
+        self.record = False  # when set, `last_norm` keeps the output's RMS of the last call (validation)
+        self.last_norm: torch.Tensor | None = None
+        self.last_stream_norm: torch.Tensor | None = None
 
     def forward(self, hidden_states: torch.Tensor, cond_tokens: torch.Tensor) -> torch.Tensor:
-        return self.gate * self.attn(hidden_states, cond_tokens, None, None)
+        out = self.attn(hidden_states, cond_tokens, None, None)
+        if self.kind != "zero_proj":
+            out = self.gate * out
+        if self.record:
+            self.last_norm = out.detach().float().pow(2).mean().sqrt()
+        return out
 
 
 class ConditionTokens(nn.Module):
@@ -105,7 +136,9 @@ def adapter_block_forward(
     norm_hidden_states = block.norm2(control_hidden_states.float()).type_as(control_hidden_states)
     attn_output = block.attn2(norm_hidden_states, encoder_hidden_states, None, None)
     control_hidden_states = control_hidden_states + attn_output
-    # The only addition to the VACE block: exactly zero while the gate is zero.
+    # The only addition to the VACE block: exactly zero while the injection is closed.
+    if cond_attn.record:  # the residual stream the injection is added to, for cond_ratio
+        cond_attn.last_stream_norm = control_hidden_states.detach().float().pow(2).mean().sqrt()
     control_hidden_states = control_hidden_states + cond_attn(norm_hidden_states, cond_tokens).type_as(
         control_hidden_states
     )
@@ -138,6 +171,7 @@ class ConditionedVACE(nn.Module):
         encoder_heads: int = 4,
         num_cond_tokens: int = 4,
         vace_scale: float = 1.0,
+        injection: str = "gate",
     ):
         super().__init__()
         dim = backbone.config.num_attention_heads * backbone.config.attention_head_dim
@@ -151,7 +185,9 @@ class ConditionedVACE(nn.Module):
         del backbone.vace_blocks, backbone.vace_patch_embedding
         self.backbone = backbone.requires_grad_(False).eval()
 
-        self.cond_attn = nn.ModuleList(DecoupledCrossAttention(block.attn2) for block in self.vace_blocks).float()
+        self.injection = injection
+        self.cond_attn = nn.ModuleList(DecoupledCrossAttention(block.attn2, injection)
+                                       for block in self.vace_blocks).float()
         for block in self.vace_blocks:
             block.forward = types.MethodType(adapter_block_forward, block)
         self.cond_tokens = ConditionTokens(embed_dim=embed_dim, dim=dim, num_tokens=num_cond_tokens)
@@ -305,6 +341,48 @@ def _selective_contexts():
     from torch.utils.checkpoint import create_selective_checkpoint_contexts
 
     return create_selective_checkpoint_contexts(_selective_policy)
+
+
+# The trainable parameters' groups (optim.groups.<name>; the names are core.config.PARAM_GROUP_NAMES): each
+# trainable parameter is in exactly one.
+PARAM_GROUPS = {
+    "gate": "the injection gates (cond_attn.N.gate; none with model.injection=zero_proj)",
+    "cond_attn": "the decoupled cross-attentions (cond_attn.N.attn.*), their zero-initialised to_out included",
+    "cond_tokens": "the projection of z_task and z_emb to condition tokens (cond_tokens.*)",
+    "encoders": "the task and embodiment encoders (task_encoder.*, embodiment_encoder.*)",
+    "vace": "the adapter blocks copied from VACE (vace_blocks.*, vace_patch_embedding.*)",
+}
+
+
+def param_group(name: str) -> str:
+    """The PARAM_GROUPS entry of a trainable parameter's name (FSDP/compile wrappers' prefixes ignored)."""
+    name = name.replace("_orig_mod.", "").replace("_checkpoint_wrapped_module.", "")
+    if name.startswith("cond_attn."):
+        return "gate" if name.endswith(".gate") else "cond_attn"
+    for prefix, group in (("cond_tokens.", "cond_tokens"), ("task_encoder.", "encoders"),
+                          ("embodiment_encoder.", "encoders"), ("vace_blocks.", "vace"),
+                          ("vace_patch_embedding.", "vace")):
+        if name.startswith(prefix):
+            return group
+    raise ValueError(f"{name}: not a trainable parameter of the conditioned model")
+
+
+@contextlib.contextmanager
+def recording_injection(model: "ConditionedVACE"):
+    """Within the block, every call of the model records each adapter block's injection RMS and the RMS of the
+    residual stream it is added to; `injection_ratios(model)` reads the last call's ratios."""
+    for a in model.cond_attn:
+        a.record = True
+    try:
+        yield
+    finally:
+        for a in model.cond_attn:
+            a.record = False
+
+
+def injection_ratios(model: "ConditionedVACE") -> torch.Tensor:
+    """cond_ratio per adapter block of the last recorded call: RMS(injection) / RMS(residual stream) [blocks]."""
+    return torch.stack([a.last_norm / a.last_stream_norm.clamp_min(1e-12) for a in model.cond_attn])
 
 
 def count_parameters(module: nn.Module) -> int:

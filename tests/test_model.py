@@ -20,7 +20,8 @@ from safetensors.torch import load_file
 from model import presets
 from core.config import Config
 from model.frozen import build_frozen
-from model.conditioned import ConditionedVACE, count_parameters
+from model.conditioned import (INJECTIONS, PARAM_GROUPS, ConditionedVACE, count_parameters, injection_ratios,
+                               param_group, recording_injection)
 from core.config_io import ConfigError, load_config
 from model.build import build
 from train.trainer import Trainer
@@ -76,9 +77,10 @@ def tiny():
     return backbone, frozen
 
 
-def test_fresh_adapter_is_plain_vace_bit_for_bit(tiny):
+@pytest.mark.parametrize("injection", INJECTIONS)
+def test_fresh_adapter_is_plain_vace_bit_for_bit(tiny, injection):
     plain, frozen = tiny
-    model = _conditioned(copy.deepcopy(plain), frozen).eval()
+    model = _conditioned(copy.deepcopy(plain), frozen, injection=injection).eval()
     x = _model_inputs(plain)
     enc, text = _encoder_inputs(frozen, batch=2)
     x["text_features"] = text  # real UMT5 features: zero beyond each prompt, as in training
@@ -99,19 +101,43 @@ def test_vace_scale_matches_plain_model(tiny):
     assert torch.equal(ours, reference)
 
 
-def test_open_gate_changes_prediction_and_depends_on_condition(tiny):
+def _open(model: ConditionedVACE, value: float = 0.5) -> None:
+    for attn in model.cond_attn:
+        if attn.kind == "zero_proj":
+            torch.nn.init.normal_(attn.attn.to_out[0].weight, std=value / 4, generator=torch.Generator().manual_seed(5))
+        else:
+            attn.gate.fill_(value)
+
+
+@pytest.mark.parametrize("injection", INJECTIONS)
+def test_open_injection_changes_prediction_and_depends_on_condition(tiny, injection):
     plain, frozen = tiny
-    model = _conditioned(copy.deepcopy(plain), frozen).eval()
+    model = _conditioned(copy.deepcopy(plain), frozen, injection=injection).eval()
     x = _model_inputs(plain, batch=1)
     tokens = torch.randn(1, 8, 32, generator=torch.Generator().manual_seed(3))
     with torch.no_grad():
-        closed = model.denoise(**x, cond_tokens=tokens)
-        for attn in model.cond_attn:
-            attn.gate.fill_(0.5)
-        opened = model.denoise(**x, cond_tokens=tokens)
+        with recording_injection(model):
+            closed = model.denoise(**x, cond_tokens=tokens)
+        assert torch.count_nonzero(injection_ratios(model)) == 0
+        _open(model)
+        with recording_injection(model):
+            opened = model.denoise(**x, cond_tokens=tokens)
+        ratios = injection_ratios(model)
         other = model.denoise(**x, cond_tokens=tokens.flip(1) * 2)
     assert not torch.allclose(closed, opened)
     assert not torch.allclose(opened, other)
+    assert ratios.shape == (len(model.cond_attn),) and bool((ratios > 0).all())
+    assert all(not a.record for a in model.cond_attn)
+
+
+@pytest.mark.parametrize("injection", INJECTIONS)
+def test_every_trainable_parameter_is_in_one_group(tiny, injection):
+    plain, frozen = tiny
+    model = _conditioned(copy.deepcopy(plain), frozen, injection=injection)
+    groups = {param_group(n) for n, _ in model.trainable_named_parameters()}
+    assert groups == set(PARAM_GROUPS) - ({"gate"} if injection == "zero_proj" else set())
+    with pytest.raises(ValueError, match="backbone.blocks.0.attn1.to_q.weight: not a trainable parameter"):
+        param_group("backbone.blocks.0.attn1.to_q.weight")
 
 
 def test_adapter_layout_and_names(tiny):

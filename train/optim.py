@@ -1,7 +1,9 @@
 """The main optimizer and the learning-rate schedules (the CLUB estimator's own AdamW is train/objective.py's).
 
-AdamW over the trainable parameters only (the frozen backbone has none), float32 state; the schedule is a
-linear warm-up then constant or cosine, per optimizer step.
+AdamW over the trainable parameters only (the frozen backbone has none), float32 state, one AdamW parameter
+group per group of model.conditioned.PARAM_GROUPS that the model has (in that order), each at optim.lr times
+its `optim.groups.<name>.lr_scale` and with its weight decay; the schedule (a linear warm-up then constant or
+cosine, per optimizer step) scales every group alike.
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ import math
 import torch
 
 from core.config import OptimConfig
+from core.config_io import ConfigError
+from model.conditioned import PARAM_GROUPS, param_group
 
 
 def lr_lambda(*, warmup_steps: int, total_steps: int, schedule: str):
@@ -31,7 +35,31 @@ def lr_schedule(opt: torch.optim.Optimizer, *, warmup_steps: int, total_steps: i
         opt, lr_lambda(warmup_steps=warmup_steps, total_steps=total_steps, schedule=schedule))
 
 
-def main_optimizer(params: list[torch.nn.Parameter], o: OptimConfig, *,
+def param_groups(named: list[tuple[str, torch.nn.Parameter]], o: OptimConfig) -> list[dict]:
+    """AdamW parameter groups of the named trainable parameters: {"name", "params", "lr", "weight_decay"}.
+    A group named in optim.groups that holds no parameter of this model is a ConfigError."""
+    members: dict[str, list] = {name: [] for name in PARAM_GROUPS}
+    for n, p in named:
+        members[param_group(n)].append(p)
+    empty = sorted(name for name in o.groups if not members[name])
+    if empty:
+        raise ConfigError(f"optim.groups: {', '.join(empty)} holds no parameter of this model "
+                          f"({'; '.join(f'{n}: {PARAM_GROUPS[n]}' for n in empty)})")
+    groups = []
+    for name, params in members.items():
+        if params:
+            g = o.groups.get(name)
+            decay = o.weight_decay if g is None or g.weight_decay is None else g.weight_decay
+            groups.append(dict(name=name, params=params, lr=o.lr * (g.lr_scale if g else 1.0), weight_decay=decay))
+    return groups
+
+
+def main_optimizer(named: list[tuple[str, torch.nn.Parameter]], o: OptimConfig, *,
                    total_steps: int) -> tuple[torch.optim.AdamW, torch.optim.lr_scheduler.LambdaLR]:
-    opt = torch.optim.AdamW(params, lr=o.lr, betas=o.betas, weight_decay=o.weight_decay)
+    opt = torch.optim.AdamW(param_groups(named, o), lr=o.lr, betas=o.betas, weight_decay=o.weight_decay)
     return opt, lr_schedule(opt, warmup_steps=o.warmup_steps, total_steps=total_steps, schedule=o.schedule)
+
+
+def group_lrs(opt: torch.optim.Optimizer, sched: torch.optim.lr_scheduler.LRScheduler) -> dict[str, float]:
+    """The current learning rate of each named parameter group: {"lr/<group>": lr}."""
+    return {f"lr/{g.get('name', i)}": lr for i, (g, lr) in enumerate(zip(opt.param_groups, sched.get_last_lr()))}

@@ -99,8 +99,7 @@ def training_step(cfg: Config, model: ConditionedVACE, frozen: FrozenModels, dev
     bf16_compute = device.type == "cuda" and cfg.model.backbone_dtype == "bfloat16"
     parallelize.parallelize(model, cfg.model, device=device, fsdp=parallelism == "fsdp", bf16_compute=bf16_compute)
     objective = Objective(cfg, build.club_estimator(cfg.model, cfg.club), device=device)
-    params = [p for _, p in model.trainable_named_parameters()]
-    opt, sched = main_optimizer(params, cfg.optim, total_steps=cfg.train.max_steps)
+    opt, sched = main_optimizer(model.trainable_named_parameters(), cfg.optim, total_steps=cfg.train.max_steps)
     engine = None
     if parallelism == "deepspeed":
         engine = parallelize.init_deepspeed(model, opt, cfg, accelerator)

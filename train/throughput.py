@@ -11,6 +11,7 @@ import torch
 from core import distributed as dist_utils
 from model import flops as flop_model
 from train.objective import Objective
+from train.optim import group_lrs
 from train.step import TrainStep
 
 
@@ -21,9 +22,12 @@ def peak_memory_gib(device: torch.device) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
 
 
-def gate_abs_mean(model) -> float:
-    """Mean |gate| of the decoupled cross-attentions (a collective under FSDP2: call on every rank)."""
-    gates = [a.gate.detach() for a in model.cond_attn]
+def gate_abs_mean(model) -> float | None:
+    """Mean |gate| of the decoupled cross-attentions, None for an injection without gates (a collective under
+    FSDP2: call on every rank)."""
+    gates = [a.gate.detach() for a in model.cond_attn if hasattr(a, "gate")]
+    if not gates:
+        return None
     gates = [g.full_tensor() if hasattr(g, "full_tensor") else g for g in gates]
     return float(torch.cat([g.abs().reshape(-1) for g in gates]).mean())
 
@@ -48,10 +52,15 @@ def step_metrics(step_metrics: dict, stepper: TrainStep, *, elapsed_s: float, st
     flops_per_s = (stats.flops_per_sample or 0.0) * samples / step_time
     if peak_tflops:
         metrics["mfu"] = flop_model.mfu(flops_per_s, peak_tflops)
+    lrs = stepper.sched.get_last_lr()
     metrics.update(
         tflops_per_device=flops_per_s / 1e12, samples_per_s=samples * world / step_time,
         latent_tokens_per_s=(stats.tokens_per_sample or 0) * samples * world / step_time,
-        gate_abs_mean=gate_abs_mean(stepper.model), lr=stepper.sched.get_last_lr()[0],
+        lr=cfg.optim.lr * lrs[0] / stepper.sched.base_lrs[0],  # optim.lr times the schedule's factor
         club_lr=stepper.objective.sched.get_last_lr()[0], step_time_s=step_time,
+        **group_lrs(stepper.opt, stepper.sched),
     )
+    gates = gate_abs_mean(stepper.model)
+    if gates is not None:
+        metrics["gate_abs_mean"] = gates
     return metrics
