@@ -214,11 +214,14 @@ class EvalConfig:
     max_clips: int = doc(16, "held-out clips per validation (split across ranks)")
     steps: int = doc(10, "denoising steps when validating (the paper samples with 50)")
     videos: int = doc(2, "held-out clips whose videos (source | masked context | generated | target) are logged")
+    swap_clips: int = doc(4, "held-out clips rendered again with another embodiment's z_emb: the embodiment-swap "
+                             "effect inside and outside the agent mask (0 = off)")
     plots: bool = doc(True, "also log the latent-space pictures of the held-out set (t-SNE, correlation heatmap)")
 
     def __post_init__(self):
-        if self.every_steps < 0 or self.max_clips < 1 or self.steps < 1 or self.videos < 0:
-            raise ValueError("eval.every_steps and eval.videos must be >= 0, eval.max_clips and eval.steps >= 1")
+        if self.every_steps < 0 or self.max_clips < 1 or self.steps < 1 or self.videos < 0 or self.swap_clips < 0:
+            raise ValueError("eval.every_steps, eval.videos and eval.swap_clips must be >= 0, eval.max_clips and "
+                             "eval.steps >= 1")
 
 
 @dataclass(kw_only=True)

@@ -7,7 +7,8 @@ wrist tilt), so that the motion signal carries embodiment information the disent
 to remove. Every array stored is the true value used to render.
 
 The prompt either names the task ("named", the default: "pick up the red box") or is one of a few
-task-free phrasings drawn at random ("generic": "manipulate the object on the table", ...). With
+task-free phrasings drawn at random ("generic": "manipulate the object on the table", ...; "agent": the same
+phrasings said of the clip's agent, "a human hand handles the item on the table"). With
 named prompts the task is readable from the prompt features alone, so any task encoder separates
 the tasks and the task contrast has nothing to add; with generic prompts the task must be read from
 the motion and object trajectories, which is what the ablations measure (bench/ablations.py).
@@ -77,7 +78,17 @@ GENERIC_PROMPTS = (
     "interact with the object in front of you",
     "handle the item on the table",
 )
-PROMPT_MODES = ("named", "generic")
+# Prompts that name the agent (PROMPT_MODES "agent"): the generic phrasings, said of the clip's agent
+# ("a human hand handles the item on the table"), to measure whether the prompt overrides a swapped z_emb.
+AGENT_PROMPTS = (
+    "{agent} manipulates the object on the table",
+    "{agent} does the task shown in the demonstration",
+    "{agent} interacts with the object in front of it",
+    "{agent} handles the item on the table",
+)
+AGENT_NAMES = {"human_hand": "a human hand", "gripper_grey": "a grey robot gripper",
+               "gripper_black": "a black robot gripper"}
+PROMPT_MODES = ("named", "generic", "agent")
 EMBODIMENTS = (
     Embodiment("human_hand", 0.08, 0.40, 0.18, 0.75, "min_jerk", 18.0, 0.003),
     Embodiment("gripper_grey", 0.16, 0.32, 0.05, 1.0, "linear", 0.0, 0.0005),
@@ -372,7 +383,12 @@ def render_clip(*, index: int, seed: int, frames: int, height: int, width: int, 
     episode = f"synthetic-s{seed}-{index:06d}"
     image = embodiment_image(embodiment=emb, size=image_size, rng=rng)
     # Drawn last, so that every other value of the clip is the same in both modes.
-    prompt = task.prompt if prompts == "named" else GENERIC_PROMPTS[int(rng.integers(len(GENERIC_PROMPTS)))]
+    if prompts == "named":
+        prompt = task.prompt
+    else:
+        phrasing = int(rng.integers(len(GENERIC_PROMPTS)))
+        prompt = GENERIC_PROMPTS[phrasing] if prompts == "generic" else AGENT_PROMPTS[phrasing].format(
+            agent=AGENT_NAMES[emb.name])
     meta = {
         "prompt": prompt,
         "task": task.name,
@@ -421,7 +437,7 @@ def write_dataset(
     manifest = {
         "source": "synthetic",
         "tasks": [{"name": t.name, "prompt": t.prompt, "colour": list(t.colour), "shape": t.shape} for t in TASKS],
-        "prompts": list(GENERIC_PROMPTS) if prompts == "generic" else "named",
+        "prompts": {"named": "named", "generic": list(GENERIC_PROMPTS), "agent": list(AGENT_PROMPTS)}[prompts],
         "embodiments": [e.name for e in EMBODIMENTS],
         "counts": {"clips": num_clips, "shards": len(shards.names), **counts},
         "shards": shards.names,
@@ -445,7 +461,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--clips-per-shard", type=int, default=16)
     parser.add_argument("--prompts", choices=PROMPT_MODES, default="named",
-                        help="named: the prompt names the task; generic: a task-free phrasing (the task only in the trajectories)")
+                        help="named: the prompt names the task; generic: a task-free phrasing (the task only in the trajectories); "
+                             "agent: that phrasing said of the clip's agent ('a human hand handles ...')")
     args = parser.parse_args(argv)
     manifest = write_dataset(out=args.out, num_clips=args.num_clips, seed=args.seed, frames=args.frames,
                              height=args.height, width=args.width, fps=args.fps, image_size=args.image_size,

@@ -13,7 +13,11 @@ evaluation ran.
   SSIM (evaluation/metrics.py), LPIPS (needs --lpips-weights; evaluation/lpips.py says which files), FVD
   (needs --i3d, the TorchScript I3D of the standard FVD, called as detector(videos, rescale=False,
   resize=True, return_features=True)).
-- Cross-embodiment: each clip's task rendered with the z_emb of a clip of another embodiment.
+- Conditioning strength: cond_ratio, the decoupled cross-attention's output RMS over the residual stream's,
+  per adapter block, averaged over the reconstructions' denoising steps.
+- Cross-embodiment: the embodiment-swap effect: clips rendered with the z_emb of a clip of another embodiment,
+  same seed; the mean absolute pixel change (0-255) against their own rendering inside the agent mask and
+  outside it (--agent-words neutral: the backbone reads the prompt without its agent words).
 - Disentanglement: held-out linear-probe accuracy of task and embodiment from each space (k-fold
   cross-validated over the held-out clips, so each is tested once), the mean absolute
   cross-correlation of the two spaces, and the CLUB bound.
@@ -29,12 +33,14 @@ from pathlib import Path
 import torch
 
 from checkpoints.export import load_exported
+from data.prompts import neutral_prompt
 from evaluation import media
 from evaluation import metrics as M
 from evaluation.heldout import Embeddings, embed, held_out_batches, labels
 from evaluation.lpips import load_lpips, lpips_video
 from evaluation.probes import probe_accuracies
 from evaluation.sampling import sample_latents
+from model.conditioned import injection_ratios, recording_injection
 
 
 def _fvd(i3d_path: str, real: torch.Tensor, fake: torch.Tensor) -> float:
@@ -63,8 +69,9 @@ def _records(args, model, frozen) -> list[dict]:
     return records
 
 
-def _reconstruction(args, records, render, lpips_model, unavailable: dict, out: Path) -> dict:
-    """Each clip re-rendered from its own z_task and z_emb: PSNR, SSIM, LPIPS and FVD against the clip."""
+def _reconstruction(args, records, render, lpips_model, unavailable: dict, out: Path) -> tuple[dict, list]:
+    """Each clip re-rendered from its own z_task and z_emb: PSNR, SSIM, LPIPS and FVD against the clip; and the
+    renderings (uint8 [F, H, W, 3] each)."""
     generated, targets = [], []
     for i, r in enumerate(records):
         fake = render(r, r["z_emb"])
@@ -87,24 +94,43 @@ def _reconstruction(args, records, render, lpips_model, unavailable: dict, out: 
         result["fvd"] = _fvd(args.i3d, real, fake)
     else:
         unavailable["fvd"] = "no --i3d given (the TorchScript I3D of the standard FVD, a local path)"
-    return result
+    return result, generated
 
 
-def _transfers(args, records, render, unavailable: dict, out: Path) -> dict:
-    """Each clip's task rendered with the z_emb of the first clip of another embodiment (videos only)."""
-    transfers = 0
-    for i, r in enumerate(records):
-        other = next((o for o in records if o["embodiment"] != r["embodiment"]), None)
-        if other is None or transfers >= args.videos:
+def _transfers(args, records, render, generated: list, neutral_text, unavailable: dict, out: Path) -> dict:
+    """The embodiment-swap effect: the first --swap-clips clips rendered again with the z_emb of a clip of another
+    embodiment (same seed, same context); the mean absolute pixel change against the clip's own rendering inside
+    its agent mask and outside it. The first --videos of them are written as videos (source | own | swapped).
+
+    With --agent-words neutral the backbone reads the prompt without its agent words (data.prompts) in both
+    renderings, so the prompt cannot draw the source's agent whatever z_emb says."""
+    inside, outside, transfers = [], [], 0
+    for i, r in enumerate(records[:args.swap_clips]):
+        others = [o for o in records if o["embodiment"] != r["embodiment"]]
+        if not others:
             continue
-        fake = render(r, other["z_emb"])
-        media.write_video(out / "videos" / f"transfer-{i:03d}-to-{other['embodiment']}.mp4",
-                          [r["batch"]["video"][0].numpy(), fake.numpy()], args.fps)
-        transfers += 1
-    if transfers == 0:
-        unavailable["cross_embodiment"] = ("--videos 0" if args.videos <= 0 else
+        other = others[i % len(others)]
+        own = generated[i]
+        if neutral_text is not None:
+            text = neutral_text(r)
+            own = render(r, r["z_emb"], text)
+            fake = render(r, other["z_emb"], text)
+        else:
+            fake = render(r, other["z_emb"])
+        a, b = M.masked_change(fake, own, r["batch"]["mask"][0])
+        if a is not None and b is not None:
+            inside.append(a)
+            outside.append(b)
+        if transfers < args.videos:
+            media.write_video(out / "videos" / f"transfer-{i:03d}-to-{other['embodiment']}.mp4",
+                              [r["batch"]["video"][0].numpy(), own.numpy(), fake.numpy()], args.fps)
+            transfers += 1
+    if not inside:
+        unavailable["cross_embodiment"] = ("--swap-clips 0" if args.swap_clips <= 0 else
                                            "the held-out clips have a single embodiment")
-    return dict(videos=transfers)
+        return dict(videos=transfers)
+    return dict(videos=transfers, clips=len(inside), agent_words=args.agent_words,
+                swap_change_inside_mask=sum(inside) / len(inside), swap_change_outside_mask=sum(outside) / len(outside))
 
 
 def _disentanglement(args, records, club, unavailable: dict, out: Path) -> dict:
@@ -137,16 +163,25 @@ def evaluate(args) -> dict:
     records = _records(args, model, frozen)
     negative = frozen.encode_text([""])[0] if args.guidance > 1 else None
 
-    def render(r, z_emb):
-        lat = sample_latents(model, vace_context=r["x"]["vace_context"], text_features=r["x"]["text_features"],
+    def render(r, z_emb, text_features=None):
+        text = r["x"]["text_features"] if text_features is None else text_features
+        lat = sample_latents(model, vace_context=r["x"]["vace_context"], text_features=text,
                              z_task=r["z_task"], z_emb=z_emb, steps=args.steps, guidance=args.guidance,
                              negative_text_features=negative, seed=args.seed)
         return frozen.decode_video(lat)[0]
 
+    def neutral_text(r):  # the backbone's text features of the prompt without its agent words
+        return frozen.encode_text([neutral_prompt(p) for p in r["batch"]["prompt"]])[0]
+
     unavailable = {}
     result = dict(clips=len(records), steps=args.steps, guidance=args.guidance, seed=args.seed)
-    result["reconstruction"] = _reconstruction(args, records, render, lpips_model, unavailable, out)
-    result["cross_embodiment"] = _transfers(args, records, render, unavailable, out)
+    with recording_injection(model):  # cond_ratio over every denoising step of the reconstructions
+        result["reconstruction"], generated = _reconstruction(args, records, render, lpips_model, unavailable, out)
+        ratios = injection_ratios(model)
+    result["conditioning"] = dict(injection=model.injection, cond_ratio=float(ratios.mean()),
+                                  cond_ratio_per_block=[round(float(v), 6) for v in ratios])
+    result["cross_embodiment"] = _transfers(args, records, render, generated,
+                                            neutral_text if args.agent_words == "neutral" else None, unavailable, out)
     result["disentanglement"] = _disentanglement(args, records, club, unavailable, out)
     result["unavailable"] = unavailable
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
@@ -166,6 +201,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--guidance", type=float, default=1.0)
     parser.add_argument("--max-clips", type=int, default=64)
     parser.add_argument("--videos", type=int, default=4, help="clips whose videos are written")
+    parser.add_argument("--swap-clips", type=int, default=16,
+                        help="clips rendered again with another embodiment's z_emb (the embodiment-swap effect)")
+    parser.add_argument("--agent-words", choices=("keep", "neutral"), default="keep",
+                        help="transfers: the backbone reads the source prompt as it is (keep) or with its agent words "
+                             "replaced by 'the agent' (neutral; README, Conditioning strength)")
     parser.add_argument("--num-frames", type=int, default=17)
     parser.add_argument("--height", type=int, default=64)
     parser.add_argument("--width", type=int, default=64)

@@ -9,6 +9,8 @@
 - `linear_probe`: a multinomial logistic regression (L-BFGS, L2) fit on a training split of embeddings
   and scored on the held-out rest (or k-fold cross-validated): how much of a label an embedding carries.
 - `cross_correlation`: the mean absolute Pearson correlation between the dimensions of two spaces.
+- `masked_change`: the mean absolute pixel change between two renderings inside a mask and outside it (the
+  embodiment-swap effect: large inside the agent mask, near zero outside, where VACE keeps the scene).
 """
 
 from __future__ import annotations
@@ -22,6 +24,15 @@ def _frames(video: torch.Tensor) -> torch.Tensor:
     if video.ndim == 4:
         video = video[None]
     return video.reshape(-1, *video.shape[2:]).permute(0, 3, 1, 2).double()
+
+
+def masked_change(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> tuple[float | None, float | None]:
+    """(inside, outside): mean |a - b| over the pixels where `mask` is true / false, in 8-bit levels (0-255);
+    a, b uint8 [F, H, W, 3], mask bool [F, H, W]. None for a region without pixels."""
+    diff = (a.double() - b.double()).abs().mean(-1)
+    mask = mask.bool()
+    inside, outside = diff[mask], diff[~mask]
+    return (float(inside.mean()) if inside.numel() else None, float(outside.mean()) if outside.numel() else None)
 
 
 def psnr(pred: torch.Tensor, target: torch.Tensor, data_range: float = 1.0) -> float:

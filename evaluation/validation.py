@@ -6,6 +6,12 @@ calls and the sharded model's collectives never wait on a rank that has finished
 divide does not hang. Reconstruction PSNR/SSIM are summed over each rank's real clips and all-reduced;
 the embeddings are gathered for the probes, the cross-correlation and the CLUB bound.
 
+Conditioning strength: cond_ratio (the decoupled cross-attention's output RMS over the residual stream's,
+averaged over the adapter blocks and every denoising step), and the embodiment-swap effect: each rank's first
+ceil(swap_clips / world) entries are rendered again with the z_emb of another of its clips of another
+embodiment (same seed), and the mean absolute pixel change (0-255) inside and outside the agent mask is
+all-reduced over the real clips that had one. Every rank runs the same number of swaps.
+
 With a media directory, rank 0 also writes comparison videos of its first clips (source | masked
 context | generated | target) and the latent-space pictures of the whole set (evaluation/media.py).
 """
@@ -24,6 +30,7 @@ from evaluation import metrics as M
 from evaluation.heldout import Embeddings, embed, held_out_batches, labels
 from evaluation.probes import probe_accuracies
 from evaluation.sampling import sample_latents
+from model.conditioned import injection_ratios, recording_injection
 from core import distributed as dist_utils
 
 
@@ -36,7 +43,7 @@ class ValidationResult:
 
 class Validator:
     def __init__(self, shards: str, *, max_clips: int, steps: int, num_frames: int, height: int, width: int,
-                 fps: float, seed: int):
+                 fps: float, seed: int, swap_clips: int = 0):
         clips = list(held_out_batches(shards, num_frames=num_frames, height=height, width=width, fps=fps,
                                       max_clips=max_clips, seed=seed))
         if not clips:
@@ -46,6 +53,7 @@ class Validator:
         mine = clips[rank::world]
         per_rank = math.ceil(len(clips) / world)
         self.local = [(clip, True) for clip in mine] + [(mine[0] if mine else clips[0], False)] * (per_rank - len(mine))
+        self.swaps = min(per_rank, math.ceil(swap_clips / world))
 
     @torch.no_grad()
     def run(self, model, frozen, club, device: torch.device, *, media_dir: Path | None = None, videos: int = 0,
@@ -58,15 +66,19 @@ class Validator:
         was_training = model.training
         model.eval()
         sums = torch.zeros(3, dtype=torch.float64, device=device)  # psnr, ssim, count
-        rows = []
-        for clip, real in self.local:
+        swap_sums = torch.zeros(3, dtype=torch.float64, device=device)  # inside, outside, count
+        rows, renders, ratios = [], [], []
+        for index, (clip, real) in enumerate(self.local):
             x = frozen.inputs(clip, device)  # the trainer's own feature path
             z_task, z_emb = embed(model, x)
-            latents = sample_latents(model, vace_context=x["vace_context"], text_features=x["text_features"],
-                                     z_task=z_task, z_emb=z_emb, steps=self.steps, seed=self.seed)
+            with recording_injection(model):
+                latents = sample_latents(model, vace_context=x["vace_context"], text_features=x["text_features"],
+                                         z_task=z_task, z_emb=z_emb, steps=self.steps, seed=self.seed)
+                ratios.append(injection_ratios(model).mean())
+            generated = frozen.decode_video(latents).cpu()
+            renders.append((clip, real, x, z_task, z_emb, generated))
             if not real:
                 continue
-            generated = frozen.decode_video(latents).cpu()
             fake, target = generated.float() / 255, clip["video"].float() / 255
             sums += torch.tensor([M.psnr(fake, target), M.ssim(fake, target), 1.0], dtype=torch.float64, device=device)
             if write_media and len(result.videos) < videos:
@@ -74,14 +86,32 @@ class Validator:
                 result.videos[name] = media_files.write_video(
                     media_dir / f"{name}.mp4", media_files.comparison_panels(clip, generated[0]), fps)
             rows.append((z_task.float().cpu(), z_emb.float().cpu(), *labels(clip)))
+        for clip, real, x, z_task, z_emb, own in renders[:self.swaps]:
+            # another embodiment's z_emb from this rank's clips (none: its own, uncounted; no extra encoder call,
+            # which under FSDP2 would be a collective the other ranks do not join)
+            other = next((r for r in rows if r[3] != labels(clip)[1]), None)
+            z_other = other[1].to(device) if other is not None else z_emb
+            latents = sample_latents(model, vace_context=x["vace_context"], text_features=x["text_features"],
+                                     z_task=z_task, z_emb=z_other, steps=self.steps, seed=self.seed)
+            inside, outside = M.masked_change(frozen.decode_video(latents).cpu()[0], own[0], clip["mask"][0])
+            if real and other is not None and inside is not None and outside is not None:
+                swap_sums += torch.tensor([inside, outside, 1.0], dtype=torch.float64, device=device)
         if was_training:
             model.train()
+        ratio = torch.stack(ratios).mean().to(torch.float64).reshape(1) if ratios else torch.zeros(1, dtype=torch.float64)
         if dist_utils.is_distributed():
             dist.all_reduce(sums)
+            dist.all_reduce(swap_sums)
+            dist.all_reduce(ratio)
+            ratio /= dist_utils.world_size()
             gathered: list = [None] * dist_utils.world_size()
             dist.all_gather_object(gathered, rows)
             rows = [r for part in gathered for r in part]
-        out = dict(val_psnr=float(sums[0] / sums[2]), val_ssim=float(sums[1] / sums[2]), val_clips=float(sums[2]))
+        out = dict(val_psnr=float(sums[0] / sums[2]), val_ssim=float(sums[1] / sums[2]), val_clips=float(sums[2]),
+                   val_cond_ratio=float(ratio[0]))
+        if swap_sums[2] > 0:
+            out.update(val_swap_inside_mask=float(swap_sums[0] / swap_sums[2]),
+                       val_swap_outside_mask=float(swap_sums[1] / swap_sums[2]))
         e = Embeddings.of(rows)
         out["val_cross_correlation"] = M.cross_correlation(e.z_task, e.z_emb)[0]
         out["val_club_bound"] = float(club.bound(e.z_task.to(device), e.z_emb.to(device)))

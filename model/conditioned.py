@@ -71,16 +71,18 @@ class DecoupledCrossAttention(nn.Module):
             nn.init.zeros_(self.attn.to_out[0].bias)
         else:
             self.gate = nn.Parameter(torch.zeros(1 if kind == "gate" else dim))
-        self.record = False  # when set, `last_norm` keeps the output's RMS of the last call (validation)
-        self.last_norm: torch.Tensor | None = None
-        self.last_stream_norm: torch.Tensor | None = None
+        # While `record` is set (recording_injection), each call appends RMS(output) / RMS(residual stream) to
+        # `ratios`; the adapter block sets `stream_norm` before the call.
+        self.record = False
+        self.ratios: list[torch.Tensor] = []
+        self.stream_norm: torch.Tensor | None = None
 
     def forward(self, hidden_states: torch.Tensor, cond_tokens: torch.Tensor) -> torch.Tensor:
         out = self.attn(hidden_states, cond_tokens, None, None)
         if self.kind != "zero_proj":
             out = self.gate * out
         if self.record:
-            self.last_norm = out.detach().float().pow(2).mean().sqrt()
+            self.ratios.append(_rms(out) / self.stream_norm.clamp_min(1e-12))
         return out
 
 
@@ -138,7 +140,7 @@ def adapter_block_forward(
     control_hidden_states = control_hidden_states + attn_output
     # The only addition to the VACE block: exactly zero while the injection is closed.
     if cond_attn.record:  # the residual stream the injection is added to, for cond_ratio
-        cond_attn.last_stream_norm = control_hidden_states.detach().float().pow(2).mean().sqrt()
+        cond_attn.stream_norm = _rms(control_hidden_states)
     control_hidden_states = control_hidden_states + cond_attn(norm_hidden_states, cond_tokens).type_as(
         control_hidden_states
     )
@@ -367,12 +369,17 @@ def param_group(name: str) -> str:
     raise ValueError(f"{name}: not a trainable parameter of the conditioned model")
 
 
+def _rms(x: torch.Tensor) -> torch.Tensor:
+    return x.detach().float().pow(2).mean().sqrt()
+
+
 @contextlib.contextmanager
 def recording_injection(model: "ConditionedVACE"):
-    """Within the block, every call of the model records each adapter block's injection RMS and the RMS of the
-    residual stream it is added to; `injection_ratios(model)` reads the last call's ratios."""
+    """Within the block, every call of the model records, per adapter block, cond_ratio: the RMS of the decoupled
+    cross-attention's output over the RMS of the residual stream it is added to (device tensors, no host sync);
+    `injection_ratios(model)` averages the calls recorded since the block began."""
     for a in model.cond_attn:
-        a.record = True
+        a.record, a.ratios = True, []
     try:
         yield
     finally:
@@ -381,8 +388,8 @@ def recording_injection(model: "ConditionedVACE"):
 
 
 def injection_ratios(model: "ConditionedVACE") -> torch.Tensor:
-    """cond_ratio per adapter block of the last recorded call: RMS(injection) / RMS(residual stream) [blocks]."""
-    return torch.stack([a.last_norm / a.last_stream_norm.clamp_min(1e-12) for a in model.cond_attn])
+    """cond_ratio per adapter block [blocks], averaged over the calls of the last `recording_injection`."""
+    return torch.stack([torch.stack(a.ratios).mean() for a in model.cond_attn])
 
 
 def count_parameters(module: nn.Module) -> int:

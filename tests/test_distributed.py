@@ -433,6 +433,7 @@ def test_periodic_validation_in_one_process(tiny_shards, tmp_path):
     val = [r for r in records if "val_psnr" in r]
     assert [r["step"] for r in val] == [1, 3]
     assert all(r["val_clips"] == 6 and "val_probe_embodiment_from_z_task" in r for r in val)
+    assert all(r["val_cond_ratio"] > 0 and r["val_swap_inside_mask"] >= 0 and "val_swap_outside_mask" in r for r in val)
 
 
 def test_validation_over_a_set_that_does_not_divide_across_ranks(tiny_shards, tmp_path):
@@ -441,6 +442,7 @@ def test_validation_over_a_set_that_does_not_divide_across_ranks(tiny_shards, tm
                      "eval.steps=2", "train.max_steps=2"))
     val = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if "val_psnr" in line]
     assert len(val) == 1 and val[0]["val_clips"] == 5  # 3 + 2 real clips; rank 1 padded, no hang
+    assert val[0]["val_cond_ratio"] > 0 and "val_swap_inside_mask" in val[0]  # swaps on both ranks, no hang
 
 
 def test_a_signal_that_came_before_the_loop_stops_after_the_first_step(tiny_shards, tmp_path):

@@ -89,7 +89,7 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     root = __import__("pathlib").Path(__file__).resolve().parents[1]
     cfg = load_config(Config, ["--config", str(root / "configs" / "demo.yaml"), f"data.shards={tiny_shards}",
                                "data.num_frames=5", "data.height=32", "data.width=32", "train.max_steps=2",
-                               f"train.output_dir={tmp_path / 'run'}"])
+                               f"train.output_dir={tmp_path / 'run'}", "optim.groups.gate.lr_scale=100"])  # gates open
     export = train(cfg).export_dir
     out = tmp_path / "eval"
     code = evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(out), "--steps", "2",
@@ -104,6 +104,11 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert 0 <= m["disentanglement"]["mean_abs_cross_correlation"] <= 1
     assert (out / "videos" / "reconstruction-000.mp4").stat().st_size > 0
     assert any(p.name.startswith("transfer-") for p in (out / "videos").iterdir())
+    cond = m["conditioning"]
+    assert cond["injection"] == "gate" and len(cond["cond_ratio_per_block"]) == 2 and cond["cond_ratio"] > 0
+    swap = m["cross_embodiment"]
+    assert swap["clips"] == 8 and swap["agent_words"] == "keep"
+    assert swap["swap_change_inside_mask"] > 0 and swap["swap_change_outside_mask"] >= 0
     assert {p.name for p in (out / "plots").iterdir()} >= {"tsne-z_task-by-task.png", "correlation-task-embodiment.png"}
 
     # With LPIPS weights in the official on-disk format (random values here) LPIPS is computed.
@@ -116,6 +121,13 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert code == 0
     m = json.loads((tmp_path / "eval-lpips" / "metrics.json").read_text())
     assert m["reconstruction"]["lpips"] > 0 and "lpips" not in m["unavailable"]
+    # --agent-words neutral: both renderings of a swap read the prompt without its agent words.
+    code = evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "eval-neutral"),
+                          "--steps", "1", "--max-clips", "8", "--swap-clips", "2", "--videos", "0", "--num-frames", "5",
+                          "--height", "32", "--width", "32", "--agent-words", "neutral"])
+    assert code == 0
+    swap = json.loads((tmp_path / "eval-neutral" / "metrics.json").read_text())["cross_embodiment"]
+    assert swap["clips"] == 2 and swap["agent_words"] == "neutral" and swap["swap_change_inside_mask"] > 0
     assert evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "eval-bad"),
                           "--lpips-weights", str(tmp_path / "no-such-dir")]) == 2
 

@@ -215,3 +215,33 @@ def test_write_dataset_single_partial_shard(tmp_path):
     assert manifest["shards"] == ["shard-000000.tar"]
     assert json.loads((tmp_path / "manifest.json").read_text()) == manifest
     assert len(_samples(tmp_path)) == 2
+
+
+def test_agent_prompts_name_the_agent_and_neutralise_to_the_generic_phrasing():
+    """--prompts agent: the generic phrasing said of the clip's agent; neutral_prompt takes the agent out again."""
+    from data.prompts import agent_words, neutral_prompt
+
+    for index in range(NUM_CLIPS):
+        generic = synthetic.render_clip(index=index, seed=0, fps=15.0, prompts="generic", **SIZE)
+        agent = synthetic.render_clip(index=index, seed=0, fps=15.0, prompts="agent", **SIZE)
+        name = synthetic.AGENT_NAMES[agent.meta["embodiment"]]
+        assert agent.meta["prompt"].startswith(name + " "), agent.meta["prompt"]
+        assert agent_words(agent.meta["prompt"]) == [name]
+        assert agent_words(generic.meta["prompt"]) == []
+        assert neutral_prompt(agent.meta["prompt"]).startswith("the agent ")
+        np.testing.assert_array_equal(agent.video, generic.video)
+        phrasing = synthetic.GENERIC_PROMPTS.index(generic.meta["prompt"])
+        assert agent.meta["prompt"] == synthetic.AGENT_PROMPTS[phrasing].format(agent=name)
+
+
+@pytest.mark.parametrize("prompt, neutral", [
+    ("a human hand lifts the red box", "the agent lifts the red box"),
+    ("The grey robot gripper pushes the block", "the agent pushes the block"),
+    ("pick up the cup with the left hand", "pick up the cup with the agent"),
+    ("the Franka arm places the can", "the agent places the can"),
+    ("handle the item on the table", "handle the item on the table"),  # 'handle' is no hand
+])
+def test_neutral_prompt(prompt, neutral):
+    from data.prompts import neutral_prompt
+
+    assert neutral_prompt(prompt) == neutral

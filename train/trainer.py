@@ -110,7 +110,7 @@ class Trainer:
         if cfg.eval.shards and cfg.eval.every_steps:
             self.validator = Validator(cfg.eval.shards, max_clips=cfg.eval.max_clips, steps=cfg.eval.steps,
                                        num_frames=d.num_frames, height=d.height, width=d.width, fps=d.fps,
-                                       seed=cfg.train.seed)
+                                       seed=cfg.train.seed, swap_clips=cfg.eval.swap_clips)
         setup.seed_everything(cfg.train.seed)  # the same on every rank: identical initial weights
         # Precomputed shards carry the frozen encoders' outputs: then only the backbone is loaded.
         encoders = self.stream.kind != "precomputed" or self.validator is not None  # validation reads raw clips
