@@ -22,7 +22,7 @@ process. Exit 0 when the run would start; 2 with the first problem in one line.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -38,7 +38,7 @@ from model import flops as flop_model
 from model import build, memory, presets, sources
 from model.conditioned import ConditionedVACE
 from model.frozen import FrozenModels
-from train import setup
+from train import optim, setup
 
 MFU = 0.40  # the utilisation the time estimate assumes (DESIGN.md's target is 50% at the paper's shape)
 FALLBACK_DEVICE = "H100"  # whose peak the estimate uses when no GPU is visible
@@ -218,6 +218,7 @@ class Plan:
     peak_tflops: float
     peak_of: str
     notes: list[str]
+    groups: list[tuple[str, int, float, float]] = field(default_factory=list)  # name, parameters, lr, weight decay
 
     @property
     def step_seconds(self) -> float:
@@ -285,6 +286,8 @@ def make_plan(cfg: Config, h: Host, *, deepspeed_launch: bool = False) -> Plan:
     steps_per_epoch = setup.check_samples(cfg, h.world_size, samples)
     sample = read_one_sample(stream, cfg, facts)
     model = meta_model(cfg, facts)
+    groups = [(g["name"], sum(p.numel() for p in g["params"]), g["lr"], g["weight_decay"])
+              for g in optim.param_groups(model.trainable_named_parameters(), cfg.optim)]  # refuses empty groups
     loaded = sample.kind == "raw" or bool(cfg.eval.shards and cfg.eval.every_steps)
     encoders = encoder_parameters(facts)
     latent = latent_shape(cfg, facts, sample)
@@ -298,11 +301,12 @@ def make_plan(cfg: Config, h: Host, *, deepspeed_launch: bool = False) -> Plan:
                 trainable=sum(p.numel() for _, p in model.trainable_named_parameters()),
                 frozen_backbone=sum(p.numel() for p in model.backbone.parameters()), encoders=encoders,
                 encoders_loaded=loaded, latent=latent, tokens=tokens, text_tokens=text_tokens, flops=flops,
-                memory=estimate, steps_per_epoch=steps_per_epoch, peak_tflops=peak, peak_of=peak_of, notes=notes)
+                memory=estimate, steps_per_epoch=steps_per_epoch, peak_tflops=peak, peak_of=peak_of, notes=notes,
+                groups=groups)
 
 
 def _b(n: float) -> str:
-    return f"{n / 1e9:.3f} B" if n >= 1e8 else f"{n / 1e6:.2f} M"
+    return f"{n / 1e9:.3f} B" if n >= 1e8 else f"{n / 1e6:.2f} M" if n >= 1e4 else f"{n:g}"
 
 
 def _flop(n: float) -> str:
@@ -328,6 +332,8 @@ def format_plan(p: Plan, cfg: Config) -> list[str]:
     lines = [
         "dry run: the run would start (configs read, no weights; the model built on the meta device)",
         f"  models      {cfg.model.preset} from {p.model_from}",
+        f"  optimizer   AdamW, injection {cfg.model.injection}; groups "
+        + ", ".join(f"{n} {_b(k)} lr {lr:g} wd {wd:g}" for n, k, lr, wd in p.groups),
         f"  parameters  trainable {_b(p.trainable)}; frozen backbone {_b(p.frozen_backbone)}; frozen encoders {enc} "
         f"({'loaded' if p.encoders_loaded else 'not loaded: precomputed shards'})",
         f"  data        {p.samples} samples in {p.shards} shards ({s.kind}); read {s.key}: motion {s.motion_tokens} "
