@@ -6,14 +6,21 @@ An export is a directory:
                         a plain `WanVACETransformer3DModel`; the new parts sit under `cond_attn.*`,
                         `cond_tokens.*`, `task_encoder.*`, `embodiment_encoder.*`.
     club.safetensors    the CLUB estimator q(z_emb | z_task) (diagnostics: the MI bound).
-    config.json         format version, the backbone (preset, path, its diffusers config), the image
-                        encoder path, every dimension and setting needed to rebuild, training summary.
+    config.json         format version, the backbone (preset, hub id or path, its diffusers config and the
+                        sha256 of its weights), the image encoder, every dimension and setting needed to
+                        rebuild, the conditioning modules' version, the sampler defaults (those of diffusers'
+                        WanVACEPipeline), training summary.
 Written into a temporary sibling directory and renamed when complete, so a reader never sees half.
+
+Format versions: 2 added backbone.weights_hash, conditioning.version and sampler; a version-1 export
+still loads (its backbone unchecked, with a warning, and the sampler defaults of this package).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import sys
 from pathlib import Path
 
 import torch
@@ -23,11 +30,25 @@ from core.atomic import atomic_dir
 from core.config import ModelConfig
 from model import build
 from model.club import CLUBEstimator
-from model.conditioned import ConditionedVACE
+from model.conditioned import CONDITIONING_VERSION, ConditionedVACE
 from model.frozen import FrozenModels
 
 FORMAT = "xembody-export"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+FILES = ("config.json", "model.safetensors", "club.safetensors")
+
+# Wan's default negative prompt, in the English that diffusers' Wan pipeline examples pass (Wan's own
+# `sample_neg_prompt` is the Chinese original of the same list).
+WAN_NEGATIVE_PROMPT = (
+    "Bright tones, overexposed, static, blurred details, subtitles, style, works, paintings, images, static, "
+    "overall gray, worst quality, low quality, JPEG compression residue, ugly, incomplete, extra fingers, poorly "
+    "drawn hands, poorly drawn faces, deformed, disfigured, misshapen limbs, fused fingers, still picture, messy "
+    "background, three legs, many people in the background, walking backwards"
+)
+# The sampler an inference package uses by default: diffusers' WanVACEPipeline.__call__ (50 steps, guidance
+# 5.0, conditioning_scale 1.0) with the published Wan2.1 scheduler (UniPCMultistepScheduler, flow_prediction,
+# use_flow_sigmas, flow_shift 3.0 at 480p) and Wan's negative prompt. vace_scale is the model's own.
+SAMPLER_DEFAULTS = dict(scheduler="unipc", steps=50, guidance_scale=5.0, shift=3.0, negative_prompt=WAN_NEGATIVE_PROMPT)
 
 
 def model_settings(model: ConditionedVACE) -> dict:
@@ -56,12 +77,14 @@ def write_export(
     backbone: dict,
     training: dict,
     weights: dict[str, torch.Tensor] | None = None,
+    sampler: dict | None = None,
 ) -> Path:
     """Write an export; `backbone` holds preset, pretrained, image_encoder, seed, max_text_len (and the
     revisions and image processor of model.build.backbone_record).
 
     `weights` are the trainable weights when the model's own are sharded (from
-    checkpoints.state.full_trainable_weights); by default they are read from the model.
+    checkpoints.state.full_trainable_weights); by default they are read from the model. `sampler` overrides
+    entries of SAMPLER_DEFAULTS.
     """
     out_dir = Path(out_dir)
     if weights is None:
@@ -71,8 +94,11 @@ def write_export(
     config = dict(
         format=FORMAT,
         format_version=FORMAT_VERSION,
-        backbone=dict(backbone, transformer_config=_public_config(model.backbone.config)),
+        backbone=dict(backbone, transformer_config=_public_config(model.backbone.config),
+                      weights_hash=build.weights_hash(model.backbone)),
         model=model_settings(model),
+        conditioning=dict(version=CONDITIONING_VERSION),
+        sampler=dict(SAMPLER_DEFAULTS, vace_scale=model.vace_scale, **(sampler or {})),
         club=dict(x_dim=club.mu[0].in_features, y_dim=club.mu[-1].out_features, hidden_dim=club.mu[0].out_features,
                   standardize=club.standardize),
         training=training,
@@ -101,24 +127,67 @@ vision encoder `{bb.get('image_encoder')}`.
   {new:,} new ones (`cond_attn.*` decoupled cross-attention, injected by `{m.get('injection', 'gate')}`, `cond_tokens.*`, `task_encoder.*`,
   `embodiment_encoder.*`).
 - `club.safetensors`: the CLUB estimator q(z_emb | z_task), for diagnostics.
-- `config.json`: the backbone's config and every setting needed to rebuild: embed_dim {m['embed_dim']},
-  {m['num_cond_tokens']} condition tokens per embedding, VACE scale {m['vace_scale']}.
+- `config.json`: the backbone's config and weights hash (`{bb['weights_hash']}`) and every setting needed
+  to rebuild: embed_dim {m['embed_dim']}, {m['num_cond_tokens']} condition tokens per embedding, VACE scale
+  {m['vace_scale']}; conditioning modules version {config['conditioning']['version']}; the sampler defaults
+  (diffusers' WanVACEPipeline: {config['sampler']['scheduler']}, {config['sampler']['steps']} steps, guidance
+  {config['sampler']['guidance_scale']}, shift {config['sampler']['shift']}, Wan's negative prompt).
 
-Load with `checkpoints.export.load_exported(dir, pretrained=..., image_encoder=...)`.
+Load with `inference.load(dir, device="cuda")` (or `checkpoints.export.load_exported(dir, pretrained=...,
+image_encoder=...)`).
 Training: {json.dumps({k: v for k, v in t.items() if k != 'final_metrics'}, default=str)}
 """
 
 
+# What a format-2 config must hold beyond version 1 (section.key).
+_REQUIRED_V2 = ("backbone.weights_hash", "conditioning.version", "sampler.scheduler", "sampler.steps",
+                "sampler.guidance_scale", "sampler.shift", "sampler.negative_prompt", "sampler.vace_scale")
+
+
 def read_export_config(export_dir: str | Path) -> dict:
-    path = Path(export_dir) / "config.json"
-    if not path.is_file():
+    """The checked config.json of a complete export; FileNotFoundError / ValueError naming what is missing."""
+    export_dir = Path(export_dir)
+    if not export_dir.is_dir():
+        raise FileNotFoundError(f"{export_dir}: no such export directory")
+    if not (export_dir / "config.json").is_file():
         raise FileNotFoundError(f"{export_dir}: not an export (no config.json)")
-    config = json.loads(path.read_text())
-    if config.get("format") != FORMAT:
-        raise ValueError(f"{path}: format {config.get('format')!r} is not {FORMAT!r}")
+    missing = [name for name in FILES if not (export_dir / name).is_file()]
+    if missing:
+        raise FileNotFoundError(f"{export_dir}: not a complete export, missing {', '.join(missing)} "
+                                f"(an export holds {', '.join(FILES)})")
+    path = export_dir / "config.json"
+    try:
+        config = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not JSON ({exc})") from None
+    if not isinstance(config, dict) or config.get("format") != FORMAT:
+        raise ValueError(f"{path}: format {config.get('format') if isinstance(config, dict) else None!r} is not {FORMAT!r}")
     if config.get("format_version", 0) > FORMAT_VERSION:
         raise ValueError(f"{path}: format_version {config['format_version']} is newer than this package reads")
+    if config.get("format_version", 0) >= 2:
+        absent = [k for k in _REQUIRED_V2 if k.split(".")[1] not in (config.get(k.split(".")[0]) or {})]
+        if absent:
+            raise ValueError(f"{path}: format_version {config['format_version']} but no {', '.join(absent)}")
+    version = (config.get("conditioning") or {}).get("version", 1)
+    if version != CONDITIONING_VERSION:
+        raise ValueError(f"{path}: conditioning modules of version {version}, this package builds version "
+                         f"{CONDITIONING_VERSION}")
     return config
+
+
+def sampler_defaults(config: dict) -> dict:
+    """An export's sampler defaults (SAMPLER_DEFAULTS with the model's VACE scale for a version-1 export)."""
+    return dict(SAMPLER_DEFAULTS, vace_scale=config["model"]["vace_scale"], **config.get("sampler", {}))
+
+
+def export_hash(export_dir: str | Path) -> str:
+    """sha256 of an export's config.json and model.safetensors: what identifies the model it rebuilds."""
+    digest = hashlib.sha256()
+    for name in ("config.json", "model.safetensors"):
+        with open(Path(export_dir) / name, "rb") as f:
+            while chunk := f.read(1 << 24):
+                digest.update(chunk)
+    return "sha256:" + digest.hexdigest()
 
 
 def load_exported(
@@ -159,6 +228,14 @@ def load_exported(
         raise ValueError(f"{export_dir}: trained with encoder widths {dict((k, settings[k]) for k in dims)}, "
                          f"the frozen encoders give {dims}")
     model = build.conditioned_model(m, backbone, frozen, torch.device(device))
+    expected_hash, actual_hash = bb.get("weights_hash"), build.weights_hash(model.backbone)
+    where = m.pretrained or f"the {m.preset} preset (seed {m.seed})"
+    if expected_hash is None:
+        print(f"warning: {export_dir}: format_version {config.get('format_version', 0)} records no backbone weights "
+              f"hash; {where} is used unchecked", file=sys.stderr)
+    elif expected_hash != actual_hash:
+        raise ValueError(f"{export_dir}: the backbone {where} has weights {actual_hash}, the export was trained "
+                         f"against {expected_hash} (config.json backbone.weights_hash)")
     weights = load_file(export_dir / "model.safetensors")
     expected_keys = set(model.trainable_state_dict())
     missing, unexpected = sorted(expected_keys - set(weights)), sorted(set(weights) - expected_keys)

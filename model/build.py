@@ -12,6 +12,8 @@ are loaded, frozen and cast in one place:
 
 from __future__ import annotations
 
+import hashlib
+
 import torch
 
 from core.config import ClubConfig, ModelConfig
@@ -65,3 +67,21 @@ def backbone_record(m: ModelConfig, frozen: FrozenModels) -> dict:
     return dict(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder, seed=m.seed,
                 max_text_len=frozen.max_text_len, pretrained_revision=m.pretrained_revision,
                 image_encoder_revision=m.image_encoder_revision, image_processor=m.image_processor)
+
+
+def weights_hash(module: torch.nn.Module) -> str:
+    """sha256 of a module's weights (names, shapes and values, in name order), the backbone's identity in an export.
+
+    Values are hashed as bfloat16, so that the same published weights give the same hash whether the backbone
+    was loaded in float32 or cast to bfloat16 for training (Wan keeps some modules float32 in a bf16
+    backbone); backbones that differ only below bfloat16's precision hash alike.
+    """
+    digest = hashlib.sha256()
+    for name, tensor in sorted(module.state_dict().items()):
+        t = tensor.detach()
+        if t.is_floating_point():
+            t = t.to(torch.bfloat16)
+        t = t.cpu().contiguous()
+        digest.update(f"{name}:{list(t.shape)}:{str(t.dtype).removeprefix('torch.')};".encode())
+        digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return "sha256:" + digest.hexdigest()

@@ -32,6 +32,9 @@ from torch.utils.checkpoint import checkpoint
 
 from model.encoders import EmbodimentEncoder, TaskEncoder
 
+# The conditioning modules' version, recorded in an export: a change to what the trainable parts compute or
+# how their weights are named bumps it, and the loader refuses an export of another version.
+CONDITIONING_VERSION = 1
 TRAINABLE_PREFIXES = ("vace_patch_embedding.", "vace_blocks.", "cond_attn.", "cond_tokens.", "task_encoder.", "embodiment_encoder.")
 
 

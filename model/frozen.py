@@ -247,16 +247,18 @@ def build_frozen(
     return transformer, frozen
 
 
-def cast_frozen(module: torch.nn.Module, dtype: torch.dtype) -> torch.nn.Module:
+def cast_frozen(module: torch.nn.Module, dtype: torch.dtype, *, keep: tuple[str, ...] | None = None) -> torch.nn.Module:
     """Cast a frozen module to `dtype`, keeping its class's `_keep_in_fp32_modules` in float32.
 
     The same rule diffusers' `from_pretrained(torch_dtype=...)` applies (a parameter stays float32
     when one of its dotted name parts is listed): Wan's rope, time embedder, modulation tables and
-    norms stay float32 in a bf16 backbone, as in the published inference recipe.
+    norms stay float32 in a bf16 backbone, as in the published inference recipe. `keep` replaces the
+    class's list (for a module that holds parts of such a class, e.g. the adapter's VACE blocks).
     """
     if dtype == torch.float32:
         return module.float()
-    keep = tuple(getattr(module, "_keep_in_fp32_modules", None) or ())
+    if keep is None:
+        keep = tuple(getattr(module, "_keep_in_fp32_modules", None) or ())
     for name, tensor in list(module.named_parameters()) + list(module.named_buffers()):
         if not tensor.is_floating_point():
             continue
