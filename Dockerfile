@@ -32,6 +32,7 @@ COPY train ./train
 COPY data ./data
 COPY checkpoints ./checkpoints
 COPY evaluation ./evaluation
+COPY inference ./inference
 COPY bench ./bench
 COPY configs ./configs
 COPY launch ./launch

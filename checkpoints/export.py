@@ -177,7 +177,7 @@ def read_export_config(export_dir: str | Path) -> dict:
 
 def sampler_defaults(config: dict) -> dict:
     """An export's sampler defaults (SAMPLER_DEFAULTS with the model's VACE scale for a version-1 export)."""
-    return dict(SAMPLER_DEFAULTS, vace_scale=config["model"]["vace_scale"], **config.get("sampler", {}))
+    return {**SAMPLER_DEFAULTS, "vace_scale": config["model"]["vace_scale"], **config.get("sampler", {})}
 
 
 def export_hash(export_dir: str | Path) -> str:

@@ -39,7 +39,7 @@ from evaluation import metrics as M
 from evaluation.heldout import Embeddings, embed, held_out_batches, labels
 from evaluation.lpips import load_lpips, lpips_video
 from evaluation.probes import probe_accuracies
-from evaluation.sampling import sample_latents
+from inference.sampler import sample_latents
 from model.conditioned import injection_ratios, recording_injection
 
 

@@ -29,7 +29,7 @@ from evaluation import media as media_files
 from evaluation import metrics as M
 from evaluation.heldout import Embeddings, embed, held_out_batches, labels
 from evaluation.probes import probe_accuracies
-from evaluation.sampling import sample_latents
+from inference.sampler import sample_latents
 from model.conditioned import injection_ratios, recording_injection
 from core import distributed as dist_utils
 

@@ -133,7 +133,7 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
 
 
 def test_sampling_is_seeded_and_decodes_to_video():
-    from evaluation.sampling import sample_latents
+    from inference.sampler import sample_latents
     from model.frozen import build_frozen
     from model.conditioned import ConditionedVACE
 

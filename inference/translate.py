@@ -1,0 +1,406 @@
+"""Translate a shard set of human demonstrations into robot videos, across ranks, resumably.
+
+    python -m inference.translate --export E --shards HUMAN --embodiment-image robot.png --embodiment NAME --out OUT
+    torchrun --nproc_per_node 8 -m inference.translate ...          # or: accelerate launch -m inference.translate ...
+
+Every clip of HUMAN (raw shards, local tars, in shard order) is edited by the export's model: its VACE
+context (the source with the agent masked out), prompt, hand motion and object trajectories with z_emb of
+the target robot's image. Clips are cut with --num-frames/--height/--width/--fps when given (the start
+drawn from (--seed, key), as data.precompute does), else taken whole.
+
+- Split: the clips, in shard order, form batches of --batch-size; batch k goes to rank k mod world size.
+  Batches are the same for any number of ranks and each clip's noise seed comes from (--seed, its key), so
+  the output does not depend on the rank count.
+- Resume: each finished clip is written at once as its own one-sample tar, OUT/parts/<shard>/<pos>.tar
+  (atomically: temporary name, then rename). A rerun, or a requeued job, with the same export, settings
+  and inputs, keeps them and generates only the missing clips (a batch with some clips missing is run
+  again whole, so that its clips come out as they would have).
+- Output: when every batch is done, rank 0 packs the parts into OUT/<input shard name> (the translated clips
+  of that input shard, in order), writes OUT/manifest.json and OUT/report.json, and removes OUT/parts. A
+  translated sample carries the source's mask, motion, objects and meta, the generated video, the target
+  image as embodiment.png, meta.embodiment = --embodiment, and meta.translation: the export hash, the
+  settings, the clip's seed, its source key and shard. The set passes `python -m data.inspect` and trains.
+- The out folder follows core.outputs: one that holds anything else (another translation's results,
+  another command's output, foreign files) is refused.
+
+Report (OUT/report.json, and one line on stdout): clips done, failed (with shard, key and reason: bad
+samples are not retried, a failed generation is retried by a rerun), seconds per clip generated.
+Exit status: 0 when the set is complete (failed clips listed), 2 for bad input (one line naming it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from checkpoints.export import export_hash, read_export_config, sampler_defaults
+from core import distributed as D
+from core.atomic import write_text
+from core.outputs import OutputError, claim, read_marker
+from data.clips import cut_clip
+from data.collate import collate
+from data.schema import FEATURES, VIDEO, SampleError, decode_sample, encode_sample
+from data.shards import list_shards, shard_name, write_manifest, write_shard
+from data.tarindex import ShardIndex, index_shard, is_local, read_sample
+from inference.pipeline import Pipeline, Settings, image_hash, load, read_image
+from inference.sampler import SCHEDULERS, clip_seed
+
+WRITER = "inference.translate"
+PARTS = "parts"
+REPORT = "report.json"
+MANIFEST_FORMAT = "xembody-translation"
+
+
+class InputError(ValueError):
+    """Bad input to the command: reported as one line, exit status 2."""
+
+
+@dataclass(frozen=True)
+class Clip:
+    shard: int  # index into the shard list
+    position: int  # sample position in that shard
+    key: str
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m inference.translate", description=__doc__.split("\n\n")[0])
+    p.add_argument("--export", required=True, help="an export directory (python -m checkpoints.export)")
+    p.add_argument("--shards", required=True, help="raw human shards: a directory of .tar files, a glob or a brace pattern")
+    p.add_argument("--embodiment-image", required=True, help="the target robot's end-effector image (PNG, JPEG)")
+    p.add_argument("--embodiment", required=True, help="the target embodiment's label (meta.embodiment of the output)")
+    p.add_argument("--out", required=True, help="output folder (created; a rerun with the same settings resumes)")
+    p.add_argument("--batch-size", type=int, default=1, help="clips per model call")
+    p.add_argument("--seed", type=int, default=0, help="the run's seed; each clip's noise seed is drawn from it and the key")
+    p.add_argument("--steps", type=int, default=None, help="denoising steps (default: the export's, 50)")
+    p.add_argument("--guidance-scale", type=float, default=None, help="classifier-free guidance (default: the export's, 5.0)")
+    p.add_argument("--negative-prompt", default=None, help="default: the export's (Wan's negative prompt)")
+    p.add_argument("--scheduler", choices=SCHEDULERS, default=None, help="default: the export's (unipc)")
+    p.add_argument("--shift", type=float, default=None, help="flow shift (default: the export's, 3.0)")
+    p.add_argument("--vace-scale", type=float, default=None, help="adapter hint scale (default: the export's, 1.0)")
+    p.add_argument("--num-frames", type=int, default=None, help="cut clips to this many frames (default: whole clips)")
+    p.add_argument("--height", type=int, default=None)
+    p.add_argument("--width", type=int, default=None)
+    p.add_argument("--fps", type=float, default=None, help="frame rate of the cut clips (default: each sample's own)")
+    p.add_argument("--device", default=None, help="default: cuda (this rank's GPU) when present, else cpu")
+    p.add_argument("--pretrained", default=None, help="the backbone in place of the one the export records")
+    p.add_argument("--image-encoder", default=None, help="the CLIP image encoder in place of the recorded one")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _settings(args, config: dict) -> Settings:
+    base = Settings(**sampler_defaults(config))
+    return base.replace(steps=args.steps, guidance_scale=args.guidance_scale, negative_prompt=args.negative_prompt,
+                        scheduler=args.scheduler, shift=args.shift, vace_scale=args.vace_scale)
+
+
+def _clip_settings(args) -> dict | None:
+    sizes = (args.num_frames, args.height, args.width)
+    if all(v is None for v in sizes):
+        if args.fps is not None:
+            raise InputError("--fps: needs --num-frames, --height and --width")
+        return None
+    if any(v is None for v in sizes):
+        raise InputError("--num-frames, --height and --width: give all three or none")
+    return dict(num_frames=args.num_frames, height=args.height, width=args.width, fps=args.fps)
+
+
+def _index(shards: list[str]) -> list[ShardIndex]:
+    indexes = []
+    for url in shards:
+        if not is_local(url):
+            raise InputError(f"--shards: {url} is not a local tar (translation reads shards by position)")
+        index = index_shard(url)
+        if index.samples:
+            first = index.samples[0].members
+            if FEATURES in first or VIDEO not in first:
+                raise InputError(f"--shards: {url} holds precomputed features ({', '.join(sorted(first))}), not raw "
+                                 "clips; translation needs the raw shards (videos to edit)")
+        indexes.append(index)
+    return indexes
+
+
+def _identity(*, export: str, settings: Settings, args, clip: dict | None, image: np.ndarray, shards: list[str]) -> dict:
+    return dict(export=export, settings=settings.to_dict(), seed=args.seed, batch_size=args.batch_size,
+                embodiment=args.embodiment, embodiment_image=image_hash(image), clip=clip,
+                shards=[os.path.abspath(s) for s in shards])
+
+
+def _identity_hash(identity: dict) -> str:
+    return "sha256:" + hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
+
+
+def _check_out(out: Path, identity: str) -> str:
+    """'new', 'resume' or 'complete' for an out folder this translation may use; InputError otherwise (nothing written)."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: is a file, not a folder")
+    if not out.is_dir() or not any(out.iterdir()):
+        return "new"
+    try:
+        marker = read_marker(out)
+    except OutputError as exc:
+        raise InputError(f"--out {exc}") from None
+    if marker is None:
+        raise InputError(f"--out {out}: not empty and not written by {WRITER}; choose an empty or new folder")
+    if marker["writer"] != WRITER:
+        raise InputError(f"--out {out}: holds the output of {marker['writer']}; choose another folder")
+    if marker.get("identity") != identity:
+        raise InputError(f"--out {out}: holds another translation's results ({marker.get('identity')}, this one is "
+                         f"{identity}: another export, settings, image or inputs); choose another folder or remove it")
+    # The manifest is written once every output shard is: complete, even if the cleanup after it was cut short.
+    manifest = out / "manifest.json"
+    if manifest.is_file() and json.loads(manifest.read_text()).get("identity") == identity:
+        return "complete"
+    return "resume"
+
+
+def _part(out: Path, shards: list[str], clip: Clip, suffix: str = ".tar") -> Path:
+    stem = shard_name(shards[clip.shard]).removesuffix(".tar")
+    return out / PARTS / stem / f"{clip.position:06d}{suffix}"
+
+
+def _state(out: Path, shards: list[str], clip: Clip) -> str:
+    """'done', 'bad' (a bad sample: not retried) or 'todo'."""
+    if _part(out, shards, clip).is_file():
+        return "done"
+    failed = _part(out, shards, clip, ".failed.json")
+    if failed.is_file() and json.loads(failed.read_text()).get("kind") == "bad_sample":
+        return "bad"
+    return "todo"
+
+
+def _fail(out: Path, shards: list[str], clip: Clip, kind: str, reason: str) -> None:
+    record = dict(shard=shards[clip.shard], key=clip.key, position=clip.position, kind=kind, reason=reason)
+    write_text(_part(out, shards, clip, ".failed.json"), json.dumps(record, sort_keys=True))
+    print(f"failed: {shards[clip.shard]}: {clip.key}: {reason}", file=sys.stderr, flush=True)
+
+
+class Translator:
+    def __init__(self, *, pipe: Pipeline, args, shards: list[str], indexes: list[ShardIndex], settings: Settings,
+                 clip: dict | None, image: np.ndarray, export: str):
+        self.pipe, self.args, self.shards, self.indexes = pipe, args, shards, indexes
+        self.settings, self.clip, self.image, self.export = settings, clip, image, export
+        self.out = Path(args.out)
+        self.z_emb = pipe.embodiment_embedding(image)  # once per run: the target is the same for every clip
+        self.generated = 0
+        self.generate_s = 0.0
+
+    def _read(self, clip: Clip) -> dict:
+        raw = read_sample(self.indexes[clip.shard], clip.position)
+        sample = decode_sample(raw)
+        if self.clip is not None:
+            c = self.clip
+            rng = np.random.default_rng([self.args.seed, zlib.crc32(clip.key.encode("utf-8"))])
+            sample = cut_clip(sample, num_frames=c["num_frames"], fps=c["fps"] or float(sample["meta"]["fps"]),
+                              height=c["height"], width=c["width"], rng=rng)
+        f, h, w = sample["video"].shape[:3]
+        self.pipe.check_size(f, h, w)
+        return sample
+
+    def _sample(self, clip: Clip, source: dict, frames: np.ndarray, seed: int) -> dict:
+        meta = dict(source["meta"], embodiment=self.args.embodiment)
+        meta["translation"] = dict(export=self.export, settings=self.settings.to_dict(), seed=seed, run_seed=self.args.seed,
+                                   source_key=clip.key, source_shard=shard_name(self.shards[clip.shard]),
+                                   source_embodiment=source["meta"].get("embodiment"), clip=self.clip,
+                                   embodiment_image=image_hash(self.image))
+        return encode_sample(key=clip.key, video=frames, mask=source["mask"], motion=source["motion"],
+                             objects=source["objects"], embodiment_image=self.image, meta=meta)
+
+    def run_batch(self, clips: list[Clip]) -> None:
+        """Generate the clips of one batch that are not done (the whole batch if any is missing) and write them."""
+        states = [_state(self.out, self.shards, c) for c in clips]
+        if "todo" not in states:
+            return
+        good: list[tuple[Clip, dict, str]] = []
+        for c, state in zip(clips, states):
+            if state == "bad":
+                continue
+            try:
+                good.append((c, self._read(c), state))
+            except (SampleError, ValueError, OSError) as exc:
+                _fail(self.out, self.shards, c, "bad_sample", " ".join(str(exc).split()))
+        # Clips of one shape are batched together (whole clips may differ in length or size).
+        groups: dict[tuple, list] = {}
+        for item in good:
+            groups.setdefault(item[1]["video"].shape, []).append(item)
+        for group in groups.values():
+            seeds = [clip_seed(self.args.seed, c.key) for c, _, _ in group]
+            t0 = time.perf_counter()
+            try:
+                frames = self.pipe.generate(collate([s for _, s, _ in group]), seeds=seeds, z_emb=self.z_emb,
+                                            settings=self.settings)["frames"]
+            except (RuntimeError, ValueError) as exc:  # e.g. out of memory: a rerun tries again
+                for c, _, _ in group:
+                    _fail(self.out, self.shards, c, "generation", f"{type(exc).__name__}: {' '.join(str(exc).split())}")
+                continue
+            self.generate_s += time.perf_counter() - t0
+            for (c, source, state), clip_frames, seed in zip(group, frames.numpy(), seeds):
+                if state == "done":
+                    continue
+                sample = self._sample(c, source, clip_frames, seed)
+                with write_shard(_part(self.out, self.shards, c)) as writer:
+                    writer.write(sample)
+                _part(self.out, self.shards, c, ".failed.json").unlink(missing_ok=True)
+                self.generated += 1
+
+
+def _pack(out: Path, shards: list[str], clips: list[Clip], identity: dict, identity_hash: str) -> dict:
+    """The parts -> OUT/<input shard name> tars in order, the manifest; returns what the report needs."""
+    counts: dict[str, int] = {}
+    failed = []
+    for s, url in enumerate(shards):
+        mine = [c for c in clips if c.shard == s]
+        done = [c for c in mine if _part(out, shards, c).is_file()]
+        for c in mine:
+            path = _part(out, shards, c, ".failed.json")
+            if not _part(out, shards, c).is_file() and path.is_file():
+                failed.append(json.loads(path.read_text()))
+        if not done:
+            continue
+        name = shard_name(url)
+        with write_shard(out / name) as writer:
+            for c in done:
+                part = _part(out, shards, c)
+                raw = read_sample(index_shard(str(part)), 0)
+                writer.write({k: v for k, v in raw.items() if k != "__url__"})
+        counts[name] = len(done)
+    manifest = dict(format=MANIFEST_FORMAT, identity=identity_hash, clips=sum(counts.values()), shards=counts,
+                    failed=len(failed), run=identity)
+    write_manifest(out, manifest)
+    return dict(done=sum(counts.values()), failed=failed)
+
+
+def prepare(args) -> dict:
+    """Every check that needs no model and writes nothing; InputError / FileNotFoundError / ValueError otherwise."""
+    if args.batch_size < 1:
+        raise InputError(f"--batch-size: {args.batch_size} (needs >= 1)")
+    if not args.embodiment.strip():
+        raise InputError("--embodiment: an empty label")
+    try:
+        image = read_image(args.embodiment_image)
+    except (FileNotFoundError, ValueError) as exc:
+        raise InputError(f"--embodiment-image {exc}") from None
+    try:
+        config = read_export_config(args.export)
+    except (FileNotFoundError, ValueError) as exc:
+        raise InputError(f"--export {exc}") from None
+    try:
+        shards = list_shards(args.shards)
+    except FileNotFoundError as exc:
+        raise InputError(f"--shards: {exc}") from None
+    clip = _clip_settings(args)
+    settings = _settings(args, config)
+    identity = _identity(export=export_hash(args.export), settings=settings, args=args, clip=clip, image=image,
+                         shards=shards)
+    identity_hash = _identity_hash(identity)
+    status = _check_out(Path(args.out), identity_hash)
+    indexes = _index(shards) if status != "complete" else []
+    return dict(image=image, shards=shards, indexes=indexes, clip=clip, settings=settings, identity=identity,
+                identity_hash=identity_hash, status=status)
+
+
+def _device(args) -> torch.device:
+    if args.device:
+        return torch.device(args.device)
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    return torch.device("cpu")
+
+
+def _finish(out: Path, held) -> None:
+    """After the manifest: remove the parts, mark the folder finished (core.outputs)."""
+    shutil.rmtree(out / PARTS, ignore_errors=True)
+    held.done()
+
+
+def run(args) -> dict:
+    job = prepare(args)
+    out = Path(args.out)
+    if job["status"] == "complete":
+        if (out / PARTS).exists() or read_marker(out).get("state") != "done":
+            _finish(out, claim(out, writer=WRITER, identity=job["identity_hash"], resume=True, say=lambda _: None))
+        report = json.loads((out / REPORT).read_text()) if (out / REPORT).is_file() else {}
+        print(f"{WRITER}: {out} is complete already ({report.get('done', '?')} clips)", file=sys.stderr)
+        return report
+    device = _device(args)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    pipe = load(args.export, device=device, pretrained=args.pretrained, image_encoder=args.image_encoder)
+
+    from accelerate import PartialState
+
+    state = PartialState(cpu=device.type == "cpu")
+    rank, world = state.process_index, state.num_processes
+    error, held = None, None
+    if rank == 0:
+        try:
+            held = claim(out, writer=WRITER, identity=job["identity_hash"], resume=True)
+        except OutputError as exc:
+            error = str(exc)
+    if D.is_distributed():
+        box = [error]
+        torch.distributed.broadcast_object_list(box, src=0)
+        error = box[0]
+    if error:
+        raise InputError(f"--out {error}")
+
+    shards, clips = job["shards"], [Clip(s, i, e.key) for s, index in enumerate(job["indexes"])
+                                    for i, e in enumerate(index.samples)]
+    batches = [clips[i:i + args.batch_size] for i in range(0, len(clips), args.batch_size)]
+    mine = batches[rank::world]
+    translator = Translator(pipe=pipe, args=args, shards=shards, indexes=job["indexes"], settings=job["settings"],
+                            clip=job["clip"], image=job["image"], export=job["identity"]["export"])
+    t0 = time.perf_counter()
+    from tqdm import tqdm
+
+    with tqdm(total=sum(len(b) for b in mine), unit="clip", disable=args.no_progress or rank != 0,
+              file=sys.stderr, desc=f"translate (rank 0 of {world})") as bar:
+        for batch in mine:
+            translator.run_batch(batch)
+            bar.update(len(batch))
+    timing = dict(generated=translator.generated, generate_s=translator.generate_s, wall_s=time.perf_counter() - t0)
+    timings = [timing]
+    if D.is_distributed():
+        timings = [None] * world
+        torch.distributed.all_gather_object(timings, timing)  # every rank is done: no collective after this one
+        torch.distributed.destroy_process_group()
+    report = {}
+    if rank == 0:
+        packed = _pack(out, shards, clips, job["identity"], job["identity_hash"])
+        generated = sum(t["generated"] for t in timings)
+        report = dict(done=packed["done"], failed=packed["failed"], clips=len(clips), generated_this_call=generated,
+                      seconds_per_clip=(sum(t["generate_s"] for t in timings) / generated) if generated else None,
+                      wall_s=max(t["wall_s"] for t in timings), world_size=world, device=str(device),
+                      identity=job["identity_hash"], export=job["identity"]["export"], settings=job["settings"].to_dict())
+        write_text(out / REPORT, json.dumps(report, indent=1, default=str))
+        _finish(out, held)
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        report = run(args)
+    except (InputError, FileNotFoundError, ValueError) as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    if report:
+        spc = report.get("seconds_per_clip")
+        print(f"translated {report.get('done')} of {report.get('clips')} clips, {len(report.get('failed', []))} failed"
+              + (f", {spc:.2f} s per clip" if spc else "") + f"; written to {args.out}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,159 @@
+"""inference/: a fresh export (closed injection) samples exactly as diffusers' WanVACEPipeline; the export is
+self-describing (sampler defaults, backbone weights hash, conditioning version) and refused clearly when not."""
+
+from __future__ import annotations
+
+import inspect
+import json
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from diffusers import FlowMatchEulerDiscreteScheduler, UniPCMultistepScheduler, WanVACEPipeline
+
+import inference
+from checkpoints.export import SAMPLER_DEFAULTS, WAN_NEGATIVE_PROMPT, load_exported, write_export
+from core.config import ClubConfig, ModelConfig
+from data import synthetic
+from model import build, presets
+from model.frozen import conditioning_video, pixels
+
+STEPS = 3
+
+
+def _fresh_export(path, **model):
+    m = ModelConfig(preset="tiny", **model)
+    net, frozen = build.build(m, torch.device("cpu"))
+    return write_export(path, model=net, club=build.club_estimator(m, ClubConfig()),
+                        backbone=build.backbone_record(m, frozen), training={})
+
+
+@pytest.fixture(scope="module")
+def export(tmp_path_factory):
+    return _fresh_export(tmp_path_factory.mktemp("inference") / "export")
+
+
+@pytest.fixture(scope="module")
+def pipe(export):
+    return inference.load(export)
+
+
+def _clip(index=0, frames=5, size=32):
+    return synthetic.render_clip(index=index, seed=0, frames=frames, height=size, width=size, fps=15.0, image_size=32)
+
+
+def _batch(clip):
+    return dict(video=torch.from_numpy(clip.video)[None], mask=torch.from_numpy(clip.mask)[None],
+                motion=torch.from_numpy(clip.motion)[None], objects=torch.from_numpy(clip.objects)[None],
+                prompt=[clip.meta["prompt"]])
+
+
+@pytest.mark.parametrize("scheduler", ["unipc", "euler"])
+def test_closed_injection_equals_wan_vace_pipeline(pipe, scheduler):
+    """Same tiny backbone, inputs, scheduler, guidance (5.0 with Wan's negative prompt) and seed: diffusers'
+    WanVACEPipeline, given the same VACE inputs (the source with the agent greyed out, the agent mask), gives the
+    same latents (max abs diff 0.0 here) and the same decoded frames: ours are uint8, the pipeline's float in
+    [0, 1], and |ours - 255 * theirs| <= 0.5 is the rounding to uint8 alone (0.49997 measured)."""
+    clip, robot = _clip(0), _clip(1).embodiment_image
+    settings = pipe.settings.replace(steps=STEPS, scheduler=scheduler)
+    ours = pipe.generate(_batch(clip), seeds=[7], embodiment_image=robot, settings=settings)
+
+    parts = presets.tiny_components(seed=0)  # the backbone the export names, VACE branch included
+    sched = (UniPCMultistepScheduler(prediction_type="flow_prediction", use_flow_sigmas=True, flow_shift=settings.shift)
+             if scheduler == "unipc" else FlowMatchEulerDiscreteScheduler(shift=settings.shift))
+    ref = WanVACEPipeline(tokenizer=parts["tokenizer"], text_encoder=parts["text_encoder"], vae=parts["vae"],
+                          transformer=parts["transformer"], scheduler=sched)
+    ref.set_progress_bar_config(disable=True)
+    video, mask = pixels(_batch(clip), device=torch.device("cpu"), dtype=torch.float32)
+    kw = dict(prompt=clip.meta["prompt"], negative_prompt=WAN_NEGATIVE_PROMPT,
+              video=conditioning_video(video, mask).permute(0, 2, 1, 3, 4),  # [B, F, C, H, W] in [-1, 1]
+              mask=mask.expand(-1, 3, -1, -1, -1).permute(0, 2, 1, 3, 4), height=32, width=32, num_frames=5,
+              num_inference_steps=STEPS, guidance_scale=settings.guidance_scale, max_sequence_length=16)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)  # a [-1, 1] tensor video: passed through as it is
+        latents = ref(**kw, generator=torch.Generator().manual_seed(7), output_type="latent").frames
+        frames = ref(**kw, generator=torch.Generator().manual_seed(7), output_type="np").frames
+    assert (latents - ours["latents"]).abs().max().item() <= 1e-6
+    assert np.abs(frames[0] * 255 - ours["frames"][0].numpy()).max() <= 0.5 + 1e-3
+
+
+def test_defaults_are_wan_vace_pipelines(export, pipe):
+    call = inspect.signature(WanVACEPipeline.__call__).parameters
+    assert pipe.settings.steps == call["num_inference_steps"].default == 50
+    assert pipe.settings.guidance_scale == call["guidance_scale"].default == 5.0
+    assert pipe.settings.vace_scale == call["conditioning_scale"].default == 1.0
+    assert pipe.settings.scheduler == "unipc" and pipe.settings.shift == 3.0  # the published scheduler at 480p
+    assert pipe.settings.negative_prompt == WAN_NEGATIVE_PROMPT
+    config = json.loads((export / "config.json").read_text())
+    assert config["sampler"] == dict(SAMPLER_DEFAULTS, vace_scale=1.0)
+    assert config["conditioning"]["version"] == 1
+    assert config["backbone"]["weights_hash"] == build.weights_hash(pipe.model.backbone)
+    # The published scheduler config (as save_tiny_published writes it) is what "unipc" builds.
+    published = UniPCMultistepScheduler(prediction_type="flow_prediction", use_flow_sigmas=True, flow_shift=3.0)
+    from inference.sampler import make_scheduler
+
+    assert dict(make_scheduler("unipc", shift=3.0).config) == dict(published.config)
+
+
+def test_edit_one_clip_seeded_and_z_emb_equals_image(pipe):
+    clip, robot = _clip(2), _clip(3).embodiment_image
+    kw = dict(video=clip.video, mask=clip.mask, motion=clip.motion, objects=clip.objects, prompt=clip.meta["prompt"],
+              steps=2)
+    a = pipe.edit(**kw, embodiment_image=robot, seed=1)
+    assert a.dtype == np.uint8 and a.shape == clip.video.shape
+    assert np.array_equal(a, pipe.edit(**kw, z_emb=pipe.embodiment_embedding(robot), seed=1))
+    assert not np.array_equal(a, pipe.edit(**kw, embodiment_image=robot, seed=2))
+    with pytest.raises(ValueError, match="frames = 4k \\+ 1"):
+        pipe.edit(**dict(kw, video=clip.video[:4], mask=clip.mask[:4]), embodiment_image=robot)
+    with pytest.raises(ValueError, match="scheduler"):
+        pipe.edit(**kw, embodiment_image=robot, scheduler="ddim")
+
+
+def test_not_an_image_is_refused(tmp_path):
+    (tmp_path / "robot.png").write_text("not a png")
+    with pytest.raises(ValueError, match="robot.png: not an image"):
+        inference.read_image(tmp_path / "robot.png")
+    with pytest.raises(FileNotFoundError, match="nope.png"):
+        inference.read_image(tmp_path / "nope.png")
+
+
+def test_missing_files_and_keys_are_named(tmp_path):
+    out = _fresh_export(tmp_path / "export")
+    (out / "model.safetensors").rename(tmp_path / "moved")
+    with pytest.raises(FileNotFoundError, match="missing model.safetensors"):
+        inference.load(out)
+    (tmp_path / "moved").rename(out / "model.safetensors")
+    config = json.loads((out / "config.json").read_text())
+    del config["backbone"]["weights_hash"], config["sampler"]["steps"]
+    (out / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="no backbone.weights_hash, sampler.steps"):
+        inference.load(out)
+    config["conditioning"]["version"] = 99
+    (out / "config.json").write_text(json.dumps(dict(config, format_version=1)))
+    with pytest.raises(ValueError, match="conditioning modules of version 99"):
+        inference.load(out)
+
+
+def test_a_backbone_with_other_weights_and_the_same_config_is_refused(tmp_path):
+    """The export was trained against the tiny backbone of seed 0; the published-layout tiny backbone of seed 1 has
+    the same config and other weights: refused, both hashes named."""
+    out = _fresh_export(tmp_path / "export")
+    wan, clip = presets.save_tiny_pretrained(tmp_path / "other", seed=1)
+    expected = json.loads((out / "config.json").read_text())["backbone"]["weights_hash"]
+    with pytest.raises(ValueError, match="has weights sha256:[0-9a-f]{64}, the export was trained against") as err:
+        inference.load(out, pretrained=str(wan), image_encoder=str(clip))
+    assert expected in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_format_1_export_still_loads_unchecked(tmp_path, capsys):
+    out = _fresh_export(tmp_path / "export")
+    config = json.loads((out / "config.json").read_text())
+    for key in ("sampler", "conditioning"):
+        del config[key]
+    del config["backbone"]["weights_hash"]
+    (out / "config.json").write_text(json.dumps(dict(config, format_version=1)))
+    pipe = inference.load(out)
+    assert "records no backbone weights hash" in capsys.readouterr().err
+    assert pipe.settings == inference.Settings()  # this package's defaults (WanVACEPipeline's)
+    load_exported(out)  # the trainer-side loader too

@@ -1,0 +1,194 @@
+"""python -m inference.translate: 2 processes equal 1 clip for clip, a killed run resumes to the same bytes, the
+output is a training set, bad input is one line and exit 2 with nothing written."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from checkpoints.export import write_export
+from core.config import ClubConfig, ModelConfig
+from data import inspect as data_inspect
+from data import synthetic
+from data.schema import decode_sample, encode_precomputed
+from data.shards import list_shards
+from data.stream import ShardStream
+from data.tarindex import index_shard, read_sample
+from inference.translate import main as translate
+from model import build, presets
+
+from tests.run_checks import free_port
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore", PYTHONPATH=str(ROOT))
+STEPS = "3"
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    """A trained-like export (every trainable weight moved off its initial value), a robot image, human shards."""
+    root = tmp_path_factory.mktemp("translate")
+    m = ModelConfig(preset="tiny")
+    net, frozen = build.build(m, torch.device("cpu"))
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for _, p in net.trainable_named_parameters():
+            p.add_(torch.randn(p.shape, generator=g) * 0.01)
+    export = write_export(root / "export", model=net, club=build.club_estimator(m, ClubConfig()),
+                          backbone=build.backbone_record(m, frozen), training={})
+    robot = synthetic.render_clip(index=1, seed=0, frames=5, height=32, width=32, fps=15.0, image_size=32)
+    cv2.imwrite(str(root / "robot.png"), robot.embodiment_image[..., ::-1])
+    shards = root / "human"
+    synthetic.write_dataset(out=str(shards), num_clips=8, seed=0, frames=5, height=32, width=32, image_size=32,
+                            clips_per_shard=3)  # shards of 3, 3 and 2 clips
+    return dict(root=root, export=export, image=root / "robot.png", shards=shards)
+
+
+def _args(s, out, *extra) -> list[str]:
+    return ["--export", str(s["export"]), "--shards", str(s["shards"]), "--embodiment-image", str(s["image"]),
+            "--embodiment", "robot_x", "--out", str(out), "--steps", STEPS, "--batch-size", "2", "--no-progress",
+            *extra]
+
+
+def _cli(nproc: int, args: list[str]) -> list[str]:
+    if nproc == 1:
+        return [sys.executable, "-m", "inference.translate", *args]
+    torchrun = str(Path(sys.executable).with_name("torchrun"))
+    return [torchrun, "--nproc_per_node", str(nproc), "--master_port", str(free_port()), "-m", "inference.translate",
+            *args]
+
+
+def _run(nproc: int, args: list[str]) -> subprocess.CompletedProcess:
+    result = subprocess.run(_cli(nproc, args), cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-4000:]
+    return result
+
+
+def _tars(out: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(out.glob("*.tar"))}
+
+
+@pytest.fixture(scope="module")
+def reference(setup):
+    out = setup["root"] / "one"
+    result = _run(1, _args(setup, out))
+    assert "translated 8 of 8 clips, 0 failed" in result.stdout
+    return out
+
+
+@pytest.mark.slow
+def test_two_processes_equal_one_clip_for_clip(setup, reference):
+    out = setup["root"] / "two"
+    _run(2, _args(setup, out))
+    assert _tars(out) == _tars(reference) and len(_tars(out)) == 3
+    assert (out / "manifest.json").read_bytes() == (reference / "manifest.json").read_bytes()
+    report = json.loads((out / "report.json").read_text())
+    assert report["world_size"] == 2 and report["done"] == 8 and report["failed"] == []
+
+
+@pytest.mark.slow
+def test_killed_midway_and_rerun_gives_every_clip_once_and_the_same_bytes(setup, reference):
+    out = setup["root"] / "killed"
+    proc = subprocess.Popen(_cli(1, _args(setup, out)), cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while len(list((out / "parts").rglob("*.tar"))) < 3 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    written = sorted(p.name for p in (out / "parts").rglob("*.tar"))
+    assert 3 <= len(written) < 8 and not (out / "manifest.json").exists() and not list(out.glob("*.tar"))
+    result = _run(1, _args(setup, out))
+    assert f"{len(written)} files from the earlier call kept" in result.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["generated_this_call"] <= 8 - len(written) + 1  # a half-written batch is run again whole
+    assert _tars(out) == _tars(reference)
+    keys = [e.key for url in list_shards(str(out)) for e in index_shard(url).samples]
+    assert sorted(keys) == sorted(set(keys)) and len(keys) == 8
+    assert not (out / "parts").exists()
+
+
+def test_output_passes_inspect_and_trains(setup, reference, capsys):
+    assert data_inspect.main([str(reference)]) == 0
+    assert "8 samples (8 good, 0 bad" in capsys.readouterr().out
+    stream = ShardStream(str(reference), batch_size=2, seed=0, num_frames=5, height=32, width=32, fps=15.0)
+    batch = next(iter(stream))
+    assert batch["video"].shape == (2, 5, 32, 32, 3) and {m["embodiment"] for m in batch["meta"]} == {"robot_x"}
+    # A translated sample: the generated video, the source's mask, motion, objects and meta, and its provenance.
+    out_shard, src_shard = index_shard(str(reference / "shard-000000.tar")), index_shard(str(setup["shards"] / "shard-000000.tar"))
+    ours, source = decode_sample(read_sample(out_shard, 1)), decode_sample(read_sample(src_shard, 1))
+    assert ours["key"] == source["key"]
+    assert np.array_equal(ours["mask"], source["mask"]) and np.array_equal(ours["motion"], source["motion"])
+    assert np.array_equal(ours["objects"], source["objects"]) and ours["meta"]["prompt"] == source["meta"]["prompt"]
+    t = ours["meta"]["translation"]
+    manifest = json.loads((reference / "manifest.json").read_text())
+    assert t["export"] == manifest["run"]["export"] and t["source_key"] == source["key"]
+    assert t["source_embodiment"] == source["meta"]["embodiment"] and t["settings"]["steps"] == int(STEPS)
+    assert not np.array_equal(ours["video"], source["video"])
+
+
+def _refused(capsys, argv, *, names: str, out: Path, before: list[str] | None = None):
+    capsys.readouterr()
+    assert translate(argv) == 2
+    lines = capsys.readouterr().err.strip().splitlines()  # loading the backbone may draw transformers' progress bars
+    errors = [line for line in lines if "error" in line]
+    assert len(errors) == 1 and lines[-1] == errors[0], lines
+    err = errors[0]
+    assert err.startswith("error: ") and names in err, err
+    now = sorted(p.name for p in out.iterdir()) if out.exists() else None
+    assert now == before, f"{out} changed: {now}"
+    return err
+
+
+def test_bad_input_is_one_line_exit_2_and_nothing_written(setup, reference, capsys, tmp_path):
+    out = tmp_path / "out"
+    # A missing export file.
+    broken = tmp_path / "broken-export"
+    shutil.copytree(setup["export"], broken)
+    (broken / "model.safetensors").unlink()
+    _refused(capsys, _args(setup, out)[:1] + [str(broken)] + _args(setup, out)[2:], names="--export", out=out)
+    # An embodiment image that is not an image.
+    (tmp_path / "robot.png").write_bytes(b"GIF89a not really")
+    args = _args(setup, out)
+    args[args.index("--embodiment-image") + 1] = str(tmp_path / "robot.png")
+    _refused(capsys, args, names="robot.png: not an image", out=out)
+    # Shards of precomputed features.
+    pre = tmp_path / "pre"
+    pre.mkdir()
+    import webdataset as wds
+
+    features = {n: torch.zeros(2) for n in ("latents", "vace_context", "text_features", "text_mask", "image_features",
+                                           "motion", "objects")}
+    with wds.TarWriter(str(pre / "shard-000000.tar")) as w:
+        w.write(encode_precomputed(key="ep/0", features=features, meta={"clip": {}}))
+    args = _args(setup, out)
+    args[args.index("--shards") + 1] = str(pre)
+    _refused(capsys, args, names="precomputed features", out=out)
+    # An out folder with another run's results (other settings), and one with another command's files.
+    before = sorted(p.name for p in reference.iterdir())
+    _refused(capsys, _args(setup, reference, "--seed", "1"), names="another translation's results", out=reference,
+             before=before)
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    _refused(capsys, _args(setup, other), names="not written by inference.translate", out=other, before=["notes.txt"])
+
+
+def test_a_backbone_whose_hash_differs_is_refused(setup, capsys, tmp_path):
+    wan, clip = presets.save_tiny_pretrained(tmp_path / "seed1", seed=1)  # same config, other weights
+    out = tmp_path / "out"
+    err = _refused(capsys, _args(setup, out, "--pretrained", str(wan), "--image-encoder", str(clip)),
+                   names="the export was trained against sha256:", out=out)
+    assert err.count("sha256:") == 2
