@@ -18,6 +18,9 @@ evaluation ran.
 - Cross-embodiment: the embodiment-swap effect: clips rendered with the z_emb of a clip of another embodiment,
   same seed; the mean absolute pixel change (0-255) against their own rendering inside the agent mask and
   outside it (--agent-words neutral: the backbone reads the prompt without its agent words).
+- Transfer from a target embodiment image (--embodiment-image, the paper's C_tau): the first --swap-clips clips
+  rendered with z_emb of that image; background preservation: PSNR and SSIM outside the agent mask dilated by
+  --dilate pixels, against the source clip.
 - Disentanglement: held-out linear-probe accuracy of task and embodiment from each space (k-fold
   cross-validated over the held-out clips, so each is tested once), the mean absolute
   cross-correlation of the two spaces, and the CLUB bound.
@@ -34,6 +37,7 @@ import torch
 
 from checkpoints.export import load_exported
 from data.prompts import neutral_prompt
+from inference.pipeline import default_device, read_image
 from evaluation import media
 from evaluation import metrics as M
 from evaluation.heldout import Embeddings, embed, held_out_batches, labels
@@ -61,7 +65,7 @@ def _records(args, model, frozen) -> list[dict]:
                                   fps=args.fps, max_clips=args.max_clips, seed=args.seed):
         if "features" in batch:
             raise RuntimeError("evaluation needs raw shards (videos to compare against), not precomputed ones")
-        x = frozen.inputs(batch, torch.device("cpu"))
+        x = frozen.inputs(batch, args.device)
         z_task, z_emb = embed(model, x)
         (task,), (embodiment,) = labels(batch)
         records.append(dict(key=batch["key"][0], task=task, embodiment=embodiment, batch=batch, x=x, z_task=z_task,
@@ -133,9 +137,34 @@ def _transfers(args, records, render, generated: list, neutral_text, unavailable
                 swap_change_inside_mask=sum(inside) / len(inside), swap_change_outside_mask=sum(outside) / len(outside))
 
 
+def _image_transfers(args, records, render, model, frozen, out: Path) -> dict:
+    """The first --swap-clips clips rendered with z_emb of the target image; background preservation against the
+    source (PSNR, SSIM outside the dilated agent mask), averaged over the clips."""
+    image = read_image(args.embodiment_image)
+    with torch.no_grad():
+        z_emb = model.embodiment_encoder(frozen.encode_image(torch.from_numpy(image)[None]).float())
+    rows = []
+    for i, r in enumerate(records[:args.swap_clips]):
+        fake = render(r, z_emb)
+        source = r["batch"]["video"][0]
+        rows.append(M.background_preservation(fake.float() / 255, source.float() / 255, r["batch"]["mask"][0],
+                                              dilate=args.dilate))
+        if i < args.videos:
+            media.write_video(out / "videos" / f"image-transfer-{i:03d}.mp4", [source.numpy(), fake.numpy()], args.fps)
+
+    def mean(name):
+        values = [row[name] for row in rows if row[name] is not None]
+        return sum(values) / len(values) if values else None
+
+    return dict(image=str(args.embodiment_image), clips=len(rows), dilate_px=args.dilate,
+                background_psnr=mean("psnr"), background_ssim=mean("ssim"),
+                background_fraction=mean("background_fraction"))
+
+
 def _disentanglement(args, records, club, unavailable: dict, out: Path) -> dict:
     """Linear probes (k-fold), the spaces' mean absolute cross-correlation, the CLUB bound; the Figure-4 plots."""
-    e = Embeddings.of([(r["z_task"], r["z_emb"], [r["task"]], [r["embodiment"]]) for r in records])
+    e = Embeddings.of([(r["z_task"].cpu(), r["z_emb"].cpu(), [r["task"]], [r["embodiment"]]) for r in records])
+    club = club.cpu()
     probes = {}
     if len(records) >= 6:
         probes = probe_accuracies(e, folds=args.probe_folds, seed=args.seed)
@@ -156,7 +185,10 @@ def evaluate(args) -> dict:
     (out / "videos").mkdir(parents=True, exist_ok=True)
     (out / "plots").mkdir(parents=True, exist_ok=True)
     lpips_model = load_lpips(args.lpips_weights) if args.lpips_weights else None  # a bad path fails before sampling
-    model, club, frozen = load_exported(args.export)
+    if args.embodiment_image:
+        read_image(args.embodiment_image)  # not an image: refused before sampling
+    args.device = torch.device(args.device) if args.device else default_device()
+    model, club, frozen = load_exported(args.export, device=args.device)
     model.eval()
     if not frozen.loaded:
         raise RuntimeError("the export's frozen encoders could not be loaded")
@@ -168,7 +200,7 @@ def evaluate(args) -> dict:
         lat = sample_latents(model, vace_context=r["x"]["vace_context"], text_features=text,
                              z_task=r["z_task"], z_emb=z_emb, steps=args.steps, guidance=args.guidance,
                              negative_text_features=negative, seed=args.seed)
-        return frozen.decode_video(lat)[0]
+        return frozen.decode_video(lat)[0].cpu()
 
     def neutral_text(r):  # the backbone's text features of the prompt without its agent words
         return frozen.encode_text([neutral_prompt(p) for p in r["batch"]["prompt"]])[0]
@@ -182,6 +214,10 @@ def evaluate(args) -> dict:
                                   cond_ratio_per_block=[round(float(v), 6) for v in ratios])
     result["cross_embodiment"] = _transfers(args, records, render, generated,
                                             neutral_text if args.agent_words == "neutral" else None, unavailable, out)
+    if args.embodiment_image:
+        result["image_transfer"] = _image_transfers(args, records, render, model, frozen, out)
+    else:
+        unavailable["image_transfer"] = "no --embodiment-image given (the target robot's end-effector image)"
     result["disentanglement"] = _disentanglement(args, records, club, unavailable, out)
     result["unavailable"] = unavailable
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
@@ -206,6 +242,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--agent-words", choices=("keep", "neutral"), default="keep",
                         help="transfers: the backbone reads the source prompt as it is (keep) or with its agent words "
                              "replaced by 'the agent' (neutral; README, Conditioning strength)")
+    parser.add_argument("--embodiment-image", default=None,
+                        help="a target robot's end-effector image: transfers to it, with background preservation")
+    parser.add_argument("--dilate", type=int, default=8, help="pixels the agent mask is dilated by for background metrics")
+    parser.add_argument("--device", default=None, help="default: cuda when present, else cpu")
     parser.add_argument("--num-frames", type=int, default=17)
     parser.add_argument("--height", type=int, default=64)
     parser.add_argument("--width", type=int, default=64)

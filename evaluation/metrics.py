@@ -9,6 +9,8 @@
 - `linear_probe`: a multinomial logistic regression (L-BFGS, L2) fit on a training split of embeddings
   and scored on the held-out rest (or k-fold cross-validated): how much of a label an embedding carries.
 - `cross_correlation`: the mean absolute Pearson correlation between the dimensions of two spaces.
+- `background_preservation`: PSNR and SSIM outside the dilated agent mask, against the source clip (what an
+  edit must leave as it was).
 - `masked_change`: the mean absolute pixel change between two renderings inside a mask and outside it (the
   embodiment-swap effect: large inside the agent mask, near zero outside, where VACE keeps the scene).
 """
@@ -51,6 +53,11 @@ def _gaussian_window(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
 
 def ssim(pred: torch.Tensor, target: torch.Tensor, data_range: float = 1.0) -> float:
     """Mean SSIM over frames and channels (valid window positions only, as scikit-image crops)."""
+    return float(_ssim_map(pred, target, data_range).mean())
+
+
+def _ssim_map(pred: torch.Tensor, target: torch.Tensor, data_range: float = 1.0) -> torch.Tensor:
+    """SSIM per frame, channel and valid window position: [B*F, 3, H - 10, W - 10]."""
     p, t = _frames(pred), _frames(target)
     n, c, h, w = p.shape
     win = _gaussian_window()
@@ -65,7 +72,31 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, data_range: float = 1.0) -> f
     vx, vy, cxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
     c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
     s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
-    return float(s.mean())
+    return s.reshape(n, c, *s.shape[-2:])
+
+
+def background_preservation(pred: torch.Tensor, source: torch.Tensor, mask: torch.Tensor, *, dilate: int = 8,
+                            data_range: float = 1.0) -> dict:
+    """PSNR and SSIM of `pred` against `source` outside the agent mask dilated by `dilate` pixels (a square of
+    side 2 * dilate + 1): frames [.., H, W, 3] in [0, data_range], mask bool [.., H, W]. PSNR from the MSE over
+    the background pixels of all frames; SSIM averaged over the window positions wholly in the background.
+    `background_fraction` is the share of pixels counted; None values when there is no background."""
+    m = mask.reshape(-1, 1, *mask.shape[-2:]).double()
+    if dilate > 0:
+        m = F.max_pool2d(m, 2 * dilate + 1, stride=1, padding=dilate)
+    keep = (m[:, 0] < 0.5)  # [B*F, H, W]
+    p, t = _frames(pred), _frames(source)
+    result = dict(dilate_px=dilate, background_fraction=float(keep.double().mean()), psnr=None, ssim=None)
+    if not keep.any():
+        return result
+    mse = ((p - t).pow(2).mean(1))[keep].mean()
+    result["psnr"] = float(10 * torch.log10(data_range**2 / mse.clamp_min(1e-20)))
+    s = _ssim_map(pred, source, data_range).mean(1)  # [B*F, H - 10, W - 10]
+    win = _gaussian_window().shape[-1]
+    centre = F.max_pool2d(m, win, stride=1)[:, 0] < 0.5  # windows wholly in the background
+    if centre.any():
+        result["ssim"] = float(s[centre].mean())
+    return result
 
 
 def _sqrtm_psd(m: torch.Tensor) -> torch.Tensor:

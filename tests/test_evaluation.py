@@ -130,6 +130,39 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert swap["clips"] == 2 and swap["agent_words"] == "neutral" and swap["swap_change_inside_mask"] > 0
     assert evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "eval-bad"),
                           "--lpips-weights", str(tmp_path / "no-such-dir")]) == 2
+    # Transfer from a target embodiment image, with background preservation against the source.
+    import cv2
+
+    robot = tmp_path / "robot.png"
+    cv2.imwrite(str(robot), np.full((32, 32, 3), 200, np.uint8))
+    code = evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "eval-image"),
+                          "--steps", "1", "--max-clips", "2", "--swap-clips", "2", "--videos", "1", "--num-frames", "5",
+                          "--height", "32", "--width", "32", "--embodiment-image", str(robot), "--dilate", "1",
+                          "--device", "cpu"])
+    assert code == 0
+    image = json.loads((tmp_path / "eval-image" / "metrics.json").read_text())["image_transfer"]
+    assert image["clips"] == 2 and 0 < image["background_psnr"] < 100 and 0 < image["background_fraction"] < 1
+    (tmp_path / "not.png").write_text("no image")
+    assert evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "eval-bad2"),
+                          "--embodiment-image", str(tmp_path / "not.png")]) == 2
+
+
+def test_background_preservation_counts_only_the_background():
+    from evaluation.metrics import background_preservation, psnr, ssim
+
+    g = torch.Generator().manual_seed(0)
+    source = torch.rand(2, 3, 64, 64, 3, generator=g, dtype=torch.float64)
+    mask = torch.zeros(2, 3, 64, 64, dtype=torch.bool)
+    mask[..., 20:30, 20:30] = True
+    edited = source.clone()
+    edited[mask] = 0.0  # the agent redrawn, the scene untouched
+    kept = background_preservation(edited, source, mask, dilate=2)
+    assert kept["psnr"] >= 100 and kept["ssim"] == pytest.approx(1.0)
+    assert kept["background_fraction"] == pytest.approx(1 - 14 * 14 / 64**2)
+    assert psnr(edited, source) < 30 and ssim(edited, source) < 0.99  # the whole frame sees the edit
+    noisy = (source + 0.05 * torch.randn(source.shape, generator=g, dtype=torch.float64)).clamp(0, 1)
+    changed = background_preservation(noisy, source, mask, dilate=2)
+    assert changed["psnr"] == pytest.approx(psnr(noisy, source), abs=0.2) and changed["ssim"] < 0.99
 
 
 def test_sampling_is_seeded_and_decodes_to_video():
