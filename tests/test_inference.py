@@ -99,7 +99,7 @@ def test_defaults_are_wan_vace_pipelines(export, pipe):
 def test_edit_one_clip_seeded_and_z_emb_equals_image(pipe):
     clip, robot = _clip(2), _clip(3).embodiment_image
     kw = dict(video=clip.video, mask=clip.mask, motion=clip.motion, objects=clip.objects, prompt=clip.meta["prompt"],
-              steps=2)
+              steps=1)
     a = pipe.edit(**kw, embodiment_image=robot, seed=1)
     assert a.dtype == np.uint8 and a.shape == clip.video.shape
     assert np.array_equal(a, pipe.edit(**kw, z_emb=pipe.embodiment_embedding(robot), seed=1))

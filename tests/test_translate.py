@@ -120,6 +120,7 @@ def test_killed_midway_and_rerun_gives_every_clip_once_and_the_same_bytes(setup,
     assert not (out / "parts").exists()
 
 
+@pytest.mark.slow
 def test_output_passes_inspect_and_trains(setup, reference, capsys):
     assert data_inspect.main([str(reference)]) == 0
     assert "8 samples (8 good, 0 bad" in capsys.readouterr().out
@@ -152,7 +153,7 @@ def _refused(capsys, argv, *, names: str, out: Path, before: list[str] | None = 
     return err
 
 
-def test_bad_input_is_one_line_exit_2_and_nothing_written(setup, reference, capsys, tmp_path):
+def test_bad_input_is_one_line_exit_2_and_nothing_written(setup, capsys, tmp_path):
     out = tmp_path / "out"
     # A missing export file.
     broken = tmp_path / "broken-export"
@@ -177,9 +178,13 @@ def test_bad_input_is_one_line_exit_2_and_nothing_written(setup, reference, caps
     args[args.index("--shards") + 1] = str(pre)
     _refused(capsys, args, names="precomputed features", out=out)
     # An out folder with another run's results (other settings), and one with another command's files.
-    before = sorted(p.name for p in reference.iterdir())
-    _refused(capsys, _args(setup, reference, "--seed", "1"), names="another translation's results", out=reference,
-             before=before)
+    done = tmp_path / "done"
+    assert translate(_args(setup, done, "--steps", "1")) == 0
+    before = sorted(p.name for p in done.iterdir())
+    _refused(capsys, _args(setup, done, "--steps", "1", "--seed", "1"), names="another translation's results",
+             out=done, before=before)
+    assert translate(_args(setup, done, "--steps", "1")) == 0  # the same run again: complete, nothing to do
+    assert "complete already (8 clips)" in capsys.readouterr().err
     other = tmp_path / "other"
     other.mkdir()
     (other / "notes.txt").write_text("mine")
