@@ -48,7 +48,9 @@ WAN_NEGATIVE_PROMPT = (
 # The sampler an inference package uses by default: diffusers' WanVACEPipeline.__call__ (50 steps, guidance
 # 5.0, conditioning_scale 1.0) with the published Wan2.1 scheduler (UniPCMultistepScheduler, flow_prediction,
 # use_flow_sigmas, flow_shift 3.0 at 480p) and Wan's negative prompt. vace_scale is the model's own.
-SAMPLER_DEFAULTS = dict(scheduler="unipc", steps=50, guidance_scale=5.0, shift=3.0, negative_prompt=WAN_NEGATIVE_PROMPT)
+SAMPLER_DEFAULTS = dict(scheduler="unipc", steps=50, guidance_scale=5.0, shift=3.0, negative_prompt=WAN_NEGATIVE_PROMPT,
+                        # ours, not WanVACEPipeline's: does the backbone read the prompt's agent words (data.prompts)
+                        agent_words="keep")
 
 
 def model_settings(model: ConditionedVACE) -> dict:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import re
 
 NEUTRAL_AGENT = "the agent"
+AGENT_WORDS = ("keep", "neutral")  # the transfer's settings: the prompt as it is, or neutral_prompt of it
 _COLOURS = r"(?:grey|gray|black|white|red|blue|green|yellow|silver|metal|metallic)"
 _KINDS = (r"(?:(?:human|left|right|person's|someone's|his|her|their|my|a person's)\s+)?(?:hands?|fingers?|fist|palm)"
           r"|(?:(?:parallel|two-finger|robot(?:ic)?|franka|panda|ur5|xarm|g1|h1)[\s-]+)*"

@@ -29,6 +29,7 @@ import torch
 from diffusers import WanVACETransformer3DModel
 
 from checkpoints.export import SAMPLER_DEFAULTS, export_hash, load_exported, read_export_config, sampler_defaults
+from data.prompts import AGENT_WORDS, neutral_prompt
 from inference.sampler import SCHEDULERS, clip_noise, sample_latents
 from model.conditioned import ConditionedVACE
 from model.frozen import FrozenModels, cast_frozen, conditioning_video, pixels
@@ -44,6 +45,9 @@ class Settings:
     scheduler: str = SAMPLER_DEFAULTS["scheduler"]
     shift: float = SAMPLER_DEFAULTS["shift"]
     vace_scale: float = 1.0
+    # keep: the backbone's text cross-attention reads the source prompt as it is; neutral: with its agent words
+    # replaced by "the agent" (data.prompts), so that only z_emb names the embodiment (z_task reads it as it is)
+    agent_words: str = SAMPLER_DEFAULTS["agent_words"]
 
     def __post_init__(self):
         if self.steps < 1:
@@ -52,6 +56,8 @@ class Settings:
             raise ValueError(f"scheduler: {self.scheduler!r} is not one of {', '.join(SCHEDULERS)}")
         if self.shift <= 0:
             raise ValueError(f"shift: {self.shift} (needs > 0)")
+        if self.agent_words not in AGENT_WORDS:
+            raise ValueError(f"agent_words: {self.agent_words!r} is not one of {', '.join(AGENT_WORDS)}")
         if self.guidance_scale < 0:
             raise ValueError(f"guidance_scale: {self.guidance_scale} (needs >= 0; <= 1 turns guidance off)")
 
@@ -164,6 +170,8 @@ class Pipeline:
         text_features, text_mask = self.frozen.encode_text(list(batch["prompt"]))
         z_task = model.task_encoder(text_features=text_features.float(), text_mask=text_mask,
                                     motion=batch["motion"].to(device).float(), objects=batch["objects"].to(device).float())
+        if s.agent_words == "neutral":  # what the backbone reads; z_task keeps the prompt as it is
+            text_features = self.frozen.encode_text([neutral_prompt(p) for p in batch["prompt"]])[0]
         video, mask = pixels(batch, device=device, dtype=self.frozen.vae.dtype)
         vace_context = self.frozen.vace_context(conditioning_video(video, mask), mask)
         noise = clip_noise((model.backbone.config.in_channels, *vace_context.shape[2:]), seeds)
@@ -181,7 +189,7 @@ class Pipeline:
              **settings) -> np.ndarray:
         """One clip: video uint8 [F, H, W, 3] RGB, agent mask [F, H, W], hand motion [F, hands, 10], object
         trajectories [F, objects, 9], a prompt, and the target embodiment -> generated frames uint8 [F, H, W, 3].
-        Keyword settings (steps=, guidance_scale=, scheduler=, shift=, vace_scale=, negative_prompt=) override the
+        Keyword settings (steps=, guidance_scale=, scheduler=, shift=, vace_scale=, negative_prompt=, agent_words=) override the
         pipeline's for this call."""
         batch = dict(video=torch.from_numpy(np.ascontiguousarray(video, dtype=np.uint8))[None],
                      mask=torch.from_numpy(np.asarray(mask) > 0.5)[None],

@@ -50,6 +50,7 @@ from core.atomic import write_text
 from core.outputs import OutputError, claim, read_marker
 from data.clips import cut_clip
 from data.collate import collate
+from data.prompts import AGENT_WORDS
 from data.schema import FEATURES, VIDEO, SampleError, decode_sample, encode_sample
 from data.shards import list_shards, shard_name, write_manifest, write_shard
 from data.tarindex import ShardIndex, index_shard, is_local, read_sample
@@ -88,6 +89,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", choices=SCHEDULERS, default=None, help="default: the export's (unipc)")
     p.add_argument("--shift", type=float, default=None, help="flow shift (default: the export's, 3.0)")
     p.add_argument("--vace-scale", type=float, default=None, help="adapter hint scale (default: the export's, 1.0)")
+    p.add_argument("--agent-words", choices=AGENT_WORDS, default=None,
+                   help="the backbone reads the prompt as it is (keep) or with its agent words replaced by 'the agent' "
+                        "(neutral); default: the export's (README, Conditioning strength)")
     p.add_argument("--num-frames", type=int, default=None, help="cut clips to this many frames (default: whole clips)")
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--width", type=int, default=None)
@@ -102,7 +106,8 @@ def _parser() -> argparse.ArgumentParser:
 def _settings(args, config: dict) -> Settings:
     base = Settings(**sampler_defaults(config))
     return base.replace(steps=args.steps, guidance_scale=args.guidance_scale, negative_prompt=args.negative_prompt,
-                        scheduler=args.scheduler, shift=args.shift, vace_scale=args.vace_scale)
+                        scheduler=args.scheduler, shift=args.shift, vace_scale=args.vace_scale,
+                        agent_words=args.agent_words)
 
 
 def _clip_settings(args) -> dict | None:

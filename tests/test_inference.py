@@ -157,3 +157,17 @@ def test_a_format_1_export_still_loads_unchecked(tmp_path, capsys):
     assert "records no backbone weights hash" in capsys.readouterr().err
     assert pipe.settings == inference.Settings()  # this package's defaults (WanVACEPipeline's)
     load_exported(out)  # the trainer-side loader too
+
+
+def test_neutral_agent_words_reach_the_backbone_without_the_agent(pipe):
+    """agent_words=neutral: the backbone reads the prompt with its agent phrase replaced. With closed injection
+    z_task cannot show, so the edit equals one of the neutral prompt itself, bit for bit, and differs from keep."""
+    clip, robot = _clip(0), _clip(1).embodiment_image
+    args = dict(video=clip.video, mask=clip.mask, motion=clip.motion, objects=clip.objects, embodiment_image=robot,
+                seed=3, steps=2)
+    named = pipe.edit(prompt="a human hand handles the item on the table", agent_words="neutral", **args)
+    neutral = pipe.edit(prompt="the agent handles the item on the table", agent_words="keep", **args)
+    kept = pipe.edit(prompt="a human hand handles the item on the table", agent_words="keep", **args)
+    assert np.array_equal(named, neutral) and not np.array_equal(named, kept)
+    with pytest.raises(ValueError, match="agent_words: 'drop' is not one of keep, neutral"):
+        pipe.settings.replace(agent_words="drop")
