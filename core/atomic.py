@@ -4,6 +4,10 @@ Every writer of the package goes through here: checkpoints, exports, shards, per
 files. A temporary sibling is `<name>.tmp` (a directory or a file) in the same folder, so the final
 `os.replace` is one rename on one file system; a crash leaves only `*.tmp`, which readers ignore and the
 next write replaces.
+
+What is renamed into place gets the modes the process's umask gives a new file or folder (0644 / 0755 under
+the usual 022), whatever the library that wrote it chose: safetensors writes through a private 0600
+temporary file, which would leave exported weights unreadable to the rest of a shared project's group.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import stat
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,9 +25,40 @@ def tmp_sibling(path: str | Path) -> Path:
     return path.with_name(path.name + ".tmp")
 
 
+def umask() -> int:
+    """The process's umask, read without changing it (os.umask sets it, racing with writer threads)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+def share_modes(path: str | Path) -> None:
+    """Give `path` (and, for a folder, everything in it) the modes a new file or folder gets under the umask;
+    symlinks are left alone."""
+    path = Path(path)
+    mask = umask()
+    paths = [path]
+    if path.is_dir() and not path.is_symlink():
+        paths += [Path(root) / name for root, dirs, files in os.walk(path) for name in dirs + files]
+    for p in paths:
+        st = p.lstat()
+        if stat.S_ISDIR(st.st_mode):
+            os.chmod(p, 0o777 & ~mask)
+        elif stat.S_ISREG(st.st_mode):
+            os.chmod(p, (0o666 | (st.st_mode & 0o111)) & ~mask)
+
+
 def replace(tmp: str | Path, final: str | Path) -> Path:
-    """Move a completed `tmp` (file or directory) to `final`, replacing what was there."""
+    """Move a completed `tmp` (file or directory) to `final`, replacing what was there; it gets the umask's
+    modes first (`share_modes`)."""
     tmp, final = Path(tmp), Path(final)
+    share_modes(tmp)
     if final.is_dir() and not final.is_symlink():
         shutil.rmtree(final)
     os.replace(tmp, final)
