@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from core.config_io import doc
+from core.config_io import AT_LEAST_1, FINITE, NON_NEGATIVE, POSITIVE, SEED, UNIT, Domain, doc
 
 # The model presets (model/presets.py builds them): the real dimensions, and a tiny twin built in code.
 REAL_PRESET = "wan2.1-vace-1.3b"
@@ -34,12 +34,12 @@ class ModelConfig:
     image_processor: str | None = doc(
         None, "CLIPImageProcessor directory or hub id (holds preprocessor_config.json); none = the one next to "
         "model.image_encoder")
-    seed: int = doc(0, "seed of the tiny preset's random weights")
-    embed_dim: int = doc(64, "width of the task/embodiment encoders and of z_task, z_emb (paper: 64)")
-    encoder_heads: int = doc(4, "attention heads of the encoders' self-attention layer")
-    num_cond_tokens: int = doc(4, "tokens per embedding fed to the adapter's decoupled cross-attention")
-    vace_scale: float = doc(1.0, "scale of the adapter hints added to the DiT blocks (paper: 1.0)")
-    max_text_len: int | None = doc(None, "UMT5 prompt length; none = 512 (real) or 16 (tiny)")
+    seed: int = doc(0, "seed of the tiny preset's random weights", domain=SEED)
+    embed_dim: int = doc(64, "width of the task/embodiment encoders and of z_task, z_emb (paper: 64)", domain=AT_LEAST_1)
+    encoder_heads: int = doc(4, "attention heads of the encoders' self-attention layer", domain=AT_LEAST_1)
+    num_cond_tokens: int = doc(4, "tokens per embedding fed to the adapter's decoupled cross-attention", domain=AT_LEAST_1)
+    vace_scale: float = doc(1.0, "scale of the adapter hints added to the DiT blocks (paper: 1.0)", domain=NON_NEGATIVE)
+    max_text_len: int | None = doc(None, "UMT5 prompt length; none = 512 (real) or 16 (tiny)", domain=AT_LEAST_1)
     backbone_dtype: Literal["float32", "bfloat16"] = doc("float32", "dtype of the frozen backbone and encoders")
     activation_checkpointing: Literal["none", "full", "selective"] = doc(
         "none", "per block: full = recompute the whole block in backward; selective = keep the matmul and "
@@ -65,28 +65,22 @@ class ModelConfig:
 @dataclass(kw_only=True)
 class DataConfig:
     shards: str | None = doc("runs/demo-data", "shard directory, glob or brace pattern of WebDataset tars (required)")
-    batch_size: int = doc(4, "clips per micro-batch on each process")
+    batch_size: int = doc(4, "clips per micro-batch on each process", domain=AT_LEAST_1)
     global_batch_size: int | None = doc(
         None, "clips per optimizer step over all processes; must equal batch_size x processes x train.grad_accum"
-    )
+    , domain=AT_LEAST_1)
     shuffle: bool = doc(True, "shuffle shard order and samples (seeded by train.seed and the epoch)")
-    num_frames: int = doc(17, "frames per clip; must be 4k+1 for the Wan VAE (paper: 81)")
-    height: int = doc(64, "clip height in pixels; a multiple of 16 (paper: 480)")
-    width: int = doc(64, "clip width in pixels; a multiple of 16 (paper: 832)")
-    fps: float = doc(15.0, "clip frame rate; stored clips are stepped down to it (paper: 15)")
-    num_workers: int = doc(0, "loader worker processes per rank (0 = read in the training process)")
-    chunk_size: int = doc(64, "samples per shuffled read chunk (the in-shard shuffle window)")
-    max_bad_fraction: float = doc(0.05, "stop when more than this fraction of samples is bad")
+    num_frames: int = doc(17, "frames per clip; must be 4k+1 for the Wan VAE (paper: 81)", domain=AT_LEAST_1)
+    height: int = doc(64, "clip height in pixels; a multiple of 16 (paper: 480)", domain=Domain(lo=16))
+    width: int = doc(64, "clip width in pixels; a multiple of 16 (paper: 832)", domain=Domain(lo=16))
+    fps: float = doc(15.0, "clip frame rate; stored clips are stepped down to it (paper: 15)", domain=POSITIVE)
+    num_workers: int = doc(0, "loader worker processes per rank (0 = read in the training process)", domain=NON_NEGATIVE)
+    chunk_size: int = doc(64, "samples per shuffled read chunk (the in-shard shuffle window)", domain=AT_LEAST_1)
+    max_bad_fraction: float = doc(0.05, "stop when more than this fraction of samples is bad", domain=UNIT)
 
     def __post_init__(self):
         if not self.shards:
             raise ValueError("data.shards: required (a shard directory, glob or brace pattern)")
-        if self.batch_size < 1:
-            raise ValueError(f"data.batch_size: must be >= 1, got {self.batch_size}")
-        if self.num_workers < 0 or self.chunk_size < 1 or self.fps <= 0:
-            raise ValueError("data.num_workers must be >= 0, data.chunk_size >= 1 and data.fps > 0")
-        if not 0 <= self.max_bad_fraction <= 1:
-            raise ValueError(f"data.max_bad_fraction: must be in [0, 1], got {self.max_bad_fraction}")
         if (self.num_frames - 1) % 4:
             raise ValueError(f"data.num_frames: {self.num_frames} is not 4k+1 (the VAE compresses time by 4)")
         for name in ("height", "width"):
@@ -96,101 +90,77 @@ class DataConfig:
 
 @dataclass(kw_only=True)
 class LossConfig:
-    lambda_dis: float = doc(1.0, "weight of L_disentangle, the CLUB bound (paper: 1.0; 0 = ablation)")
-    lambda_task: float = doc(0.5, "weight of L_task_contrast (paper: 0.5)")
-    lambda_emb: float = doc(0.5, "weight of L_emb_contrast (paper: 0.5)")
-    temperature: float = doc(0.1, "SupCon temperature of both contrastive losses")
-    sigma_shift: float = doc(5.0, "Wan's timestep shift of the sampled sigmas (5.0 at 480p)")
+    lambda_dis: float = doc(1.0, "weight of L_disentangle, the CLUB bound (paper: 1.0; 0 = ablation)", domain=NON_NEGATIVE)
+    lambda_task: float = doc(0.5, "weight of L_task_contrast (paper: 0.5)", domain=NON_NEGATIVE)
+    lambda_emb: float = doc(0.5, "weight of L_emb_contrast (paper: 0.5)", domain=NON_NEGATIVE)
+    temperature: float = doc(0.1, "SupCon temperature of both contrastive losses", domain=POSITIVE)
+    sigma_shift: float = doc(5.0, "Wan's timestep shift of the sampled sigmas (5.0 at 480p)", domain=POSITIVE)
     sigma_density: Literal["uniform", "logit_normal"] = doc("uniform", "density of sigma before the shift")
-    logit_mean: float = doc(0.0, "mean of the logit-normal density")
-    logit_std: float = doc(1.0, "std of the logit-normal density")
+    logit_mean: float = doc(0.0, "mean of the logit-normal density", domain=FINITE)
+    logit_std: float = doc(1.0, "std of the logit-normal density", domain=POSITIVE)
 
 
 @dataclass(kw_only=True)
 class ClubConfig:
-    lr: float = doc(1e-4, "AdamW learning rate of the CLUB estimator (paper: 1e-4)")
-    weight_decay: float = doc(0.0, "AdamW weight decay of the estimator")
-    hidden_dim: int = doc(128, "hidden width of the estimator's mean and log-variance heads")
-    main_every: int = doc(10, "the main model gets lambda_dis * L_disentangle every this many steps (paper: 10)")
+    lr: float = doc(1e-4, "AdamW learning rate of the CLUB estimator (paper: 1e-4)", domain=POSITIVE)
+    weight_decay: float = doc(0.0, "AdamW weight decay of the estimator", domain=NON_NEGATIVE)
+    hidden_dim: int = doc(128, "hidden width of the estimator's mean and log-variance heads", domain=AT_LEAST_1)
+    main_every: int = doc(10, "the main model gets lambda_dis * L_disentangle every this many steps (paper: 10)", domain=AT_LEAST_1)
     estimator_steps: int = doc(10, "AdamW steps of the estimator per training step, on the step's embeddings "
-                                   "(DESIGN.md: 1; one is too few for the bound's gradient to remove anything, README)")
+                                   "(DESIGN.md: 1; one is too few for the bound's gradient to remove anything, README)", domain=AT_LEAST_1)
     standardize: bool = doc(True, "the estimator reads batch-standardised z_task and predicts L2-normalised z_emb, "
                                   "so the bound is scale-free; false = raw embeddings, as in the CLUB reference")
     hinge: bool = doc(True, "the main model minimises max(bound, 0): no gradient from a bound below 0, where the "
                             "estimator is fooled (README, Evaluation); false = the bound itself, as in the paper")
-    warmup_steps: int = doc(0, "linear warm-up of the estimator's learning rate")
-
-    def __post_init__(self):
-        if self.main_every < 1:
-            raise ValueError(f"club.main_every: must be >= 1, got {self.main_every}")
-        if self.estimator_steps < 1:
-            raise ValueError(f"club.estimator_steps: must be >= 1, got {self.estimator_steps}")
+    warmup_steps: int = doc(0, "linear warm-up of the estimator's learning rate", domain=NON_NEGATIVE)
 
 
 @dataclass(kw_only=True)
 class OptimConfig:
-    lr: float = doc(1e-5, "AdamW learning rate of encoders and adapter (paper: 1e-5)")
-    weight_decay: float = doc(0.01, "AdamW weight decay")
-    betas: tuple[float, float] = doc((0.9, 0.999), "AdamW betas")
-    warmup_steps: int = doc(0, "linear learning-rate warm-up")
+    lr: float = doc(1e-5, "AdamW learning rate of encoders and adapter (paper: 1e-5)", domain=POSITIVE)
+    weight_decay: float = doc(0.01, "AdamW weight decay", domain=NON_NEGATIVE)
+    betas: tuple[float, float] = doc((0.9, 0.999), "AdamW betas", domain=Domain(lo=0, hi=1, hi_open=True))
+    warmup_steps: int = doc(0, "linear learning-rate warm-up", domain=NON_NEGATIVE)
     schedule: Literal["constant", "cosine"] = doc("constant", "learning-rate schedule after warm-up")
-    grad_clip: float = doc(1.0, "clip the global gradient norm; 0 = off")
+    grad_clip: float = doc(1.0, "clip the global gradient norm; 0 = off", domain=NON_NEGATIVE)
 
 
 @dataclass(kw_only=True)
 class TrainRunConfig:
     name: str = doc("demo", "run name; the run directory is output_dir or runs/<name>")
     output_dir: str | None = doc(None, "run directory (config, metrics, export); none = runs/<name>")
-    max_steps: int = doc(40, "optimizer steps to run")
-    seed: int = doc(0, "seed of data order, noise and sigma sampling")
+    max_steps: int = doc(40, "optimizer steps to run", domain=AT_LEAST_1)
+    seed: int = doc(0, "seed of data order, noise and sigma sampling", domain=SEED)
     device: Literal["auto", "cpu", "cuda"] = doc("auto", "where to train; auto = cuda when available")
-    max_nonfinite: int = doc(3, "stop after this many consecutive steps with a non-finite loss or gradient")
-    grad_accum: int = doc(1, "micro-batches per optimizer step (gradient accumulation)")
+    max_nonfinite: int = doc(3, "stop after this many consecutive steps with a non-finite loss or gradient", domain=AT_LEAST_1)
+    grad_accum: int = doc(1, "micro-batches per optimizer step (gradient accumulation)", domain=AT_LEAST_1)
     resume: str = doc("auto", "auto = newest complete checkpoint of this run, never, or a checkpoint directory")
-    stop_after_steps: int | None = doc(None, "save and stop after this many steps of this invocation (time-limited jobs)")
-    peak_tflops: float | None = doc(None, "device peak (dense bf16 TFLOP/s) for the logged MFU; none = from the GPU's name")
+    stop_after_steps: int | None = doc(None, "save and stop after this many steps of this invocation (time-limited jobs)", domain=AT_LEAST_1)
+    peak_tflops: float | None = doc(None, "device peak (dense bf16 TFLOP/s) for the logged MFU; none = from the GPU's name", domain=POSITIVE)
     record_keys: bool = doc(False, "write each step's sample keys to <run>/keys-rank-N.jsonl (data-order audits)")
     parallelism: Literal["auto", "fsdp", "deepspeed", "single"] = doc(
         "auto", "fsdp = FSDP2 over the processes (auto: with several, unless launched with a DeepSpeed "
         "config), deepspeed = ZeRO via DeepSpeed, single = one process"
     )
 
-    def __post_init__(self):
-        if self.max_steps < 1:
-            raise ValueError(f"train.max_steps: must be >= 1, got {self.max_steps}")
-        if self.grad_accum < 1:
-            raise ValueError(f"train.grad_accum: must be >= 1, got {self.grad_accum}")
-        if self.stop_after_steps is not None and self.stop_after_steps < 1:
-            raise ValueError(f"train.stop_after_steps: must be >= 1, got {self.stop_after_steps}")
-
 
 @dataclass(kw_only=True)
 class CheckpointConfig:
-    every_steps: int = doc(0, "write a checkpoint every this many steps (0 = only at the end and on preemption)")
-    every_minutes: float = doc(0.0, "also write one when this many minutes passed since the last (0 = off)")
-    keep: int = doc(2, "complete checkpoints to keep (>= 2: the newest may be the one being replaced)")
+    every_steps: int = doc(0, "write a checkpoint every this many steps (0 = only at the end and on preemption)", domain=NON_NEGATIVE)
+    every_minutes: float = doc(0.0, "also write one when this many minutes passed since the last (0 = off)", domain=NON_NEGATIVE)
+    keep: int = doc(2, "complete checkpoints to keep (>= 2: the newest may be the one being replaced)", domain=Domain(lo=2))
     async_save: bool = doc(False, "write checkpoints in a background thread (shorter stall; needs a process group)")
     export_every_save: bool = doc(False, "also write an export next to every checkpoint")
-
-    def __post_init__(self):
-        if self.keep < 2:
-            raise ValueError(f"checkpoint.keep: must be >= 2, got {self.keep}")
-        if self.every_steps < 0 or self.every_minutes < 0:
-            raise ValueError("checkpoint.every_steps and checkpoint.every_minutes must be >= 0")
 
 
 @dataclass(kw_only=True)
 class EvalConfig:
     shards: str | None = doc(None, "held-out raw shards for periodic validation; none = no validation")
-    every_steps: int = doc(0, "validate every this many steps (0 = never)")
-    max_clips: int = doc(16, "held-out clips per validation (split across ranks)")
-    steps: int = doc(10, "denoising steps when validating (the paper samples with 50)")
-    videos: int = doc(2, "held-out clips whose videos (source | masked context | generated | target) are logged")
+    every_steps: int = doc(0, "validate every this many steps (0 = never)", domain=NON_NEGATIVE)
+    max_clips: int = doc(16, "held-out clips per validation (split across ranks)", domain=AT_LEAST_1)
+    steps: int = doc(10, "denoising steps when validating (the paper samples with 50)", domain=AT_LEAST_1)
+    videos: int = doc(2, "held-out clips whose videos (source | masked context | generated | target) are logged", domain=NON_NEGATIVE)
     plots: bool = doc(True, "also log the latent-space pictures of the held-out set (t-SNE, correlation heatmap)")
-
-    def __post_init__(self):
-        if self.every_steps < 0 or self.max_clips < 1 or self.steps < 1 or self.videos < 0:
-            raise ValueError("eval.every_steps and eval.videos must be >= 0, eval.max_clips and eval.steps >= 1")
 
 
 @dataclass(kw_only=True)
@@ -204,13 +174,9 @@ class WandbConfig:
 
 @dataclass(kw_only=True)
 class LoggingConfig:
-    every: int = doc(5, "record the step's scalars (console, metrics.jsonl, wandb) every this many steps")
+    every: int = doc(5, "record the step's scalars (console, metrics.jsonl, wandb) every this many steps", domain=AT_LEAST_1)
     progress: bool = doc(True, "a progress bar on rank 0's console (step, loss, samples/s, ETA)")
     wandb: WandbConfig = doc(factory=WandbConfig, help="experiment tracking")
-
-    def __post_init__(self):
-        if self.every < 1:
-            raise ValueError(f"logging.every: must be >= 1, got {self.every}")
 
 
 @dataclass(kw_only=True)

@@ -1,8 +1,9 @@
 """Generic config loading for nested dataclasses: defaults <- YAML file <- ``a.b=value`` overrides.
 
 Values are checked against the field annotations (bool, int, float, str, ``X | None``, ``list[T]``,
-``tuple[...]``, ``dict[str, T]``, ``Literal[...]``, nested dataclasses); every problem is reported as
-a one-line :class:`ConfigError` naming the offending key by its dotted path.
+``tuple[...]``, ``dict[str, T]``, ``Literal[...]``, nested dataclasses) and against the :class:`Domain` a
+numeric field declares (``doc(64, "width", domain=AT_LEAST_1)``); every problem is reported as a one-line
+:class:`ConfigError` naming the offending key by its dotted path.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import dataclasses
 import difflib
 import hashlib
 import json
+import math
 import os
 import sys
 import types
@@ -22,7 +24,14 @@ from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_
 import yaml
 
 __all__ = [
+    "AT_LEAST_1",
     "ConfigError",
+    "Domain",
+    "FINITE",
+    "NON_NEGATIVE",
+    "POSITIVE",
+    "SEED",
+    "UNIT",
     "config_hash",
     "doc",
     "dump_yaml",
@@ -43,16 +52,91 @@ class ConfigError(ValueError):
     """A user-facing configuration problem; the message names the offending dotted key."""
 
 
+@dataclasses.dataclass(frozen=True)
+class Domain:
+    """Where a number may lie: ``lo`` and ``hi`` (None: unbounded), each included unless ``*_open``. A field's
+    domain is declared with ``doc(..., domain=...)`` and checked on every value loaded (each item of a tuple);
+    command-line parsers use the same objects (``Domain.arg``)."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def __str__(self) -> str:
+        def num(x: float) -> str:
+            return str(int(x)) if math.isfinite(x) and float(x).is_integer() else f"{x:g}"
+
+        if self.lo is not None and self.hi is not None:
+            return f"in {'(' if self.lo_open else '['}{num(self.lo)}, {num(self.hi)}{')' if self.hi_open else ']'}"
+        if self.lo is not None:
+            return f"{'>' if self.lo_open else '>='} {num(self.lo)}"
+        return f"{'<' if self.hi_open else '<='} {num(self.hi)}"
+
+    def contains(self, value: float) -> bool:
+        """Written as `not (inside)`-proof comparisons, so that NaN is never inside."""
+        if self.lo is not None and not (value > self.lo if self.lo_open else value >= self.lo):
+            return False
+        return self.hi is None or bool(value < self.hi if self.hi_open else value <= self.hi)
+
+    def problem(self, value: float) -> str | None:
+        """``must be > 0, got -1`` for a value outside, None inside."""
+        return None if self.contains(value) else f"must be {self}, got {_show(value)}"
+
+    def arg(self, kind: type = int) -> Callable[[str], Any]:
+        """An argparse ``type=`` that parses ``kind`` and refuses values outside (argparse names the option)."""
+        import argparse
+
+        def parse(text: str):
+            try:
+                value = kind(text)
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"expected {kind.__name__}, got {text!r}") from None
+            if not self.contains(value):
+                raise argparse.ArgumentTypeError(f"must be {self}, got {text}")
+            return value
+
+        parse.__name__ = kind.__name__
+        return parse
+
+
+POSITIVE = Domain(lo=0, lo_open=True)
+NON_NEGATIVE = Domain(lo=0)
+AT_LEAST_1 = Domain(lo=1)
+UNIT = Domain(lo=0, hi=1)
+SEED = Domain(lo=0, hi=2**32 - 1)  # numpy's seeds are 32-bit
+FINITE = Domain(lo=-math.inf, hi=math.inf, lo_open=True, hi_open=True)  # any number but NaN and the infinities
+
+
 def doc(
     default: Any = dataclasses.MISSING,
     help: str = "",
     *,
     factory: Any = dataclasses.MISSING,
+    domain: Domain | None = None,
     **kw: Any,
 ) -> Any:
-    """``dataclasses.field`` with help text: ``doc(1e-5, "peak lr")`` or ``doc(factory=list, help=...)``."""
+    """``dataclasses.field`` with help text and, for numbers, a domain: ``doc(1e-5, "peak lr", domain=POSITIVE)``
+    or ``doc(factory=list, help=...)``."""
     metadata = {**kw.pop("metadata", {}), "help": help}
+    if domain is not None:
+        metadata["domain"] = domain
     return dataclasses.field(default=default, default_factory=factory, metadata=metadata, **kw)
+
+
+def field_domain(f: dataclasses.Field) -> Domain | None:
+    return f.metadata.get("domain")
+
+
+def _check_domain(f: dataclasses.Field, value: Any, where: str) -> None:
+    domain = field_domain(f)
+    if domain is None or value is None:
+        return
+    items = value if isinstance(value, (list, tuple)) else [value]
+    for i, item in enumerate(items):
+        problem = domain.problem(item)
+        if problem:
+            raise ConfigError(f"{where}{f'[{i}]' if isinstance(value, (list, tuple)) else ''}: {problem}")
 
 
 # --------------------------------------------------------------------------- type checking
@@ -221,6 +305,8 @@ def from_dict(cls: type[T], d: Any, *, path: str = "", base: T | None = None) ->
             kwargs[name] = copy.deepcopy(getattr(base, name))
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ConfigError(f"{_join(path, name)}: missing required value")
+    for name, f in fields.items():
+        _check_domain(f, kwargs.get(name, _field_default(f)), _join(path, name))
     try:
         return cls(**kwargs)
     except ConfigError:

@@ -48,6 +48,9 @@ def _tiny_args(shards: Path, out: Path, *extra: str) -> list[str]:
         (["data.num_frames=16"], ["data.num_frames", "4k+1"]),
         (["--config", "no/such/file.yaml"], ["no/such/file.yaml", "not found"]),
         (["data.shards=/no/such/shards"], ["data.shards", "/no/such/shards"]),
+        # eval.every_steps is 0 (the default): a held-out set that names nothing is still a mistake
+        (["eval.shards=/no/such/heldout"], ["eval.shards", "/no/such/heldout"]),
+        (["data.height=0"], ["data.height", "must be >= 16"]),
         (["model.preset=wan2.1-vace-1.3b"], ["model.pretrained"]),
         (["model.pretrained=/no/such/wan", "model.image_encoder=/no/such/clip"], ["model.pretrained", "/no/such/wan"]),
     ],

@@ -30,7 +30,6 @@ import torch
 from core.config import Config
 from core.config_io import ConfigError
 from data.clips import cut_clip
-from data.shards import list_shards
 from data.schema import SampleError, decode_precomputed, decode_sample, is_precomputed
 from data.stream import ShardStream
 from data.tarindex import iter_raw_samples, read_sample
@@ -156,15 +155,7 @@ def _precomputed_facts(sample: dict, cfg: Config, facts: ModelFacts) -> SampleFa
 
 def open_shards(cfg: Config, world: int) -> ShardStream:
     """The training stream's plan of the shard set (its tar headers indexed, nothing decoded)."""
-    try:
-        urls = list_shards(cfg.data.shards)
-    except FileNotFoundError as e:
-        raise ConfigError(f"data.shards: {e}") from None
-    if cfg.eval.shards and cfg.eval.every_steps:
-        try:
-            list_shards(cfg.eval.shards)
-        except FileNotFoundError as e:
-            raise ConfigError(f"eval.shards: {e}") from None
+    urls = setup.run_shards(cfg)
     d = cfg.data
     return ShardStream(urls, batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames, height=d.height,
                        width=d.width, fps=d.fps, rank=0, world_size=world, shuffle=d.shuffle, chunk_size=d.chunk_size)

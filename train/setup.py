@@ -16,6 +16,7 @@ import torch
 from core import distributed as dist_utils
 from core.config import Config
 from core.config_io import ConfigError, dump_yaml
+from data.shards import list_shards
 from model import build, parallelize
 from model.conditioned import ConditionedVACE
 from model.frozen import FrozenModels
@@ -63,6 +64,22 @@ def check_devices(cfg: Config, *, local_processes: int, visible_gpus: int) -> No
             f"train.device: {cfg.train.device}, but {local_processes} processes were launched on this node and it has "
             f"{visible_gpus} visible GPU{'s' * (visible_gpus > 1)} (CUDA_VISIBLE_DEVICES="
             f"{os.environ.get('CUDA_VISIBLE_DEVICES', 'unset')}); launch at most {visible_gpus} processes per node")
+
+
+def _listed(key: str, pattern: str) -> list[str]:
+    try:
+        return list_shards(pattern)
+    except FileNotFoundError as e:
+        raise ConfigError(f"{key}: {e}") from None
+
+
+def run_shards(cfg: Config) -> list[str]:
+    """The training shards; the held-out ones are checked too whenever eval.shards is set (a validation set that
+    names nothing is a mistake even while eval.every_steps is 0)."""
+    shards = _listed("data.shards", cfg.data.shards)
+    if cfg.eval.shards is not None:
+        _listed("eval.shards", cfg.eval.shards)
+    return shards
 
 
 def global_batch(cfg: Config, world: int) -> int:

@@ -29,7 +29,6 @@ from checkpoints.export import write_export
 from core import distributed as dist_utils
 from core.config import RESUMABLE_CHANGES, Config
 from core.config_io import ConfigError, config_hash, yaml_text
-from data.shards import list_shards
 from data.stream import ShardStream
 from evaluation.validation import Validator
 from model import build
@@ -87,10 +86,7 @@ class Trainer:
         self.parallelism = setup.choose_parallelism(
             cfg, self.world, deepspeed_launch=self.accelerator.distributed_type == DistributedType.DEEPSPEED)
         self.run_dir = Path(cfg.train.output_dir or Path("runs") / cfg.train.name)
-        try:
-            shards = list_shards(cfg.data.shards)
-        except FileNotFoundError as e:
-            raise ConfigError(f"data.shards: {e}") from None
+        shards = setup.run_shards(cfg)
         self.config_hash = config_hash(cfg, exclude=RESUMABLE_CHANGES)
         resume_from = ckpt.find_resume(self.run_dir, cfg.train.resume, self.config_hash)
         if resume_from is None and ckpt.complete_checkpoints(self.run_dir):
