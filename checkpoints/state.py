@@ -21,7 +21,8 @@ stream and counters at the top of meta.json; `load` reads it into today's parts 
 Every rank writes into `step-N.tmp/`; when all are done rank 0 writes meta.json and renames the directory,
 then updates `latest`, then deletes the oldest complete checkpoints beyond `keep` (never before the new
 one is complete). A directory without meta.json, or still named *.tmp, is incomplete and never loaded;
-one whose config hash differs from the run's is refused.
+one whose config hash differs from the run's is refused. The hash is of what the run is, not of where it sits
+(core.config.LOCATION), so a run directory can move and a checkpoint can seed a new one.
 """
 
 from __future__ import annotations
@@ -51,6 +52,9 @@ from core import distributed as dist_utils
 
 FORMAT = "xembody-checkpoint"
 FORMAT_VERSION = 2
+# meta.json's identity_version: 2 = config_hash leaves out where the run sits (core.config.LOCATION);
+# 1 (absent) = it hashed train.output_dir and train.name too.
+IDENTITY_VERSION = 2
 _NAME = re.compile(r"^step-(\d{8})$")
 
 
@@ -99,6 +103,15 @@ def complete_checkpoints(run_dir: str | Path) -> list[Found]:
     return sorted(out, key=lambda f: f.step)
 
 
+def latest_complete(run_dir: str | Path) -> Path | None:
+    """The checkpoint `latest` names, if it is complete; says nothing (safe to call from a signal handler)."""
+    try:
+        path = root(run_dir) / (root(run_dir) / "latest").read_text().strip()
+    except OSError:
+        return None
+    return path if is_complete(path) else None
+
+
 def read_meta(path: Path) -> dict:
     try:
         meta = json.loads((path / "meta.json").read_text())
@@ -109,8 +122,11 @@ def read_meta(path: Path) -> dict:
     return meta
 
 
-def find_resume(run_dir: str | Path, resume: str, config_hash: str) -> Path | None:
-    """The checkpoint to resume from for train.resume = auto | never | PATH, checked against the run's hash."""
+def find_resume(run_dir: str | Path, resume: str, config_hash: str, *, legacy_hash=None, explain=None) -> Path | None:
+    """The checkpoint to resume from for train.resume = auto | never | PATH, checked against the run's hash.
+
+    `legacy_hash(path)` gives the hash a checkpoint of identity version 1 was written with for this config;
+    `explain(path)` says how this config differs from the checkpoint's (text for the refusal)."""
     if resume == "never":
         return None
     if resume == "auto":
@@ -123,12 +139,16 @@ def find_resume(run_dir: str | Path, resume: str, config_hash: str) -> Path | No
         if not is_complete(path):
             raise CheckpointError(f"train.resume: {path} is not a complete checkpoint (step-NNNNNNNN with meta.json and dcp/)")
     meta = read_meta(path)
-    if meta["config_hash"] != config_hash:
-        raise CheckpointError(
-            f"train.resume: checkpoint {path} is from another run (config hash {meta['config_hash']}, this run "
-            f"{config_hash}); start afresh with train.resume=never or another train.output_dir"
-        )
-    return path
+    theirs = meta["config_hash"]
+    if theirs == config_hash:
+        return path
+    if meta.get("identity_version", 1) < IDENTITY_VERSION and legacy_hash is not None and legacy_hash(path) == theirs:
+        return path
+    why = explain(path) if explain is not None else ""
+    raise CheckpointError(
+        f"train.resume: checkpoint {path} is from another run (config hash {theirs}, this run {config_hash}){why}; "
+        "or start a new run in another, empty train.output_dir"
+    )
 
 
 def _options(full: bool = False, strict: bool = True) -> StateDictOptions:
@@ -232,7 +252,8 @@ def save(run_dir: str | Path, step: int, parts: Parts, *, meta: dict, keep: int,
         (tmp / "config.yaml").write_text(config_yaml)
     state = {name: part.state_dict() for name, part in parts.tensors.items()}
     records = {name: part.state_dict() for name, part in parts.records.items()}  # may be collectives
-    meta = dict(meta, format=FORMAT, format_version=FORMAT_VERSION, step=step, world_size=dist_utils.world_size(),
+    meta = dict(meta, format=FORMAT, format_version=FORMAT_VERSION, identity_version=IDENTITY_VERSION, step=step,
+                world_size=dist_utils.world_size(),
                 engine="deepspeed" if parts.engine is not None else "dcp", records=records)
     if parts.engine is not None:
         parts.engine.save_checkpoint(str(tmp / "deepspeed"), tag="state", save_latest=False,

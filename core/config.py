@@ -134,7 +134,8 @@ class TrainRunConfig:
     device: Literal["auto", "cpu", "cuda"] = doc("auto", "where to train; auto = cuda when available")
     max_nonfinite: int = doc(3, "stop after this many consecutive steps with a non-finite loss or gradient", domain=AT_LEAST_1)
     grad_accum: int = doc(1, "micro-batches per optimizer step (gradient accumulation)", domain=AT_LEAST_1)
-    resume: str = doc("auto", "auto = newest complete checkpoint of this run, never, or a checkpoint directory")
+    resume: str = doc("auto", "auto = newest complete checkpoint of this run, never, or a checkpoint directory: one of "
+                              "this run's, or another run's to continue in a new, empty output_dir (recorded there)")
     stop_after_steps: int | None = doc(None, "save and stop after this many steps of this invocation (time-limited jobs)", domain=AT_LEAST_1)
     peak_tflops: float | None = doc(None, "device peak (dense bf16 TFLOP/s) for the logged MFU; none = from the GPU's name", domain=POSITIVE)
     record_keys: bool = doc(False, "write each step's sample keys to <run>/keys-rank-N.jsonl (data-order audits)")
@@ -200,3 +201,8 @@ RESUMABLE_CHANGES = (
     "model.pretrained_revision", "model.image_encoder_revision", "model.image_processor",
     "checkpoint", "eval", "logging",
 )
+
+# Where a run sits and what it is called, not what it is: outside the hash too, so that a run directory can move
+# (scratch <-> project storage), be named by a relative or an absolute path, or continue another run's checkpoint
+# (train.resume=PATH). Checkpoints written while these were hashed are matched the old way (train/trainer.py).
+LOCATION = ("train.output_dir", "train.name")

@@ -37,6 +37,7 @@ import bisect
 import hashlib
 import json
 import logging
+import signal
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
@@ -328,7 +329,8 @@ class ShardStream:
         if self.num_workers == 0:
             yield from reader
             return
-        yield from DataLoader(reader, batch_size=None, num_workers=self.num_workers, prefetch_factor=2)
+        yield from DataLoader(reader, batch_size=None, num_workers=self.num_workers, prefetch_factor=2,
+                              worker_init_fn=_ignore_interrupts)
 
     def _check_bad(self) -> None:
         s = self.stats
@@ -446,3 +448,9 @@ class ShardStream:
         self.stats.bad = sum(p["bad"] for p in positions) // self.world_size
         if self.session.num_batches == 0:  # too little left of this epoch for one batch per rank
             self.epoch, self.session = self.epoch + 1, None
+
+
+def _ignore_interrupts(worker_id: int) -> None:
+    """Loader workers ignore Ctrl-C (the terminal sends it to them too): the training process decides what it
+    means (train/preemption.py: save at the step boundary), and needs its workers until then."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)

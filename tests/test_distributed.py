@@ -149,7 +149,8 @@ def test_incomplete_checkpoints_are_skipped_and_foreign_ones_refused(tiny_shards
     assert trainer.step == 4
     printed = capsys.readouterr().out
     assert "step-00000006.tmp: incomplete" in printed and "step-00000008: incomplete" in printed
-    with pytest.raises(ckpt.CheckpointError, match="another run"):
+    trainer.close()  # frees the run directory's lock for the next Trainer in this process
+    with pytest.raises(ckpt.CheckpointError, match=r"another run .*; it differs in optim.lr \(0.0005 here, 0.001 there\)"):
         Trainer(_cfg(tiny_shards, out, "optim.lr=5e-4"))
     with pytest.raises(ckpt.CheckpointError, match="not a complete checkpoint"):
         Trainer(_cfg(tiny_shards, out, f"train.resume={ckpt.root(out) / 'step-00000008'}"))
@@ -181,8 +182,8 @@ def _as_format_1(path: Path, tmp: Path) -> None:
 
 
 def test_format_1_checkpoints_resume_like_todays(tiny_shards, tmp_path):
-    """A checkpoint written before the named Stateful parts continues exactly as today's checkpoint of the same step
-    (the same run directory: its path is part of the run's identity), and exports the same estimator."""
+    """A checkpoint written before the named Stateful parts continues exactly as today's checkpoint of the same step,
+    and exports the same estimator."""
     import shutil
 
     run, kept = tmp_path / "run", tmp_path / "stopped"

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import signal
 import sys
 
 from core import distributed as dist_utils
@@ -20,23 +21,26 @@ from core.config import Config
 from core.config_io import field_help, run_cli
 from checkpoints.state import CheckpointError
 from data.stream import DataError
-from train import plan
-from train.preemption import PreemptionFlag
+from train import plan, setup
+from train.preemption import INTERRUPTED, PreemptionFlag
 from train.trainer import TrainingError, train
 
 
 def _run(cfg: Config) -> None:
-    with PreemptionFlag() as preemption:  # from start-up: a SIGUSR1/SIGTERM while the models load is kept
+    # From start-up: a SIGUSR1/SIGTERM/SIGINT while the models load is kept.
+    with PreemptionFlag(run_dir=setup.run_dir_of(cfg)) as preemption:
         result = train(cfg, preemption)
     rank = dist_utils.rank()
     dist_utils.shutdown()
-    if rank != 0:
-        return
-    print(f"run directory: {result.run_dir}")
-    if result.stopped_early:
-        print(f"stopped at step {result.num_steps}; resume with the same command (train.resume=auto): {result.checkpoint}")
-    else:
-        print(f"exported weights: {result.export_dir}")
+    if rank == 0:
+        print(f"run directory: {result.run_dir}")
+        if result.stopped_early:
+            print(f"stopped at step {result.num_steps}; resume with the same command (train.resume=auto): "
+                  f"{result.checkpoint}", flush=True)
+        else:
+            print(f"exported weights: {result.export_dir}")
+    if result.stopped_early and preemption.signal == signal.SIGINT:
+        raise SystemExit(INTERRUPTED)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -27,8 +27,8 @@ from accelerate.utils import DistributedType
 from checkpoints import state as ckpt
 from checkpoints.export import write_export
 from core import distributed as dist_utils
-from core.config import RESUMABLE_CHANGES, Config
-from core.config_io import ConfigError, config_hash, yaml_text
+from core.config import Config
+from core.config_io import ConfigError, yaml_text
 from data.stream import ShardStream
 from evaluation.validation import Validator
 from model import build
@@ -85,16 +85,22 @@ class Trainer:
         self.rank, self.world = dist_utils.rank(), dist_utils.world_size()
         self.parallelism = setup.choose_parallelism(
             cfg, self.world, deepspeed_launch=self.accelerator.distributed_type == DistributedType.DEEPSPEED)
-        self.run_dir = Path(cfg.train.output_dir or Path("runs") / cfg.train.name)
+        self.run_dir = setup.run_dir_of(cfg)
         shards = setup.run_shards(cfg)
-        self.config_hash = config_hash(cfg, exclude=RESUMABLE_CHANGES)
-        resume_from = ckpt.find_resume(self.run_dir, cfg.train.resume, self.config_hash)
-        if resume_from is None and ckpt.complete_checkpoints(self.run_dir):
-            raise ConfigError(
-                f"train.resume: {cfg.train.resume}, but {self.run_dir} holds checkpoints of an earlier run; a fresh "
-                "run there would mix with them: remove them or choose another train.output_dir"
-            )
-        setup.prepare_run_dir(cfg, self.run_dir, fresh=resume_from is None)
+        # One writer per run directory, taken before anything in it is touched; released by close().
+        self._lock = setup.lock_run_dir(self.run_dir, self.device)
+        try:
+            self._build(cfg, shards)
+        except BaseException:
+            self.close()
+            raise
+
+    def _build(self, cfg: Config, shards: list[str]) -> None:
+        self.config_hash = setup.run_identity(cfg)
+        resume_from, self.seeded_from = setup.resume_point(cfg, self.run_dir, self.config_hash)
+        # A run seeded from another run's checkpoint starts its own records, as a fresh one does.
+        own = resume_from is not None and resume_from.resolve().parent == ckpt.root(self.run_dir).resolve()
+        setup.prepare_run_dir(cfg, self.run_dir, fresh=not own)
         d = cfg.data
         self.stream = ShardStream(
             shards, batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames, height=d.height,
@@ -131,6 +137,11 @@ class Trainer:
         self.state = TrainState()
         if resume_from is not None:
             self._load(resume_from)
+
+    def close(self) -> None:
+        """Frees the run directory for the next run (run() does, at its end)."""
+        if self._lock is not None:
+            self._lock.release()
 
     # ------------------------------------------------------------------ parts of the step, for readers and tests
     @property
@@ -176,14 +187,16 @@ class Trainer:
         if meta["world_size"] != self.world:  # global RNG states could not be restored: derive them from the step
             torch.manual_seed(self.cfg.train.seed * 1_000_003 + self.rank + 7919 * self.step)
         if self.rank == 0:
-            print(f"resumed from {path} at step {self.step}", flush=True)
+            seeded = f" into a new run directory, {self.run_dir}" if self.seeded_from == str(path.resolve()) else ""
+            print(f"resumed from {path} at step {self.step}{seeded}", flush=True)
 
     def save(self, *, wait: bool = True) -> Path:
         """Checkpoint the current step; with checkpoint.async_save and not `wait`, the write finishes later."""
         ckpt.finish(self._pending_save)
         self._pending_save = None
         self.state.samples_seen = self.step * self.cfg.data.batch_size * self.world * self.cfg.train.grad_accum
-        result = ckpt.save(self.run_dir, self.step, self.checkpoint_parts(), meta=dict(config_hash=self.config_hash),
+        result = ckpt.save(self.run_dir, self.step, self.checkpoint_parts(),
+                           meta=dict(config_hash=self.config_hash, seeded_from=self.seeded_from),
                            keep=self.cfg.checkpoint.keep, config_yaml=yaml_text(self.cfg),
                            async_group=None if wait else self._async_group)
         if isinstance(result, Path):
@@ -202,7 +215,7 @@ class Trainer:
                 out_dir, model=s.model, club=s.objective.club, weights=weights,
                 backbone=build.backbone_record(self.cfg.model, s.frozen),
                 training=dict(num_steps=self.step, skipped_steps=self.num_skipped, run_dir=os.fspath(self.run_dir),
-                              world_size=self.world),
+                              world_size=self.world, seeded_from=self.seeded_from),
             )
         dist_utils.barrier()
         return out_dir
@@ -233,6 +246,12 @@ class Trainer:
     def run(self, preemption: PreemptionFlag | None = None) -> TrainResult:
         """Train to cfg.train.max_steps; `preemption`, a flag installed earlier (train/main.py installs one at
         start-up, so a signal during model loading is not lost), or one installed for the loop."""
+        try:
+            return self._run(preemption)
+        finally:
+            self.close()
+
+    def _run(self, preemption: PreemptionFlag | None) -> TrainResult:
         with contextlib.ExitStack() as stack:
             flag = preemption if preemption is not None else stack.enter_context(PreemptionFlag())
             progress = Progress(total=self.cfg.train.max_steps, initial=self.step,
