@@ -8,7 +8,9 @@ An export is a directory:
     club.safetensors    the CLUB estimator q(z_emb | z_task) (diagnostics: the MI bound).
     config.json         format version, the backbone (preset, path, its diffusers config), the image
                         encoder path, every dimension and setting needed to rebuild, training summary.
-Written into a temporary sibling directory and renamed when complete, so a reader never sees half.
+Written into a temporary sibling directory and renamed when complete, so a reader never sees half; the folder
+is claimed first (core.outputs: a folder holding anything but an earlier export is refused, an earlier export
+is replaced and the command says so).
 """
 
 from __future__ import annotations
@@ -19,8 +21,9 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from core.atomic import atomic_dir
 from core.config import ModelConfig
+from core.config_io import config_hash
+from core.outputs import claim_whole
 from model import build
 from model.club import CLUBEstimator
 from model.conditioned import ConditionedVACE
@@ -28,6 +31,15 @@ from model.frozen import FrozenModels
 
 FORMAT = "xembody-export"
 FORMAT_VERSION = 1
+WRITER = "checkpoints.export"  # the name an export folder's output marker carries (core/outputs.py)
+
+
+def _unmarked_export(folder: Path) -> bool:
+    """An export written before exports carried output markers (a resumed run's own export/, say)."""
+    try:
+        return json.loads((folder / "config.json").read_text()).get("format") == FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def model_settings(model: ConditionedVACE) -> dict:
@@ -76,7 +88,7 @@ def write_export(
                   standardize=club.standardize),
         training=training,
     )
-    with atomic_dir(out_dir) as tmp:
+    with claim_whole(out_dir, writer=WRITER, identity=config_hash(config), adopt=_unmarked_export) as tmp:
         save_file(weights, tmp / "model.safetensors", metadata={"format": FORMAT})
         save_file(club_weights, tmp / "club.safetensors", metadata={"format": FORMAT})
         (tmp / "config.json").write_text(json.dumps(config, indent=2, default=str))
@@ -177,6 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     from checkpoints import state as ckpt
     from core.config import Config
     from core.config_io import load_config
+    from core.outputs import OutputError, check
 
     parser = argparse.ArgumentParser(prog="python -m checkpoints.export", description=main.__doc__)
     parser.add_argument("source", help="a run directory (its newest complete checkpoint) or a step-N directory")
@@ -191,6 +204,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {source}: no complete checkpoint (neither a step-N directory nor a run with one)", file=sys.stderr)
             return 2
         path = found[-1].path
+    try:
+        check(args.out, writer=WRITER, adopt=_unmarked_export)  # refused before the model is built
+    except OutputError as exc:
+        print(f"error: --out {exc}", file=sys.stderr)
+        return 2
     meta = ckpt.read_meta(path)
     cfg = load_config(Config, ["--config", str(path / "config.yaml")])
     model, frozen = build.build(cfg.model, torch.device("cpu"))

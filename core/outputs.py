@@ -14,18 +14,22 @@ once the call has finished, the files it wrote. Then:
 - files present that the finished marker does not list were put there by someone else: refused.
 
 Every refusal is an `OutputError` naming the folder and what is in the way, with advice that works.
+A writer that makes its folder whole in one rename (an export) uses `claim_whole`; the ranks of a launch
+writing one folder `check` it, then rank 0 claims it and the others `wait_for_claim`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
-from core.atomic import write_text
+from core.atomic import atomic_dir, write_text
 
 MARKER = ".xembody-output.json"
 _WRITING, _DONE = "writing", "done"
@@ -86,47 +90,96 @@ class Claim:
         self._write(_DONE, _files(self.path))
 
 
-def claim(folder: str | Path, *, writer: str, identity: str = "", resume: bool = False,
-          say=None) -> Claim:
-    """Claims `folder` for `writer` (see the module's docstring). `say` takes the one line that reports a
-    replacement or a resumption (default: stderr)."""
-    folder = Path(folder)
-    say = say or (lambda line: print(line, file=sys.stderr, flush=True))
+def _owned(folder: Path, writer: str, identity: str, adopt=None) -> tuple[list[str], dict | None]:
+    """(the files present that `writer` wrote there before, its marker); raises the refusals."""
     if folder.exists() and not folder.is_dir():
         raise OutputError(f"{folder}: is a file, not a folder; choose a folder for the output")
     present = _files(folder) if folder.is_dir() else []
     marker = read_marker(folder) if folder.is_dir() else None
-    kept: list[str] = []
     if marker is None:
+        if present and adopt is not None and adopt(folder):  # written by this writer before it left markers
+            return present, {"writer": writer, "identity": "unmarked", "state": _WRITING}
         if present:
             raise OutputError(f"{folder}: not empty and not written by {writer} ({_some(present)}); "
                               f"choose an empty or new folder, or remove these files")
-    else:
-        other = marker["writer"]
-        if other != writer:
-            raise OutputError(f"{folder}: holds the output of {other}, not {writer}; choose another folder "
-                              f"or remove this one")
-        owned = set(present) if marker.get("state") != _DONE else set(marker.get("files", []))
-        foreign = sorted(set(present) - owned)
-        if foreign:
-            raise OutputError(f"{folder}: holds files {writer} did not write ({_some(foreign)}); "
-                              f"remove them or choose another folder")
-        same = marker.get("identity", "") == identity
-        if resume and same:
-            kept = sorted(owned & set(present))
-            if kept:
-                say(f"{writer}: resuming in {folder}: {len(kept)} files from the earlier call kept")
-        elif owned & set(present):
-            gone = sorted(owned & set(present))
-            for rel in gone:
+        return [], None
+    other = marker["writer"]
+    if other != writer:
+        raise OutputError(f"{folder}: holds the output of {other}, not {writer}; choose another folder "
+                          f"or remove this one")
+    owned = set(present) if marker.get("state") != _DONE else set(marker.get("files", []))
+    foreign = sorted(set(present) - owned)
+    if foreign:
+        raise OutputError(f"{folder}: holds files {writer} did not write ({_some(foreign)}); "
+                          f"remove them or choose another folder")
+    return sorted(owned & set(present)), marker
+
+
+def check(folder: str | Path, *, writer: str, identity: str = "", adopt=None) -> list[str]:
+    """What `claim` would meet, changing nothing: raises its OutputError, else returns the files `writer` wrote
+    there before (for the ranks of a launch to check before one of them claims)."""
+    return _owned(Path(folder), writer, identity, adopt)[0]
+
+
+def _replacing(writer: str, gone: list[str], folder: Path, marker: dict, identity: str) -> str:
+    same = marker.get("identity", "") == identity
+    why = "" if same else f" (it was {marker.get('identity') or 'unnamed'}, now {identity or 'unnamed'})"
+    return f"{writer}: replacing {len(gone)} files it wrote earlier in {folder}{why}"
+
+
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def claim(folder: str | Path, *, writer: str, identity: str = "", resume: bool = False,
+          say=None, adopt=None) -> Claim:
+    """Claims `folder` for `writer` (see the module's docstring). `say` takes the one line that reports a
+    replacement or a resumption (default: stderr). `adopt(folder)`, for a folder without a marker, says whether
+    it is this writer's output from before markers existed (then it is owned whole)."""
+    folder = Path(folder)
+    say = say or _say
+    owned, marker = _owned(folder, writer, identity, adopt)
+    kept: list[str] = []
+    if owned:
+        if resume and marker.get("identity", "") == identity:
+            kept = owned
+            say(f"{writer}: resuming in {folder}: {len(kept)} files from the earlier call kept")
+        else:
+            for rel in owned:
                 (folder / rel).unlink()
             _prune(folder)
-            why = "" if same else f" (it was {marker.get('identity') or 'unnamed'}, now {identity or 'unnamed'})"
-            say(f"{writer}: replacing {len(gone)} files it wrote earlier in {folder}{why}")
+            say(_replacing(writer, owned, folder, marker, identity))
     folder.mkdir(parents=True, exist_ok=True)
     result = Claim(folder, writer, identity, kept)
     result._write(_WRITING, [])
     return result
+
+
+@contextlib.contextmanager
+def claim_whole(folder: str | Path, *, writer: str, identity: str = "", say=None, adopt=None) -> Iterator[Path]:
+    """Claims `folder` for a writer that makes it whole in one rename (core.atomic.atomic_dir): the refusals are
+    checked first; the block writes into a temporary sibling, which is marked done inside and then replaces the
+    folder, so what goes is exactly what this writer wrote there before."""
+    folder = Path(folder)
+    owned, marker = _owned(folder, writer, identity, adopt)
+    with atomic_dir(folder) as tmp:
+        yield tmp
+        Claim(tmp, writer, identity, [])._write(_DONE, _files(tmp))
+    if owned:
+        (say or _say)(_replacing(writer, owned, folder, marker, identity))
+
+
+def wait_for_claim(folder: str | Path, *, identity: str, timeout_s: float, poll_s: float = 0.5) -> None:
+    """For the other ranks of a launch whose rank 0 claims `folder`: waits until its marker carries `identity`
+    (so that no rank reads or writes there while rank 0 still removes an earlier call's files)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        marker = read_marker(folder) if Path(folder).is_dir() else None
+        if marker is not None and marker.get("identity", "") == identity:
+            return
+        if time.monotonic() >= deadline:
+            raise OutputError(f"{folder}: rank 0 did not claim it within {timeout_s:.0f} s; is it running?")
+        time.sleep(poll_s)
 
 
 def _prune(folder: Path) -> None:

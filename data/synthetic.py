@@ -24,13 +24,15 @@ origin is the grasp point between the fingertips / jaw tips, y points from the w
 
 from __future__ import annotations
 
-import argparse
 import sys
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from core.cli import Parser
+from core.config_io import AT_LEAST_1, POSITIVE, SEED, config_hash
+from core.outputs import OutputError, claim
 from data.rotation import matrix_to_rotation_6d
 from data.schema import encode_sample
 from data.shards import ShardSetWriter, write_manifest
@@ -401,13 +403,17 @@ def write_dataset(
     *, out: str, num_clips: int, seed: int, frames: int = 17, height: int = 64, width: int = 64,
     fps: float = 15.0, image_size: int = 64, clips_per_shard: int = 16, prompts: str = "named",
 ) -> dict:
-    """Write the shards and manifest.json into `out`; returns the manifest."""
+    """Write the shards and manifest.json into `out` (claimed first, core/outputs.py: a folder holding other
+    files is refused, an earlier call's output is replaced); returns the manifest."""
     if num_clips < 1 or clips_per_shard < 1 or frames < 1:
         raise ValueError("num_clips, clips_per_shard and frames must be positive")
     if height % 2 or width % 2:
         raise ValueError(f"mp4 needs even frame sizes, got {height}x{width}")
     if prompts not in PROMPT_MODES:
         raise ValueError(f"prompts must be one of {PROMPT_MODES}, got {prompts!r}")
+    args = {"num_clips": num_clips, "seed": seed, "frames": frames, "height": height, "width": width,
+            "fps": fps, "image_size": image_size, "clips_per_shard": clips_per_shard, "prompts": prompts}
+    output = claim(out, writer="data.synthetic", identity=config_hash(args))
     counts = {"per_task": {}, "per_embodiment": {}, "per_pair": {}}
     with ShardSetWriter(out, max_count=clips_per_shard) as shards:
         for index in range(num_clips):
@@ -426,30 +432,36 @@ def write_dataset(
         "counts": {"clips": num_clips, "shards": len(shards.names), **counts},
         "shards": shards.names,
         "intrinsics": intrinsics(height=height, width=width).tolist(),
-        "args": {"num_clips": num_clips, "seed": seed, "frames": frames, "height": height, "width": width,
-                 "fps": fps, "image_size": image_size, "clips_per_shard": clips_per_shard, "prompts": prompts},
+        "args": args,
     }
     write_manifest(out, manifest)
+    output.done()
     return manifest
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = Parser(prog="python -m data.synthetic", description=__doc__.split("\n\n")[0])
+    count = AT_LEAST_1.arg(int)
     parser.add_argument("--out", required=True)
-    parser.add_argument("--num-clips", type=int, required=True)
-    parser.add_argument("--seed", type=int, required=True)
-    parser.add_argument("--frames", type=int, default=17)
-    parser.add_argument("--height", type=int, default=64)
-    parser.add_argument("--width", type=int, default=64)
-    parser.add_argument("--fps", type=float, default=15.0)
-    parser.add_argument("--image-size", type=int, default=64)
-    parser.add_argument("--clips-per-shard", type=int, default=16)
+    parser.add_argument("--num-clips", type=count, required=True)
+    parser.add_argument("--seed", type=SEED.arg(int), required=True)
+    parser.add_argument("--frames", type=count, default=17)
+    parser.add_argument("--height", type=count, default=64)
+    parser.add_argument("--width", type=count, default=64)
+    parser.add_argument("--fps", type=POSITIVE.arg(float), default=15.0)
+    parser.add_argument("--image-size", type=count, default=64)
+    parser.add_argument("--clips-per-shard", type=count, default=16)
     parser.add_argument("--prompts", choices=PROMPT_MODES, default="named",
                         help="named: the prompt names the task; generic: a task-free phrasing (the task only in the trajectories)")
     args = parser.parse_args(argv)
-    manifest = write_dataset(out=args.out, num_clips=args.num_clips, seed=args.seed, frames=args.frames,
-                             height=args.height, width=args.width, fps=args.fps, image_size=args.image_size,
-                             clips_per_shard=args.clips_per_shard, prompts=args.prompts)
+    if args.height % 2 or args.width % 2:
+        parser.error(f"--height and --width must be even (mp4), got {args.height}x{args.width}")
+    try:
+        manifest = write_dataset(out=args.out, num_clips=args.num_clips, seed=args.seed, frames=args.frames,
+                                 height=args.height, width=args.width, fps=args.fps, image_size=args.image_size,
+                                 clips_per_shard=args.clips_per_shard, prompts=args.prompts)
+    except OutputError as exc:
+        parser.error(f"--out {exc}")
     print(f"wrote {manifest['counts']['clips']} clips in {manifest['counts']['shards']} shards to {args.out}",
           file=sys.stderr)
 

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import copy
 import json
+import os
+import stat
 
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
 from checkpoints.export import load_exported, read_export_config, write_export
+from core.outputs import MARKER, OutputError
 from model import presets
 from model.club import CLUBEstimator
 from model.frozen import build_frozen
@@ -61,7 +64,8 @@ def test_club_settings_round_trip_and_older_exports_load_as_raw(tmp_path, standa
 def test_round_trip_same_weights_and_predictions(tmp_path):
     model, club, _ = _trained_like()
     out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={"num_steps": 1})
-    assert sorted(p.name for p in out.iterdir()) == ["README.md", "club.safetensors", "config.json", "model.safetensors"]
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "README.md", "club.safetensors", "config.json",
+                                                     "model.safetensors"]
     assert "vace_blocks.N" in (out / "README.md").read_text()
     assert not (tmp_path / "export.tmp").exists()
     loaded, loaded_club, _ = load_exported(out)
@@ -141,3 +145,28 @@ def test_bad_exports_are_refused_with_their_path(tmp_path):
     save_file(weights, out / "model.safetensors")
     with pytest.raises(ValueError, match="cond_attn.0.gate"):
         load_exported(out)
+
+
+def test_an_export_refuses_a_foreign_folder_and_replaces_its_own_saying_so(tmp_path, capsys):
+    model, club, _ = _trained_like()
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(OutputError, match=r"not empty and not written by checkpoints.export \(notes.txt\)"):
+        write_export(foreign, model=model, club=club, backbone=BACKBONE, training={})
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"] and not (tmp_path / "foreign.tmp").exists()
+    out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={"num_steps": 1})
+    capsys.readouterr()
+    other, _, _ = _trained_like(seed=1)
+    write_export(out, model=other, club=club, backbone=BACKBONE, training={"num_steps": 2})
+    said = capsys.readouterr().err.strip().splitlines()
+    assert len(said) == 1 and said[0].startswith(f"checkpoints.export: replacing 4 files it wrote earlier in {out} (it was ")
+    assert json.loads((out / "config.json").read_text())["training"]["num_steps"] == 2
+    # an export written before exports carried markers is still this writer's own
+    (out / MARKER).unlink()
+    write_export(out, model=model, club=club, backbone=BACKBONE, training={"num_steps": 3})
+    # weights are as readable as the rest (safetensors writes 0600 by itself)
+    mask = os.umask(0o022)
+    os.umask(mask)
+    modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in out.iterdir()}
+    assert set(modes.values()) == {0o666 & ~mask}, modes

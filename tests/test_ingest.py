@@ -133,7 +133,7 @@ def test_ph2d_manifest_counts_and_warnings(ph2d_run):
     assert c["per_embodiment"] == {"human_zed": 2, "h1_inspire": 1}
     assert c["per_pair"] == {"pick_cup/human_zed": 2, "stack/h1_inspire": 1}
     assert manifest["shards"] == ["shard-000000.tar"]
-    assert sorted(os.listdir(out)) == ["manifest.json", "shard-000000.tar"]
+    assert sorted(os.listdir(out)) == [".xembody-output.json", "manifest.json", "shard-000000.tar"]
     assert manifest["missing"] == {"objects": 3, "mask": 3, "intrinsics": 3}
     assert manifest["derived"] == {"grip": 3}
     assert manifest["embodiment_images"] == {"agent_crop": 0, "first_frame": 3}
@@ -182,7 +182,7 @@ def test_ph2d_samples_frames_motion_and_labels(ph2d_run):
         np.testing.assert_allclose(s["motion"][..., 9], expected_grip(dist[idx]), atol=1e-5)
 
 
-def test_ph2d_reads_back_through_the_reader_and_resizes(ph2d_run, ph2d_dir, tmp_path):
+def test_ph2d_reads_back_through_the_reader_and_resizes(ph2d_run, ph2d_dir, tmp_path, capsys):
     _, out, _, _ = ph2d_run
     batches = list(iter_batches(str(out), batch_size=3, seed=0, shuffle=False))
     assert len(batches) == 1
@@ -198,11 +198,19 @@ def test_ph2d_reads_back_through_the_reader_and_resizes(ph2d_run, ph2d_dir, tmp_
     assert manifest["shards"] == [f"shard-{i:06d}.tar" for i in range(3)] and manifest["counts"]["shards"] == 3
     assert {s["video"].shape for s in samples.values()} == {(FRAMES, 24, 32, 3)}
     assert {s["mask"].shape for s in samples.values()} == {(FRAMES, 24, 32)}
-    # an output directory with shards is not silently mixed into
-    assert ingest_main(["ph2d", "--input", str(root), "--out", str(small), "--frames", str(FRAMES)]) == 2
+    # an output folder is never mixed into: ingest replaces exactly what it wrote there (and says so) ...
+    capsys.readouterr()
     assert ingest_main(["ph2d", "--input", str(root), "--out", str(small), "--frames", str(FRAMES),
-                        "--image-size", str(IMAGE), "--overwrite"]) == 0
+                        "--image-size", str(IMAGE)]) == 0
+    assert f"data.ingest: replacing 4 files it wrote earlier in {small} (it was " in capsys.readouterr().err
     assert json.loads((small / "manifest.json").read_text())["counts"]["shards"] == 1
+    assert sorted(p.name for p in small.glob("shard-*.tar")) == ["shard-000000.tar"]
+    # ... and refuses a folder holding anything else, touching nothing
+    (small / "notes.txt").write_text("mine")
+    assert ingest_main(["ph2d", "--input", str(root), "--out", str(small), "--frames", str(FRAMES)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "did not write (notes.txt)" in err[0], err
+    assert (small / "notes.txt").read_text() == "mine" and (small / "manifest.json").is_file()
 
 
 def test_cli_exits_2_on_a_missing_input_dir(tmp_path):

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import webdataset as wds
 
+from core.outputs import MARKER
 from data import synthetic
 from data.rotation import rotation_6d_to_matrix
 from data.schema import decode_sample
@@ -52,7 +53,8 @@ def samples(datasets):
 def test_cli_writes_shards_and_manifest(datasets):
     dirs, logs = datasets
     names = sorted(os.listdir(dirs["a"]))
-    assert names == ["manifest.json", "shard-000000.tar", "shard-000001.tar", "shard-000002.tar"]
+    assert names == [MARKER, "manifest.json", "shard-000000.tar", "shard-000001.tar", "shard-000002.tar"]
+    names.remove(MARKER)
     assert "wrote 12 clips in 3 shards" in logs["a"].stderr
     manifest = json.loads((dirs["a"] / "manifest.json").read_text())
     assert manifest["shards"] == names[1:]
@@ -68,7 +70,8 @@ def test_cli_writes_shards_and_manifest(datasets):
 def test_same_seed_gives_byte_identical_tars(datasets):
     dirs, _ = datasets
     for name in sorted(os.listdir(dirs["a"])):
-        assert (dirs["a"] / name).read_bytes() == (dirs["b"] / name).read_bytes(), name
+        if name != MARKER:  # it records when the call ran
+            assert (dirs["a"] / name).read_bytes() == (dirs["b"] / name).read_bytes(), name
 
 
 def test_different_seed_gives_different_tars(datasets):
@@ -215,3 +218,40 @@ def test_write_dataset_single_partial_shard(tmp_path):
     assert manifest["shards"] == ["shard-000000.tar"]
     assert json.loads((tmp_path / "manifest.json").read_text()) == manifest
     assert len(_samples(tmp_path)) == 2
+
+
+def test_a_rerun_replaces_its_own_output_and_a_foreign_folder_is_refused(tmp_path, capsys):
+    """The issue's case: 8 clips, then 2 into the same folder: the folder then holds the 2, not both sets."""
+    out = tmp_path / "data"
+    synthetic.write_dataset(out=str(out), num_clips=8, seed=0, clips_per_shard=1, **SIZE)
+    capsys.readouterr()
+    manifest = synthetic.write_dataset(out=str(out), num_clips=2, seed=0, clips_per_shard=1, **SIZE)
+    assert sorted(p.name for p in out.glob("*.tar")) == manifest["shards"] == ["shard-000000.tar", "shard-000001.tar"]
+    assert f"data.synthetic: replacing 9 files it wrote earlier in {out} (it was " in capsys.readouterr().err
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "shard-000000.tar").write_bytes(b"someone else's")
+    with pytest.raises(SystemExit) as exc:
+        synthetic.main(["--out", str(tmp_path / "mine"), "--num-clips", "2", "--seed", "0"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not empty and not written by data.synthetic (shard-000000.tar)" in err[0], err
+    assert (tmp_path / "mine" / "shard-000000.tar").read_bytes() == b"someone else's"
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--num-clips", "0"], ["--num-clips", "must be >= 1, got 0"]),
+    (["--num-clips", "-3"], ["--num-clips", "must be >= 1, got -3"]),
+    (["--num-clips", "2", "--clips-per-shard", "0"], ["--clips-per-shard", ">= 1"]),
+    (["--num-clips", "2", "--frames", "-1"], ["--frames"]),
+    (["--num-clips", "2", "--fps", "0"], ["--fps", "> 0"]),
+    (["--num-clips", "2", "--height", "31"], ["even"]),
+    (["--num-clips", "two"], ["--num-clips", "expected int"]),
+])
+def test_bad_arguments_are_one_line_and_exit_2(args, words, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        synthetic.main(["--out", str(tmp_path / "out"), "--seed", "0", *args])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: python -m data.synthetic: "), err
+    assert all(w in err[0] for w in words), err
+    assert not (tmp_path / "out").exists()

@@ -24,7 +24,8 @@ meta["derived"], and summed up in the manifest):
 A bad episode (unreadable HDF5, missing dataset, images and states of different lengths,
 undecodable frame) is skipped with a one-line warning and counted; the run goes on.
 Exit status: 0 when clips were written, 1 when none were, 2 for bad usage (missing input
-directory, nothing to ingest, an output directory holding shards without --overwrite).
+directory, nothing to ingest, an --out folder holding files ingest did not write: core/outputs.py; an earlier
+ingest's output there is replaced, and the command says so).
 
 Modules: episode.py (what the sources share: options, an episode's result, clip planning, frames,
 grip, one clip -> one sample), ph2d.py and egodex.py (one source each), run.py (the run over an

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import glob
 import multiprocessing
 import os
 import sys
@@ -19,6 +18,8 @@ from collections.abc import Iterator
 import cv2
 
 import data.ingest
+from core.config_io import config_hash
+from core.outputs import OutputError, check, claim
 from data.ingest.egodex import EGODEX_DEFAULT_HEIGHT, find_egodex, ingest_egodex_episode
 from data.ingest.episode import (GRIP_CLOSED_M, GRIP_OPEN_M, HANDS, MASK_MARGIN_M, EpisodeError, EpisodeResult,
                                  Options)
@@ -98,11 +99,14 @@ class _Tally:
 
 def ingest(*, opts: Options, input_dir: str, out: str, shard_size_mb: float = 1024.0, pattern: str | None = None,
            limit: int | None = None, workers: int = 1, log=None) -> dict:
-    """Ingest every episode under input_dir into shards in out; returns (and writes) the manifest."""
+    """Ingest every episode under input_dir into shards in out (claimed first, core/outputs.py: a folder holding
+    other files is refused, an earlier ingest's output there is replaced); returns (and writes) the manifest."""
     files = INGEST[opts.source][0](input_dir, pattern)
     if limit is not None:
         files = files[:limit]
-    os.makedirs(out, exist_ok=True)
+    args = {**dataclasses.asdict(opts), "input": input_dir, "shard_size_mb": shard_size_mb, "pattern": pattern,
+            "limit": limit}
+    output = claim(out, writer="data.ingest", identity=config_hash(args))
     tally = _Tally(len(files), input_dir=input_dir, log=log if log is not None else sys.stderr)
     jobs = [(input_dir, rel, opts) for rel in files]
     with ShardSetWriter(out, max_bytes=shard_size_mb * MIB) as shards, _results(jobs, workers) as results:
@@ -122,10 +126,10 @@ def ingest(*, opts: Options, input_dir: str, out: str, shard_size_mb: float = 10
         "embodiment_images": tally.embodiment_images,
         "bad_episodes": tally.bad,
         "skipped_clips": tally.skipped,
-        "args": {**dataclasses.asdict(opts), "input": input_dir, "shard_size_mb": shard_size_mb,
-                 "pattern": pattern, "limit": limit},
+        "args": args,
     }
     write_manifest(out, manifest)
+    output.done()
     return manifest
 
 
@@ -175,7 +179,6 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--limit", type=int, default=None, help="ingest only the first N episodes (sorted)")
         p.add_argument("--workers", type=int, default=1,
                        help="episode-parallel processes (the output does not depend on it)")
-        p.add_argument("--overwrite", action="store_true", help="replace shards and manifest already in --out")
         if source == "ph2d":
             p.add_argument("--camera", choices=("left", "right"), default="left", help="which eye (default left)")
             p.add_argument("--vector", choices=("action", "observation.state"), default="action",
@@ -216,13 +219,10 @@ def main(argv: list[str] | None = None) -> int:
     find = INGEST[args.source][0]
     if not find(args.input, args.pattern):
         return usage(f"no episodes under {args.input!r} match {args.pattern or 'the default pattern'}")
-    old = sorted(glob.glob(os.path.join(glob.escape(args.out), "shard-*.tar")))
-    old_manifest = os.path.join(args.out, "manifest.json")
-    if old or os.path.exists(old_manifest):
-        if not args.overwrite:
-            return usage(f"{args.out!r} already holds shards or a manifest (pass --overwrite to replace them)")
-        for path in old + ([old_manifest] if os.path.exists(old_manifest) else []):
-            os.remove(path)
+    try:
+        check(args.out, writer="data.ingest")
+    except OutputError as exc:
+        return usage(f"--out {exc}")
     extra = ({"camera": args.camera, "vector": args.vector} if args.source == "ph2d" else
              {"mask": args.mask, "mask_margin_m": args.mask_margin_m, "mask_forearm": args.mask_forearm,
               "camera_convention": args.camera_convention, "length_tolerance": args.length_tolerance})
