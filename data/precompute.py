@@ -18,7 +18,6 @@ frozen encoders' work, which is identical to computing them online (tests/test_p
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -34,10 +33,15 @@ from data.schema import SampleError, decode_sample, encode_precomputed
 from data.shards import list_shards, shard_name, write_shard
 from data.tarindex import iter_raw_samples
 from core.atomic import write_text
+from core.cli import Parser
 from core.config import Config
-from core.config_io import ConfigError, config_hash, load_config
+from core.config_io import AT_LEAST_1, ConfigError, config_hash, load_config
+from core.outputs import OutputError, check, claim
 from model import build
 from model.frozen import FrozenModels
+
+
+WRITER = "data.precompute"
 
 
 def clip_rng(key: str, seed: int) -> np.random.Generator:
@@ -98,10 +102,10 @@ def precompute_shard(url: str, out_path: Path, cfg: Config, frozen: FrozenModels
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m data.precompute", description=__doc__.split("\n\n")[0])
+    parser = Parser(prog="python -m data.precompute", description=__doc__.split("\n\n")[0])
     parser.add_argument("--shards", required=True, help="raw shards: a directory, glob or brace pattern")
     parser.add_argument("--out", required=True, help="output directory for the precomputed shards")
-    parser.add_argument("--batch-size", type=int, default=4, help="samples per frozen-model call")
+    parser.add_argument("--batch-size", type=AT_LEAST_1.arg(int), default=4, help="samples per frozen-model call")
     args, rest = parser.parse_known_args(argv)
     try:
         cfg = load_config(Config, rest)
@@ -113,7 +117,16 @@ def main(argv: list[str] | None = None) -> int:
 
     state = PartialState(cpu=cfg.train.device == "cpu")
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    # The folder is claimed (core/outputs.py): every rank checks it, rank 0 claims it once all have.
+    identity = config_hash(dict(clip=clip_settings(cfg), frozen=frozen_settings(cfg), shards=shards))
+    try:
+        check(out, writer=WRITER, identity=identity)
+    except OutputError as exc:
+        print(f"error: --out {exc}", file=sys.stderr)
+        return 2
+    state.wait_for_everyone()
+    output = claim(out, writer=WRITER, identity=identity) if state.is_main_process else None
+    state.wait_for_everyone()
     _, frozen = build.frozen_models(cfg.model, state.device)
     mine = [s for i, s in enumerate(shards) if i % state.num_processes == state.process_index]
     reports, t0 = [], time.perf_counter()
@@ -127,6 +140,9 @@ def main(argv: list[str] | None = None) -> int:
     write_text(out / f"precompute-rank-{state.process_index:03d}.json", json.dumps(summary, indent=2))
     print(f"rank {state.process_index}: {summary['samples']} samples, {summary['bad']} bad, "
           f"{summary['seconds']:.1f} s", flush=True)
+    state.wait_for_everyone()
+    if output is not None:
+        output.done()
     state.destroy_process_group()
     return 0
 

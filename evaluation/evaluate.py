@@ -21,7 +21,6 @@ evaluation ran.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -29,6 +28,9 @@ from pathlib import Path
 import torch
 
 from checkpoints.export import load_exported
+from core.cli import Parser
+from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, SEED, Domain, config_hash
+from core.outputs import claim
 from evaluation import media
 from evaluation import metrics as M
 from evaluation.heldout import Embeddings, embed, held_out_batches, labels
@@ -125,8 +127,14 @@ def _disentanglement(args, records, club, unavailable: dict, out: Path) -> dict:
     return dict(probes=probes, mean_abs_cross_correlation=corr_mean, club_bound=bound)
 
 
+WRITER = "evaluation.evaluate"
+
+
 def evaluate(args) -> dict:
+    """Writes --out (claimed first, core/outputs.py: a folder holding other files is refused, an earlier
+    evaluation there is replaced, and the command says so)."""
     out = Path(args.out)
+    output = claim(out, writer=WRITER, identity=config_hash({k: v for k, v in vars(args).items() if k != "out"}))
     (out / "videos").mkdir(parents=True, exist_ok=True)
     (out / "plots").mkdir(parents=True, exist_ok=True)
     lpips_model = load_lpips(args.lpips_weights) if args.lpips_weights else None  # a bad path fails before sampling
@@ -150,11 +158,13 @@ def evaluate(args) -> dict:
     result["disentanglement"] = _disentanglement(args, records, club, unavailable, out)
     result["unavailable"] = unavailable
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    output.done()
     return result
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m evaluation.evaluate", description=__doc__.split("\n\n")[0])
+    parser = Parser(prog="python -m evaluation.evaluate", description=__doc__.split("\n\n")[0])
+    count, size = AT_LEAST_1.arg(int), Domain(lo=16).arg(int)
     parser.add_argument("--export", required=True)
     parser.add_argument("--shards", required=True, help="held-out raw shards")
     parser.add_argument("--out", required=True)
@@ -162,18 +172,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lpips-weights", default=None,
                         help="LPIPS v0.1 AlexNet weights: a directory with alex.pth and alexnet-owt-7be5be79.pth, or one "
                              "file with both (local path; evaluation/lpips.py)")
-    parser.add_argument("--steps", type=int, default=50, help="denoising steps (paper: 50)")
-    parser.add_argument("--guidance", type=float, default=1.0)
-    parser.add_argument("--max-clips", type=int, default=64)
-    parser.add_argument("--videos", type=int, default=4, help="clips whose videos are written")
-    parser.add_argument("--num-frames", type=int, default=17)
-    parser.add_argument("--height", type=int, default=64)
-    parser.add_argument("--width", type=int, default=64)
-    parser.add_argument("--fps", type=float, default=15.0)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--probe-folds", type=int, default=4,
+    parser.add_argument("--steps", type=count, default=50, help="denoising steps (paper: 50)")
+    parser.add_argument("--guidance", type=NON_NEGATIVE.arg(float), default=1.0)
+    parser.add_argument("--max-clips", type=count, default=64)
+    parser.add_argument("--videos", type=NON_NEGATIVE.arg(int), default=4, help="clips whose videos are written")
+    parser.add_argument("--num-frames", type=count, default=17)
+    parser.add_argument("--height", type=size, default=64)
+    parser.add_argument("--width", type=size, default=64)
+    parser.add_argument("--fps", type=POSITIVE.arg(float), default=15.0)
+    parser.add_argument("--seed", type=SEED.arg(int), default=0)
+    parser.add_argument("--probe-folds", type=Domain(lo=2).arg(int), default=4,
                         help="k-fold cross-validation of the linear probes over the held-out clips (each tested once)")
     args = parser.parse_args(argv)
+    if (args.num_frames - 1) % 4 or args.height % 16 or args.width % 16:
+        parser.error(f"--num-frames must be 4k+1 and --height, --width multiples of 16 (the VAE and the patch), got "
+                     f"{args.num_frames}x{args.height}x{args.width}")
     try:
         result = evaluate(args)
     except (FileNotFoundError, ValueError, RuntimeError) as exc:

@@ -119,6 +119,31 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "eval-bad"),
                           "--lpips-weights", str(tmp_path / "no-such-dir")]) == 2
 
+    # Again into the first folder, writing fewer videos: the earlier call's files go (none is left mixed in).
+    code = evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(out), "--steps", "1",
+                          "--max-clips", "2", "--videos", "0", "--num-frames", "5", "--height", "32", "--width", "32"])
+    assert code == 0 and not list((out / "videos").glob("*.mp4"))
+    # A folder holding someone else's files is refused, and they stay.
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "metrics.json").write_text("{}")
+    assert evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "mine")]) == 2
+    assert (tmp_path / "mine" / "metrics.json").read_text() == "{}"
+
+
+@pytest.mark.parametrize("args, words", [(["--steps", "0"], ["--steps", ">= 1"]),
+                                         (["--max-clips", "-1"], ["--max-clips", ">= 1"]),
+                                         (["--videos", "-2"], ["--videos", ">= 0"]),
+                                         (["--num-frames", "6"], ["4k+1"])])
+def test_bad_arguments_are_one_line_and_exit_2(args, words, tmp_path, capsys):
+    from evaluation.evaluate import main as evaluate_main
+
+    with pytest.raises(SystemExit) as exc:
+        evaluate_main(["--export", "e", "--shards", "s", "--out", str(tmp_path / "out"), *args])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and all(w in err[0] for w in words), err
+    assert not (tmp_path / "out").exists()
+
 
 def test_sampling_is_seeded_and_decodes_to_video():
     from evaluation.sampling import sample_latents

@@ -103,6 +103,25 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
     assert main(["--shards", str(tmp_path), "--out", str(tmp_path / "o"), "model.bogus=1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert all(line.startswith("error: ") for line in err) and len(err) == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["--shards", str(tmp_path), "--out", str(tmp_path / "o"), "--batch-size", "0"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--batch-size: must be >= 1, got 0" in err[0], err
+
+
+def test_a_folder_holding_other_files_is_refused(tiny_shards, precomputed, tmp_path, capsys):
+    (tmp_path / "raw.tar").write_bytes(b"not ours")
+    args = ["--shards", str(tiny_shards), "--config", str(ROOT / "configs" / "demo.yaml"), *SIZE]
+    assert main([*args, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not empty and not written by data.precompute (raw.tar)" in err[0], err
+    assert (tmp_path / "raw.tar").read_bytes() == b"not ours"
+    # the module's precomputed folder is this writer's own: refused by nobody else, e.g. not by the evaluation
+    from core.outputs import OutputError, check
+
+    with pytest.raises(OutputError, match="holds the output of data.precompute"):
+        check(precomputed, writer="evaluation.evaluate")
 
 
 @pytest.mark.slow
