@@ -24,9 +24,11 @@ from data.shards import list_shards, shard_name
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.pipeline import model_dirs
 from data.trajectory.run import REPORT, merge, process, wait_for_ranks, world
-from core.config_io import ConfigError, field_help, load_config
+from core.config_io import ConfigError, config_hash, field_help, load_config, to_dict
+from core.outputs import OutputError, check, claim, read_marker, wait_for_claim
 
 
+WRITER = "data.trajectories"
 # Rank markers older than this process by more than the launch skew are from an earlier run.
 LAUNCH_SKEW_S = 60.0
 
@@ -61,6 +63,23 @@ def main(argv: list[str] | None = None) -> int:
         print("error: input shards with the same file name cannot be merged into one directory", file=sys.stderr)
         return 2
     rank, world_size, _ = world()
+    # The folder is claimed (core/outputs.py) for these settings and inputs: a rerun with the same ones resumes
+    # (finished clips kept), other ones replace what this command wrote there; other files are refused.
+    identity = config_hash(dict(config=to_dict(cfg), inputs=names), exclude=("config.run.device",
+                                                                             "config.run.merge_timeout_s"))
+    try:
+        marker = read_marker(out) if out.is_dir() else None
+        check(out, writer=WRITER, identity=identity)
+        if args.merge and (marker is None or marker.get("identity") != identity):
+            raise OutputError(f"{out}: holds no clips processed with these settings and inputs; run without --merge")
+    except OutputError as exc:
+        print(f"error: --out {' '.join(str(exc).splitlines())}", file=sys.stderr)
+        return 2
+    output = None
+    if rank == 0:
+        output = claim(out, writer=WRITER, identity=identity, resume=True)
+    else:
+        wait_for_claim(out, identity=identity, timeout_s=cfg.run.merge_timeout_s)
     if not args.merge:
         summary = process(cfg, shards, out, rank=rank, world_size=world_size, retry_failed=args.retry_failed)
         print(f"rank {rank}/{world_size}: {summary['done']} clips processed ({summary['ok']} ok, {summary['failed']} "
@@ -73,6 +92,8 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 1
     report = merge(cfg, shards, out)
+    if output is not None:
+        output.done()
     c = report["counts"]
     print(f"trajectories: kept {c['kept']} of {c['clips']} clips ({c['failed']} failed the stages or quality, "
           f"{c['bad']} bad samples, {c['not_processed']} not processed); report {out / REPORT}", file=sys.stderr)

@@ -22,7 +22,7 @@ from data.trajectories import main
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.depth import DepthEstimator
 from data.trajectory.detect import Detector
-from data.trajectory.run import CLIPS, REPORT, iter_samples, merge, process, result_paths
+from data.trajectory.run import CLIPS, REPORT, iter_samples, merge, result_paths
 from data.trajectory.tiny import save_tiny_models
 from data.trajectory.track import Tracker
 from core.config_io import load_config
@@ -73,15 +73,20 @@ def test_model_stages_give_shapes_and_types(models, shards):
 
 
 @pytest.mark.slow
-def test_cli_end_to_end_split_resume_and_merge(models, shards, tmp_path, capsys):
+def test_cli_end_to_end_split_resume_and_merge(models, shards, tmp_path, capsys, monkeypatch):
     out = tmp_path / "out"
     args = ["--input", str(shards), "--out", str(out), "--config", "configs/trajectories.yaml", *models, *PERMISSIVE]
-    cfg = load_config(TrajectoryConfig, args[4:])
-    # Two ranks, one after the other, as `accelerate launch` would run them side by side.
+    # Two ranks, one after the other, as `accelerate launch` would run them side by side (rank 0 claims the folder,
+    # rank 1 finds it claimed for the same settings).
     all_shards = sorted(str(p) for p in shards.glob("*.tar"))
-    summaries = [process(cfg, all_shards, out, rank=r, world_size=2) for r in (0, 1)]
-    assert [s["done"] for s in summaries] == [2, 1]
-    assert (out / CLIPS / "rank-001-of-002.json").exists()
+    for rank in (0, 1):
+        monkeypatch.setenv("RANK", str(rank))
+        monkeypatch.setenv("WORLD_SIZE", "2")
+        assert main(args + ["--no-merge"]) == 0
+    monkeypatch.delenv("RANK")
+    monkeypatch.delenv("WORLD_SIZE")
+    done = [json.loads((out / CLIPS / f"rank-{r:03d}-of-002.json").read_text())["done"] for r in (0, 1)]
+    assert done == [2, 1]
     assert main(args + ["--merge"]) == 0
     report = json.loads((out / REPORT).read_text())
     counts = report["counts"]
@@ -111,6 +116,14 @@ def test_cli_end_to_end_split_resume_and_merge(models, shards, tmp_path, capsys)
     assert main(args + ["--retry-failed"]) == 0  # only the failed clips run again
     err = capsys.readouterr().err
     assert f"{counts['failed']} clips processed" in err and f"{counts['kept']} already finished" in err
+    # Other settings replace what this command wrote (and say so); a folder of someone else's files is refused.
+    assert main(args + ["--merge", "run.seed=1"]) == 2  # nothing of these settings to merge
+    assert main(args + ["run.seed=1", "detection.box_threshold=1.01"]) == 1
+    assert "data.trajectories: replacing" in capsys.readouterr().err
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("mine")
+    assert main(["--input", str(shards), "--out", str(tmp_path / "mine"), *models]) == 2
+    assert "not empty and not written by data.trajectories (notes.txt)" in capsys.readouterr().err
 
 
 def test_no_detection_is_reported_and_left_out(models, shards, tmp_path, capsys):
