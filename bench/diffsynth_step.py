@@ -37,7 +37,6 @@ The tiny preset (DRY runs) uses theirs at the same widths with 1 head of 32 (its
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import os
 import statistics
@@ -45,6 +44,7 @@ import statistics
 import torch
 
 from bench import train as bench_train
+from core.cli import Parser
 from core.config import REAL_PRESET
 from model import flops as flop_model
 from model import presets
@@ -152,11 +152,12 @@ def _free(device):
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = Parser(prog="python -m bench.diffsynth_step", description=__doc__.split("\n\n")[0])
     bench_train.step_arguments(parser, batch="1", steps=3, checkpointing="full",
                                compile_help="ours: model.compile; theirs: pipe.compile_pipeline()")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="our run-config overrides")
     args = parser.parse_args(argv)
+    bench_train.check_shape(parser, args)
     args.attention_backend, args.peak_tflops = None, None  # what bench.train's config builder reads
 
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -169,7 +170,7 @@ def main(argv=None) -> None:
           f"{args.checkpointing} (theirs: {'per block' if args.checkpointing != 'none' else 'off'})  compile {args.compile}")
     print(f"{'shape':<12} {'batch':>5} {'ours s':>9} {'theirs s':>9} {'theirs/ours':>11} {'ours MFU':>8} "
           f"{'ours GiB':>8} {'theirs GiB':>10}  theirs trainable")
-    for batch in [int(b) for b in args.batch.split(",")]:
+    for batch in args.batch:
         cfg = bench_train.bench_config(args, batch)
         ours = bench_train.build_step(cfg, device)
         batches = bench_train.random_batches(cfg, device, dtype)

@@ -31,7 +31,8 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from core.config import REAL_PRESET, Config
-from core.config_io import load_config
+from core.cli import Parser
+from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, ConfigError, Domain, load_config
 from model import build, presets
 from model import flops as flop_model
 from model.frozen import FrozenModels
@@ -197,33 +198,48 @@ def _data_rates(args) -> None:
               f"core{need}" + (" (plus the frozen encoders' time: raw clips are encoded on the GPU)" if kind == "raw" else ""))
 
 
+def batch_sizes(text: str) -> list[int]:
+    """`1,2,4` -> [1, 2, 4] (an argparse type: each size >= 1)."""
+    parse = AT_LEAST_1.arg(int)
+    return [parse(b) for b in text.split(",")]
+
+
 def step_arguments(parser: argparse.ArgumentParser, *, batch: str, steps: int, checkpointing: str,
                    compile_help: str = "torch.compile per block (model.compile)") -> None:
     """The arguments every step benchmark takes: preset, shape, batch sizes, timing, compile, checkpointing, dtype."""
+    count = AT_LEAST_1.arg(int)
     parser.add_argument("--preset", default="tiny", choices=presets.PRESETS)
-    parser.add_argument("--frames", type=int, default=17)
-    parser.add_argument("--height", type=int, default=64)
-    parser.add_argument("--width", type=int, default=64)
-    parser.add_argument("--batch", default=batch, help="comma-separated batch sizes")
-    parser.add_argument("--steps", type=int, default=steps)
-    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--frames", type=count, default=17)
+    parser.add_argument("--height", type=Domain(lo=16).arg(int), default=64)
+    parser.add_argument("--width", type=Domain(lo=16).arg(int), default=64)
+    parser.add_argument("--batch", type=batch_sizes, default=batch, help="comma-separated batch sizes")
+    parser.add_argument("--steps", type=count, default=steps)
+    parser.add_argument("--warmup", type=NON_NEGATIVE.arg(int), default=2)
     parser.add_argument("--compile", action="store_true", help=compile_help)
     parser.add_argument("--checkpointing", default=checkpointing, choices=["none", "full", "selective"],
                         help="activation checkpointing per block (model.activation_checkpointing)")
     parser.add_argument("--dtype", default=None, choices=["bf16", "fp32"], help="backbone dtype (default: bf16 on CUDA)")
 
 
+def check_shape(parser: argparse.ArgumentParser, args) -> None:
+    """The shape the model takes: frames 4k+1 (the VAE), sides multiples of 16 (the VAE and the patch)."""
+    if (args.frames - 1) % 4 or args.height % 16 or args.width % 16:
+        parser.error(f"--frames must be 4k+1 and --height, --width multiples of 16, got "
+                     f"{args.frames}x{args.height}x{args.width}")
+
+
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = Parser(prog="python -m bench.train", description=__doc__.split("\n\n")[0])
     step_arguments(parser, batch="1,2", steps=5, checkpointing="none")
     parser.add_argument("--attention-backend", default=None,
                         help="diffusers attention backend (model.attention_backend), e.g. _flash_3; default: SDPA")
-    parser.add_argument("--peak-tflops", type=float, default=None, help="peak for MFU (default: from the device name)")
+    parser.add_argument("--peak-tflops", type=POSITIVE.arg(float), default=None, help="peak for MFU (default: from the device name)")
     parser.add_argument("--no-data", action="store_true", help="skip the data-stream line")
     parser.add_argument("--stream", default=None, choices=["precomputed"],
                         help="read the batches from the real stream (precomputed shards) and measure the data wait")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="run-config overrides (core/config.py)")
     args = parser.parse_args(argv)
+    check_shape(parser, args)
     args.timed = []
     if args.stream:
         import tempfile
@@ -235,14 +251,17 @@ def main(argv=None) -> None:
     dtype = torch.bfloat16 if args.bf16 else torch.float32
     name = torch.cuda.get_device_name() if device.type == "cuda" else f"CPU ({os.cpu_count()} cores)"
     peak = args.peak_tflops or (flop_model.peak_tflops_of(name) if device.type == "cuda" else None)
-    first = bench_config(args, 1)
+    try:
+        first = bench_config(args, 1)  # the overrides checked once, as a run's are
+    except ConfigError as exc:
+        parser.error(str(exc))
     print(f"device: {name}  torch {torch.__version__}  preset {args.preset}  backbone {dtype}  "
           f"compile {args.compile}  checkpointing {args.checkpointing}  attention backend "
           f"{args.attention_backend or 'sdpa'}  estimator steps {first.club.estimator_steps}  peak {peak or '-'} TFLOP/s")
     header = (f"{'shape':<12} {'batch':>5} {'tokens':>7} {'step s (med)':>12} {'samples/s':>9} "
               f"{'TFLOP/s':>8} {'MFU':>6} {'peak GiB':>8}  attention" + ("  data wait" if args.stream else ""))
     print(header)
-    for batch in [int(b) for b in args.batch.split(",")]:
+    for batch in args.batch:
         print(_row(args, batch, device, dtype, peak), flush=True)
     if not args.no_data:
         _data_rates(args)

@@ -188,27 +188,58 @@ def peak_tflops_of(device_name: str) -> float | None:
     return None
 
 
-def paper_setting() -> Dims:
-    """81 frames at 480x832 with Wan2.1-VACE-1.3B, a 512-token prompt, CLIP ViT-H/14 at 224 (257 tokens)."""
+def setting(preset: str = "wan2.1-vace-1.3b", *, frames: int = 81, height: int = 480, width: int = 832,
+            embed_dim: int = 64, num_cond_tokens: int = 4) -> Dims:
+    """Dims of a preset at a clip shape (frames 4k+1, sides multiples of 16), read from the preset's dimensions:
+    the real one with a 512-token prompt and CLIP ViT-H/14 at 224 (257 tokens), the tiny one with its own."""
     from model import presets
 
-    c = presets.WAN_VACE_1_3B
-    return Dims(tokens=21 * 30 * 52, text_tokens=512, dim=c["num_attention_heads"] * c["attention_head_dim"],
-                ffn=c["ffn_dim"], layers=c["num_layers"], vace_layers=c["vace_layers"], in_channels=16,
-                vace_in_channels=96, out_channels=16, patch=4, freq_dim=c["freq_dim"], text_dim=c["text_dim"],
-                cond_tokens=8, embed_dim=64, image_tokens=257, image_dim=1280, motion_tokens=81 * 2,
-                object_tokens=81, club_hidden=128)
+    c = presets.WAN_VACE_1_3B if preset == "wan2.1-vace-1.3b" else presets.TINY_TRANSFORMER
+    if preset == "wan2.1-vace-1.3b":
+        text_tokens, image_tokens, image_dim = presets.REAL_MAX_TEXT_LEN, 257, 1280
+    else:
+        clip = presets.TINY_CLIP
+        text_tokens, image_dim = presets.TINY_MAX_TEXT_LEN, clip["hidden_size"]
+        image_tokens = (clip["image_size"] // clip["patch_size"]) ** 2 + 1
+    latent_frames = (frames - 1) // 4 + 1  # the VAE: 4x in time, 8x in space; the patch: 1x2x2
+    return Dims(tokens=latent_frames * (height // 16) * (width // 16), text_tokens=text_tokens,
+                dim=c["num_attention_heads"] * c["attention_head_dim"], ffn=c["ffn_dim"], layers=c["num_layers"],
+                vace_layers=list(c["vace_layers"]), in_channels=16, vace_in_channels=96, out_channels=16, patch=4,
+                freq_dim=c["freq_dim"], text_dim=c["text_dim"], cond_tokens=2 * num_cond_tokens, embed_dim=embed_dim,
+                image_tokens=image_tokens, image_dim=image_dim, motion_tokens=frames * 2, object_tokens=frames,
+                club_hidden=128)
 
 
-def main() -> None:
-    """python -m model.flops: the paper setting's FLOP count per sample, by part, and its floor per card."""
-    s = step_flops(paper_setting(), checkpointing=True)
-    print(f"paper setting, per sample: model {s.model / 1e15:.3f} PFLOP (attention products "
-          f"{s.attention / s.model:.0%}), with activation-checkpoint recompute {s.hardware / 1e15:.3f} PFLOP")
+def paper_setting() -> Dims:
+    """81 frames at 480x832 with Wan2.1-VACE-1.3B, a 512-token prompt, CLIP ViT-H/14 at 224 (257 tokens)."""
+    return setting()
+
+
+def main(argv: list[str] | None = None) -> None:
+    """python -m model.flops [--preset P] [--frames F --height H --width W]: the FLOP count per sample of a
+    training step at that preset and shape (default: the paper's setting), by part, and its floor per card."""
+    from core.cli import Parser
+    from core.config_io import AT_LEAST_1, Domain
+
+    parser = Parser(prog="python -m model.flops", description=main.__doc__)
+    parser.add_argument("--preset", default="wan2.1-vace-1.3b", choices=["tiny", "wan2.1-vace-1.3b"])
+    parser.add_argument("--frames", type=AT_LEAST_1.arg(int), default=81, help="frames per clip (4k+1)")
+    parser.add_argument("--height", type=Domain(lo=16).arg(int), default=480, help="a multiple of 16")
+    parser.add_argument("--width", type=Domain(lo=16).arg(int), default=832, help="a multiple of 16")
+    parser.add_argument("--no-checkpointing", action="store_true", help="count without activation-checkpoint recompute")
+    args = parser.parse_args(argv)
+    if (args.frames - 1) % 4 or args.height % 16 or args.width % 16:
+        parser.error(f"--frames must be 4k+1 and --height, --width multiples of 16, got "
+                     f"{args.frames}x{args.height}x{args.width}")
+    dims = setting(args.preset, frames=args.frames, height=args.height, width=args.width)
+    s = step_flops(dims, checkpointing=not args.no_checkpointing)
+    shape = f"{args.preset} at {args.frames}x{args.height}x{args.width} ({dims.tokens:,} tokens)"
+    print(f"{shape}, per sample: model {s.model / 1e15:.4g} PFLOP (attention products "
+          f"{s.attention / s.model:.0%}), with activation-checkpoint recompute {s.hardware / 1e15:.4g} PFLOP")
     for name in s.forward:
-        print(f"  {name:<18} forward {s.forward[name] / 1e12:9.1f} TFLOP  backward {s.backward.get(name, 0) / 1e12:9.1f} TFLOP")
+        print(f"  {name:<18} forward {s.forward[name] / 1e12:11.4g} TFLOP  backward {s.backward.get(name, 0) / 1e12:11.4g} TFLOP")
     for card, peak in PEAK_TFLOPS.items():
-        print(f"  floor on {card:<5} ({peak:.0f} TFLOP/s dense bf16): {s.model / (peak * 1e12):.2f} s per sample at 100% MFU")
+        print(f"  floor on {card:<5} ({peak:.0f} TFLOP/s dense bf16): {s.model / (peak * 1e12):.4g} s per sample at 100% MFU")
 
 
 if __name__ == "__main__":

@@ -81,3 +81,25 @@ def test_paper_setting_is_about_1_2_pflop_three_quarters_attention():
     assert s.model == pytest.approx(1.2e15, rel=0.03)
     assert 0.70 < s.attention / s.model < 0.80
     assert step_flops(paper_setting(), checkpointing=True).hardware > s.model * 1.3
+
+
+def test_the_command_takes_the_preset_and_shape_it_is_given(capsys):
+    """`python -m train.flops --preset tiny ...` counted the paper's setting whatever it was given (issue 19)."""
+    from model.flops import main, setting
+
+    backbone, frozen = build_frozen(preset="tiny", pretrained=None, image_encoder=None, max_text_len=None, seed=0)
+    model = ConditionedVACE(backbone, text_dim=frozen.text_dim, image_dim=frozen.image_dim, embed_dim=64,
+                            encoder_heads=4, num_cond_tokens=4)
+    built = dims_from_model(model, latent_frames=5, latent_height=8, latent_width=8, text_tokens=16, image_tokens=17,
+                            motion_tokens=17 * 2, object_tokens=17)
+    assert setting("tiny", frames=17, height=64, width=64) == built
+    assert setting() == paper_setting()
+    main(["--preset", "tiny", "--frames", "17", "--height", "64", "--width", "64"])
+    tiny = capsys.readouterr().out.splitlines()[0]
+    assert tiny.startswith("tiny at 17x64x64 (80 tokens), per sample: model ")
+    main([])
+    assert capsys.readouterr().out.splitlines()[0].startswith("wan2.1-vace-1.3b at 81x480x832 (32,760 tokens)")
+    for bad in (["--preset", "huge"], ["--frames", "0"], ["--height", "100"]):
+        with pytest.raises(SystemExit) as exc:
+            main(bad)
+        assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
