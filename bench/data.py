@@ -13,7 +13,6 @@ CLIP 257x1280, stored in bf16).
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import tempfile
@@ -22,6 +21,8 @@ from pathlib import Path
 
 import torch
 
+from core.cli import Parser
+from core.config_io import AT_LEAST_1, NON_NEGATIVE
 from data import synthetic
 from data.schema import encode_precomputed
 from data.shards import write_shard
@@ -75,11 +76,11 @@ def time_stream(shards: Path, size: dict, workers: int, batches: int) -> tuple[f
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = Parser(prog="python -m bench.data", description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", default="demo,paper")
-    parser.add_argument("--clips", type=int, default=8, help="clips written per size (the stream cycles over them)")
-    parser.add_argument("--batches", type=int, default=6, help="timed batches of 2")
-    parser.add_argument("--workers", type=int, default=0)
+    parser.add_argument("--clips", type=AT_LEAST_1.arg(int), default=8, help="clips written per size (the stream cycles over them)")
+    parser.add_argument("--batches", type=AT_LEAST_1.arg(int), default=6, help="timed batches of 2")
+    parser.add_argument("--workers", type=NON_NEGATIVE.arg(int), default=0)
     parser.add_argument("--dir", default=None, help="where to write the shards (default: a temporary directory)")
     args = parser.parse_args(argv)
     root = Path(args.dir or tempfile.mkdtemp(prefix="xembody-bench-"))

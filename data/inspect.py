@@ -34,6 +34,7 @@ from collections import Counter
 from collections.abc import Iterable
 
 from core.atomic import write_text
+from core.cli import Parser
 from data.clips import frame_step
 from data.schema import MEMBERS, META, VIDEO, SampleError, decode_sample
 from data.tarindex import index_shard, is_local, iter_raw_samples, read_sample
@@ -371,7 +372,7 @@ def inspect_shards(shards: list[str], *, workers: int = 1, progress: bool = Fals
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m data.inspect", description=__doc__.split("\n\n")[0])
+    parser = Parser(prog="python -m data.inspect", description=__doc__.split("\n\n")[0])
     parser.add_argument("shards", metavar="DIR", help="a directory of .tar shards, a glob or a brace pattern")
     parser.add_argument("--json", metavar="OUT", help="also write the report as JSON to OUT")
     parser.add_argument("--num-frames", type=int, metavar="N", help="count samples too short for clips of this many frames")

@@ -18,6 +18,7 @@ from collections.abc import Iterator
 import cv2
 
 import data.ingest
+from core.cli import Parser
 from core.config_io import config_hash
 from core.outputs import OutputError, check, claim
 from data.ingest.egodex import EGODEX_DEFAULT_HEIGHT, find_egodex, ingest_egodex_episode
@@ -156,7 +157,7 @@ def summary(manifest: dict, out: str) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m data.ingest", description=data.ingest.__doc__.split("\n\n")[0])
+    parser = Parser(prog="python -m data.ingest", description=data.ingest.__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="source", required=True)
     for source, text in (("ph2d", "PH2D: <task-dir>/processed_episode_<n>.hdf5"),
                          ("egodex", "EgoDex: <task>/<k>.hdf5 next to <k>.mp4")):
