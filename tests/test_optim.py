@@ -47,8 +47,8 @@ def test_every_group_at_its_rate_and_decay(named):
 @pytest.mark.parametrize("args, message", [
     (["optim.groups.gates.lr_scale=2"], "optim.groups: gates names no parameter group; the groups are gate, "
                                         "cond_attn, cond_tokens, encoders, vace"),
-    (["optim.groups.gate.lr_scale=0"], "optim.groups.gate: lr_scale: must be > 0, got 0.0"),
-    (["optim.groups.vace.weight_decay=-1"], "optim.groups.vace: weight_decay: must be >= 0, got -1.0"),
+    (["optim.groups.gate.lr_scale=0"], "optim.groups.gate.lr_scale: must be > 0, got 0.0"),
+    (["optim.groups.vace.weight_decay=-1"], "optim.groups.vace.weight_decay: must be >= 0, got -1.0"),
     (["optim.groups.gate.bogus=1"], "optim.groups.gate.bogus"),
 ])
 def test_bad_groups_are_named(args, message):
