@@ -145,6 +145,15 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     (tmp_path / "not.png").write_text("no image")
     assert evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "eval-bad2"),
                           "--embodiment-image", str(tmp_path / "not.png")]) == 2
+    # Again into the first folder, writing fewer videos: the earlier call's files go (none is left mixed in).
+    code = evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(out), "--steps", "1",
+                          "--max-clips", "2", "--videos", "0", "--num-frames", "5", "--height", "32", "--width", "32"])
+    assert code == 0 and not list((out / "videos").glob("*.mp4"))
+    # A folder holding someone else's files is refused, and they stay.
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "metrics.json").write_text("{}")
+    assert evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "mine")]) == 2
+    assert (tmp_path / "mine" / "metrics.json").read_text() == "{}"
 
 
 def test_background_preservation_counts_only_the_background():
@@ -163,16 +172,6 @@ def test_background_preservation_counts_only_the_background():
     noisy = (source + 0.05 * torch.randn(source.shape, generator=g, dtype=torch.float64)).clamp(0, 1)
     changed = background_preservation(noisy, source, mask, dilate=2)
     assert changed["psnr"] == pytest.approx(psnr(noisy, source), abs=0.2) and changed["ssim"] < 0.99
-
-    # Again into the first folder, writing fewer videos: the earlier call's files go (none is left mixed in).
-    code = evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(out), "--steps", "1",
-                          "--max-clips", "2", "--videos", "0", "--num-frames", "5", "--height", "32", "--width", "32"])
-    assert code == 0 and not list((out / "videos").glob("*.mp4"))
-    # A folder holding someone else's files is refused, and they stay.
-    (tmp_path / "mine").mkdir()
-    (tmp_path / "mine" / "metrics.json").write_text("{}")
-    assert evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "mine")]) == 2
-    assert (tmp_path / "mine" / "metrics.json").read_text() == "{}"
 
 
 @pytest.mark.parametrize("args, words", [(["--steps", "0"], ["--steps", ">= 1"]),
