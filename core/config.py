@@ -17,6 +17,10 @@ TINY_PRESET = "tiny"
 PRESETS = (TINY_PRESET, REAL_PRESET)
 # The trainable parameters' groups (model.conditioned.PARAM_GROUPS says which parameters each holds).
 PARAM_GROUP_NAMES = ("gate", "cond_attn", "cond_tokens", "encoders", "vace")
+# A group's own defaults, where it is not optim.lr and optim.weight_decay: the injection gates learn 100x faster
+# and are not decayed, so that a scalar gate can open at the paper's learning rate (README, Conditioning strength;
+# optim.groups.gate.lr_scale=1 is the paper's single rate).
+GROUP_DEFAULTS = {"gate": dict(lr_scale=100.0, weight_decay=0.0)}
 
 
 @dataclass(kw_only=True)
@@ -123,9 +127,10 @@ class ClubConfig:
 
 @dataclass(kw_only=True)
 class ParamGroupConfig:
-    lr_scale: float = doc(1.0, "the group's learning rate is optim.lr times this", domain=POSITIVE)
-    weight_decay: float | None = doc(None, "the group's AdamW weight decay; none = optim.weight_decay",
-                                     domain=NON_NEGATIVE)
+    lr_scale: float | None = doc(None, "the group's learning rate is optim.lr times this; none = the group's default "
+                                       "(gate: 100, the others: 1)", domain=POSITIVE)
+    weight_decay: float | None = doc(None, "the group's AdamW weight decay; none = the group's default (gate: 0, "
+                                           "the others: optim.weight_decay)", domain=NON_NEGATIVE)
 
 
 @dataclass(kw_only=True)
@@ -138,8 +143,17 @@ class OptimConfig:
     grad_clip: float = doc(1.0, "clip the global gradient norm; 0 = off", domain=NON_NEGATIVE)
     groups: dict[str, ParamGroupConfig] = doc(
         factory=dict, help="per parameter group (gate, cond_attn, cond_tokens, encoders, vace: "
-        "model.conditioned.PARAM_GROUPS), its lr_scale and weight_decay, e.g. optim.groups.gate.lr_scale=100; "
-        "a group not named here trains at optim.lr with optim.weight_decay")
+        "model.conditioned.PARAM_GROUPS), its lr_scale and weight_decay, e.g. optim.groups.encoders.lr_scale=3; a "
+        "group not named here has its defaults: the gates 100x optim.lr without decay, the others optim.lr and "
+        "optim.weight_decay")
+
+    def group_settings(self, name: str) -> tuple[float, float]:
+        """(lr_scale, weight_decay) of a parameter group: optim.groups.<name>, else GROUP_DEFAULTS, else (1, optim's)."""
+        given, default = self.groups.get(name), GROUP_DEFAULTS.get(name, {})
+        scale = given.lr_scale if given and given.lr_scale is not None else default.get("lr_scale", 1.0)
+        decay = given.weight_decay if given and given.weight_decay is not None else default.get(
+            "weight_decay", self.weight_decay)
+        return scale, decay
 
     def __post_init__(self):
         unknown = sorted(set(self.groups) - set(PARAM_GROUP_NAMES))

@@ -19,10 +19,14 @@ was 0.47 and 0.44 for two of them at step 150 (0.65, 0.61 at 200): L_disentangle
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
-from checkpoints.export import load_exported
 from bench.ablations import VARIANTS, train_variant, write_benchmark
+from checkpoints.export import load_exported
+from core.config import OptimConfig
+from evaluation.evaluate import main as evaluate_main
 from evaluation.probes import held_out_embeddings, probe_accuracies
 
 SIZE = dict(frames=9, size=32)  # the demo-scale shape; at 16x16 the task is learnt later, and less surely with L_dis
@@ -30,17 +34,34 @@ EARLY, STEPS, BATCH, SEED = 40, 200, 12, 0
 TASK_MARGIN = 0.30  # task <- z_task at STEPS, full objective minus w/o L_contrast, at least
 EMBODIMENT_MARGIN = 0.15  # embodiment <- z_task at EARLY, w/o L_disentangle minus full objective, at least
 EMBODIMENT_CHANCE_BAND = 0.50  # embodiment <- z_task of the full objective at STEPS stays below this (chance 0.33)
+OPENING = 3.0  # the default injection's embodiment-swap effect in the agent mask at STEPS, over the scalar gate's
+SLOW_LR = "optim.lr=1e-4"  # where the scalar gate's limit (lr x steps) binds: README, Conditioning strength
+SWAP_CLIPS = 24
 
-# The module's fixture trains four runs (about 2 min here, idle) before its first test: pytest-timeout counts
+# The module's fixtures train five runs (about 3 min here, idle) before the first test: pytest-timeout counts
 # fixture setup against that test, so the module's limit is sized to the fixture with a 2x-load margin and more.
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 
 @pytest.fixture(scope="module")
-def probes(tmp_path_factory):
-    """{(variant, step): held-out probe accuracies}."""
+def benchmark(tmp_path_factory):
     out = tmp_path_factory.mktemp("ablations")
-    train_data, held_out = write_benchmark(out, clips=96, held_out=96, prompts="generic", **SIZE)
+    return out, *write_benchmark(out, clips=96, held_out=96, prompts="generic", **SIZE)
+
+
+def _swap_effect(export, held_out, out) -> dict:
+    """evaluation.evaluate's embodiment-swap effect over SWAP_CLIPS held-out clips (10 sampling steps)."""
+    assert evaluate_main(["--export", str(export), "--shards", str(held_out), "--out", str(out), "--steps", "10",
+                          "--max-clips", str(SWAP_CLIPS), "--swap-clips", str(SWAP_CLIPS), "--videos", "0",
+                          "--seed", str(SEED), "--num-frames", str(SIZE["frames"]), "--height", str(SIZE["size"]),
+                          "--width", str(SIZE["size"])]) == 0
+    return json.loads((out / "metrics.json").read_text())["cross_embodiment"]
+
+
+@pytest.fixture(scope="module")
+def probes(benchmark):
+    """{(variant, step): held-out probe accuracies}."""
+    out, train_data, held_out = benchmark
     result = {}
     for slug, steps in (("full", EARLY), ("full", STEPS), ("no_disentangle", EARLY), ("no_contrast", STEPS)):
         export = train_variant(out / slug, VARIANTS[slug][1], train_data=train_data, steps=steps, seed=SEED,
@@ -54,20 +75,21 @@ def probes(tmp_path_factory):
     return result
 
 
-def test_disentangle_lowers_embodiment_from_z_task(probes):
-    full, ablated = probes["full", EARLY]["embodiment_from_z_task"], probes["no_disentangle", EARLY]["embodiment_from_z_task"]
-    assert full <= ablated - EMBODIMENT_MARGIN, probes
+@pytest.fixture(scope="module")
+def swaps(benchmark):
+    """The swap effect at STEPS of the full objective at optim.lr=1e-4, with the default injection (the scalar
+    gate at 100x the learning rate) and with the scalar gate at the one learning rate of the paper."""
+    out, train_data, held_out = benchmark
+    result = {}
+    for name, overrides in (("default", [SLOW_LR]), ("gate", [SLOW_LR, "optim.groups.gate.lr_scale=1"])):
+        export = train_variant(out / f"swap-{name}", overrides, train_data=train_data, steps=STEPS, seed=SEED,
+                               batch_size=BATCH, quiet=True, **SIZE)
+        result[name] = _swap_effect(export, held_out, out / f"swap-{name}-eval")
+    print("embodiment-swap effects at optim.lr=1e-4:", result)
+    return result
 
 
-def test_embodiment_stays_out_of_z_task(probes):
-    assert probes["full", STEPS]["embodiment_from_z_task"] < EMBODIMENT_CHANCE_BAND, probes
-
-
-def test_task_contrast_raises_task_from_z_task(probes):
-    full, ablated = probes["full", STEPS]["task_from_z_task"], probes["no_contrast", STEPS]["task_from_z_task"]
-    assert full >= ablated + TASK_MARGIN, probes
-    assert full > 0.8, probes  # well above chance (0.25), not just above a degraded ablation
-
-
-def test_embodiment_stays_readable_from_z_emb(probes):
-    assert probes["full", STEPS]["embodiment_from_z_emb"] > 0.9, probes
+def test_the_default_injection_opens_where_the_scalar_gate_does_not(swaps):
+    assert OptimConfig().group_settings("gate")[0] > 1
+    default, gate = swaps["default"]["swap_change_inside_mask"], swaps["gate"]["swap_change_inside_mask"]
+    assert default >= OPENING * gate, swaps

@@ -89,7 +89,7 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     root = __import__("pathlib").Path(__file__).resolve().parents[1]
     cfg = load_config(Config, ["--config", str(root / "configs" / "demo.yaml"), f"data.shards={tiny_shards}",
                                "data.num_frames=5", "data.height=32", "data.width=32", "train.max_steps=2",
-                               f"train.output_dir={tmp_path / 'run'}", "optim.groups.gate.lr_scale=100"])  # gates open
+                               f"train.output_dir={tmp_path / 'run'}"])
     export = train(cfg).export_dir
     out = tmp_path / "eval"
     code = evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(out), "--steps", "2",

@@ -44,6 +44,19 @@ def test_every_group_at_its_rate_and_decay(named):
     assert [g["lr"] for g in opt.param_groups] == pytest.approx([g["lr"] for g in groups.values()])
 
 
+def test_group_defaults_open_the_gates_faster(named):
+    """Unconfigured: the gates at 100x optim.lr without decay, the rest at optim.lr and optim.weight_decay; a group
+    named with only one setting keeps its default for the other; a zero_proj model (no gates) needs nothing."""
+    groups = {g["name"]: g for g in param_groups(named, OptimConfig(lr=1e-5, weight_decay=0.01))}
+    assert groups["gate"]["lr"] == pytest.approx(1e-3) and groups["gate"]["weight_decay"] == 0.0
+    assert all(groups[n]["lr"] == 1e-5 and groups[n]["weight_decay"] == 0.01 for n in groups if n != "gate")
+    o = OptimConfig(lr=1e-5, groups={"gate": ParamGroupConfig(weight_decay=0.1)})
+    assert o.group_settings("gate") == (100.0, 0.1)
+    assert OptimConfig(groups={"gate": ParamGroupConfig(lr_scale=1)}).group_settings("gate") == (1, 0.0)
+    model, _ = build(ModelConfig(injection="zero_proj"), torch.device("cpu"), encoders=False)
+    assert "gate" not in {g["name"] for g in param_groups(model.trainable_named_parameters(), OptimConfig())}
+
+
 @pytest.mark.parametrize("args, message", [
     (["optim.groups.gates.lr_scale=2"], "optim.groups: gates names no parameter group; the groups are gate, "
                                         "cond_attn, cond_tokens, encoders, vace"),

@@ -2,7 +2,7 @@
 
 AdamW over the trainable parameters only (the frozen backbone has none), float32 state, one AdamW parameter
 group per group of model.conditioned.PARAM_GROUPS that the model has (in that order), each at optim.lr times
-its `optim.groups.<name>.lr_scale` and with its weight decay; the schedule (a linear warm-up then constant or
+its lr_scale and with its weight decay (OptimConfig.group_settings: optim.groups.<name>, else the group's default); the schedule (a linear warm-up then constant or
 cosine, per optimizer step) scales every group alike.
 """
 
@@ -48,9 +48,8 @@ def param_groups(named: list[tuple[str, torch.nn.Parameter]], o: OptimConfig) ->
     groups = []
     for name, params in members.items():
         if params:
-            g = o.groups.get(name)
-            decay = o.weight_decay if g is None or g.weight_decay is None else g.weight_decay
-            groups.append(dict(name=name, params=params, lr=o.lr * (g.lr_scale if g else 1.0), weight_decay=decay))
+            scale, decay = o.group_settings(name)
+            groups.append(dict(name=name, params=params, lr=o.lr * scale, weight_decay=decay))
     return groups
 
 
