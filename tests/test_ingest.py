@@ -136,7 +136,7 @@ def test_ph2d_manifest_counts_and_warnings(ph2d_run):
     assert sorted(os.listdir(out)) == [".xembody-output.json", "manifest.json", "shard-000000.tar"]
     assert manifest["missing"] == {"objects": 3, "mask": 3, "intrinsics": 3}
     assert manifest["derived"] == {"grip": 3}
-    assert manifest["embodiment_images"] == {"agent_crop": 0, "first_frame": 3}
+    assert manifest["embodiment_images"] == {"catalogue": 0, "agent_crop": 0, "first_frame": 3}
     problems = {b["file"]: b["problem"] for b in manifest["bad_episodes"]}
     assert set(problems) == {"pour/processed_episode_2.hdf5", "pour/processed_episode_3.hdf5",
                              "pour/processed_episode_4.hdf5"}
@@ -211,6 +211,80 @@ def test_ph2d_reads_back_through_the_reader_and_resizes(ph2d_run, ph2d_dir, tmp_
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "did not write (notes.txt)" in err[0], err
     assert (small / "notes.txt").read_text() == "mine" and (small / "manifest.json").is_file()
+
+
+def write_catalogue(directory, text, images=()):
+    """A catalogue YAML in `directory` with the named images (solid colours) next to it."""
+    directory.mkdir(parents=True, exist_ok=True)
+    for name, rgb in images:
+        cv2.imwrite(str(directory / name), np.full((40, 30, 3), rgb[::-1], np.uint8))
+    (directory / "catalogue.yaml").write_text(text)
+    return directory / "catalogue.yaml"
+
+
+ROBOT_RGB, HUMAN_RGB = (10, 200, 30), (220, 20, 120)
+CATALOGUE = """\
+embodiments:
+  h1_inspire:
+    - file: h1.png
+      provenance: test image, solid green
+"""
+
+
+def test_ph2d_with_a_catalogue_stores_its_image_for_every_clip(ph2d_dir, tmp_path, capsys):
+    root, _ = ph2d_dir
+    catalogue = write_catalogue(tmp_path / "cat", CATALOGUE, [("h1.png", ROBOT_RGB)])
+    out = tmp_path / "out"
+    assert ingest_main(["ph2d", "--input", str(root), "--out", str(out), "--frames", str(FRAMES),
+                        "--image-size", str(IMAGE), "--catalogue", str(catalogue)]) == 0
+    err = capsys.readouterr().err
+    manifest, samples = read_samples(out)
+    assert manifest["embodiment_images"] == {"catalogue": 1, "agent_crop": 0, "first_frame": 2}
+    assert "warning: embodiment image: the clip's first frame (the scene, not the agent) in 2 clips" in err
+    expected = episode.letterbox(np.full((40, 30, 3), ROBOT_RGB, np.uint8), IMAGE)
+    for s in samples.values():
+        meta = s["meta"]
+        if meta["embodiment"] == "h1_inspire":
+            assert meta["embodiment_image_source"] == "catalogue"
+            assert np.abs(s["embodiment_image"].astype(int) - expected).max() <= 2  # PNG is lossless; BGR<->RGB only
+            assert "h1.png" in meta["derived"]["embodiment_image"] and "solid green" in meta["derived"]["embodiment_image"]
+        else:
+            assert meta["embodiment_image_source"] == "first_frame"
+
+    # Several images: each clip gets one, chosen from its key (the same on a rerun).
+    two = write_catalogue(tmp_path / "two", """\
+embodiments:
+  human_zed: [{file: a.png, provenance: one}, {file: b.png, provenance: two}]
+  h1_inspire: {file: a.png, provenance: one}
+""", [("a.png", ROBOT_RGB), ("b.png", HUMAN_RGB)])
+    for run in ("r1", "r2"):
+        assert ingest_main(["ph2d", "--input", str(root), "--out", str(tmp_path / run), "--frames", str(FRAMES),
+                            "--image-size", str(IMAGE), "--catalogue", str(two)]) == 0
+    first, second = read_samples(tmp_path / "r1")[1], read_samples(tmp_path / "r2")[1]
+    assert {k: s["meta"]["embodiment_image_source"] for k, s in first.items()} == dict.fromkeys(first, "catalogue")
+    assert all(np.array_equal(first[k]["embodiment_image"], second[k]["embodiment_image"]) for k in first)
+
+
+@pytest.mark.parametrize("text, images, problem", [
+    (CATALOGUE, [], "embodiment 'h1_inspire': image 'h1.png' does not exist"),
+    (CATALOGUE, [("h1.png", None)], "embodiment 'h1_inspire': 'h1.png' is not an image"),
+    ("required: true\n" + CATALOGUE, [("h1.png", ROBOT_RGB)],
+     "marked required and has no entry for embodiment 'human_zed'"),
+    ("embodiments:\n  h1_inspire: [{file: h1.png}]\n", [("h1.png", ROBOT_RGB)], "has no 'provenance'"),
+    ("embodiments: [1, 2]\n", [], "expected a mapping with 'embodiments"),
+])
+def test_a_bad_catalogue_is_one_line_and_exit_2(ph2d_dir, tmp_path, capsys, text, images, problem):
+    root, _ = ph2d_dir
+    directory = tmp_path / "cat"
+    catalogue = write_catalogue(directory, text, [(n, c) for n, c in images if c is not None])
+    for name, colour_ in images:
+        if colour_ is None:
+            (directory / name).write_bytes(b"not a png")
+    assert ingest_main(["ph2d", "--input", str(root), "--out", str(tmp_path / "out"), "--frames", str(FRAMES),
+                        "--catalogue", str(catalogue)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and problem in err and str(catalogue) in err, err
+    assert not (tmp_path / "out").exists()
 
 
 def test_cli_exits_2_on_a_missing_input_dir(tmp_path):
@@ -371,7 +445,7 @@ def test_egodex_manifest_and_bad_episodes(egodex_run):
     assert manifest["missing"] == {"objects": 4}
     # fold_towel/0 has no camera/intrinsic: EgoDex's constant default, scaled, is used and said so
     assert manifest["derived"] == {"grip": 4, "motion_frame": 4, "mask": 4, "intrinsics": 1}
-    assert manifest["embodiment_images"] == {"agent_crop": 4, "first_frame": 0}
+    assert manifest["embodiment_images"] == {"catalogue": 0, "agent_crop": 4, "first_frame": 0}
     problems = {b["file"]: b["problem"] for b in manifest["bad_episodes"]}
     assert problems["part1/fold_towel/1.hdf5"] == "missing paired video 1.mp4"
     assert problems["part1/fold_towel/2.hdf5"] == "length mismatch: video has 11 frames, transforms have 13"

@@ -300,6 +300,6 @@ def _add_clip(result: EpisodeResult, opts: Options, episode: str, clip: int, fra
     mask, image, clip_derived["embodiment_image"], kind = _mask_and_image(video, per_hand, size, opts.image_size)
     for hand, conf in confidences.items():
         clip_derived[f"{hand}_hand_confidence_mean"] = round(float(np.mean(conf[frame_indices])), 4)
-    if clip_sample(opts=opts, episode=episode, clip_index=clip, frame_indices=frame_indices, video=video, mask=mask,
-                   motion=motion, embodiment_image=image, meta_extra={**meta, "derived": clip_derived}, result=result):
-        result.embodiment_images[kind] += 1
+    clip_sample(opts=opts, episode=episode, clip_index=clip, frame_indices=frame_indices, video=video, mask=mask,
+                motion=motion, embodiment_image=image, image_source=kind, meta_extra={**meta, "derived": clip_derived},
+                result=result)

@@ -16,6 +16,8 @@ import cv2
 import h5py
 import numpy as np
 
+from data.embodiment_image import SOURCES, Catalogue, catalogue_note, load_catalogue
+from data.embodiment_image import letterbox, square_crop  # noqa: F401 - the sources import them from here
 from data.schema import encode_sample
 
 SOURCE_FPS = 30.0  # both PH2D and EgoDex are captured at 30 Hz
@@ -55,6 +57,7 @@ class Options:
     mask_forearm: bool = False  # EgoDex: include the forearm joint in the hull
     camera_convention: str = "auto"  # EgoDex: "auto", "opencv" or "arkit"
     length_tolerance: int = 0  # EgoDex: allowed |video frames - transform frames|
+    catalogue: str | None = None  # embodiment image catalogue (data/embodiment_image.py); None: none
 
     @property
     def fps(self) -> float:
@@ -75,7 +78,7 @@ class EpisodeResult:
     skipped_clips: list[str] = field(default_factory=list)  # clip-level problems (non-finite motion)
     missing: list[str] = field(default_factory=list)
     derived: list[str] = field(default_factory=list)  # fields computed here rather than read from the source
-    embodiment_images: dict = field(default_factory=lambda: {"agent_crop": 0, "first_frame": 0})
+    embodiment_images: dict = field(default_factory=lambda: dict.fromkeys(SOURCES, 0))  # clips per image source
     problem: str | None = None
 
 
@@ -181,31 +184,6 @@ def fit_frame(frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(frame, (width, height), interpolation=cv2.INTER_AREA)
 
 
-def letterbox(image: np.ndarray, size: int) -> np.ndarray:
-    """The whole image, scaled to fit a size x size square, padded with black."""
-    h, w = image.shape[:2]
-    scale = size / max(h, w)
-    nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
-    out = np.zeros((size, size, 3), np.uint8)
-    top, left = (size - nh) // 2, (size - nw) // 2
-    out[top:top + nh, left:left + nw] = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
-    return out
-
-
-def square_crop(image: np.ndarray, region: np.ndarray, size: int, *, pad: float = 1.15) -> np.ndarray:
-    """A square around the True pixels of `region` (side = pad x the longer bbox side), size x size."""
-    ys, xs = np.nonzero(region)
-    cy, cx = (ys.min() + ys.max() + 1) / 2, (xs.min() + xs.max() + 1) / 2
-    half = max(4.0, pad * max(ys.max() - ys.min() + 1, xs.max() - xs.min() + 1) / 2)
-    top, left = int(np.floor(cy - half)), int(np.floor(cx - half))
-    side = int(np.ceil(2 * half))
-    h, w = image.shape[:2]
-    border = max(0, -top, -left, top + side - h, left + side - w)
-    padded = cv2.copyMakeBorder(image, border, border, border, border, cv2.BORDER_REPLICATE) if border else image
-    crop = padded[top + border:top + border + side, left + border:left + border + side]
-    return cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA)
-
-
 def episode_id(source: str, rel: str) -> str:
     """'<source>/<path of the episode file under the input directory, without extension>'."""
     return f"{source}/{os.path.splitext(rel)[0].replace(os.sep, '/')}"
@@ -216,15 +194,35 @@ def hand_motion(positions: dict, rotations_6d: dict, grips: dict) -> np.ndarray:
     return np.stack([np.concatenate([positions[h], rotations_6d[h], grips[h][:, None]], -1) for h in HANDS], 1)
 
 
+_CATALOGUES: dict[str, Catalogue] = {}  # per process: a worker reads the catalogue once
+
+
+def catalogue_of(opts: Options) -> Catalogue | None:
+    if opts.catalogue is None:
+        return None
+    if opts.catalogue not in _CATALOGUES:
+        _CATALOGUES[opts.catalogue] = load_catalogue(opts.catalogue)
+    return _CATALOGUES[opts.catalogue]
+
+
 def clip_sample(*, opts: Options, episode: str, clip_index: int, frame_indices: np.ndarray, video, mask,
-                motion, embodiment_image, meta_extra: dict, result: EpisodeResult) -> bool:
-    """Encode one clip into result.samples (True), or note why it was skipped (False)."""
+                motion, embodiment_image, image_source: str, meta_extra: dict, result: EpisodeResult) -> bool:
+    """Encode one clip into result.samples (True), or note why it was skipped (False).
+
+    `embodiment_image` is the source's own (an agent crop or the first frame, `image_source` says which);
+    a catalogued embodiment gets the catalogue's image instead (data/embodiment_image.py)."""
     start = int(frame_indices[0])
     key = f"{episode}/{start:06d}"
     if not np.isfinite(motion).all():
         bad = sorted({HANDS[h] for h in np.nonzero(~np.isfinite(motion).all(axis=(0, 2)))[0]})
         result.skipped_clips.append(f"{key}: non-finite motion ({', '.join(bad)} hand)")
         return False
+    catalogue = catalogue_of(opts)
+    entry = catalogue.choose(meta_extra["embodiment"], key) if catalogue is not None else None
+    if entry is not None:
+        embodiment_image, image_source = catalogue.image(entry, opts.image_size), "catalogue"
+        meta_extra = {**meta_extra, "derived": {**meta_extra.get("derived", {}),
+                                                "embodiment_image": catalogue_note(catalogue, entry)}}
     meta = {
         "fps": opts.fps,
         "source": opts.source,
@@ -234,9 +232,11 @@ def clip_sample(*, opts: Options, episode: str, clip_index: int, frame_indices: 
         "clip_start": start,
         "source_fps": SOURCE_FPS,
         "hands": list(HANDS),
+        "embodiment_image_source": image_source,
         **meta_extra,
     }
     result.samples.append(encode_sample(
         key=key, video=np.stack(video), mask=np.asarray(mask, bool), motion=motion.astype(np.float32),
         objects=np.zeros((len(frame_indices), 0, 9), np.float32), embodiment_image=embodiment_image, meta=meta))
+    result.embodiment_images[image_source] += 1
     return True

@@ -41,6 +41,15 @@ def find_ph2d(root: str, pattern: str | None = None) -> list[str]:
     return find_files(root, pattern or "**/processed_episode_*.hdf5")
 
 
+def ph2d_embodiment(root: str, rel: str) -> str | None:
+    """The episode's `embodiment` attribute ('unknown' without one), None for a file that does not open."""
+    try:
+        with h5py.File(os.path.join(root, rel), "r") as f:
+            return attr_text(f.attrs.get("embodiment")) or "unknown"
+    except OSError:
+        return None  # a bad episode: skipped and counted by the run
+
+
 def ingest_ph2d_episode(root: str, rel: str, opts: Options) -> EpisodeResult:
     """One PH2D HDF5 -> samples. Raises EpisodeError for a bad episode."""
     path = os.path.join(root, rel)
@@ -62,7 +71,6 @@ def ingest_ph2d_episode(root: str, rel: str, opts: Options) -> EpisodeResult:
             if clip == 0:
                 labels.derived["video"] += decode.note
             _add_clip(result, opts, labels, episode, clip, frame_indices, video, motion, no_keypoints, decode.size)
-    result.embodiment_images["first_frame"] = len(result.samples)
     return result
 
 
@@ -169,7 +177,7 @@ def _add_clip(result: EpisodeResult, opts: Options, labels: _Labels, episode: st
     clip_sample(
         opts=opts, episode=episode, clip_index=clip, frame_indices=frame_indices, video=video,
         mask=np.ones((len(video), *size), bool), motion=motion[frame_indices],
-        embodiment_image=letterbox(video[0], opts.image_size),
+        embodiment_image=letterbox(video[0], opts.image_size), image_source="first_frame",
         meta_extra={"prompt": labels.prompt, "task": labels.task, "embodiment": labels.embodiment, "intrinsics": None,
                     "source_file": result.file, "sim": labels.sim, "missing": labels.missing,
                     "derived": clip_derived},

@@ -24,11 +24,13 @@ from core.outputs import OutputError, check, claim
 from data.ingest.egodex import EGODEX_DEFAULT_HEIGHT, find_egodex, ingest_egodex_episode
 from data.ingest.episode import (GRIP_CLOSED_M, GRIP_OPEN_M, HANDS, MASK_MARGIN_M, EpisodeError, EpisodeResult,
                                  Options)
-from data.ingest.ph2d import find_ph2d, ingest_ph2d_episode
+from data.embodiment_image import SOURCES, CatalogueError, load_catalogue
+from data.ingest.ph2d import find_ph2d, ingest_ph2d_episode, ph2d_embodiment
 from data.shards import ShardSetWriter, write_manifest
 
 MIB = 1024 * 1024
 INGEST = {"ph2d": (find_ph2d, ingest_ph2d_episode), "egodex": (find_egodex, ingest_egodex_episode)}
+EMBODIMENT_OF = {"ph2d": ph2d_embodiment, "egodex": lambda root, rel: "human"}  # before reading the episode
 
 
 def _work(job: tuple[str, str, Options]) -> EpisodeResult:
@@ -66,7 +68,7 @@ class _Tally:
         self.totals = dict(clips=0, episodes=episodes, episodes_ok=0, episodes_bad=0, episodes_without_clips=0,
                            source_frames=0, dropped_frames=0, dropped_source_frames=0)
         self.bad, self.skipped, self.missing, self.derived = [], [], {}, {}
-        self.embodiment_images = {"agent_crop": 0, "first_frame": 0}
+        self.embodiment_images = dict.fromkeys(SOURCES, 0)
 
     def add(self, result: EpisodeResult) -> None:
         totals = self.totals
@@ -151,8 +153,9 @@ def summary(manifest: dict, out: str) -> str:
             manifest["derived"].items())) + "; see meta.json 'derived' for how")
     images = manifest["embodiment_images"]
     if images["first_frame"]:
-        lines.append(f"  embodiment image: the clip's first frame, the agent not located, in {images['first_frame']} "
-                     f"clips (an agent crop in {images['agent_crop']})")
+        lines.append(f"  warning: embodiment image: the clip's first frame (the scene, not the agent) in "
+                     f"{images['first_frame']} clips (catalogue {images['catalogue']}, agent crop "
+                     f"{images['agent_crop']}); give a --catalogue with these embodiments")
     return "\n".join(lines)
 
 
@@ -180,6 +183,9 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--limit", type=int, default=None, help="ingest only the first N episodes (sorted)")
         p.add_argument("--workers", type=int, default=1,
                        help="episode-parallel processes (the output does not depend on it)")
+        p.add_argument("--catalogue", default=None, metavar="FILE",
+                       help="embodiment image catalogue (YAML: embodiment -> image files with provenance; "
+                            "data/embodiment_image.py): every clip of a catalogued embodiment stores its image")
         if source == "ph2d":
             p.add_argument("--camera", choices=("left", "right"), default="left", help="which eye (default left)")
             p.add_argument("--vector", choices=("action", "observation.state"), default="action",
@@ -220,6 +226,21 @@ def main(argv: list[str] | None = None) -> int:
     find = INGEST[args.source][0]
     if not find(args.input, args.pattern):
         return usage(f"no episodes under {args.input!r} match {args.pattern or 'the default pattern'}")
+    if args.catalogue is not None:
+        try:
+            catalogue = load_catalogue(args.catalogue)
+        except CatalogueError as exc:
+            return usage(f"--catalogue {exc}")
+        if catalogue.required:
+            files = find(args.input, args.pattern)[:args.limit]
+            lacking = {}
+            for rel in files:
+                name = EMBODIMENT_OF[args.source](args.input, rel)
+                if name is not None and name not in catalogue.images:
+                    lacking.setdefault(name, rel)
+            if lacking:
+                name, rel = next(iter(sorted(lacking.items())))
+                return usage(f"--catalogue {catalogue.missing(name)}; episode {os.path.join(args.input, rel)}")
     try:
         check(args.out, writer="data.ingest")
     except OutputError as exc:
@@ -228,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
              {"mask": args.mask, "mask_margin_m": args.mask_margin_m, "mask_forearm": args.mask_forearm,
               "camera_convention": args.camera_convention, "length_tolerance": args.length_tolerance})
     opts = Options(source=args.source, frames=args.frames, stride=args.stride, height=args.height,
-                   image_size=args.image_size, grip_open_m=args.grip_open_m, grip_closed_m=args.grip_closed_m, **extra)
+                   image_size=args.image_size, grip_open_m=args.grip_open_m, grip_closed_m=args.grip_closed_m,
+                   catalogue=None if args.catalogue is None else os.path.abspath(args.catalogue), **extra)
     manifest = ingest(opts=opts, input_dir=args.input, out=args.out, shard_size_mb=args.shard_size_mb,
                       pattern=args.pattern, limit=args.limit, workers=args.workers)
     print(summary(manifest, args.out), file=sys.stderr)
