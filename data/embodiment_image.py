@@ -9,6 +9,9 @@ The paper maps "a static end-effector image C" to z_emb. In order of preference 
 - `first_frame`: the clip's first frame, letterboxed: the scene and the task, not the agent. A last resort,
   counted and warned about by data.ingest and data.trajectories.
 
+data.synthetic's clips hold `rendered` images: the agent alone on a plain background, rendered with the
+clip's embodiment (like a catalogue image, so data.trajectories keeps them).
+
 meta.embodiment_image_source names which one a sample holds; data.inspect counts them per embodiment.
 
 A catalogue is a small YAML file; image paths are relative to it:
@@ -30,7 +33,9 @@ import cv2
 import numpy as np
 import yaml
 
-SOURCES = ("catalogue", "agent_crop", "first_frame")
+SOURCES = ("catalogue", "agent_crop", "first_frame")  # what data.ingest and data.trajectories count
+RENDERED = "rendered"  # data.synthetic
+KEPT = ("catalogue", RENDERED)  # sources data.trajectories does not replace with a crop
 
 
 class CatalogueError(ValueError):

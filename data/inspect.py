@@ -89,6 +89,7 @@ def _sample_record(raw: dict) -> dict:
         "hands": int(sample["motion"].shape[1]),
         "objects": int(sample["objects"].shape[1]),
         "image_size": [int(sample["embodiment_image"].shape[0]), int(sample["embodiment_image"].shape[1])],
+        "image_source": _label(meta.get("embodiment_image_source")) or "unrecorded",
     }
 
 
@@ -215,7 +216,8 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
     per_embodiment, per_pair ("task/embodiment", as in synthetic's manifest.json) and per_source,
     over good samples; label_ids {task: {name: id}, embodiment: {name: id}} (data.collate.label_id);
     frames {min, median, max, histogram [{lo, hi, count}]}; fps {"15": n}; frame_sizes {"HxW": n};
-    embodiment_image_sizes {"HxW": n}; hands {"1": n}; objects {"1": n}; members {member: samples
+    embodiment_image_sizes {"HxW": n}; embodiment_image_sources {embodiment: {source: n}} (meta.embodiment_image_source:
+    catalogue, agent_crop, first_frame, rendered; "unrecorded" for shards written before it); hands {"1": n}; objects {"1": n}; members {member: samples
     holding it} over all samples read, extra_members (not in the raw schema) over the raw ones; not_raw
     {count, members, per_task, per_embodiment, samples [{shard, key, members}]}; duplicate_keys
     [{key, count}]; bad_samples [{shard, key, member, problem, reason}]; damaged_shards [{shard,
@@ -254,6 +256,8 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
         "fps": _counts(_fps_name(r["fps"]) for r in goods),
         "frame_sizes": _counts("{}x{}".format(*r["size"]) for r in goods),
         "embodiment_image_sizes": _counts("{}x{}".format(*r["image_size"]) for r in goods),
+        "embodiment_image_sources": {e: _counts(r["image_source"] for r in goods if r["embodiment"] == e)
+                                     for e in embodiments},
         "hands": _counts(str(r["hands"]) for r in goods),
         "objects": _counts(str(r["objects"]) for r in goods),
         "members": _counts(members.elements()),
@@ -311,6 +315,9 @@ def format_report(report: dict) -> str:
     lines += ["", "fps:", *_table(r["fps"])]
     lines += ["", "frame sizes (HxW):", *_table(r["frame_sizes"])]
     lines += ["", "embodiment image sizes (HxW):", *_table(r["embodiment_image_sizes"])]
+    lines += ["", "embodiment images per embodiment, by how they were obtained (first_frame: the scene, not the agent):"]
+    sources = r["embodiment_image_sources"]
+    lines += [f"  {e}: " + ", ".join(f"{k} {v}" for k, v in sources[e].items()) for e in sources] or ["  (none)"]
     lines += ["", "hands per sample:", *_table(r["hands"])]
     lines += ["", "objects per sample:", *_table(r["objects"])]
     lines += ["", "members seen (samples holding each):", *_table(r["members"])]

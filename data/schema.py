@@ -94,7 +94,7 @@ def encode_sample(
         MASK: encode_mask(mask, fps=fps),
         MOTION: encode_array(motion),
         OBJECTS: encode_array(objects),
-        EMBODIMENT: _encode_png(embodiment_image),
+        EMBODIMENT: encode_image(embodiment_image),
         META: json.dumps(meta, sort_keys=True).encode("utf-8"),
     }
 
@@ -330,3 +330,57 @@ def _encode_png(image: np.ndarray) -> bytes:
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return png.tobytes()
+
+
+def encode_image(image: np.ndarray) -> bytes:
+    """uint8 [h, w, 3] RGB as the embodiment.png member."""
+    return _encode_png(image)
+
+
+def decode_image(data: bytes) -> np.ndarray | None:
+    """embodiment.png bytes -> uint8 [h, w, 3] RGB, or None when they do not decode."""
+    image = cv2.imdecode(np.frombuffer(bytes(data), np.uint8), cv2.IMREAD_COLOR) if data else None
+    return None if image is None else np.ascontiguousarray(image[..., ::-1])
+
+
+# --- counterparts (data.synthetic --counterparts) ---------------------------------------------------
+# The same clip rendered with another embodiment's look: extra members `counterpart.<embodiment>.mp4` (the
+# video) and `counterpart.<embodiment>.mask.mp4` (that agent's dilated mask). decode_sample ignores them, so
+# training reads such shards as any other; `decode_counterparts` reads them for the evaluation.
+COUNTERPART_PREFIX = "counterpart."
+
+
+def counterpart_members(embodiment: str) -> tuple[str, str]:
+    """(video member, mask member) of the counterpart with `embodiment`'s look."""
+    if not embodiment or "." in embodiment or "/" in embodiment:
+        raise ValueError(f"embodiment {embodiment!r} cannot name a counterpart member (empty, '.' or '/')")
+    return f"{COUNTERPART_PREFIX}{embodiment}.mp4", f"{COUNTERPART_PREFIX}{embodiment}.mask.mp4"
+
+
+def encode_counterparts(counterparts: dict, *, fps: float) -> dict:
+    """{embodiment: (video uint8 [F, H, W, 3] RGB, mask bool [F, H, W])} -> the extra members' bytes."""
+    members = {}
+    for embodiment, (video, mask) in counterparts.items():
+        video_member, mask_member = counterpart_members(embodiment)
+        members[video_member] = _encode_mp4(np.asarray(video, np.uint8), fps=fps)
+        members[mask_member] = encode_mask(mask, fps=fps)
+    return members
+
+
+def decode_counterparts(raw: dict) -> dict:
+    """A raw sample's counterparts: {embodiment: {"video": uint8 [F, H, W, 3], "mask": bool [F, H, W]}}
+    ({} without any); SampleError for one that does not decode or has no mask."""
+    out = {}
+    for member in sorted(raw):
+        if not member.startswith(COUNTERPART_PREFIX) or member.endswith(".mask.mp4") or not member.endswith(".mp4"):
+            continue
+        embodiment = member[len(COUNTERPART_PREFIX):-len(".mp4")]
+        mask_member = counterpart_members(embodiment)[1]
+        if mask_member not in raw:
+            raise SampleError(url=raw.get(URL), key=raw.get(KEY), member=mask_member, problem="missing member")
+        video, mask = _decode_mp4(raw[member]), _decode_mp4(raw[mask_member], grey=True)
+        for name, frames in ((member, video), (mask_member, mask)):
+            if frames is None:
+                raise SampleError(url=raw.get(URL), key=raw.get(KEY), member=name, problem="undecodable video")
+        out[embodiment] = {"video": video, "mask": mask > 127}
+    return out

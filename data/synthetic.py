@@ -402,6 +402,7 @@ def render_clip(*, index: int, seed: int, frames: int, height: int, width: int, 
         "frame_indices": list(range(start, start + frames)),
         "clip_start": start,
         "clip_index": index,
+        "embodiment_image_source": "rendered",  # data/embodiment_image.py
     }
     return Clip(
         key=f"{episode}/{start:06d}",

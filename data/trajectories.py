@@ -15,15 +15,18 @@ Exit status: 0 when clips were kept, 1 when none were, 2 for bad usage (unknown 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
 from pathlib import Path
 
+from data.embodiment_image import CatalogueError, load_catalogue
+from data.schema import META
 from data.shards import list_shards, shard_name
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.pipeline import model_dirs
-from data.trajectory.run import REPORT, merge, process, wait_for_ranks, world
+from data.trajectory.run import REPORT, iter_samples, merge, process, wait_for_ranks, world
 from core.config_io import ConfigError, config_hash, field_help, load_config, to_dict
 from core.outputs import OutputError, check, claim, read_marker, wait_for_claim
 
@@ -44,13 +47,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--merge", action="store_true", help="only merge the finished clips into shards")
     parser.add_argument("--no-merge", action="store_true", help="only process this rank's clips")
     parser.add_argument("--retry-failed", action="store_true", help="process the clips that failed before again")
+    parser.add_argument("--catalogue", default=None, metavar="FILE",
+                        help="embodiment image catalogue (data/embodiment_image.py): a catalogued embodiment's clips "
+                             "store its image; the others a crop around the tracked agent")
     args, rest = parser.parse_known_args(argv)
     try:
         cfg = load_config(TrajectoryConfig, rest)
         shards = list_shards(args.input)
         if not args.merge:
             model_dirs(cfg)  # every model entry resolves (hub ids offline too) before any clip is read
-    except (ConfigError, FileNotFoundError) as exc:
+        catalogue = None if args.catalogue is None else load_catalogue(args.catalogue)
+        if catalogue is not None and catalogue.required:
+            _check_required(catalogue, shards)
+    except (ConfigError, FileNotFoundError, CatalogueError) as exc:
         print(f"error: {' '.join(str(exc).splitlines())}", file=sys.stderr)
         return 2
     out = Path(args.out)
@@ -91,13 +100,24 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: ranks {missing} did not finish within run.merge_timeout_s; rerun them, then --merge",
                   file=sys.stderr)
             return 1
-    report = merge(cfg, shards, out)
+    report = merge(cfg, shards, out, catalogue=catalogue)
     if output is not None:
         output.done()
     c = report["counts"]
     print(f"trajectories: kept {c['kept']} of {c['clips']} clips ({c['failed']} failed the stages or quality, "
           f"{c['bad']} bad samples, {c['not_processed']} not processed); report {out / REPORT}", file=sys.stderr)
     return 0 if c["kept"] else 1
+
+
+def _check_required(catalogue, shards: list[str]) -> None:
+    """A required catalogue covers every embodiment of the input (meta.json of each sample); CatalogueError if not."""
+    for _, url, raw in iter_samples(shards):
+        try:
+            embodiment = str(json.loads(bytes(raw[META]).decode("utf-8"))["embodiment"])
+        except (KeyError, ValueError, TypeError):
+            continue  # a bad sample: reported by the run
+        if embodiment not in catalogue.images:
+            raise CatalogueError(f"{catalogue.missing(embodiment)}; sample {raw.get('__key__')!r} of {url}")
 
 
 if __name__ == "__main__":

@@ -79,11 +79,14 @@ def test_good_set_counts_match_the_manifest(good, tmp_path, capsys):
     assert report["members"] == {m: 8 for m in sorted(data_inspect.MEMBERS)}
     assert report["extra_members"] == {} and report["bad_samples"] == [] and report["damaged_shards"] == []
     assert report["clip_check"] is None and report["duplicate_keys"] == []
+    assert report["embodiment_image_sources"] == {e: {"rendered": n} for e, n in counts["per_embodiment"].items()}
     # The text report says the same.
     assert "2 shards, 8 samples (8 good, 0 bad, 0 not raw clips)" in text
     for name, n in counts["per_pair"].items():
         assert any(line.split() == [name, str(n)] for line in text.splitlines()), name
     assert "min 5, median 5, max 5" in text and text.rstrip().endswith("OK")
+    for name, n in counts["per_embodiment"].items():
+        assert f"  {name}: rendered {n}" in text
 
 
 def test_json_keys_are_stable(good, tmp_path, capsys):
@@ -93,7 +96,7 @@ def test_json_keys_are_stable(good, tmp_path, capsys):
     assert list(report) == [
         "version", "spec", "ok", "num_shards", "num_samples", "num_good", "num_bad", "num_not_raw",
         "num_damaged_shards", "per_shard", "per_task", "per_embodiment", "per_pair", "per_source", "label_ids",
-        "frames", "fps", "frame_sizes", "embodiment_image_sizes", "hands", "objects", "members", "extra_members",
+        "frames", "fps", "frame_sizes", "embodiment_image_sizes", "embodiment_image_sources", "hands", "objects", "members", "extra_members",
         "not_raw", "duplicate_keys", "bad_samples", "damaged_shards", "clip_check",
     ]
     assert report["version"] == 1 and report["spec"] == str(out)

@@ -230,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             catalogue = load_catalogue(args.catalogue)
         except CatalogueError as exc:
-            return usage(f"--catalogue {exc}")
+            return usage(str(exc))
         if catalogue.required:
             files = find(args.input, args.pattern)[:args.limit]
             lacking = {}
@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
                     lacking.setdefault(name, rel)
             if lacking:
                 name, rel = next(iter(sorted(lacking.items())))
-                return usage(f"--catalogue {catalogue.missing(name)}; episode {os.path.join(args.input, rel)}")
+                return usage(f"{catalogue.missing(name)}; episode {os.path.join(args.input, rel)}")
     try:
         check(args.out, writer="data.ingest")
     except OutputError as exc:

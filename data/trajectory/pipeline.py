@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from data.embodiment_image import agent_box
 from data.trajectory.agent import agent_mask
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.depth import DepthError, DepthEstimator, hand_anchors, metric_scale, temporally_align
@@ -162,5 +163,7 @@ def process_clip(sample: dict, models: Models, cfg: TrajectoryConfig) -> ClipRes
         return ClipResult(key=key, ok=False, stats=stats, reasons=[
             f"registration: {int(traj.good.sum())} of {num_frames} frames good ({good_fraction:.2f} < "
             f"quality.min_good_fraction {q.min_good_fraction})", *traj.reasons[:8]])
+    # The embodiment image's crop: the tracked agents' bbox (undilated) in the frame where they are largest.
+    stats["agent_box"] = agent_box(agent_mask(agent_masks, dilate_px=0))
     return ClipResult(key=key, ok=True, reasons=traj.reasons, stats=stats, objects=traj.objects(),
                       mask=agent_mask(agent_masks, dilate_px=cfg.agent.dilate_px))

@@ -9,9 +9,15 @@ rerun skips it (`--retry-failed` redoes the failed ones). No process group is ne
 done, waits for every rank's marker (OUT/clips/rank-RRR-of-WWW.json) and merges.
 
 The merge writes OUT/<input shard name> for every input shard, holding the kept clips with
-objects.npy and mask.mp4 replaced (every other member byte for byte as it was; meta.json gains a
-`trajectory` summary), and OUT/trajectory-report.json: counts, clips kept per episode, every clip's status and statistics, and
-the clips left out with the reason (failed quality, failed stage, bad sample, not processed).
+objects.npy and mask.mp4 replaced, embodiment.png re-derived (every other member byte for byte as it was;
+meta.json gains a `trajectory` summary), and OUT/trajectory-report.json: counts, clips kept per episode, every
+clip's status and statistics, and the clips left out with the reason (failed quality, failed stage, bad sample,
+not processed).
+
+The embodiment image (data/embodiment_image.py): the catalogue's image for a catalogued embodiment (`--catalogue`;
+one stored by data.ingest from a catalogue is kept), else a crop of the tracked agents' bbox in the frame where
+they are largest (`stats.agent_box`), else the input's image as it was (counted and warned when that is a first
+frame).
 """
 
 from __future__ import annotations
@@ -28,7 +34,9 @@ from urllib.parse import quote
 import numpy as np
 import torch
 
-from data.schema import KEY, MASK, META, OBJECTS, SampleError, decode_sample, encode_array, encode_mask
+from data.embodiment_image import KEPT, SOURCES, Catalogue, box_crop, catalogue_note
+from data.schema import (EMBODIMENT, KEY, MASK, META, OBJECTS, SampleError, decode_image, decode_sample, encode_array,
+                         encode_image, encode_mask)
 from data.shards import shard_name, write_shard
 from data.tarindex import index_shard, is_local, iter_raw_samples, read_sample
 from data.trajectory.config import TrajectoryConfig
@@ -149,8 +157,35 @@ def wait_for_ranks(out: Path, world_size: int, timeout_s: float, *, since: float
         time.sleep(poll_s)
 
 
-def _merged_meta(raw_meta: bytes, record: dict) -> bytes:
+def _embodiment_image(raw: dict, meta: dict, record: dict, catalogue: Catalogue | None) -> tuple[bytes, str, str | None]:
+    """The kept clip's embodiment.png bytes, its source (SOURCES) and how it was made (None: unchanged)."""
+    key, old = str(raw[KEY]), raw[EMBODIMENT]
+    size = decode_image(old)
+    size = size.shape[0] if size is not None else 224
+    entry = catalogue.choose(str(meta.get("embodiment")), key) if catalogue is not None else None
+    if entry is not None:
+        return encode_image(catalogue.image(entry, size)), "catalogue", catalogue_note(catalogue, entry)
+    previous = meta.get("embodiment_image_source", "first_frame")
+    if previous in KEPT:
+        return old, previous, None
+    box = record["stats"].get("agent_box")
+    if box is None:
+        return old, previous if previous in SOURCES else "first_frame", None  # (an agent crop from ingest stays)
+    frame, (x0, y0, x1, y1) = box
+    video = decode_sample(raw)["video"]
+    return (encode_image(box_crop(video[frame], [x0, y0, x1, y1], size)), "agent_crop",
+            f"data.trajectories: the tracked agents' bbox [x0, y0, x1, y1] = {[x0, y0, x1, y1]} in clip frame "
+            f"{frame} (where they are largest), letterboxed")
+
+
+def _merged_meta(raw_meta: bytes, record: dict, image: tuple[str, str | None]) -> bytes:
     meta = json.loads(bytes(raw_meta).decode("utf-8"))
+    source, note = image
+    meta["embodiment_image_source"] = source
+    if note is not None:
+        meta.setdefault("derived", {})["embodiment_image"] = note
+    if source == "agent_crop" and note is not None:
+        meta["embodiment_image_box"] = record["stats"]["agent_box"]
     s = record["stats"]
     meta["trajectory"] = {k: s[k] for k in ("object_phrase", "object_score", "detection_frame", "depth_kind", "anchors",
                                             "good_fraction", "rms_mm_median") if k in s}
@@ -164,9 +199,11 @@ def _merged_meta(raw_meta: bytes, record: dict) -> bytes:
     return json.dumps(meta, sort_keys=True).encode("utf-8")
 
 
-def merge(cfg: TrajectoryConfig, shards: list[str], out: Path, *, log=None) -> dict:
+def merge(cfg: TrajectoryConfig, shards: list[str], out: Path, *, catalogue: Catalogue | None = None,
+          log=None) -> dict:
     """Write the output shards and the report (see the module docstring); returns the report."""
     log = log if log is not None else sys.stderr
+    images = dict.fromkeys(SOURCES, 0)
     names = [shard_name(s) for s in shards]
     clips, left_out, seen = [], [], set()
     counts = {"clips": 0, "kept": 0, "failed": 0, "bad": 0, "not_processed": 0, "duplicate": 0}
@@ -199,7 +236,9 @@ def merge(cfg: TrajectoryConfig, shards: list[str], out: Path, *, log=None) -> d
                 sample[OBJECTS] = encode_array(objects)
                 meta = json.loads(bytes(raw[META]).decode("utf-8"))
                 sample[MASK] = encode_mask(mask, fps=float(meta["fps"]))
-                sample[META] = _merged_meta(raw[META], record)
+                sample[EMBODIMENT], source, note = _embodiment_image(raw, meta, record, catalogue)
+                images[source] = images.get(source, 0) + 1
+                sample[META] = _merged_meta(raw[META], record, (source, note))
                 writer.write(sample)
                 kept_here += 1
         counts["kept"] += kept_here
@@ -209,7 +248,10 @@ def merge(cfg: TrajectoryConfig, shards: list[str], out: Path, *, log=None) -> d
         entry = episodes.setdefault(record["key"].rsplit("/", 1)[0], {"clips": 0, "kept": 0})
         entry["clips"] += 1
         entry["kept"] += record["status"] == "ok"
-    report = {"counts": counts, "shards": names, "episodes": episodes, "left_out": left_out, "clips": clips,
+    if images["first_frame"]:
+        print(f"warning: embodiment image: the clip's first frame (the scene, not the agent) in {images['first_frame']} "
+              f"kept clips (no tracked agent, no catalogue entry)", file=log)
+    report = {"counts": counts, "embodiment_images": images, "shards": names, "episodes": episodes, "left_out": left_out, "clips": clips,
               "config": to_dict(cfg)}
     write_bytes(out / REPORT, json.dumps(report, indent=1).encode("utf-8"))
     return report
