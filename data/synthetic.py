@@ -13,9 +13,15 @@ named prompts the task is readable from the prompt features alone, so any task e
 the tasks and the task contrast has nothing to add; with generic prompts the task must be read from
 the motion and object trajectories, which is what the ablations measure (bench/ablations.py).
 
-    python -m data.synthetic --out DIR --num-clips 48 --seed 0 [--prompts generic]
+    python -m data.synthetic --out DIR --num-clips 48 --seed 0 [--prompts generic] [--counterparts]
 
 writes DIR/shard-000000.tar, ... and DIR/manifest.json; the same seed gives byte-identical tars.
+
+Counterparts (`--counterparts`): each clip also holds its render with every other embodiment's look
+(`counterpart.<embodiment>.mp4` and that agent's dilated mask `counterpart.<embodiment>.mask.mp4`,
+data/schema.py): the same agent and object trajectories (the source embodiment's motion style, grip
+included), background, lighting, camera and clip window; only the agent's parts (shape and colour) change.
+It is the ground truth of a transfer (evaluation/evaluate.py). `--embodiments` picks a subset of them.
 
 Camera frame (OpenCV): x right, y down, z forward, metres; the table top is the plane y = TABLE_Y.
 Object frame: upright when its rotation is identity (its y axis points down). Agent frame: the
@@ -26,7 +32,7 @@ origin is the grasp point between the fingertips / jaw tips, y points from the w
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -35,7 +41,7 @@ from core.cli import Parser
 from core.config_io import AT_LEAST_1, POSITIVE, SEED, config_hash
 from core.outputs import OutputError, claim
 from data.rotation import matrix_to_rotation_6d
-from data.schema import encode_sample
+from data.schema import encode_counterparts, encode_sample
 from data.shards import ShardSetWriter, write_manifest
 
 TABLE_Y = 0.25  # table top, metres below the camera centre
@@ -110,11 +116,27 @@ class Clip:
     objects: np.ndarray  # float32 [F, 1, 9]
     embodiment_image: np.ndarray  # uint8 [S, S, 3] RGB
     meta: dict
+    # embodiment -> (video, mask, agent_pixels) of the same clip drawn with that embodiment's look
+    counterparts: dict = field(default_factory=dict)
 
 
-def clip_assignment(index: int) -> tuple[Task, Embodiment]:
-    """Balanced: consecutive runs of len(TASKS) * len(EMBODIMENTS) clips hold every pair once."""
-    return TASKS[index % len(TASKS)], EMBODIMENTS[(index // len(TASKS)) % len(EMBODIMENTS)]
+EMBODIMENT_NAMES = tuple(e.name for e in EMBODIMENTS)
+
+
+def embodiment_set(names=None) -> tuple[Embodiment, ...]:
+    """The embodiments by name, in EMBODIMENTS order (None: all); ValueError naming an unknown one."""
+    if names is None:
+        return EMBODIMENTS
+    unknown = [n for n in names if n not in EMBODIMENT_NAMES]
+    if unknown or not names:
+        raise ValueError(f"unknown embodiments {unknown} (known: {', '.join(EMBODIMENT_NAMES)})" if unknown else
+                         "no embodiment given")
+    return tuple(e for e in EMBODIMENTS if e.name in names)
+
+
+def clip_assignment(index: int, embodiments: tuple[Embodiment, ...] = EMBODIMENTS) -> tuple[Task, Embodiment]:
+    """Balanced: consecutive runs of len(TASKS) * len(embodiments) clips hold every pair once."""
+    return TASKS[index % len(TASKS)], embodiments[(index // len(TASKS)) % len(embodiments)]
 
 
 def intrinsics(*, height: int, width: int) -> np.ndarray:
@@ -349,13 +371,35 @@ def embodiment_image(*, embodiment: Embodiment, size: int, rng: np.random.Genera
     return image
 
 
+def _draw(*, back, task: Task, obj_pos, obj_rot, look: str, grip, agent_pos, agent_rot, K, light, kernel):
+    """The clip's frames with the agent drawn with `look`'s parts: video uint8 [F, H, W, 3], agent pixels and
+    the dilated mask, bool [F, H, W]. Everything but `look` is the clip's own, so that a counterpart differs
+    from the clip only where either agent is drawn."""
+    frames, (height, width) = len(grip), back.shape[:2]
+    vertices, faces = object_mesh(task)
+    video = np.empty((frames, height, width, 3), np.uint8)
+    agent_pixels = np.zeros((frames, height, width), np.uint8)
+    mask = np.empty((frames, height, width), np.uint8)
+    for i in range(frames):
+        frame = back.copy()
+        draw_parts(frame, [(vertices @ obj_rot[i].T + obj_pos[i], faces, task.colour)], K=K, light=light)
+        draw_parts(frame, posed(agent_parts(look, float(grip[i])), agent_rot[i], agent_pos[i]),
+                   K=K, light=light, silhouette=agent_pixels[i])
+        video[i] = frame
+        mask[i] = cv2.dilate(agent_pixels[i], kernel)
+    return video, agent_pixels.astype(bool), mask.astype(bool)
+
+
 def render_clip(*, index: int, seed: int, frames: int, height: int, width: int, fps: float, image_size: int,
-                prompts: str = "named") -> Clip:
-    """Render clip `index`; its randomness comes from a Generator seeded by (seed, index) only."""
+                prompts: str = "named", embodiments: tuple[Embodiment, ...] = EMBODIMENTS,
+                counterparts: tuple[str, ...] = ()) -> Clip:
+    """Render clip `index`; its randomness comes from a Generator seeded by (seed, index) only. `counterparts`
+    names the embodiments whose look the clip is also drawn with (Clip.counterparts); they draw no randomness."""
     if prompts not in PROMPT_MODES:
         raise ValueError(f"prompts must be one of {PROMPT_MODES}, got {prompts!r}")
+    embodiment_set(counterparts or None)  # every name known
     rng = np.random.default_rng([seed, index])
-    task, emb = clip_assignment(index)
+    task, emb = clip_assignment(index, embodiments)
     K = intrinsics(height=height, width=width)
     light = LIGHT + rng.normal(0.0, 0.1, 3)
     light /= np.linalg.norm(light)
@@ -366,19 +410,12 @@ def render_clip(*, index: int, seed: int, frames: int, height: int, width: int, 
     agent_pos, agent_rot, grip, obj_pos, obj_rot = (a[window] for a in (agent_pos, agent_rot, grip, obj_pos, obj_rot))
 
     back = background(height=height, width=width, K=K, rng=rng)
-    vertices, faces = object_mesh(task)
     radius = max(2, round(0.04 * min(height, width)))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-    video = np.empty((frames, height, width, 3), np.uint8)
-    agent_pixels = np.zeros((frames, height, width), np.uint8)
-    mask = np.empty((frames, height, width), np.uint8)
-    for i in range(frames):
-        frame = back.copy()
-        draw_parts(frame, [(vertices @ obj_rot[i].T + obj_pos[i], faces, task.colour)], K=K, light=light)
-        draw_parts(frame, posed(agent_parts(emb.name, float(grip[i])), agent_rot[i], agent_pos[i]),
-                   K=K, light=light, silhouette=agent_pixels[i])
-        video[i] = frame
-        mask[i] = cv2.dilate(agent_pixels[i], kernel)
+    scene = dict(back=back, task=task, obj_pos=obj_pos, obj_rot=obj_rot, grip=grip, agent_pos=agent_pos,
+                 agent_rot=agent_rot, K=K, light=light, kernel=kernel)
+    video, agent_pixels, mask = _draw(look=emb.name, **scene)
+    others = {name: _draw(look=name, **scene) for name in counterparts}
 
     motion = np.concatenate([agent_pos, matrix_to_rotation_6d(agent_rot), grip[:, None]], -1)[:, None]
     objects = np.concatenate([obj_pos, matrix_to_rotation_6d(obj_rot)], -1)[:, None]
@@ -407,37 +444,53 @@ def render_clip(*, index: int, seed: int, frames: int, height: int, width: int, 
     return Clip(
         key=f"{episode}/{start:06d}",
         video=video,
-        mask=mask.astype(bool),
-        agent_pixels=agent_pixels.astype(bool),
+        mask=mask,
+        agent_pixels=agent_pixels,
         motion=motion.astype(np.float32),
         objects=objects.astype(np.float32),
         embodiment_image=image,
         meta=meta,
+        counterparts={name: (v, m, a) for name, (v, a, m) in others.items()},
     )
 
 
 def write_dataset(
     *, out: str, num_clips: int, seed: int, frames: int = 17, height: int = 64, width: int = 64,
     fps: float = 15.0, image_size: int = 64, clips_per_shard: int = 16, prompts: str = "named",
+    embodiments: tuple[str, ...] | None = None, counterparts: bool = False,
 ) -> dict:
     """Write the shards and manifest.json into `out` (claimed first, core/outputs.py: a folder holding other
-    files is refused, an earlier call's output is replaced); returns the manifest."""
+    files is refused, an earlier call's output is replaced); returns the manifest. `embodiments`: a subset of
+    EMBODIMENT_NAMES (None: all); `counterparts`: each clip also drawn with every other one's look."""
     if num_clips < 1 or clips_per_shard < 1 or frames < 1:
         raise ValueError("num_clips, clips_per_shard and frames must be positive")
     if height % 2 or width % 2:
         raise ValueError(f"mp4 needs even frame sizes, got {height}x{width}")
     if prompts not in PROMPT_MODES:
         raise ValueError(f"prompts must be one of {PROMPT_MODES}, got {prompts!r}")
+    chosen = embodiment_set(embodiments)
+    if counterparts and len(chosen) < 2:
+        raise ValueError(f"counterparts need at least two embodiments, got {len(chosen)} "
+                         f"({', '.join(e.name for e in chosen)})")
     args = {"num_clips": num_clips, "seed": seed, "frames": frames, "height": height, "width": width,
             "fps": fps, "image_size": image_size, "clips_per_shard": clips_per_shard, "prompts": prompts}
+    if chosen != EMBODIMENTS:  # only when set: the identity of the default output stays what it was
+        args["embodiments"] = [e.name for e in chosen]
+    if counterparts:
+        args["counterparts"] = True
     output = claim(out, writer="data.synthetic", identity=config_hash(args))
     counts = {"per_task": {}, "per_embodiment": {}, "per_pair": {}}
     with ShardSetWriter(out, max_count=clips_per_shard) as shards:
         for index in range(num_clips):
+            _, emb = clip_assignment(index, chosen)
+            others = tuple(e.name for e in chosen if e is not emb) if counterparts else ()
             clip = render_clip(index=index, seed=seed, frames=frames, height=height, width=width, fps=fps,
-                               image_size=image_size, prompts=prompts)
-            shards.write(encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion,
-                                       objects=clip.objects, embodiment_image=clip.embodiment_image, meta=clip.meta))
+                               image_size=image_size, prompts=prompts, embodiments=chosen, counterparts=others)
+            sample = encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion,
+                                   objects=clip.objects, embodiment_image=clip.embodiment_image, meta=clip.meta)
+            sample.update(encode_counterparts({name: (v, m) for name, (v, m, _) in clip.counterparts.items()},
+                                              fps=fps))
+            shards.write(sample)
             task, emb = clip.meta["task"], clip.meta["embodiment"]
             for group, name in (("per_task", task), ("per_embodiment", emb), ("per_pair", f"{task}/{emb}")):
                 counts[group][name] = counts[group].get(name, 0) + 1
@@ -445,7 +498,8 @@ def write_dataset(
         "source": "synthetic",
         "tasks": [{"name": t.name, "prompt": t.prompt, "colour": list(t.colour), "shape": t.shape} for t in TASKS],
         "prompts": {"named": "named", "generic": list(GENERIC_PROMPTS), "agent": list(AGENT_PROMPTS)}[prompts],
-        "embodiments": [e.name for e in EMBODIMENTS],
+        "embodiments": [e.name for e in chosen],
+        "counterparts": bool(counterparts),
         "counts": {"clips": num_clips, "shards": len(shards.names), **counts},
         "shards": shards.names,
         "intrinsics": intrinsics(height=height, width=width).tolist(),
@@ -471,13 +525,28 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--prompts", choices=PROMPT_MODES, default="named",
                         help="named: the prompt names the task; generic: a task-free phrasing (the task only in the trajectories); "
                              "agent: that phrasing said of the clip's agent ('a human hand handles ...')")
+    parser.add_argument("--embodiments", default=None, metavar="A,B",
+                        help=f"a subset of the embodiments, comma-separated (default all: {','.join(EMBODIMENT_NAMES)})")
+    parser.add_argument("--counterparts", action="store_true",
+                        help="also store each clip drawn with every other embodiment's look (same trajectories, "
+                             "background, lighting): counterpart.<embodiment>.mp4 and .mask.mp4, the ground truth "
+                             "of a transfer")
     args = parser.parse_args(argv)
     if args.height % 2 or args.width % 2:
         parser.error(f"--height and --width must be even (mp4), got {args.height}x{args.width}")
+    embodiments = None if args.embodiments is None else tuple(n.strip() for n in args.embodiments.split(",") if n.strip())
+    try:
+        chosen = embodiment_set(embodiments)
+    except ValueError as exc:
+        parser.error(f"--embodiments {args.embodiments!r}: {exc}")
+    if args.counterparts and len(chosen) < 2:
+        parser.error(f"--counterparts needs at least two embodiments, --embodiments gives {len(chosen)} "
+                     f"({', '.join(e.name for e in chosen)})")
     try:
         manifest = write_dataset(out=args.out, num_clips=args.num_clips, seed=args.seed, frames=args.frames,
                                  height=args.height, width=args.width, fps=args.fps, image_size=args.image_size,
-                                 clips_per_shard=args.clips_per_shard, prompts=args.prompts)
+                                 clips_per_shard=args.clips_per_shard, prompts=args.prompts, embodiments=embodiments,
+                                 counterparts=args.counterparts)
     except OutputError as exc:
         parser.error(f"--out {exc}")
     print(f"wrote {manifest['counts']['clips']} clips in {manifest['counts']['shards']} shards to {args.out}",

@@ -12,7 +12,7 @@ import webdataset as wds
 from core.outputs import MARKER
 from data import synthetic
 from data.rotation import rotation_6d_to_matrix
-from data.schema import decode_sample
+from data.schema import _encode_mp4, decode_counterparts, decode_sample
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SIZE = dict(frames=5, height=32, width=32, image_size=32)
@@ -276,6 +276,9 @@ def test_a_rerun_replaces_its_own_output_and_a_foreign_folder_is_refused(tmp_pat
     (["--num-clips", "2", "--fps", "0"], ["--fps", "> 0"]),
     (["--num-clips", "2", "--height", "31"], ["even"]),
     (["--num-clips", "two"], ["--num-clips", "expected int"]),
+    (["--num-clips", "2", "--counterparts", "--embodiments", "gripper_grey"],
+     ["--counterparts needs at least two embodiments", "gives 1 (gripper_grey)"]),
+    (["--num-clips", "2", "--embodiments", "gripper_grey,robot_arm"], ["--embodiments", "unknown", "robot_arm"]),
 ])
 def test_bad_arguments_are_one_line_and_exit_2(args, words, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
@@ -285,3 +288,54 @@ def test_bad_arguments_are_one_line_and_exit_2(args, words, tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith("error: python -m data.synthetic: "), err
     assert all(w in err[0] for w in words), err
     assert not (tmp_path / "out").exists()
+
+
+# --- counterparts --------------------------------------------------------------------------------
+
+
+def test_a_counterpart_with_the_clips_own_look_is_the_clip():
+    for index in (0, 5, 10):
+        names = synthetic.EMBODIMENT_NAMES
+        clip = synthetic.render_clip(index=index, seed=0, fps=15.0, counterparts=names, **SIZE)
+        own = clip.meta["embodiment"]
+        video, mask, agent = clip.counterparts[own]
+        assert np.array_equal(video, clip.video) and np.array_equal(mask, clip.mask)
+        assert _encode_mp4(video, fps=15.0) == _encode_mp4(clip.video, fps=15.0)  # byte-identical member
+        # Drawing counterparts draws no randomness: the clip is the one rendered without them.
+        plain = synthetic.render_clip(index=index, seed=0, fps=15.0, **SIZE)
+        assert np.array_equal(plain.video, clip.video) and plain.meta == clip.meta
+        assert np.array_equal(plain.embodiment_image, clip.embodiment_image)
+        for name in names:
+            if name == own:
+                continue
+            video, mask, agent = clip.counterparts[name]
+            changed = (video != clip.video).any(-1)
+            assert changed.any(), name  # another look is another picture ...
+            assert not (changed & ~(agent | clip.agent_pixels)).any(), name  # ... only where either agent is drawn
+            assert (agent != clip.agent_pixels).any(), name
+
+
+def test_counterparts_are_stored_keyed_by_embodiment_and_training_still_reads_the_shards(tmp_path):
+    out = tmp_path / "out"
+    manifest = synthetic.write_dataset(out=str(out), num_clips=3, seed=0, clips_per_shard=2, counterparts=True,
+                                       embodiments=("human_hand", "gripper_grey"), **SIZE)
+    assert manifest["counterparts"] is True and manifest["embodiments"] == ["human_hand", "gripper_grey"]
+    urls = [str(out / s) for s in manifest["shards"]]
+    raws = list(wds.DataPipeline(wds.SimpleShardList(urls), wds.tarfile_to_samples()))
+    assert len(raws) == 3
+    for raw in raws:
+        sample, counterparts = decode_sample(raw), decode_counterparts(raw)
+        own = sample["meta"]["embodiment"]
+        other = {"human_hand": "gripper_grey", "gripper_grey": "human_hand"}[own]
+        assert list(counterparts) == [other]
+        clip = synthetic.render_clip(index=sample["meta"]["clip_index"], seed=0, fps=15.0, counterparts=(other,),
+                                     embodiments=synthetic.embodiment_set(("human_hand", "gripper_grey")), **SIZE)
+        assert np.array_equal(counterparts[other]["mask"], clip.counterparts[other][1])
+        assert np.abs(counterparts[other]["video"].astype(int) - clip.counterparts[other][0]).mean() < 6
+    # The training stream reads them as any other shards (the extra members are ignored).
+    from data.onepass import iter_batches
+    batches = list(iter_batches(urls, batch_size=3, seed=0))
+    assert batches[0]["video"].shape[0] == 3
+    with pytest.raises(ValueError, match="counterparts need at least two embodiments, got 1"):
+        synthetic.write_dataset(out=str(tmp_path / "o"), num_clips=1, seed=0, counterparts=True,
+                                embodiments=("human_hand",), **SIZE)
