@@ -7,6 +7,12 @@
 #       model.pretrained=/models/Wan2.1-VACE-1.3B-diffusers model.image_encoder=/models/clip-vit-h-14 \
 #       data.shards='/data/ph2d/shard-{000000..000511}.tar'
 #
+# The embodiment image (embodiment.png, what z_emb sees) should be an image of the end effector, not the
+# scene: ingest PH2D with `--catalogue` (configs/embodiments/ph2d.example.yaml says how to build one: the
+# embodiments that occur, e.g. human_zed and h1_inspire, one image each). Without it every clip stores its
+# first frame (PH2D has no agent mask) until data.trajectories re-derives a crop around the tracked agent.
+# `python -m data.inspect` reports per embodiment how its images were obtained.
+#
 # model.image_encoder: a CLIPVisionModel directory, e.g. the image_encoder/ of Wan2.1-I2V-14B-480P-Diffusers
 # (ViT-H/14, 1280 wide). train.max_steps is two epochs: 2 * clips / 40; set it for your shard set.
 model:
