@@ -17,7 +17,12 @@ evaluation ran.
   per adapter block, averaged over the reconstructions' denoising steps.
 - Cross-embodiment: the embodiment-swap effect: clips rendered with the z_emb of a clip of another embodiment,
   same seed; the mean absolute pixel change (0-255) against their own rendering inside the agent mask and
-  outside it (--agent-words neutral: the backbone reads the prompt without its agent words).
+  outside it (--agent-words neutral: the backbone reads the prompt without its agent words); background
+  preservation of every transfer (PSNR, SSIM outside the agent mask dilated by --dilate, against the source).
+  Transfer fidelity, for clips with a counterpart of the target embodiment (data.synthetic --counterparts: the
+  same clip drawn with the target's look): PSNR, SSIM (and LPIPS) of the transfer against the counterpart over
+  the frame and in the agent region (the union of the source's and the counterpart's dilated agent masks:
+  PSNR over its pixels, SSIM and LPIPS over its bbox).
 - Transfer from a target embodiment image (--embodiment-image, the paper's C_tau): the first --swap-clips clips
   rendered with z_emb of that image; background preservation: PSNR and SSIM outside the agent mask dilated by
   --dilate pixels, against the source clip.
@@ -38,6 +43,7 @@ from checkpoints.export import load_exported
 from core.cli import Parser
 from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, SEED, Domain, config_hash
 from core.outputs import claim
+from data.counterparts import counterparts_of, cut_like
 from data.prompts import AGENT_WORDS, neutral_prompt
 from evaluation import media
 from evaluation import metrics as M
@@ -103,14 +109,18 @@ def _reconstruction(args, records, render, lpips_model, unavailable: dict, out: 
     return result, generated
 
 
-def _transfers(args, records, render, generated: list, neutral_text, unavailable: dict, out: Path) -> dict:
+def _transfers(args, records, render, generated: list, neutral_text, unavailable: dict, out: Path,
+               lpips_model=None) -> dict:
     """The embodiment-swap effect: the first --swap-clips clips rendered again with the z_emb of a clip of another
     embodiment (same seed, same context); the mean absolute pixel change against the clip's own rendering inside
-    its agent mask and outside it. The first --videos of them are written as videos (source | own | swapped).
+    its agent mask and outside it; background preservation against the source; and, where the clip has a
+    counterpart of the target embodiment, the transfer's fidelity against it (`_against_counterpart`). The first
+    --videos of them are written as videos (source | own | swapped [| counterpart]).
 
     With --agent-words neutral the backbone reads the prompt without its agent words (data.prompts) in both
     renderings, so the prompt cannot draw the source's agent whatever z_emb says."""
-    inside, outside, transfers = [], [], 0
+    inside, outside, background, fidelity, transfers = [], [], [], [], 0
+    counterparts, why = counterparts_of(args.shards, [r["key"] for r in records[:args.swap_clips]])
     for i, r in enumerate(records[:args.swap_clips]):
         others = [o for o in records if o["embodiment"] != r["embodiment"]]
         if not others:
@@ -123,20 +133,71 @@ def _transfers(args, records, render, generated: list, neutral_text, unavailable
             fake = render(r, other["z_emb"], text)
         else:
             fake = render(r, other["z_emb"])
-        a, b = M.masked_change(fake, own, r["batch"]["mask"][0])
+        source, mask = r["batch"]["video"][0], r["batch"]["mask"][0]
+        a, b = M.masked_change(fake, own, mask)
         if a is not None and b is not None:
             inside.append(a)
             outside.append(b)
+        background.append(M.background_preservation(fake.float() / 255, source.float() / 255, mask, dilate=args.dilate))
+        panels = [source.numpy(), own.numpy(), fake.numpy()]
+        target = counterparts.get(r["key"], {}).get(other["embodiment"])
+        if target is not None:
+            target = cut_like(target, r["batch"]["meta"][0], num_frames=args.num_frames, height=args.height,
+                              width=args.width)
+            fidelity.append(_against_counterpart(fake, target, mask, lpips_model))
+            panels.append(target["video"])
         if transfers < args.videos:
-            media.write_video(out / "videos" / f"transfer-{i:03d}-to-{other['embodiment']}.mp4",
-                              [r["batch"]["video"][0].numpy(), own.numpy(), fake.numpy()], args.fps)
+            media.write_video(out / "videos" / f"transfer-{i:03d}-to-{other['embodiment']}.mp4", panels, args.fps)
             transfers += 1
+    unavailable["transfer_probe"] = ("not built: the embodiment probe on a transfer's re-encoded z_emb needs the "
+                                     "generated agent's image (a crop of the generated clip), which evaluation does "
+                                     "not derive")
+    unavailable["transfer_fvd"] = ("not computed: FVD of transfers against held-out clips of the target embodiment "
+                                   "needs hundreds of clips per embodiment; the held-out sets here hold a few")
     if not inside:
         unavailable["cross_embodiment"] = ("--swap-clips 0" if args.swap_clips <= 0 else
                                            "the held-out clips have a single embodiment")
         return dict(videos=transfers)
-    return dict(videos=transfers, clips=len(inside), agent_words=args.agent_words,
-                swap_change_inside_mask=sum(inside) / len(inside), swap_change_outside_mask=sum(outside) / len(outside))
+    result = dict(videos=transfers, clips=len(inside), agent_words=args.agent_words,
+                  swap_change_inside_mask=sum(inside) / len(inside), swap_change_outside_mask=sum(outside) / len(outside),
+                  background=dict(dilate_px=args.dilate, psnr=_mean(background, "psnr"),
+                                  ssim=_mean(background, "ssim"), fraction=_mean(background, "background_fraction")))
+    if fidelity:
+        result["counterpart"] = dict(
+            clips=len(fidelity),
+            region="union of the source's and the counterpart's dilated agent masks: PSNR over its pixels, "
+                   "SSIM and LPIPS over its bbox (all frames)",
+            **{name: _mean(fidelity, name) for name in ("psnr", "ssim", "lpips", "agent_psnr", "agent_ssim",
+                                                        "agent_lpips", "agent_fraction")})
+    else:
+        unavailable["transfer_vs_counterpart"] = why or (
+            "no transferred clip has a counterpart of its target embodiment (data.synthetic --counterparts)")
+    return result
+
+
+def _mean(rows: list[dict], name: str) -> float | None:
+    values = [row[name] for row in rows if row.get(name) is not None]
+    return sum(values) / len(values) if values else None
+
+
+def _against_counterpart(fake: torch.Tensor, target: dict, source_mask: torch.Tensor, lpips_model) -> dict:
+    """A transfer (uint8 [F, H, W, 3]) against the counterpart of its target embodiment: over the frame and in the
+    agent region (see `_transfers`)."""
+    real = torch.from_numpy(target["video"])
+    region = source_mask.bool() | torch.from_numpy(target["mask"])
+    f, r = fake.float() / 255, real.float() / 255
+    agent = M.agent_region(f, r, region)
+    row = dict(psnr=M.psnr(f, r), ssim=M.ssim(f, r), agent_psnr=agent["psnr"], agent_ssim=agent["ssim"],
+               agent_fraction=agent["fraction"], lpips=None, agent_lpips=None)
+    if lpips_model is not None:
+        try:
+            row["lpips"] = lpips_video(lpips_model, fake[None], real[None])
+            if agent["box"] is not None:
+                y0, y1, x0, x1 = agent["box"]
+                row["agent_lpips"] = lpips_video(lpips_model, fake[None, :, y0:y1, x0:x1], real[None, :, y0:y1, x0:x1])
+        except ValueError:  # frames or the region too small for the AlexNet trunk: left None
+            pass
+    return row
 
 
 def _image_transfers(args, records, render, model, frozen, out: Path) -> dict:
@@ -221,7 +282,8 @@ def evaluate(args) -> dict:
     result["conditioning"] = dict(injection=model.injection, cond_ratio=float(ratios.mean()),
                                   cond_ratio_per_block=[round(float(v), 6) for v in ratios])
     result["cross_embodiment"] = _transfers(args, records, render, generated,
-                                            neutral_text if args.agent_words == "neutral" else None, unavailable, out)
+                                            neutral_text if args.agent_words == "neutral" else None, unavailable, out,
+                                            lpips_model=lpips_model)
     if args.embodiment_image:
         result["image_transfer"] = _image_transfers(args, records, render, model, frozen, out)
     else:

@@ -11,6 +11,8 @@
 - `cross_correlation`: the mean absolute Pearson correlation between the dimensions of two spaces.
 - `background_preservation`: PSNR and SSIM outside the dilated agent mask, against the source clip (what an
   edit must leave as it was).
+- `agent_region`: PSNR over the pixels of an agent region (e.g. the union of two agents' dilated masks) and
+  SSIM over its bounding box (all frames): a transfer against its counterpart where the agents are.
 - `masked_change`: the mean absolute pixel change between two renderings inside a mask and outside it (the
   embodiment-swap effect: large inside the agent mask, near zero outside, where VACE keeps the scene).
 """
@@ -96,6 +98,33 @@ def background_preservation(pred: torch.Tensor, source: torch.Tensor, mask: torc
     centre = F.max_pool2d(m, win, stride=1)[:, 0] < 0.5  # windows wholly in the background
     if centre.any():
         result["ssim"] = float(s[centre].mean())
+    return result
+
+
+def region_box(region: torch.Tensor) -> tuple[int, int, int, int] | None:
+    """bool [F, H, W] -> the bbox (y0, y1, x0, x1; ends exclusive) of its pixels over all frames, None if empty."""
+    ys = torch.nonzero(region.any(0).any(1)).flatten()
+    xs = torch.nonzero(region.any(0).any(0)).flatten()
+    if not len(ys):
+        return None
+    return int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
+
+
+def agent_region(pred: torch.Tensor, target: torch.Tensor, region: torch.Tensor, *, data_range: float = 1.0) -> dict:
+    """Frames [F, H, W, 3] in [0, data_range], region bool [F, H, W]: `psnr` from the MSE over the region's pixels,
+    `ssim` over its bbox across all frames (None when the bbox is under the 11-pixel window), `box` (y0, y1, x0,
+    x1), `fraction` of pixels in the region; None values for an empty region."""
+    box = region_box(region.bool())
+    result = dict(psnr=None, ssim=None, box=box, fraction=float(region.double().mean()))
+    if box is None:
+        return result
+    p, t = _frames(pred), _frames(target)  # [F, 3, H, W]
+    inside = region.bool().reshape(-1, *region.shape[-2:])
+    mse = ((p - t).pow(2).mean(1))[inside].mean()
+    result["psnr"] = float(10 * torch.log10(data_range**2 / mse.clamp_min(1e-20)))
+    y0, y1, x0, x1 = box
+    if min(y1 - y0, x1 - x0) >= _gaussian_window().shape[-1]:
+        result["ssim"] = ssim(pred[..., y0:y1, x0:x1, :], target[..., y0:y1, x0:x1, :], data_range)
     return result
 
 

@@ -109,6 +109,8 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     swap = m["cross_embodiment"]
     assert swap["clips"] == 8 and swap["agent_words"] == "keep"
     assert swap["swap_change_inside_mask"] > 0 and swap["swap_change_outside_mask"] >= 0
+    assert 0 < swap["background"]["psnr"] < 100 and 0 < swap["background"]["fraction"] <= 1
+    assert "data.synthetic --counterparts" in m["unavailable"]["transfer_vs_counterpart"]  # none in these shards
     assert {p.name for p in (out / "plots").iterdir()} >= {"tsne-z_task-by-task.png", "correlation-task-embodiment.png"}
 
     # With LPIPS weights in the official on-disk format (random values here) LPIPS is computed.
@@ -208,3 +210,59 @@ def test_sampling_is_seeded_and_decodes_to_video():
     assert not torch.equal(guided, a)
     video = frozen.decode_video(a)
     assert video.dtype == torch.uint8 and video.shape == (1, 5, 32, 32, 3)
+
+
+@pytest.mark.slow
+def test_transfers_are_measured_against_counterparts_in_the_agent_region_and_over_the_frame(tmp_path):
+    """`_transfers` on synthetic clips with counterparts, through the evaluation's stream cut, with stand-in renders:
+    a perfect transfer (the counterpart itself) and one that changes nothing (the source)."""
+    from types import SimpleNamespace
+
+    from data.counterparts import counterparts_of, cut_like
+    from data.synthetic import write_dataset
+    from evaluation.evaluate import _transfers
+    from evaluation.heldout import held_out_batches, labels
+
+    shards = tmp_path / "shards"
+    write_dataset(out=str(shards), num_clips=9, seed=0, frames=9, height=32, width=48, image_size=32,
+                  counterparts=True)
+    args = SimpleNamespace(shards=str(shards), swap_clips=9, videos=1, fps=15.0, dilate=1, agent_words="keep",
+                           num_frames=5, height=32, width=32)
+    records = []
+    for batch in held_out_batches(str(shards), num_frames=5, height=32, width=32, fps=7.5):  # step 2, 48 -> 32 crop
+        (task,), (embodiment,) = labels(batch)
+        records.append(dict(key=batch["key"][0], task=task, embodiment=embodiment, batch=batch, z_emb=embodiment))
+    assert len({r["embodiment"] for r in records}) == 3
+    found, why = counterparts_of(str(shards), [r["key"] for r in records])
+    assert why is None and set(found) == {r["key"] for r in records}
+    from evaluation.metrics import background_preservation
+    for r in records:  # cut as the stream cut the clip: away from either agent the counterpart is the clip
+        for target in found[r["key"]].values():
+            cut = cut_like(target, r["batch"]["meta"][0], num_frames=5, height=32, width=32)
+            union = r["batch"]["mask"][0] | torch.from_numpy(cut["mask"])
+            kept = background_preservation(torch.from_numpy(cut["video"]).float() / 255,
+                                           r["batch"]["video"][0].float() / 255, union, dilate=1)
+            assert kept["psnr"] > 30, r["key"]  # the two mp4 encodings differ by codec noise only
+
+    def perfect(r, z_emb, text=None):  # the transfer to embodiment z_emb is exactly the counterpart
+        if z_emb == r["embodiment"]:
+            return r["batch"]["video"][0]
+        return torch.from_numpy(cut_like(found[r["key"]][z_emb], r["batch"]["meta"][0], num_frames=5, height=32,
+                                         width=32)["video"])
+
+    def unchanged(r, z_emb, text=None):
+        return r["batch"]["video"][0]
+
+    own = [r["batch"]["video"][0] for r in records]
+    unavailable = {}
+    best = _transfers(args, records, perfect, own, None, unavailable, tmp_path / "a")
+    c = best["counterpart"]
+    assert c["clips"] == 9 and c["psnr"] > 99 and c["agent_psnr"] > 99 and c["ssim"] > 0.999
+    assert "transfer_vs_counterpart" not in unavailable and "transfer_fvd" in unavailable
+    assert best["background"]["psnr"] is not None and 0 < best["background"]["fraction"] < 1
+    unavailable = {}
+    none = _transfers(args, records, unchanged, own, None, unavailable, tmp_path / "b")["counterpart"]
+    # A transfer that keeps the source agent is wrong only where the agents are: worse there than over the frame.
+    assert none["agent_psnr"] < none["psnr"] < 99 and none["agent_ssim"] < none["ssim"]
+    assert 0 < none["agent_fraction"] < 1
+    assert any(p.name.startswith("transfer-000") for p in (tmp_path / "b" / "videos").iterdir())
