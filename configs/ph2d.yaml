@@ -50,6 +50,9 @@ optim:
   weight_decay: 0.01
   schedule: constant
   grad_clip: 1.0
+  # The injection gates train at 100x optim.lr without decay (their group default): at 1e-5 a gate at the one
+  # rate can reach at most 0.1 in 10,000 steps (README, Conditioning strength). The paper's single rate:
+  #   groups: {gate: {lr_scale: 1.0, weight_decay: 0.01}}
 train:
   name: ph2d
   max_steps: 10000
