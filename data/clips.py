@@ -26,7 +26,7 @@ def frame_step(source_fps: float, fps: float) -> int:
     return int(round(step))
 
 
-def _resize_crop(frames: np.ndarray, height: int, width: int, interpolation: int) -> np.ndarray:
+def resize_crop(frames: np.ndarray, height: int, width: int, interpolation: int) -> np.ndarray:
     f, h, w = frames.shape[:3]
     if (h, w) == (height, width):
         return frames
@@ -62,10 +62,10 @@ def cut_clip(sample: dict, *, num_frames: int, fps: float, height: int, width: i
         meta["frame_indices"] = list(frame_indices[index])
     mask = sample["mask"][index]
     if mask.shape[1:] != (height, width):
-        mask = _resize_crop(mask.astype(np.uint8), height, width, cv2.INTER_NEAREST).astype(bool)
+        mask = resize_crop(mask.astype(np.uint8), height, width, cv2.INTER_NEAREST).astype(bool)
     return dict(
         sample,
-        video=_resize_crop(sample["video"][index], height, width, cv2.INTER_AREA),
+        video=resize_crop(sample["video"][index], height, width, cv2.INTER_AREA),
         mask=mask,
         motion=sample["motion"][index],
         objects=sample["objects"][index],

@@ -10,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from data.clips import _resize_crop
+from data.clips import resize_crop
 from data.schema import COUNTERPART_PREFIX, decode_counterparts
 from data.shards import list_shards
 from data.tarindex import index_shard, is_local, read_sample
@@ -39,5 +39,5 @@ def cut_like(counterpart: dict, meta: dict, *, num_frames: int, height: int, wid
     video, mask = counterpart["video"][index], counterpart["mask"][index]
     if len(video) != num_frames or len(mask) != num_frames:
         raise ValueError(f"counterpart has {len(video)} frames from {start} step {step}, the clip {num_frames}")
-    return {"video": _resize_crop(video, height, width, cv2.INTER_AREA),
-            "mask": _resize_crop(mask.astype(np.uint8), height, width, cv2.INTER_NEAREST).astype(bool)}
+    return {"video": resize_crop(video, height, width, cv2.INTER_AREA),
+            "mask": resize_crop(mask.astype(np.uint8), height, width, cv2.INTER_NEAREST).astype(bool)}

@@ -200,10 +200,9 @@ def _against_counterpart(fake: torch.Tensor, target: dict, source_mask: torch.Te
     return row
 
 
-def _image_transfers(args, records, render, model, frozen, out: Path) -> dict:
-    """The first --swap-clips clips rendered with z_emb of the target image; background preservation against the
-    source (PSNR, SSIM outside the dilated agent mask), averaged over the clips."""
-    image = read_image(args.embodiment_image)
+def _image_transfers(args, records, render, model, frozen, image, out: Path) -> dict:
+    """The first --swap-clips clips rendered with z_emb of the target image (uint8 [h, w, 3]); background
+    preservation against the source (PSNR, SSIM outside the dilated agent mask), averaged over the clips."""
     with torch.no_grad():
         z_emb = model.embodiment_encoder(frozen.encode_image(torch.from_numpy(image)[None]).float())
     rows = []
@@ -214,14 +213,9 @@ def _image_transfers(args, records, render, model, frozen, out: Path) -> dict:
                                               dilate=args.dilate))
         if i < args.videos:
             media.write_video(out / "videos" / f"image-transfer-{i:03d}.mp4", [source.numpy(), fake.numpy()], args.fps)
-
-    def mean(name):
-        values = [row[name] for row in rows if row[name] is not None]
-        return sum(values) / len(values) if values else None
-
     return dict(image=str(args.embodiment_image), clips=len(rows), dilate_px=args.dilate,
-                background_psnr=mean("psnr"), background_ssim=mean("ssim"),
-                background_fraction=mean("background_fraction"))
+                background_psnr=_mean(rows, "psnr"), background_ssim=_mean(rows, "ssim"),
+                background_fraction=_mean(rows, "background_fraction"))
 
 
 def _disentanglement(args, records, club, unavailable: dict, out: Path) -> dict:
@@ -254,8 +248,7 @@ def evaluate(args) -> dict:
     (out / "videos").mkdir(parents=True, exist_ok=True)
     (out / "plots").mkdir(parents=True, exist_ok=True)
     lpips_model = load_lpips(args.lpips_weights) if args.lpips_weights else None  # a bad path fails before sampling
-    if args.embodiment_image:
-        read_image(args.embodiment_image)  # not an image: refused before sampling
+    image = read_image(args.embodiment_image) if args.embodiment_image else None  # not an image: refused first
     args.device = torch.device(args.device) if args.device else default_device()
     model, club, frozen = load_exported(args.export, device=args.device)
     model.eval()
@@ -284,8 +277,8 @@ def evaluate(args) -> dict:
     result["cross_embodiment"] = _transfers(args, records, render, generated,
                                             neutral_text if args.agent_words == "neutral" else None, unavailable, out,
                                             lpips_model=lpips_model)
-    if args.embodiment_image:
-        result["image_transfer"] = _image_transfers(args, records, render, model, frozen, out)
+    if image is not None:
+        result["image_transfer"] = _image_transfers(args, records, render, model, frozen, image, out)
     else:
         unavailable["image_transfer"] = "no --embodiment-image given (the target robot's end-effector image)"
     result["disentanglement"] = _disentanglement(args, records, club, unavailable, out)

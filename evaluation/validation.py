@@ -76,7 +76,8 @@ class Validator:
                                          z_task=z_task, z_emb=z_emb, steps=self.steps, seed=self.seed)
                 ratios.append(injection_ratios(model).mean())
             generated = frozen.decode_video(latents).cpu()
-            renders.append((clip, real, x, z_task, z_emb, generated))
+            if index < self.swaps:  # kept for the swaps below: the features and rendering of these clips only
+                renders.append((clip, real, x, z_task, z_emb, generated))
             if not real:
                 continue
             fake, target = generated.float() / 255, clip["video"].float() / 255
@@ -86,7 +87,7 @@ class Validator:
                 result.videos[name] = media_files.write_video(
                     media_dir / f"{name}.mp4", media_files.comparison_panels(clip, generated[0]), fps)
             rows.append((z_task.float().cpu(), z_emb.float().cpu(), *labels(clip)))
-        for clip, real, x, z_task, z_emb, own in renders[:self.swaps]:
+        for clip, real, x, z_task, z_emb, own in renders:
             # another embodiment's z_emb from this rank's clips (none: its own, uncounted; no extra encoder call,
             # which under FSDP2 would be a collective the other ranks do not join)
             other = next((r for r in rows if r[3] != labels(clip)[1]), None)
@@ -98,7 +99,7 @@ class Validator:
                 swap_sums += torch.tensor([inside, outside, 1.0], dtype=torch.float64, device=device)
         if was_training:
             model.train()
-        ratio = torch.stack(ratios).mean().to(torch.float64).reshape(1) if ratios else torch.zeros(1, dtype=torch.float64)
+        ratio = torch.stack(ratios).mean().to(torch.float64).reshape(1)  # every rank has at least one entry
         if dist_utils.is_distributed():
             dist.all_reduce(sums)
             dist.all_reduce(swap_sums)

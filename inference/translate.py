@@ -47,7 +47,7 @@ import torch
 from checkpoints.export import export_hash, read_export_config, sampler_defaults
 from core import distributed as D
 from core.atomic import write_text
-from core.outputs import OutputError, claim, read_marker
+from core.outputs import OutputError, check, claim, read_marker
 from data.clips import cut_clip
 from data.collate import collate
 from data.prompts import AGENT_WORDS
@@ -147,19 +147,16 @@ def _identity_hash(identity: dict) -> str:
 
 
 def _check_out(out: Path, identity: str) -> str:
-    """'new', 'resume' or 'complete' for an out folder this translation may use; InputError otherwise (nothing written)."""
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: is a file, not a folder")
-    if not out.is_dir() or not any(out.iterdir()):
-        return "new"
+    """'new', 'resume' or 'complete' for an out folder this translation may use; InputError otherwise (nothing written).
+    The folder policy is core.outputs' (foreign files, another writer's output); a translation of another identity
+    is refused rather than replaced, since its clips may have cost hours."""
     try:
-        marker = read_marker(out)
+        owned = check(out, writer=WRITER, identity=identity)
     except OutputError as exc:
         raise InputError(f"--out {exc}") from None
-    if marker is None:
-        raise InputError(f"--out {out}: not empty and not written by {WRITER}; choose an empty or new folder")
-    if marker["writer"] != WRITER:
-        raise InputError(f"--out {out}: holds the output of {marker['writer']}; choose another folder")
+    if not owned:
+        return "new"
+    marker = read_marker(out)
     if marker.get("identity") != identity:
         raise InputError(f"--out {out}: holds another translation's results ({marker.get('identity')}, this one is "
                          f"{identity}: another export, settings, image or inputs); choose another folder or remove it")
