@@ -1,17 +1,27 @@
-"""The synthetic benchmark of the method: the full objective and the three ablations, same seed and steps.
+"""The synthetic benchmark of the method: the full objective and the three ablations, over training seeds.
 
-    python -m bench.ablations [--out runs/ablations] [--steps 40,200] [--clips 96] [--held-out 96]
-                                   [--frames 9 --size 32 --batch-size 12] [--lpips-weights PATH]
-                                   [--variants full,no_disentangle] [--set KEY=VALUE ...] [--agent-words neutral]
+    python -m bench.ablations [--out runs/ablations] [--steps 40,200] [--seeds 0,1,2,3,4] [--jobs 2]
+                              [--clips 96] [--held-out 96] [--frames 9 --size 32 --batch-size 12]
+                              [--variants full,no_disentangle] [--set KEY=VALUE ...] [--agent-words neutral]
+                              [--lpips-weights PATH]
 
-Writes training shards (data seed 0) and held-out shards (data seed 1) with data.synthetic and
-generic prompts (the prompt does not name the task, so the task must come from the hand motion and
-object trajectories), trains configs/demo.yaml with each objective from the same seed, evaluates its
-export with evaluation.evaluate (probes k-fold cross-validated over the held-out clips) at each step count
-of --steps (a run is resumed from its checkpoint to the next count, which continues it exactly), and
-prints (and writes to OUT/table.md) one markdown table of probe accuracies, fidelity metrics and the strength
-of the conditioning (cond_ratio; the embodiment-swap effect inside and outside the agent mask, 0-255).
-`--set` adds config overrides to every variant (model.injection=zero_proj, optim.lr=1e-4, ...).
+Writes training shards (data seed 0) and held-out shards (data seed 1, with counterparts: each clip also
+drawn with every other embodiment's look) with data.synthetic and generic prompts (the prompt does not
+name the task, so the task must come from the hand motion and object trajectories), trains
+configs/demo.yaml with each objective from each training seed (weights, order, noise; the same seed for
+every variant), evaluates its export with evaluation.evaluate (probes k-fold cross-validated over the
+held-out clips) at each step count of --steps (a run is resumed from its checkpoint to the next count,
+which continues it exactly), and prints (and writes to OUT/table.md) one markdown table: probe accuracies,
+fidelity, the strength of the conditioning (cond_ratio; the embodiment-swap effect inside and outside the
+agent mask, 0-255) and the transfers' fidelity against their counterparts in the agent region. With
+several seeds each cell is the mean over the seeds with its range, `mean (min..max)`; OUT/per_seed.md
+has every seed's table and OUT/results.json every value. `--set` adds config overrides to every variant
+(model.injection=zero_proj, optim.lr=1e-4, ...).
+
+A seed's results are kept in OUT/seed-<seed>/cells.json with the identity of the settings and of the
+package's code: a rerun of the same code with the same settings reuses them (a stopped benchmark goes on
+from the seeds it finished); other settings or code retrain. `--jobs N` trains N seeds at once, each in its own process with its share of the CPU threads.
+
 Two step counts, because on this balanced benchmark the task contrast alone also removes the
 embodiment from z_task given time; L_disentangle removes it sooner (README, "Evaluation").
 tests/test_ablations.py runs the same functions at a smaller size.
@@ -19,16 +29,21 @@ tests/test_ablations.py runs the same functions at a smaller size.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
+import hashlib
 import io
 import json
+import os
 import shutil
+import statistics
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 
-from data.synthetic import write_dataset
+from core.cli import Parser
 from core.config import Config
-from core.config_io import load_config
+from core.config_io import AT_LEAST_1, SEED, config_hash, load_config
+from data.synthetic import write_dataset
 from evaluation.evaluate import main as evaluate_main
 from train.trainer import train
 
@@ -39,17 +54,25 @@ VARIANTS = {  # run directory: (table row, overrides of configs/demo.yaml)
     "no_contrast": ("w/o L_contrast", ["loss.lambda_task=0", "loss.lambda_emb=0"]),
     "vace_finetuned": ("VACE-finetuned (FM only)", ["loss.lambda_dis=0", "loss.lambda_task=0", "loss.lambda_emb=0"]),
 }
-COLUMNS = [("task_from_z_task", "task <- z_task"), ("embodiment_from_z_task", "emb <- z_task"),
-           ("embodiment_from_z_emb", "emb <- z_emb"), ("task_from_z_emb", "task <- z_emb")]
+PROBES = [("task_from_z_task", "task <- z_task"), ("embodiment_from_z_task", "emb <- z_task"),
+          ("embodiment_from_z_emb", "emb <- z_emb"), ("task_from_z_emb", "task <- z_emb")]
+# cell name -> (column header, digits); the probe cells first, in PROBES' order
+COLUMNS = {**{name: (header, 2) for name, header in PROBES},
+           "cross_correlation": ("\\|corr\\|", 3), "club_bound": ("CLUB bound", 3),
+           "psnr": ("PSNR", 2), "ssim": ("SSIM", 3), "lpips": ("LPIPS", 3), "cond_ratio": ("cond_ratio", 3),
+           "swap_in": ("swap in", 2), "swap_out": ("swap out", 2),
+           "transfer_agent_psnr": ("transfer agent PSNR", 2), "transfer_agent_ssim": ("transfer agent SSIM", 3),
+           "transfer_psnr": ("transfer PSNR", 2)}
 
 
-def write_benchmark(out: Path, *, clips: int, held_out: int, frames: int, size: int,
-                    prompts: str = "generic") -> tuple[Path, Path]:
-    """(training shards of data seed 0, held-out shards of data seed 1) under `out`."""
+def write_benchmark(out: Path, *, clips: int, held_out: int, frames: int, size: int, prompts: str = "generic",
+                    counterparts: bool = False) -> tuple[Path, Path]:
+    """(training shards of data seed 0, held-out shards of data seed 1) under `out`; `counterparts`: the
+    held-out clips also drawn with every other embodiment's look (which changes none of the clips themselves)."""
     kw = dict(frames=frames, height=size, width=size, image_size=32, prompts=prompts)
     train_data, held = out / "train-data", out / "held-out"
     write_dataset(out=str(train_data), num_clips=clips, seed=0, **kw)
-    write_dataset(out=str(held), num_clips=held_out, seed=1, **kw)
+    write_dataset(out=str(held), num_clips=held_out, seed=1, counterparts=counterparts, **kw)
     return train_data, held
 
 
@@ -67,70 +90,191 @@ def train_variant(run: Path, overrides: list[str], *, train_data: Path, steps: i
         return train(cfg).export_dir
 
 
+def cells_of(metrics: dict) -> dict[str, float | None]:
+    """One table row's values from an evaluation's metrics.json (None where the evaluation has none)."""
+    probes, rec = metrics["disentanglement"]["probes"], metrics["reconstruction"]
+    swap = metrics["cross_embodiment"]
+    counterpart = swap.get("counterpart", {})
+    cells = {name: probes[name]["accuracy"] if name in probes else None for name, _ in PROBES}
+    cells.update(cross_correlation=metrics["disentanglement"]["mean_abs_cross_correlation"],
+                 club_bound=metrics["disentanglement"]["club_bound"], psnr=rec["psnr"], ssim=rec["ssim"],
+                 lpips=rec.get("lpips"), cond_ratio=metrics["conditioning"]["cond_ratio"],
+                 swap_in=swap.get("swap_change_inside_mask"), swap_out=swap.get("swap_change_outside_mask"),
+                 transfer_agent_psnr=counterpart.get("agent_psnr"), transfer_agent_ssim=counterpart.get("agent_ssim"),
+                 transfer_psnr=counterpart.get("psnr"))
+    return cells
+
+
+def evaluate_variant(run: Path, overrides: list[str], steps: int, *, resume: bool, train_data: Path, held_out: Path,
+                     seed: int, args, quiet: bool = False) -> dict[str, float | None]:
+    """Train `run` to `steps` (on from its checkpoint if `resume`), evaluate its export; the row's values."""
+    export = train_variant(run, overrides, train_data=train_data, steps=steps, seed=seed, frames=args.frames,
+                           size=args.size, batch_size=args.batch_size, resume=resume, quiet=quiet)
+    with contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext():
+        status = evaluate_main([
+            "--export", str(export), "--shards", str(held_out), "--out", str(run / f"eval-step-{steps}"),
+            "--steps", str(args.sample_steps), "--max-clips", str(args.held_out), "--videos", "2", "--seed", str(seed),
+            "--num-frames", str(args.frames), "--height", str(args.size), "--width", str(args.size),
+            "--swap-clips", str(args.swap_clips), "--agent-words", args.agent_words,
+            *(["--lpips-weights", args.lpips_weights] if args.lpips_weights else [])])
+    if status != 0:
+        raise RuntimeError(f"evaluation of {run} at step {steps} failed (status {status})")
+    return cells_of(json.loads((run / f"eval-step-{steps}" / "metrics.json").read_text()))
+
+
+SOURCES = ("core", "model", "data", "checkpoints", "inference", "evaluation", "train", "configs")
+
+
+def _identity(args) -> str:
+    """What a seed's results depend on: every setting but the output folder, the seeds and the job count, and the
+    package's code and configs (a changed objective retrains)."""
+    code = hashlib.sha256()
+    for path in sorted(p for folder in SOURCES for p in (ROOT / folder).rglob("*") if p.suffix in (".py", ".yaml")):
+        code.update(str(path.relative_to(ROOT)).encode() + b"\0" + path.read_bytes())
+    settings = {k: v for k, v in vars(args).items() if k not in ("out", "seeds", "jobs", "seed")}
+    return config_hash(dict(settings, code=code.hexdigest()))
+
+
+def run_seed(seed: int, args, train_data: Path, held_out: Path, *, threads: int | None = None,
+             quiet: bool = False) -> dict[str, dict[str, float | None]]:
+    """Every variant at every step count from training seed `seed`: {"<variant>@<steps>": cells}; reused from
+    OUT/seed-<seed>/cells.json when it was written with the same settings."""
+    if threads is not None:
+        import torch
+        torch.set_num_threads(threads)
+    folder = Path(args.out) / f"seed-{seed}"
+    kept, identity = folder / "cells.json", _identity(args)
+    if kept.exists():
+        record = json.loads(kept.read_text())
+        if record.get("identity") == identity:
+            return record["cells"]
+    cells = {}
+    for count in args.step_counts:
+        for slug in args.variant_list:
+            cells[f"{slug}@{count}"] = evaluate_variant(
+                folder / slug, VARIANTS[slug][1] + args.overrides, count, resume=count != args.step_counts[0],
+                train_data=train_data, held_out=held_out, seed=seed, args=args, quiet=quiet)
+    kept.write_text(json.dumps(dict(identity=identity, seed=seed, cells=cells), indent=1))
+    return cells
+
+
+def _fmt(value: float | None, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def summary(values: list[float | None], digits: int) -> str:
+    """One cell over the seeds: the value itself for one seed, else `mean (min..max)`; `-` where a seed has none."""
+    if not values or any(v is None for v in values):
+        return "-"
+    if len(values) == 1:
+        return _fmt(values[0], digits)
+    return f"{_fmt(statistics.fmean(values), digits)} ({_fmt(min(values), digits)}..{_fmt(max(values), digits)})"
+
+
+def table(results: dict[int, dict], args, *, per_seed: int | None = None) -> str:
+    """The markdown table over the seeds of `results` (or of seed `per_seed` alone)."""
+    seeds = [per_seed] if per_seed is not None else sorted(results)
+    header = ["objective", "steps"] + [h for h, _ in COLUMNS.values()]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for count in args.step_counts:
+        for slug in args.variant_list:
+            row = [VARIANTS[slug][0], str(count)]
+            for name, (_, digits) in COLUMNS.items():
+                row.append(summary([results[s][f"{slug}@{count}"][name] for s in seeds], digits))
+            lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def margins(results: dict[int, dict], args) -> list[str]:
+    """The per-seed comparisons the ablations are for (where both variants ran): embodiment <- z_task at the first
+    step count, w/o L_disentangle minus full; task <- z_task at the last, full minus w/o L_disentangle and minus
+    w/o L_contrast."""
+    first, last = args.step_counts[0], args.step_counts[-1]
+    rows = []
+
+    def diff(seed, a, b, step, name):
+        x, y = results[seed].get(f"{a}@{step}", {}).get(name), results[seed].get(f"{b}@{step}", {}).get(name)
+        return None if x is None or y is None else x - y
+
+    for title, a, b, step, name in (
+            (f"emb <- z_task at step {first}, w/o L_dis minus full", "no_disentangle", "full", first,
+             "embodiment_from_z_task"),
+            (f"task <- z_task at step {last}, full minus w/o L_dis", "full", "no_disentangle", last, "task_from_z_task"),
+            (f"emb <- z_task at step {last}, full minus w/o L_dis", "full", "no_disentangle", last,
+             "embodiment_from_z_task"),
+            (f"task <- z_task at step {last}, full minus w/o L_contrast", "full", "no_contrast", last,
+             "task_from_z_task"),
+            (f"transfer agent PSNR at step {last}, full minus FM only", "full", "vace_finetuned", last,
+             "transfer_agent_psnr")):
+        values = {s: diff(s, a, b, step, name) for s in sorted(results)}
+        if all(v is not None for v in values.values()):
+            rows.append(f"- {title}: " + ", ".join(f"seed {s} {v:+.2f}" for s, v in values.items()))
+    return rows
+
+
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = Parser(prog="python -m bench.ablations", description=__doc__.split("\n\n")[0])
+    count = AT_LEAST_1.arg(int)
     parser.add_argument("--out", default="runs/ablations")
     parser.add_argument("--steps", default="40,200", help="comma-separated step counts to evaluate at, increasing")
-    parser.add_argument("--clips", type=int, default=96, help="training clips (data seed 0)")
-    parser.add_argument("--held-out", type=int, default=96, help="held-out clips (data seed 1)")
-    parser.add_argument("--frames", type=int, default=9)
-    parser.add_argument("--size", type=int, default=32, help="frame height and width")
-    parser.add_argument("--batch-size", type=int, default=12)
+    parser.add_argument("--seeds", default=None,
+                        help="comma-separated training seeds (weights, order, noise), each the same for every variant; "
+                             "default: --seed")
+    parser.add_argument("--seed", type=SEED.arg(int), default=0, help="one training seed (when --seeds is not given)")
+    parser.add_argument("--jobs", type=count, default=1, help="seeds trained at once, each in its own process")
+    parser.add_argument("--clips", type=count, default=96, help="training clips (data seed 0)")
+    parser.add_argument("--held-out", type=count, default=96, help="held-out clips (data seed 1)")
+    parser.add_argument("--frames", type=count, default=9)
+    parser.add_argument("--size", type=count, default=32, help="frame height and width")
+    parser.add_argument("--batch-size", type=count, default=12)
     parser.add_argument("--prompts", choices=("generic", "named", "agent"), default="generic")
     parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="a config override for every variant (repeatable)")
-    parser.add_argument("--swap-clips", type=int, default=24, help="passed to evaluation.evaluate")
+    parser.add_argument("--swap-clips", type=AT_LEAST_1.arg(int), default=24, help="passed to evaluation.evaluate")
     parser.add_argument("--agent-words", choices=("keep", "neutral"), default="keep", help="passed to evaluation.evaluate")
-    parser.add_argument("--sample-steps", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=0, help="training seed (weights, order, noise), the same for every variant")
+    parser.add_argument("--sample-steps", type=count, default=10)
     parser.add_argument("--lpips-weights", default=None, help="passed to evaluation.evaluate")
     args = parser.parse_args(argv)
-    steps = [int(s) for s in args.steps.split(",")]
-    if steps != sorted(set(steps)) or steps[0] < 1:
+    try:
+        args.step_counts = [int(s) for s in args.steps.split(",")]
+        seeds = [int(s) for s in args.seeds.split(",")] if args.seeds is not None else [args.seed]
+    except ValueError:
+        parser.error(f"--steps and --seeds: comma-separated integers, got {args.steps!r} and {args.seeds!r}")
+    if args.step_counts != sorted(set(args.step_counts)) or args.step_counts[0] < 1:
         parser.error(f"--steps: increasing positive step counts, got {args.steps!r}")
-    variants = args.variants.split(",")
-    if not variants or set(variants) - set(VARIANTS):
-        parser.error(f"--variants: of {', '.join(VARIANTS)}, got {args.variants!r}")
+    if len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        parser.error(f"--seeds: distinct non-negative seeds, got {args.seeds!r}")
+    args.variant_list = args.variants.split(",")
+    if set(args.variant_list) - set(VARIANTS) or len(set(args.variant_list)) != len(args.variant_list):
+        parser.error(f"--variants: distinct names of {', '.join(VARIANTS)}, got {args.variants!r}")
     out = Path(args.out)
     train_data, held_out = write_benchmark(out, clips=args.clips, held_out=args.held_out, frames=args.frames,
-                                           size=args.size, prompts=args.prompts)
-    rows = []
-    for count in steps:
-        for slug in variants:
-            name, overrides = VARIANTS[slug]
-            rows.append([name, str(count)] + evaluate_variant(out / slug, overrides + args.overrides, count,
-                                                              resume=count != steps[0], train_data=train_data,
-                                                              held_out=held_out, args=args))
-    header = (["objective", "steps"] + [c for _, c in COLUMNS]
-              + ["\\|corr\\|", "CLUB bound", "PSNR", "SSIM", "LPIPS", "cond_ratio", "swap in", "swap out"])
-    table = "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows])
-    note = (f"{args.clips} training clips, steps of {args.batch_size}, seed {args.seed}, {args.frames}x{args.size}x"
-            f"{args.size}, {args.prompts} prompts; probes 4-fold cross-validated over {args.held_out} held-out clips; "
-            f"{args.sample_steps} sampling steps; embodiment swap over {args.swap_clips} clips, agent words "
-            f"{args.agent_words}; overrides: {' '.join(args.overrides) or 'none'}")
-    (out / "table.md").write_text(table + "\n\n" + note + "\n")
-    print(table)
-    print(note)
-
-
-def evaluate_variant(run: Path, overrides: list[str], steps: int, *, resume: bool, train_data: Path, held_out: Path,
-                     args) -> list[str]:
-    """Train `run` to `steps` (on from its checkpoint if `resume`), evaluate its export; the table cells."""
-    export = train_variant(run, overrides, train_data=train_data, steps=steps, seed=args.seed, frames=args.frames,
-                           size=args.size, batch_size=args.batch_size, resume=resume)
-    evaluate_main(["--export", str(export), "--shards", str(held_out), "--out", str(run / f"eval-step-{steps}"),
-                   "--steps", str(args.sample_steps), "--max-clips", str(args.held_out), "--videos", "2",
-                   "--seed", str(args.seed), "--num-frames", str(args.frames), "--height", str(args.size),
-                   "--width", str(args.size), "--swap-clips", str(args.swap_clips), "--agent-words", args.agent_words,
-                   *(["--lpips-weights", args.lpips_weights] if args.lpips_weights else [])])
-    m = json.loads((run / f"eval-step-{steps}" / "metrics.json").read_text())
-    probes, rec, swap = m["disentanglement"]["probes"], m["reconstruction"], m["cross_embodiment"]
-    return ([f"{probes[k]['accuracy']:.2f}" if k in probes else "-" for k, _ in COLUMNS]
-            + [f"{m['disentanglement']['mean_abs_cross_correlation']:.3f}", f"{m['disentanglement']['club_bound']:.3f}",
-               f"{rec['psnr']:.2f}", f"{rec['ssim']:.3f}", f"{rec['lpips']:.3f}" if "lpips" in rec else "-",
-               f"{m['conditioning']['cond_ratio']:.4f}"]
-            + [f"{swap[k]:.2f}" if k in swap else "-" for k in ("swap_change_inside_mask", "swap_change_outside_mask")])
+                                           size=args.size, prompts=args.prompts, counterparts=True)
+    jobs = min(args.jobs, len(seeds))
+    if jobs == 1:
+        results = {seed: run_seed(seed, args, train_data, held_out) for seed in seeds}
+    else:  # spawned workers, each with its share of the threads (2 threads each on 2 cores ran 10-20x slower)
+        threads = max(1, (os.cpu_count() or 1) // jobs)
+        with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
+            futures = {seed: pool.submit(run_seed, seed, args, train_data, held_out, threads=threads, quiet=True)
+                       for seed in seeds}
+            results = {seed: future.result() for seed, future in futures.items()}
+    note = (f"{args.clips} training clips, steps of {args.batch_size}, training seeds {', '.join(map(str, seeds))}"
+            f"{' (mean (min..max) over the seeds)' if len(seeds) > 1 else ''}, {args.frames}x{args.size}x{args.size}, "
+            f"{args.prompts} prompts; probes 4-fold cross-validated over {args.held_out} held-out clips; "
+            f"{args.sample_steps} sampling steps; embodiment swap and transfers against counterparts over "
+            f"{args.swap_clips} clips, agent words {args.agent_words}; overrides: {' '.join(args.overrides) or 'none'}")
+    text = table(results, args) + "\n\n" + note + "\n"
+    lines = margins(results, args)
+    if lines:
+        text += "\nPer seed:\n" + "\n".join(lines) + "\n"
+    (out / "table.md").write_text(text)
+    (out / "per_seed.md").write_text("\n\n".join(f"Training seed {s}:\n\n{table(results, args, per_seed=s)}"
+                                                 for s in sorted(results)) + "\n")
+    (out / "results.json").write_text(json.dumps(dict(settings={k: v for k, v in vars(args).items()},
+                                                      results={str(s): r for s, r in results.items()}), indent=1))
+    print(text, end="")
 
 
 if __name__ == "__main__":

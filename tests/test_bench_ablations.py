@@ -1,0 +1,93 @@
+"""bench.ablations over several training seeds: the summary of a cell, the table, the per-seed margins, the reuse
+of a finished seed, and its refusals. The demo-scale claims are tests/test_ablations.py."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import pytest
+
+from bench import ablations as A
+
+
+def _args(**kw):
+    return SimpleNamespace(step_counts=[40, 200], variant_list=["full", "no_disentangle"], **kw)
+
+
+def _cells(**values):
+    return {name: values.get(name, 0.5) for name in A.COLUMNS}
+
+
+def test_a_cell_over_seeds_is_its_mean_and_range():
+    assert A.summary([0.25], 2) == "0.25"
+    assert A.summary([0.2, 0.4, 0.9], 2) == "0.50 (0.20..0.90)"
+    assert A.summary([-0.01, 0.03], 3) == "0.010 (-0.010..0.030)"
+    assert A.summary([0.2, None], 2) == "-"  # a seed without the value: no mean of the others passed off as all
+
+
+def test_the_table_has_a_row_per_variant_and_step_and_the_margins_per_seed():
+    results = {s: {"full@40": _cells(embodiment_from_z_task=0.30 + s / 100, task_from_z_task=0.5),
+                   "no_disentangle@40": _cells(embodiment_from_z_task=0.60),
+                   "full@200": _cells(task_from_z_task=0.90 - s / 10, embodiment_from_z_task=0.3),
+                   "no_disentangle@200": _cells(task_from_z_task=0.97, embodiment_from_z_task=0.3)} for s in (0, 2)}
+    text = A.table(results, _args())
+    lines = text.splitlines()
+    assert len(lines) == 2 + 4 and "transfer agent PSNR" in lines[0]
+    assert lines[2].startswith("| full objective | 40 | 0.50 (0.50..0.50) | 0.31 (0.30..0.32) |")
+    assert A.table(results, _args(), per_seed=2).splitlines()[2].startswith("| full objective | 40 | 0.50 | 0.32 |")
+    margins = A.margins(results, _args())
+    assert margins[0] == "- emb <- z_task at step 40, w/o L_dis minus full: seed 0 +0.30, seed 2 +0.28"
+    assert margins[1] == "- task <- z_task at step 200, full minus w/o L_dis: seed 0 -0.07, seed 2 -0.27"
+    assert not any("L_contrast" in m for m in margins)  # that variant did not run
+
+
+def test_the_cells_are_read_from_an_evaluation():
+    metrics = dict(disentanglement=dict(probes={"task_from_z_task": {"accuracy": 0.9}}, mean_abs_cross_correlation=0.05,
+                                        club_bound=0.01),
+                   reconstruction=dict(psnr=12.0, ssim=0.3), conditioning=dict(cond_ratio=0.8),
+                   cross_embodiment=dict(swap_change_inside_mask=0.6, swap_change_outside_mask=0.5,
+                                         counterpart=dict(agent_psnr=11.0, agent_ssim=0.2, psnr=12.5)))
+    cells = A.cells_of(metrics)
+    assert set(cells) == set(A.COLUMNS)
+    assert cells["task_from_z_task"] == 0.9 and cells["embodiment_from_z_task"] is None and cells["lpips"] is None
+    assert (cells["transfer_agent_psnr"], cells["transfer_agent_ssim"], cells["swap_in"]) == (11.0, 0.2, 0.6)
+
+
+@pytest.mark.parametrize("argv, what", [(["--seeds", "0,0"], "--seeds"), (["--seeds", "0,x"], "--seeds"),
+                                        (["--steps", "200,40"], "--steps"), (["--variants", "full,nope"], "--variants"),
+                                        (["--jobs", "0"], "--jobs")])
+def test_bad_arguments_are_refused_in_one_line(tmp_path, capsys, argv, what):
+    with pytest.raises(SystemExit) as exc:
+        A.main(["--out", str(tmp_path / "out"), *argv])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and what in err
+    assert not (tmp_path / "out").exists()  # refused before anything is written
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_two_seeds_in_two_processes_then_a_rerun_reuses_them(tmp_path, capsys):
+    """A tiny benchmark (2 variants, 2 step counts, 2 seeds, 2 jobs; about 80 s here): the table's cells span both
+    seeds, per_seed.md and results.json hold each; a rerun with the same settings trains nothing, and one with
+    other settings retrains."""
+    out = tmp_path / "ablations"
+    argv = ["--out", str(out), "--clips", "12", "--held-out", "12", "--frames", "5", "--size", "16", "--batch-size", "4",
+            "--steps", "1,2", "--variants", "full,no_disentangle", "--seeds", "0,1", "--jobs", "2", "--swap-clips", "4",
+            "--sample-steps", "2"]
+    A.main(argv)
+    first = capsys.readouterr().out
+    results = json.loads((out / "results.json").read_text())["results"]
+    assert set(results) == {"0", "1"} and set(results["0"]) == {"full@1", "no_disentangle@1", "full@2",
+                                                               "no_disentangle@2"}
+    assert results["0"]["full@2"]["transfer_psnr"] is not None  # the held-out clips have counterparts
+    assert "training seeds 0, 1 (mean (min..max) over the seeds)" in first
+    assert "Training seed 1:" in (out / "per_seed.md").read_text()
+    kept = out / "seed-1" / "cells.json"
+    stamp = kept.stat().st_mtime_ns
+    A.main(argv[:-2] + ["--sample-steps", "2"])  # the same settings: reused
+    assert capsys.readouterr().out == first and kept.stat().st_mtime_ns == stamp
+    A.main([*argv[:-2], "--sample-steps", "1", "--seeds", "1", "--jobs", "1"])  # other settings: seed 1 retrained
+    assert kept.stat().st_mtime_ns != stamp
+    assert json.loads(kept.read_text())["cells"]["full@2"] != results["1"]["full@2"]
