@@ -7,7 +7,9 @@
 - `frechet_distance`: ||mu1 - mu2||^2 + Tr(S1 + S2 - 2 (S1^1/2 S2 S1^1/2)^1/2), the FVD/FID formula,
   computed in float64 with symmetric eigendecompositions (no scipy).
 - `linear_probe`: a multinomial logistic regression (L-BFGS, L2) fit on a training split of embeddings
-  and scored on the held-out rest (or k-fold cross-validated): how much of a label an embedding carries.
+  and scored on the held-out rest (or k-fold cross-validated): how much of a label an embedding carries; with
+  `apply_to` it also classifies embeddings derived from the samples (renderings of a clip) by the fold's probe
+  that never saw their sample.
 - `cross_correlation`: the mean absolute Pearson correlation between the dimensions of two spaces.
 - `background_preservation`: PSNR and SSIM outside the dilated agent mask, against the source clip (what an
   edit must leave as it was).
@@ -148,33 +150,48 @@ def frechet_distance_of_features(a: torch.Tensor, b: torch.Tensor) -> float:
     return frechet_distance(a.mean(0), torch.cov(a.T), b.mean(0), torch.cov(b.T))
 
 
-def _fit_and_score(z: torch.Tensor, y: torch.Tensor, train: torch.Tensor, test: torch.Tensor, num_classes: int,
-                   weight_decay: float) -> int:
-    """Number of `test` rows a logistic regression fit on the `train` rows classifies correctly."""
+def _fit(z: torch.Tensor, y: torch.Tensor, train: torch.Tensor, num_classes: int, weight_decay: float):
+    """A logistic regression fit on the `train` rows of `z` (standardised by their mean and std): a function from
+    embeddings [M, D] to predicted class indices [M]."""
     mean, std = z[train].mean(0), z[train].std(0).clamp_min(1e-6)
-    z = (z - mean) / std
+    x = (z[train] - mean) / std
     w = torch.zeros(z.shape[1], num_classes, dtype=torch.float64, requires_grad=True)
     b = torch.zeros(num_classes, dtype=torch.float64, requires_grad=True)
     opt = torch.optim.LBFGS([w, b], max_iter=300, line_search_fn="strong_wolfe")
 
     def closure():
         opt.zero_grad()
-        loss = F.cross_entropy(z[train] @ w + b, y[train]) + weight_decay * w.pow(2).sum()
+        loss = F.cross_entropy(x @ w + b, y[train]) + weight_decay * w.pow(2).sum()
         loss.backward()
         return loss
 
     opt.step(closure)
-    with torch.no_grad():
-        return int(((z[test] @ w + b).argmax(1) == y[test]).sum())
+
+    def predict(rows: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return (((rows.double() - mean) / std) @ w + b).argmax(1)
+
+    return predict
 
 
 def linear_probe(z: torch.Tensor, labels: list, *, train_fraction: float = 2 / 3, folds: int | None = None,
-                 seed: int = 0, weight_decay: float = 1e-2) -> dict:
+                 seed: int = 0, weight_decay: float = 1e-2, apply_to: tuple[torch.Tensor, list[int]] | None = None,
+                 stratified: bool = False) -> dict:
     """Held-out accuracy of a linear classifier of `labels` from embeddings `z` [N, D].
 
     One split (a `train_fraction` of a seeded permutation to fit, the rest to test), or with `folds`
     k-fold cross-validation over the permutation: every sample is tested once, by a probe fit on the
     other folds, which gives the accuracy over all N samples (less noise from a small held-out set).
+
+    `apply_to` = (embeddings [M, D], origin: for each row the index in `z` of the sample it derives from, e.g.
+    a rendering of that clip): each row is classified by the probe that tested its origin, one that never saw
+    it; `applied` lists the predicted labels (None for a row whose origin no probe tested: one split only).
+    `stratified`: folds dealt class by class, so that every fold holds each label's share (to one sample) and
+    the probe that tests a sample was not fit on fewer of its label than the others were. Without it, the probe
+    fit without a sample leans against that sample's label, and so favours every other label for the rows derived
+    from it that carry little of their own: with `apply_to` the difference is a bias (measured over 10 draws of 30
+    samples of 3 labels with near-constant derived rows: 0.71 of them classified as another label than their
+    origin's, 0.67 with stratified folds, 0.67 by chance; tests/test_evaluation.py).
     """
     names = sorted(set(labels))
     y = torch.tensor([names.index(v) for v in labels])
@@ -186,14 +203,31 @@ def linear_probe(z: torch.Tensor, labels: list, *, train_fraction: float = 2 / 3
     else:
         if not 2 <= folds <= n:
             raise ValueError(f"folds must be in [2, {n}], got {folds}")
+        if stratified:  # each label's samples in permutation order, one label after the other, dealt in turn
+            perm = torch.cat([perm[y[perm] == c] for c in range(len(names))])
         parts = [perm[k::folds] for k in range(folds)]
         splits = [(torch.cat(parts[:k] + parts[k + 1:]), parts[k]) for k in range(folds)]
     z = z.detach().double()
-    correct = sum(_fit_and_score(z, y, train, test, len(names), weight_decay) for train, test in splits)
+    if apply_to is not None:
+        extra, origin = apply_to[0].detach().double(), torch.as_tensor(apply_to[1], dtype=torch.long)
+        if len(extra) != len(origin) or (len(origin) and not 0 <= int(origin.min()) <= int(origin.max()) < n):
+            raise ValueError(f"apply_to: {len(extra)} rows and {len(origin)} origins, each in [0, {n})")
+        predicted = torch.full((len(extra),), -1, dtype=torch.long)
+    correct = 0
+    for train, test in splits:
+        predict = _fit(z, y, train, len(names), weight_decay)
+        correct += int((predict(z[test]) == y[test]).sum())
+        if apply_to is not None:
+            rows = torch.isin(origin, test)
+            if rows.any():
+                predicted[rows] = predict(extra[rows])
     tested = torch.cat([test for _, test in splits])
     counts = torch.bincount(y[tested], minlength=len(names))
-    return dict(accuracy=correct / len(tested), chance=float(counts.max()) / len(tested), classes=len(names),
-                test_samples=len(tested), folds=folds or 1)
+    result = dict(accuracy=correct / len(tested), chance=float(counts.max()) / len(tested), classes=len(names),
+                  test_samples=len(tested), folds=folds or 1)
+    if apply_to is not None:
+        result["applied"] = [names[int(k)] if k >= 0 else None for k in predicted]
+    return result
 
 
 def cross_correlation(a: torch.Tensor, b: torch.Tensor) -> tuple[float, torch.Tensor]:

@@ -265,3 +265,34 @@ def test_transfers_are_measured_against_counterparts_in_the_agent_region_and_ove
     assert none["agent_psnr"] < none["psnr"] < 99 and none["agent_ssim"] < none["ssim"]
     assert 0 < none["agent_fraction"] < 1
     assert any(p.name.startswith("transfer-000") for p in (tmp_path / "b" / "videos").iterdir())
+
+
+def test_linear_probe_classifies_derived_embeddings_with_a_probe_that_never_saw_their_sample():
+    g = torch.Generator().manual_seed(0)
+    labels = [i % 3 for i in range(24)]
+    z = torch.randn(24, 6, generator=g) + 6 * torch.nn.functional.one_hot(torch.tensor(labels), 6).float()
+    derived = z[:6] + 0.01 * torch.randn(6, 6, generator=g)
+    flipped = z[[1, 2, 0]]  # rows that read as another sample's label
+    result = linear_probe(z, labels, folds=4, seed=0, apply_to=(torch.cat([derived, flipped]), [0, 1, 2, 3, 4, 5, 0, 1, 2]))
+    assert result["accuracy"] == 1.0 and result["applied"] == labels[:6] + [1, 2, 0]
+    one_split = linear_probe(z, labels, seed=0, apply_to=(derived, list(range(6))))["applied"]
+    assert None in one_split  # samples in the training split: no probe tested them
+    with pytest.raises(ValueError, match="apply_to"):
+        linear_probe(z, labels, folds=4, apply_to=(derived, [0, 1, 2, 3, 4, 24]))
+
+
+def test_stratified_folds_do_not_lean_against_the_origin_of_uninformative_derived_rows():
+    """10 draws of 30 samples of 3 labels; derived rows that carry nothing (one vector, barely perturbed): a probe fit without
+    their origin leans against the origin's label unless the folds are stratified."""
+    rates = {False: [], True: []}
+    for trial in range(10):
+        g = torch.Generator().manual_seed(trial)
+        labels = [i // 10 for i in range(30)]
+        z = torch.randn(30, 16, generator=g) + torch.nn.functional.one_hot(torch.tensor(labels), 16).float()
+        flat = torch.randn(1, 16, generator=g) + 0.05 * torch.randn(30, 16, generator=g)
+        for stratified in rates:
+            applied = linear_probe(z, labels, folds=4, seed=trial, apply_to=(flat, list(range(30))),
+                                   stratified=stratified)["applied"]
+            rates[stratified].append(sum(p != y for p, y in zip(applied, labels)) / 30)
+    plain, stratified = (sum(rates[k]) / 10 for k in (False, True))
+    assert plain > 0.69 and abs(stratified - 2 / 3) < 0.01, (plain, stratified)  # measured 0.707, 0.667
