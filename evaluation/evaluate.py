@@ -2,6 +2,7 @@
 
     python -m evaluation.evaluate --export DIR --shards DIR --out DIR [--i3d PATH] [--lpips-weights PATH]
                              [--steps 50] [--guidance 1.0] [--max-clips 64] [--num-frames 17 --height 64 --width 64]
+                             [--swap-clips 16] [--fvd-min-clips 16]
 
 Writes OUT/metrics.json, OUT/videos/*.mp4 (source | masked context | generated | target, and the
 cross-embodiment renderings) and OUT/plots/*.png (t-SNE of z_task and z_emb coloured by task and by
@@ -12,7 +13,7 @@ evaluation ran.
 - Reconstruction: each clip re-rendered from its own z_task and z_emb with its VACE context: PSNR,
   SSIM (evaluation/metrics.py), LPIPS (needs --lpips-weights; evaluation/lpips.py says which files), FVD
   (needs --i3d, the TorchScript I3D of the standard FVD, called as detector(videos, rescale=False,
-  resize=True, return_features=True)).
+  resize=True, return_features=True); loaded once, for this FVD and the transfers').
 - Conditioning strength: cond_ratio, the decoupled cross-attention's output RMS over the residual stream's,
   per adapter block, averaged over the reconstructions' denoising steps.
 - Cross-embodiment: the embodiment-swap effect: clips rendered with the z_emb of a clip of another embodiment,
@@ -22,7 +23,17 @@ evaluation ran.
   Transfer fidelity, for clips with a counterpart of the target embodiment (data.synthetic --counterparts: the
   same clip drawn with the target's look): PSNR, SSIM (and LPIPS) of the transfer against the counterpart over
   the frame and in the agent region (the union of the source's and the counterpart's dilated agent masks:
-  PSNR over its pixels, SSIM and LPIPS over its bbox).
+  PSNR over its pixels, SSIM and LPIPS over its bbox; evaluation/transfers.py, shared with validation).
+  Transfer probe (`cross_embodiment.transfer_probe`): does the generated agent read as the target embodiment?
+  An agent crop of each transfer (the crop data.trajectories stores as an embodiment image, from the source
+  clip's agent mask, which the transfer keeps) encoded to z_emb by the frozen image encoder and the embodiment
+  encoder; a linear embodiment probe fit on the same crops of the held-out source clips (stratified k-fold: each
+  transfer classified by a probe that never saw its source clip) gives the share classified as the target
+  (target_accuracy) and as the source (source_rate); reference rows: the probe's cross-validated accuracy on the
+  source crops and on the reconstructions' crops; chance = 1 / number of embodiments.
+  Transfer FVD (`cross_embodiment.transfer_fvd`, needs --i3d): per target embodiment with --fvd-min-clips
+  transfers and held-out clips of that embodiment or more, the FVD of the transfers against those clips, and
+  the mean weighted by transfers.
 - Transfer from a target embodiment image (--embodiment-image, the paper's C_tau): the first --swap-clips clips
   rendered with z_emb of that image; background preservation: PSNR and SSIM outside the agent mask dilated by
   --dilate pixels, against the source clip.
@@ -34,36 +45,58 @@ evaluation ran.
 from __future__ import annotations
 
 import json
+import os
 import sys
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from checkpoints.export import load_exported
 from core.cli import Parser
 from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, SEED, Domain, config_hash
 from core.outputs import claim
-from data.counterparts import counterparts_of, cut_like
 from data.prompts import AGENT_WORDS, neutral_prompt
 from evaluation import media
 from evaluation import metrics as M
 from evaluation.heldout import Embeddings, embed, held_out_batches, labels
 from evaluation.lpips import load_lpips, lpips_video
 from evaluation.probes import probe_accuracies
+from evaluation.transfers import against_counterpart, agent_crop, cut_counterparts
 from inference.pipeline import default_device, read_image
 from inference.sampler import sample_latents
 from model.conditioned import injection_ratios, recording_injection
 
 
-def _fvd(i3d_path: str, real: torch.Tensor, fake: torch.Tensor) -> float:
-    detector = torch.jit.load(i3d_path).eval()
+def _load_i3d(path: str, device: torch.device) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The TorchScript I3D of the standard FVD, loaded once for every FVD of the evaluation: a function from uint8
+    videos [N, F, H, W, 3] to the detector's features [N, D] (float64, on the CPU), called 16 clips at a time as
+    detector(x, rescale=False, resize=True, return_features=True) with x in [-1, 1], [N, 3, F, H, W]."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"--i3d {path}: no such file (the TorchScript I3D of the standard FVD, a local path)")
+    try:
+        with warnings.catch_warnings():  # the standard FVD's detector is TorchScript, whatever torch's plans for it
+            warnings.filterwarnings("ignore", message=".*torch.jit.load.* is deprecated", category=DeprecationWarning)
+            detector = torch.jit.load(path, map_location=device).eval()
+    except (RuntimeError, ValueError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else repr(exc)
+        raise ValueError(f"--i3d {path}: not a TorchScript module ({first})") from None
 
-    def features(v):  # uint8 [N, F, H, W, 3] -> [-1, 1] [N, 3, F, H, W]
-        x = v.permute(0, 4, 1, 2, 3).float() / 127.5 - 1
-        return detector(x, rescale=False, resize=True, return_features=True)
+    def features(videos: torch.Tensor) -> torch.Tensor:
+        rows = []
+        with torch.no_grad():
+            for chunk in videos.split(16):
+                x = chunk.to(device).permute(0, 4, 1, 2, 3).float() / 127.5 - 1
+                f = detector(x, rescale=False, resize=True, return_features=True)
+                if not isinstance(f, torch.Tensor) or f.ndim != 2 or len(f) != len(chunk):
+                    raise ValueError(f"--i3d {path}: expected features [{len(chunk)}, D] for {len(chunk)} clips, got "
+                                     f"{tuple(f.shape) if isinstance(f, torch.Tensor) else type(f).__name__}")
+                rows.append(f.double().cpu())
+        return torch.cat(rows)
 
-    with torch.no_grad():
-        return M.frechet_distance_of_features(features(real), features(fake))
+    return features
 
 
 def _records(args, model, frozen) -> list[dict]:
@@ -81,9 +114,10 @@ def _records(args, model, frozen) -> list[dict]:
     return records
 
 
-def _reconstruction(args, records, render, lpips_model, unavailable: dict, out: Path) -> tuple[dict, list]:
-    """Each clip re-rendered from its own z_task and z_emb: PSNR, SSIM, LPIPS and FVD against the clip; and the
-    renderings (uint8 [F, H, W, 3] each)."""
+def _reconstruction(args, records, render, lpips_model, i3d, real_features, unavailable: dict,
+                    out: Path) -> tuple[dict, list]:
+    """Each clip re-rendered from its own z_task and z_emb: PSNR, SSIM, LPIPS and FVD (with `i3d`, `_load_i3d`,
+    against the clips' features `real_features`) against the clip; and the renderings (uint8 [F, H, W, 3] each)."""
     generated, targets = [], []
     for i, r in enumerate(records):
         fake = render(r, r["z_emb"])
@@ -102,25 +136,28 @@ def _reconstruction(args, records, render, lpips_model, unavailable: dict, out: 
     else:
         unavailable["lpips"] = ("no --lpips-weights given (LPIPS v0.1 AlexNet: the lpips package's alex.pth and "
                                 "torchvision's alexnet-owt-7be5be79.pth, a local path; see evaluation/lpips.py)")
-    if args.i3d:
-        result["fvd"] = _fvd(args.i3d, real, fake)
+    if i3d is not None:
+        result["fvd"] = M.frechet_distance_of_features(real_features, i3d(fake))
     else:
-        unavailable["fvd"] = "no --i3d given (the TorchScript I3D of the standard FVD, a local path)"
+        unavailable["fvd"] = NO_I3D
     return result, generated
 
 
 def _transfers(args, records, render, generated: list, neutral_text, unavailable: dict, out: Path,
-               lpips_model=None) -> dict:
+               lpips_model=None) -> tuple[dict, list[dict]]:
     """The embodiment-swap effect: the first --swap-clips clips rendered again with the z_emb of a clip of another
     embodiment (same seed, same context); the mean absolute pixel change against the clip's own rendering inside
     its agent mask and outside it; background preservation against the source; and, where the clip has a
-    counterpart of the target embodiment, the transfer's fidelity against it (`_against_counterpart`). The first
-    --videos of them are written as videos (source | own | swapped [| counterpart]).
+    counterpart of the target embodiment, the transfer's fidelity against it (evaluation/transfers.py
+    `against_counterpart`). The first --videos of them are written as videos (source | own | swapped
+    [| counterpart]). Returns the result and the transfers: {"index" (of the source record), "source", "target"
+    (embodiments), "video" uint8 [F, H, W, 3]}.
 
     With --agent-words neutral the backbone reads the prompt without its agent words (data.prompts) in both
     renderings, so the prompt cannot draw the source's agent whatever z_emb says."""
-    inside, outside, background, fidelity, transfers = [], [], [], [], 0
-    counterparts, why = counterparts_of(args.shards, [r["key"] for r in records[:args.swap_clips]])
+    inside, outside, background, fidelity, rendered, transfers = [], [], [], [], [], 0
+    counterparts, why = cut_counterparts(args.shards, [r["batch"] for r in records[:args.swap_clips]],
+                                         num_frames=args.num_frames, height=args.height, width=args.width)
     for i, r in enumerate(records[:args.swap_clips]):
         others = [o for o in records if o["embodiment"] != r["embodiment"]]
         if not others:
@@ -133,6 +170,7 @@ def _transfers(args, records, render, generated: list, neutral_text, unavailable
             fake = render(r, other["z_emb"], text)
         else:
             fake = render(r, other["z_emb"])
+        rendered.append(dict(index=i, source=r["embodiment"], target=other["embodiment"], video=fake))
         source, mask = r["batch"]["video"][0], r["batch"]["mask"][0]
         a, b = M.masked_change(fake, own, mask)
         if a is not None and b is not None:
@@ -142,22 +180,15 @@ def _transfers(args, records, render, generated: list, neutral_text, unavailable
         panels = [source.numpy(), own.numpy(), fake.numpy()]
         target = counterparts.get(r["key"], {}).get(other["embodiment"])
         if target is not None:
-            target = cut_like(target, r["batch"]["meta"][0], num_frames=args.num_frames, height=args.height,
-                              width=args.width)
-            fidelity.append(_against_counterpart(fake, target, mask, lpips_model))
+            fidelity.append(against_counterpart(fake, target, mask, lpips_model))
             panels.append(target["video"])
         if transfers < args.videos:
             media.write_video(out / "videos" / f"transfer-{i:03d}-to-{other['embodiment']}.mp4", panels, args.fps)
             transfers += 1
-    unavailable["transfer_probe"] = ("not built: the embodiment probe on a transfer's re-encoded z_emb needs the "
-                                     "generated agent's image (a crop of the generated clip), which evaluation does "
-                                     "not derive")
-    unavailable["transfer_fvd"] = ("not computed: FVD of transfers against held-out clips of the target embodiment "
-                                   "needs hundreds of clips per embodiment; the held-out sets here hold a few")
     if not inside:
         unavailable["cross_embodiment"] = ("--swap-clips 0" if args.swap_clips <= 0 else
                                            "the held-out clips have a single embodiment")
-        return dict(videos=transfers)
+        return dict(videos=transfers), rendered
     result = dict(videos=transfers, clips=len(inside), agent_words=args.agent_words,
                   swap_change_inside_mask=sum(inside) / len(inside), swap_change_outside_mask=sum(outside) / len(outside),
                   background=dict(dilate_px=args.dilate, psnr=_mean(background, "psnr"),
@@ -172,7 +203,7 @@ def _transfers(args, records, render, generated: list, neutral_text, unavailable
     else:
         unavailable["transfer_vs_counterpart"] = why or (
             "no transferred clip has a counterpart of its target embodiment (data.synthetic --counterparts)")
-    return result
+    return result, rendered
 
 
 def _mean(rows: list[dict], name: str) -> float | None:
@@ -180,24 +211,99 @@ def _mean(rows: list[dict], name: str) -> float | None:
     return sum(values) / len(values) if values else None
 
 
-def _against_counterpart(fake: torch.Tensor, target: dict, source_mask: torch.Tensor, lpips_model) -> dict:
-    """A transfer (uint8 [F, H, W, 3]) against the counterpart of its target embodiment: over the frame and in the
-    agent region (see `_transfers`)."""
-    real = torch.from_numpy(target["video"])
-    region = source_mask.bool() | torch.from_numpy(target["mask"])
-    f, r = fake.float() / 255, real.float() / 255
-    agent = M.agent_region(f, r, region)
-    row = dict(psnr=M.psnr(f, r), ssim=M.ssim(f, r), agent_psnr=agent["psnr"], agent_ssim=agent["ssim"],
-               agent_fraction=agent["fraction"], lpips=None, agent_lpips=None)
-    if lpips_model is not None:
-        try:
-            row["lpips"] = lpips_video(lpips_model, fake[None], real[None])
-            if agent["box"] is not None:
-                y0, y1, x0, x1 = agent["box"]
-                row["agent_lpips"] = lpips_video(lpips_model, fake[None, :, y0:y1, x0:x1], real[None, :, y0:y1, x0:x1])
-        except ValueError:  # frames or the region too small for the AlexNet trunk: left None
-            pass
-    return row
+def _crop_embeddings(model, frozen, crops: list[np.ndarray]) -> torch.Tensor:
+    """z_emb [N, D] of agent crops (uint8 [s, s, 3]): the export's frozen image encoder, then the embodiment
+    encoder, as for an embodiment image."""
+    rows = []
+    with torch.no_grad():
+        for k in range(0, len(crops), 16):
+            features = frozen.encode_image(torch.from_numpy(np.stack(crops[k:k + 16])))
+            rows.append(model.embodiment_encoder(features.float()).float().cpu())
+    return torch.cat(rows)
+
+
+def _transfer_probe(args, records, generated: list, transfers: list[dict], model, frozen,
+                    unavailable: dict) -> dict | None:
+    """Does the generated agent read as the target embodiment? Each clip's agent crop (evaluation/transfers.py
+    `agent_crop`, the crop data.trajectories stores: the source clip's agent mask, which the transfer keeps) of the
+    source, of its reconstruction and of its transfers, each encoded to z_emb; a linear embodiment probe fit on the
+    source crops (k-fold, --probe-folds) classifies every reconstruction and transfer with the fold's probe that
+    never saw its source clip (whose scene the transfer keeps), the folds stratified by embodiment (else that
+    probe leans against the source's embodiment: linear_probe). None, with the reason in `unavailable`, when it
+    cannot be computed."""
+    if not transfers:
+        unavailable["transfer_probe"] = f"no transfers ({unavailable.get('cross_embodiment', 'none rendered')})"
+        return None
+    crops, origin = [], {}  # source crops; origin: record index -> row
+    size = int(records[0]["batch"]["embodiment_image"].shape[1])  # one size for all: they are encoded together
+    for j, r in enumerate(records):
+        crop = agent_crop(r["batch"]["video"][0], r["batch"]["mask"][0], size)
+        if crop is not None:
+            origin[j] = len(crops)
+            crops.append(crop)
+    embodiments = [records[j]["embodiment"] for j in origin]
+    if len(crops) < 6 or len(set(embodiments)) < 2:
+        unavailable["transfer_probe"] = (
+            f"{len(crops)} held-out clips with agent pixels in their mask (of {len(records)}), of "
+            f"{len(set(embodiments))} embodiment(s): the probe needs 6 clips or more of two embodiments or more")
+        return None
+    classes = sorted(set(embodiments))
+    own = [(j, records[j]["embodiment"]) for j in origin]  # the reconstructions
+    moved = [t for t in transfers if t["index"] in origin and t["target"] in classes]
+    if not moved:
+        unavailable["transfer_probe"] = "no transfer's source clip has agent pixels in its mask"
+        return None
+    extra = [agent_crop(generated[j], records[j]["batch"]["mask"][0], size) for j, _ in own]
+    extra += [agent_crop(t["video"], records[t["index"]]["batch"]["mask"][0], size) for t in moved]
+    rows = [origin[j] for j, _ in own] + [origin[t["index"]] for t in moved]
+    z = _crop_embeddings(model, frozen, crops + extra)
+    probe = M.linear_probe(z[:len(crops)], embodiments, folds=min(args.probe_folds, len(crops)), seed=args.seed,
+                           apply_to=(z[len(crops):], rows), stratified=True)
+    predicted = probe["applied"]
+    recon, moved_pred = predicted[:len(own)], predicted[len(own):]
+    return dict(
+        crop=("data/embodiment_image.py agent_box + box_crop of the source clip's agent mask (the mask's bbox in "
+              "the frame where it is largest, letterboxed to the first clip's embodiment image size), as data.trajectories "
+              "derives a clip's agent crop"),
+        probe=("linear (evaluation/metrics.py linear_probe), stratified k-fold over the source crops: each "
+               "reconstruction and transfer classified by the probe of the fold that held its source clip out"),
+        embodiments=classes, chance=1 / len(classes), chance_rule="1 / number of embodiments",
+        clips=len(crops), folds=probe["folds"], transfers=len(moved),
+        left_out=len(transfers) - len(moved),
+        target_accuracy=sum(p == t["target"] for p, t in zip(moved_pred, moved)) / len(moved),
+        source_rate=sum(p == t["source"] for p, t in zip(moved_pred, moved)) / len(moved),
+        source_crop_accuracy=probe["accuracy"],
+        reconstruction_accuracy=sum(p == e for p, (_, e) in zip(recon, own)) / len(own))
+
+
+def _transfer_fvd(args, records, transfers: list[dict], i3d, real_features, unavailable: dict) -> dict | None:
+    """FVD of the transfers to each target embodiment against the held-out real clips of that embodiment, for the
+    embodiments with --fvd-min-clips of each or more; per embodiment and the mean weighted by their transfers. None,
+    with the reason in `unavailable`, when no embodiment has enough."""
+    if i3d is None:
+        unavailable["transfer_fvd"] = NO_I3D
+        return None
+    if not transfers:
+        unavailable["transfer_fvd"] = f"no transfers ({unavailable.get('cross_embodiment', 'none rendered')})"
+        return None
+    rows, short = {}, []
+    for embodiment in sorted({t["target"] for t in transfers}):
+        fakes = [t["video"] for t in transfers if t["target"] == embodiment]
+        real = [j for j, r in enumerate(records) if r["embodiment"] == embodiment]
+        if min(len(fakes), len(real)) < args.fvd_min_clips:
+            short.append(f"{embodiment}: {len(fakes)} transfers, {len(real)} held-out clips")
+            continue
+        rows[embodiment] = dict(transfers=len(fakes), real_clips=len(real),
+                                fvd=M.frechet_distance_of_features(real_features[real], i3d(torch.stack(fakes))))
+    if not rows:
+        unavailable["transfer_fvd"] = (f"fewer than --fvd-min-clips {args.fvd_min_clips} transfers or held-out clips "
+                                       f"of every target embodiment ({'; '.join(short)}; more: --swap-clips, "
+                                       f"--max-clips)")
+        return None
+    total = sum(row["transfers"] for row in rows.values())
+    return dict(min_clips=args.fvd_min_clips, transfers=total,
+                fvd=sum(row["fvd"] * row["transfers"] for row in rows.values()) / total, per_embodiment=rows,
+                left_out=short)
 
 
 def _image_transfers(args, records, render, model, frozen, image, out: Path) -> dict:
@@ -238,6 +344,7 @@ def _disentanglement(args, records, club, unavailable: dict, out: Path) -> dict:
 
 
 WRITER = "evaluation.evaluate"
+NO_I3D = "no --i3d given (the TorchScript I3D of the standard FVD, a local path)"
 
 
 def evaluate(args) -> dict:
@@ -250,12 +357,14 @@ def evaluate(args) -> dict:
     lpips_model = load_lpips(args.lpips_weights) if args.lpips_weights else None  # a bad path fails before sampling
     image = read_image(args.embodiment_image) if args.embodiment_image else None  # not an image: refused first
     args.device = torch.device(args.device) if args.device else default_device()
+    i3d = _load_i3d(args.i3d, args.device) if args.i3d else None  # a bad path fails before sampling
     model, club, frozen = load_exported(args.export, device=args.device)
     model.eval()
     if not frozen.loaded:
         raise RuntimeError("the export's frozen encoders could not be loaded")
     records = _records(args, model, frozen)
     negative = frozen.encode_text([""])[0] if args.guidance > 1 else None
+    real_features = i3d(torch.stack([r["batch"]["video"][0] for r in records])) if i3d is not None else None
 
     def render(r, z_emb, text_features=None):
         text = r["x"]["text_features"] if text_features is None else text_features
@@ -270,13 +379,19 @@ def evaluate(args) -> dict:
     unavailable = {}
     result = dict(clips=len(records), steps=args.steps, guidance=args.guidance, seed=args.seed)
     with recording_injection(model):  # cond_ratio over every denoising step of the reconstructions
-        result["reconstruction"], generated = _reconstruction(args, records, render, lpips_model, unavailable, out)
+        result["reconstruction"], generated = _reconstruction(args, records, render, lpips_model, i3d, real_features,
+                                                              unavailable, out)
         ratios = injection_ratios(model)
     result["conditioning"] = dict(injection=model.injection, cond_ratio=float(ratios.mean()),
                                   cond_ratio_per_block=[round(float(v), 6) for v in ratios])
-    result["cross_embodiment"] = _transfers(args, records, render, generated,
-                                            neutral_text if args.agent_words == "neutral" else None, unavailable, out,
-                                            lpips_model=lpips_model)
+    result["cross_embodiment"], transfers = _transfers(args, records, render, generated,
+                                                       neutral_text if args.agent_words == "neutral" else None,
+                                                       unavailable, out, lpips_model=lpips_model)
+    for name, value in (("transfer_probe", _transfer_probe(args, records, generated, transfers, model, frozen,
+                                                           unavailable)),
+                        ("transfer_fvd", _transfer_fvd(args, records, transfers, i3d, real_features, unavailable))):
+        if value is not None:
+            result["cross_embodiment"][name] = value
     if image is not None:
         result["image_transfer"] = _image_transfers(args, records, render, model, frozen, image, out)
     else:
@@ -295,6 +410,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--shards", required=True, help="held-out raw shards")
     parser.add_argument("--out", required=True)
     parser.add_argument("--i3d", default=None, help="TorchScript I3D for FVD (local path)")
+    parser.add_argument("--fvd-min-clips", type=Domain(lo=2).arg(int), default=16,
+                        help="transfer FVD: only for target embodiments with this many transfers and held-out clips")
     parser.add_argument("--lpips-weights", default=None,
                         help="LPIPS v0.1 AlexNet weights: a directory with alex.pth and alexnet-owt-7be5be79.pth, or one "
                              "file with both (local path; evaluation/lpips.py)")

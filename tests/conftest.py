@@ -15,3 +15,12 @@ def tiny_shards(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny-shards")
     write_dataset(out=str(out), **TINY_DATA)
     return out
+
+
+@pytest.fixture(scope="session")
+def counterpart_shards(tmp_path_factory):
+    """The first 6 clips of the tiny set (4 of one embodiment, 2 of another), each with its counterparts
+    (data.synthetic --counterparts: the same clip drawn with every other embodiment's look)."""
+    out = tmp_path_factory.mktemp("counterpart-shards")
+    write_dataset(out=str(out), **dict(TINY_DATA, num_clips=6), counterparts=True)
+    return out

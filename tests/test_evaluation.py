@@ -10,6 +10,23 @@ from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 from evaluation.metrics import cross_correlation, frechet_distance, frechet_distance_of_features, linear_probe, psnr, ssim
 
 
+class StandInI3D(torch.nn.Module):
+    """A stand-in for the I3D weights file of the standard FVD (none can be downloaded here), scripted by the tests:
+    a TorchScript module with the detector's call signature, detector(x, rescale=False, resize=True,
+    return_features=True) -> features [N, D], x [N, 3, F, H, W] in [-1, 1]. The code path evaluation takes with it
+    (evaluation/evaluate.py `_load_i3d`) is the real one; only the features are not I3D's."""
+
+    def forward(self, x: torch.Tensor, rescale: bool = False, resize: bool = True,
+                return_features: bool = True) -> torch.Tensor:
+        layout = torch.nn.functional.adaptive_avg_pool3d(x, (1, 2, 2)).flatten(1)  # coarse colour layout, 12 values
+        return torch.cat([layout, x.std(dim=(2, 3, 4))], 1)
+
+
+def stand_in_i3d(path) -> str:
+    torch.jit.script(StandInI3D()).save(str(path))
+    return str(path)
+
+
 def _videos(seed=0, frames=3, size=24):
     g = torch.Generator().manual_seed(seed)
     target = torch.rand(2, frames, size, size, 3, generator=g, dtype=torch.float64)
@@ -78,7 +95,8 @@ def test_cross_correlation_of_independent_and_dependent_spaces():
     assert 0.25 <= value < 0.28  # the 4 unit diagonal entries of 16, the rest near 0
 
 
-def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards, tmp_path):
+def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards, counterpart_shards, tmp_path,
+                                                                     monkeypatch):
     import json
 
     from core.config import Config
@@ -111,6 +129,12 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert swap["swap_change_inside_mask"] > 0 and swap["swap_change_outside_mask"] >= 0
     assert 0 < swap["background"]["psnr"] < 100 and 0 < swap["background"]["fraction"] <= 1
     assert "data.synthetic --counterparts" in m["unavailable"]["transfer_vs_counterpart"]  # none in these shards
+    probe = swap["transfer_probe"]  # 8 clips of 2 embodiments, every one transferred to the other
+    assert probe["chance"] == 0.5 and probe["chance_rule"] == "1 / number of embodiments" and probe["transfers"] == 8
+    for name in ("target_accuracy", "source_rate", "source_crop_accuracy", "reconstruction_accuracy"):
+        assert 0 <= probe[name] <= 1, name
+    assert probe["target_accuracy"] + probe["source_rate"] == pytest.approx(1)  # two embodiments: one or the other
+    assert "transfer_probe" not in m["unavailable"] and "--i3d" in m["unavailable"]["transfer_fvd"]
     assert {p.name for p in (out / "plots").iterdir()} >= {"tsne-z_task-by-task.png", "correlation-task-embodiment.png"}
 
     # With LPIPS weights in the official on-disk format (random values here) LPIPS is computed.
@@ -123,6 +147,35 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert code == 0
     m = json.loads((tmp_path / "eval-lpips" / "metrics.json").read_text())
     assert m["reconstruction"]["lpips"] > 0 and "lpips" not in m["unavailable"]
+    assert "single embodiment" in m["unavailable"]["transfer_probe"]  # 2 clips of one embodiment: no transfer
+    # On shards with counterparts, with the stand-in I3D (loaded once for both FVDs): transfers against their
+    # counterparts, the transfer probe and the transfer FVD per target embodiment (6 clips: 4 of one embodiment,
+    # transferred to the other, and 2 of the other, transferred back).
+    i3d, loads = stand_in_i3d(tmp_path / "i3d.pt"), []
+    load = torch.jit.load
+    monkeypatch.setattr(torch.jit, "load", lambda *a, **k: loads.append(a) or load(*a, **k))
+    code = evaluate_main(["--export", str(export), "--shards", str(counterpart_shards), "--out",
+                          str(tmp_path / "eval-counterparts"), "--steps", "1", "--max-clips", "6", "--videos", "0",
+                          "--num-frames", "5", "--height", "32", "--width", "32", "--i3d", i3d,
+                          "--fvd-min-clips", "2"])
+    assert code == 0 and len(loads) == 1
+    m = json.loads((tmp_path / "eval-counterparts" / "metrics.json").read_text())
+    assert m["reconstruction"]["fvd"] >= 0 and "fvd" not in m["unavailable"]
+    swap = m["cross_embodiment"]
+    assert swap["counterpart"]["clips"] == 6 and 0 < swap["counterpart"]["agent_psnr"] < 100
+    fvd = swap["transfer_fvd"]
+    assert fvd["transfers"] == 6 and {e: r["transfers"] for e, r in fvd["per_embodiment"].items()} == {
+        "human_hand": 2, "gripper_grey": 4}, fvd
+    assert all(np.isfinite(r["fvd"]) and r["fvd"] >= 0 for r in fvd["per_embodiment"].values())
+    assert fvd["fvd"] == pytest.approx((2 * fvd["per_embodiment"]["human_hand"]["fvd"]
+                                        + 4 * fvd["per_embodiment"]["gripper_grey"]["fvd"]) / 6)
+    assert swap["transfer_probe"]["transfers"] == 6 and "transfer_fvd" not in m["unavailable"]
+    monkeypatch.undo()
+    # Bad --i3d: a missing file and a file that is not TorchScript, refused before any sampling.
+    (tmp_path / "not-i3d.pt").write_text("not a module")
+    for bad in (tmp_path / "no-i3d.pt", tmp_path / "not-i3d.pt"):
+        assert evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out",
+                              str(tmp_path / "eval-bad-i3d"), "--i3d", str(bad)]) == 2
     # --agent-words neutral: both renderings of a swap read the prompt without its agent words.
     code = evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "eval-neutral"),
                           "--steps", "1", "--max-clips", "8", "--swap-clips", "2", "--videos", "0", "--num-frames", "5",
@@ -179,6 +232,7 @@ def test_background_preservation_counts_only_the_background():
 @pytest.mark.parametrize("args, words", [(["--steps", "0"], ["--steps", ">= 1"]),
                                          (["--max-clips", "-1"], ["--max-clips", ">= 1"]),
                                          (["--videos", "-2"], ["--videos", ">= 0"]),
+                                         (["--fvd-min-clips", "1"], ["--fvd-min-clips", ">= 2"]),
                                          (["--num-frames", "6"], ["4k+1"])])
 def test_bad_arguments_are_one_line_and_exit_2(args, words, tmp_path, capsys):
     from evaluation.evaluate import main as evaluate_main
@@ -254,17 +308,79 @@ def test_transfers_are_measured_against_counterparts_in_the_agent_region_and_ove
 
     own = [r["batch"]["video"][0] for r in records]
     unavailable = {}
-    best = _transfers(args, records, perfect, own, None, unavailable, tmp_path / "a")
+    best, transfers = _transfers(args, records, perfect, own, None, unavailable, tmp_path / "a")
     c = best["counterpart"]
     assert c["clips"] == 9 and c["psnr"] > 99 and c["agent_psnr"] > 99 and c["ssim"] > 0.999
-    assert "transfer_vs_counterpart" not in unavailable and "transfer_fvd" in unavailable
+    assert "transfer_vs_counterpart" not in unavailable
+    assert [t["index"] for t in transfers] == list(range(9)) and all(t["source"] != t["target"] for t in transfers)
     assert best["background"]["psnr"] is not None and 0 < best["background"]["fraction"] < 1
     unavailable = {}
-    none = _transfers(args, records, unchanged, own, None, unavailable, tmp_path / "b")["counterpart"]
+    none = _transfers(args, records, unchanged, own, None, unavailable, tmp_path / "b")[0]["counterpart"]
     # A transfer that keeps the source agent is wrong only where the agents are: worse there than over the frame.
     assert none["agent_psnr"] < none["psnr"] < 99 and none["agent_ssim"] < none["ssim"]
     assert 0 < none["agent_fraction"] < 1
     assert any(p.name.startswith("transfer-000") for p in (tmp_path / "b" / "videos").iterdir())
+    # Counterparts that cannot be cut as their clip was (too short for the clip's frames): refused, naming the sample.
+    from evaluation.transfers import cut_counterparts
+
+    with pytest.raises(ValueError, match=f"{shards}: sample {records[0]['key']}: its counterparts cannot be cut"):
+        cut_counterparts(str(shards), [records[0]["batch"]], num_frames=9, height=32, width=32)
+    # The transfer probe names what it lacks before it encodes anything: too few clips, no agent pixels.
+    from evaluation.evaluate import _transfer_probe
+
+    args.probe_folds, args.seed = 4, 0
+    assert _transfer_probe(args, records[:5], own, transfers[:5], None, None, unavailable) is None
+    assert "5 held-out clips with agent pixels in their mask (of 5), of 2 embodiment(s)" in unavailable["transfer_probe"]
+    blind = [dict(r, batch=dict(r["batch"], mask=torch.zeros_like(r["batch"]["mask"]))) for r in records]
+    assert _transfer_probe(args, blind, own, transfers, None, None, unavailable) is None
+    assert unavailable["transfer_probe"].startswith("0 held-out clips with agent pixels in their mask (of 9)")
+
+
+def test_transfer_fvd_per_target_embodiment_with_a_stand_in_i3d(tmp_path):
+    """`_transfer_fvd` with the stand-in I3D (StandInI3D): per target embodiment with --fvd-min-clips transfers and
+    held-out clips or more, 0 for the held-out clips of the target against themselves, the transfer-weighted mean;
+    the reason named when no embodiment has enough; a detector whose output is not [N, D] refused by name."""
+    from types import SimpleNamespace
+
+    from evaluation.evaluate import _load_i3d, _transfer_fvd
+
+    i3d = _load_i3d(stand_in_i3d(tmp_path / "i3d.pt"), torch.device("cpu"))
+    g = torch.Generator().manual_seed(0)
+    videos = torch.randint(0, 256, (7, 5, 16, 16, 3), generator=g, dtype=torch.uint8)
+    records = [dict(embodiment="a" if j < 4 else "b") for j in range(7)]
+    real_features = i3d(videos)
+    assert real_features.shape == (7, 15) and real_features.dtype == torch.float64
+    noisy = (videos.float() + 40 * torch.randn(videos.shape, generator=g)).clamp(0, 255).to(torch.uint8)
+    transfers = ([dict(index=4 + k, source="b", target="a", video=videos[k]) for k in range(4)]  # a's clips themselves
+                 + [dict(index=k, source="a", target="b", video=noisy[4 + k]) for k in range(3)])
+    unavailable = {}
+    args = SimpleNamespace(fvd_min_clips=3)
+    result = _transfer_fvd(args, records, transfers, i3d, real_features, unavailable)
+    rows = result["per_embodiment"]
+    assert rows["a"]["fvd"] == pytest.approx(0, abs=1e-6) and rows["a"]["real_clips"] == 4
+    assert np.isfinite(rows["b"]["fvd"]) and rows["b"]["fvd"] > 1e-3 and rows["b"]["transfers"] == 3
+    assert result["fvd"] == pytest.approx(3 * rows["b"]["fvd"] / 7) and result["transfers"] == 7 and not unavailable
+    # 4 clips of b are needed: b is left out, with its counts; 5: no embodiment, and the reason.
+    result = _transfer_fvd(SimpleNamespace(fvd_min_clips=4), records, transfers, i3d, real_features, unavailable)
+    assert set(result["per_embodiment"]) == {"a"} and result["left_out"] == ["b: 3 transfers, 3 held-out clips"]
+    assert _transfer_fvd(SimpleNamespace(fvd_min_clips=5), records, transfers, i3d, real_features, unavailable) is None
+    assert "--fvd-min-clips 5" in unavailable["transfer_fvd"] and "a: 4 transfers, 4 held-out clips" in \
+        unavailable["transfer_fvd"]
+    assert _transfer_fvd(args, records, transfers, None, None, unavailable) is None and "--i3d" in unavailable["transfer_fvd"]
+
+    class Flat(torch.nn.Module):
+        def forward(self, x: torch.Tensor, rescale: bool = False, resize: bool = True,
+                    return_features: bool = True) -> torch.Tensor:
+            return x.mean()
+
+    torch.jit.script(Flat()).save(str(tmp_path / "flat.pt"))
+    with pytest.raises(ValueError, match=r"--i3d .*flat.pt: expected features \[7, D\]"):
+        _load_i3d(str(tmp_path / "flat.pt"), torch.device("cpu"))(videos)
+    (tmp_path / "junk.pt").write_bytes(b"not a module")
+    with pytest.raises(ValueError, match="--i3d .*junk.pt: not a TorchScript module"):
+        _load_i3d(str(tmp_path / "junk.pt"), torch.device("cpu"))
+    with pytest.raises(FileNotFoundError, match="--i3d .*missing.pt: no such file"):
+        _load_i3d(str(tmp_path / "missing.pt"), torch.device("cpu"))
 
 
 def test_linear_probe_classifies_derived_embeddings_with_a_probe_that_never_saw_their_sample():
