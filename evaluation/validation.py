@@ -12,6 +12,13 @@ ceil(swap_clips / world) entries are rendered again with the z_emb of another of
 embodiment (same seed), and the mean absolute pixel change (0-255) inside and outside the agent mask is
 all-reduced over the real clips that had one. Every rank runs the same number of swaps.
 
+Transfer fidelity: when the held-out shards hold counterparts (data.synthetic --counterparts, read once with the
+clips, as evaluation.evaluate reads them: evaluation/transfers.py), each swap of a real clip whose counterpart of
+the target embodiment exists is also compared against it: full-frame PSNR, and PSNR and SSIM in the agent region
+(the union of both agents' dilated masks), summed and all-reduced over those clips (val_transfer_psnr,
+val_transfer_agent_psnr, val_transfer_agent_ssim; val_transfer_clips counts them; absent without counterparts).
+Pixels only: no model call is added, so the ranks' model calls stay equal.
+
 With a media directory, rank 0 also writes comparison videos of its first clips (source | masked
 context | generated | target) and the latent-space pictures of the whole set (evaluation/media.py).
 """
@@ -29,6 +36,7 @@ from evaluation import media as media_files
 from evaluation import metrics as M
 from evaluation.heldout import Embeddings, embed, held_out_batches, labels
 from evaluation.probes import probe_accuracies
+from evaluation.transfers import against_counterpart, cut_counterparts
 from inference.sampler import sample_latents
 from model.conditioned import injection_ratios, recording_injection
 from core import distributed as dist_utils
@@ -54,6 +62,10 @@ class Validator:
         per_rank = math.ceil(len(clips) / world)
         self.local = [(clip, True) for clip in mine] + [(mine[0] if mine else clips[0], False)] * (per_rank - len(mine))
         self.swaps = min(per_rank, math.ceil(swap_clips / world))
+        # This rank's swapped clips' counterparts, cut as the clips were (none for plain or non-local shards).
+        swapped = [clip for clip, real in self.local[:self.swaps] if real]
+        self.counterparts = cut_counterparts(shards, swapped, num_frames=num_frames, height=height,
+                                             width=width)[0] if swapped else {}
 
     @torch.no_grad()
     def run(self, model, frozen, club, device: torch.device, *, media_dir: Path | None = None, videos: int = 0,
@@ -67,6 +79,8 @@ class Validator:
         model.eval()
         sums = torch.zeros(3, dtype=torch.float64, device=device)  # psnr, ssim, count
         swap_sums = torch.zeros(3, dtype=torch.float64, device=device)  # inside, outside, count
+        # psnr, count; agent psnr, count; agent ssim, count: against the counterparts
+        transfer_sums = torch.zeros(6, dtype=torch.float64, device=device)
         rows, renders, ratios = [], [], []
         for index, (clip, real) in enumerate(self.local):
             x = frozen.inputs(clip, device)  # the trainer's own feature path
@@ -94,15 +108,23 @@ class Validator:
             z_other = other[1].to(device) if other is not None else z_emb
             latents = sample_latents(model, vace_context=x["vace_context"], text_features=x["text_features"],
                                      z_task=z_task, z_emb=z_other, steps=self.steps, seed=self.seed)
-            inside, outside = M.masked_change(frozen.decode_video(latents).cpu()[0], own[0], clip["mask"][0])
+            fake = frozen.decode_video(latents).cpu()[0]
+            inside, outside = M.masked_change(fake, own[0], clip["mask"][0])
             if real and other is not None and inside is not None and outside is not None:
                 swap_sums += torch.tensor([inside, outside, 1.0], dtype=torch.float64, device=device)
+            target = self.counterparts.get(clip["key"][0], {}).get(other[3][0]) if real and other is not None else None
+            if target is not None:
+                row = against_counterpart(fake, target, clip["mask"][0])
+                values = [row["psnr"], row["agent_psnr"], row["agent_ssim"]]
+                pairs = [(v, 1.0) if v is not None else (0.0, 0.0) for v in values]  # (sum, count) per metric
+                transfer_sums += torch.tensor(pairs, dtype=torch.float64, device=device).flatten()
         if was_training:
             model.train()
         ratio = torch.stack(ratios).mean().to(torch.float64).reshape(1)  # every rank has at least one entry
         if dist_utils.is_distributed():
             dist.all_reduce(sums)
             dist.all_reduce(swap_sums)
+            dist.all_reduce(transfer_sums)
             dist.all_reduce(ratio)
             ratio /= dist_utils.world_size()
             gathered: list = [None] * dist_utils.world_size()
@@ -113,6 +135,11 @@ class Validator:
         if swap_sums[2] > 0:
             out.update(val_swap_inside_mask=float(swap_sums[0] / swap_sums[2]),
                        val_swap_outside_mask=float(swap_sums[1] / swap_sums[2]))
+        if transfer_sums[1] > 0:
+            out["val_transfer_clips"] = float(transfer_sums[1])
+            for k, name in enumerate(("val_transfer_psnr", "val_transfer_agent_psnr", "val_transfer_agent_ssim")):
+                if transfer_sums[2 * k + 1] > 0:
+                    out[name] = float(transfer_sums[2 * k] / transfer_sums[2 * k + 1])
         e = Embeddings.of(rows)
         out["val_cross_correlation"] = M.cross_correlation(e.z_task, e.z_emb)[0]
         out["val_club_bound"] = float(club.bound(e.z_task.to(device), e.z_emb.to(device)))

@@ -435,15 +435,22 @@ def test_periodic_validation_in_one_process(tiny_shards, tmp_path):
     assert [r["step"] for r in val] == [1, 3]
     assert all(r["val_clips"] == 6 and "val_probe_embodiment_from_z_task" in r for r in val)
     assert all(r["val_cond_ratio"] > 0 and r["val_swap_inside_mask"] >= 0 and "val_swap_outside_mask" in r for r in val)
+    assert not any(k.startswith("val_transfer") for r in val for k in r)  # no counterparts in these shards
 
 
-def test_validation_over_a_set_that_does_not_divide_across_ranks(tiny_shards, tmp_path):
+def test_validation_over_a_set_that_does_not_divide_across_ranks(tiny_shards, counterpart_shards, tmp_path):
+    """5 held-out clips with counterparts over 2 ranks: rank 0 swaps clips 0 and 2 (human_hand) to clip 4's z_emb
+    (gripper_grey) and compares them with their gripper_grey counterparts; rank 1's clips are all human_hand, so
+    its swaps are uncounted: the ranks still make the same model calls (no hang under FSDP2)."""
     out = tmp_path / "run"
-    _launch(2, _args(tiny_shards, out, f"eval.shards={tiny_shards}", "eval.every_steps=2", "eval.max_clips=5",
+    _launch(2, _args(tiny_shards, out, f"eval.shards={counterpart_shards}", "eval.every_steps=2", "eval.max_clips=5",
                      "eval.steps=2", "train.max_steps=2"))
     val = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if "val_psnr" in line]
     assert len(val) == 1 and val[0]["val_clips"] == 5  # 3 + 2 real clips; rank 1 padded, no hang
     assert val[0]["val_cond_ratio"] > 0 and "val_swap_inside_mask" in val[0]  # swaps on both ranks, no hang
+    v = val[0]
+    assert v["val_transfer_clips"] == 2 and 0 < v["val_transfer_psnr"] < 100 and 0 < v["val_transfer_agent_psnr"] < 100
+    assert -1 <= v["val_transfer_agent_ssim"] <= 1
 
 
 def test_a_signal_that_came_before_the_loop_stops_after_the_first_step(tiny_shards, tmp_path):
