@@ -156,6 +156,7 @@ def _transfers(args, records, render, generated: list, neutral_text, unavailable
     With --agent-words neutral the backbone reads the prompt without its agent words (data.prompts) in both
     renderings, so the prompt cannot draw the source's agent whatever z_emb says."""
     inside, outside, background, fidelity, rendered, transfers = [], [], [], [], [], 0
+    references = {"own": [], "unchanged": []}  # the clip's own rendering and the source itself, against the same
     counterparts, why = cut_counterparts(args.shards, [r["batch"] for r in records[:args.swap_clips]],
                                          num_frames=args.num_frames, height=args.height, width=args.width)
     for i, r in enumerate(records[:args.swap_clips]):
@@ -181,6 +182,8 @@ def _transfers(args, records, render, generated: list, neutral_text, unavailable
         target = counterparts.get(r["key"], {}).get(other["embodiment"])
         if target is not None:
             fidelity.append(against_counterpart(fake, target, mask, lpips_model))
+            references["own"].append(against_counterpart(own, target, mask))
+            references["unchanged"].append(against_counterpart(source, target, mask))
             panels.append(target["video"])
         if transfers < args.videos:
             media.write_video(out / "videos" / f"transfer-{i:03d}-to-{other['embodiment']}.mp4", panels, args.fps)
@@ -199,7 +202,11 @@ def _transfers(args, records, render, generated: list, neutral_text, unavailable
             region="union of the source's and the counterpart's dilated agent masks: PSNR over its pixels, "
                    "SSIM and LPIPS over its bbox (all frames)",
             **{name: _mean(fidelity, name) for name in ("psnr", "ssim", "lpips", "agent_psnr", "agent_ssim",
-                                                        "agent_lpips", "agent_fraction")})
+                                                        "agent_lpips", "agent_fraction")},
+            references={"about": "the same measures of the clip's own rendering (own z_emb: what the swap starts from) "
+                                 "and of the source clip itself (an edit that changes nothing) against the counterpart",
+                        **{name: {k: _mean(rows, k) for k in ("psnr", "ssim", "agent_psnr", "agent_ssim")}
+                           for name, rows in references.items()}})
     else:
         unavailable["transfer_vs_counterpart"] = why or (
             "no transferred clip has a counterpart of its target embodiment (data.synthetic --counterparts)")

@@ -319,6 +319,10 @@ def test_transfers_are_measured_against_counterparts_in_the_agent_region_and_ove
     # A transfer that keeps the source agent is wrong only where the agents are: worse there than over the frame.
     assert none["agent_psnr"] < none["psnr"] < 99 and none["agent_ssim"] < none["ssim"]
     assert 0 < none["agent_fraction"] < 1
+    # The references: the own rendering (here the source) and the unchanged source score what a no-op transfer does.
+    for ref in ("own", "unchanged"):
+        assert none["references"][ref]["agent_psnr"] == pytest.approx(none["agent_psnr"])
+        assert c["references"][ref]["agent_psnr"] == pytest.approx(none["agent_psnr"])
     assert any(p.name.startswith("transfer-000") for p in (tmp_path / "b" / "videos").iterdir())
     # Counterparts that cannot be cut as their clip was (too short for the clip's frames): refused, naming the sample.
     from evaluation.transfers import cut_counterparts
