@@ -13,7 +13,9 @@ every variant), evaluates its export with evaluation.evaluate (probes k-fold cro
 held-out clips) at each step count of --steps (a run is resumed from its checkpoint to the next count,
 which continues it exactly), and prints (and writes to OUT/table.md) one markdown table: probe accuracies,
 fidelity, the strength of the conditioning (cond_ratio; the embodiment-swap effect inside and outside the
-agent mask, 0-255) and the transfers' fidelity against their counterparts in the agent region. With
+agent mask, 0-255), the transfers' fidelity against their counterparts in the agent region (beside the same of
+the clip's own rendering, `own agent PSNR`, what the swap starts from) and the transfer probe (the share of
+transfers whose re-encoded agent crop reads as the target embodiment). With
 several seeds each cell is the mean over the seeds with its range, `mean (min..max)`; OUT/per_seed.md
 has every seed's table and OUT/results.json every value. `--set` adds config overrides to every variant
 (model.injection=zero_proj, optim.lr=1e-4, ...).
@@ -62,7 +64,8 @@ COLUMNS = {**{name: (header, 2) for name, header in PROBES},
            "psnr": ("PSNR", 2), "ssim": ("SSIM", 3), "lpips": ("LPIPS", 3), "cond_ratio": ("cond_ratio", 3),
            "swap_in": ("swap in", 2), "swap_out": ("swap out", 2),
            "transfer_agent_psnr": ("transfer agent PSNR", 2), "transfer_agent_ssim": ("transfer agent SSIM", 3),
-           "transfer_psnr": ("transfer PSNR", 2)}
+           "own_agent_psnr": ("own agent PSNR", 2), "transfer_psnr": ("transfer PSNR", 2),
+           "transfer_probe": ("transfer probe", 2)}
 
 
 def write_benchmark(out: Path, *, clips: int, held_out: int, frames: int, size: int, prompts: str = "generic",
@@ -95,13 +98,15 @@ def cells_of(metrics: dict) -> dict[str, float | None]:
     probes, rec = metrics["disentanglement"]["probes"], metrics["reconstruction"]
     swap = metrics["cross_embodiment"]
     counterpart = swap.get("counterpart", {})
+    own = counterpart.get("references", {}).get("own", {})
     cells = {name: probes[name]["accuracy"] if name in probes else None for name, _ in PROBES}
     cells.update(cross_correlation=metrics["disentanglement"]["mean_abs_cross_correlation"],
                  club_bound=metrics["disentanglement"]["club_bound"], psnr=rec["psnr"], ssim=rec["ssim"],
                  lpips=rec.get("lpips"), cond_ratio=metrics["conditioning"]["cond_ratio"],
                  swap_in=swap.get("swap_change_inside_mask"), swap_out=swap.get("swap_change_outside_mask"),
                  transfer_agent_psnr=counterpart.get("agent_psnr"), transfer_agent_ssim=counterpart.get("agent_ssim"),
-                 transfer_psnr=counterpart.get("psnr"))
+                 own_agent_psnr=own.get("agent_psnr"), transfer_psnr=counterpart.get("psnr"),
+                 transfer_probe=swap.get("transfer_probe", {}).get("target_accuracy"))
     return cells
 
 

@@ -47,11 +47,14 @@ def test_the_cells_are_read_from_an_evaluation():
                                         club_bound=0.01),
                    reconstruction=dict(psnr=12.0, ssim=0.3), conditioning=dict(cond_ratio=0.8),
                    cross_embodiment=dict(swap_change_inside_mask=0.6, swap_change_outside_mask=0.5,
-                                         counterpart=dict(agent_psnr=11.0, agent_ssim=0.2, psnr=12.5)))
+                                         counterpart=dict(agent_psnr=11.0, agent_ssim=0.2, psnr=12.5,
+                                                          references=dict(own=dict(agent_psnr=10.5))),
+                                         transfer_probe=dict(target_accuracy=0.75)))
     cells = A.cells_of(metrics)
     assert set(cells) == set(A.COLUMNS)
     assert cells["task_from_z_task"] == 0.9 and cells["embodiment_from_z_task"] is None and cells["lpips"] is None
     assert (cells["transfer_agent_psnr"], cells["transfer_agent_ssim"], cells["swap_in"]) == (11.0, 0.2, 0.6)
+    assert (cells["own_agent_psnr"], cells["transfer_probe"]) == (10.5, 0.75)
 
 
 @pytest.mark.parametrize("argv, what", [(["--seeds", "0,0"], "--seeds"), (["--seeds", "0,x"], "--seeds"),
