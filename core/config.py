@@ -120,8 +120,12 @@ class ClubConfig:
                                    "(DESIGN.md: 1; one is too few for the bound's gradient to remove anything, README)", domain=AT_LEAST_1)
     standardize: bool = doc(True, "the estimator reads batch-standardised z_task and predicts L2-normalised z_emb, "
                                   "so the bound is scale-free; false = raw embeddings, as in the CLUB reference")
-    hinge: bool = doc(True, "the main model minimises max(bound, 0): no gradient from a bound below 0, where the "
-                            "estimator is fooled (README, Evaluation); false = the bound itself, as in the paper")
+    hinge: bool = doc(True, "the main model minimises max(bound - club.margin, 0): no gradient from a bound below "
+                            "the margin (README, Evaluation); false = the bound itself, as in the paper")
+    margin: float = doc(0.2, "with club.hinge, the bound L_disentangle leaves alone: the bound's noise over a batch "
+                             "(sd 0.10-0.18 at batch 12 on the synthetic benchmark where z_task holds no embodiment); "
+                             "chasing it slowed the task on 2 training seeds of 5, 0 = the plain hinge (README, "
+                             "Evaluation)", domain=NON_NEGATIVE)
     warmup_steps: int = doc(0, "linear warm-up of the estimator's learning rate", domain=NON_NEGATIVE)
 
 

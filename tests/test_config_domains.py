@@ -28,7 +28,7 @@ BAD = {
     "loss.lambda_dis": [-1, "nan"], "loss.lambda_task": [-0.5], "loss.lambda_emb": [-0.5], "loss.temperature": [0, -0.1],
     "loss.sigma_shift": [0, -5], "loss.logit_mean": ["nan", "inf", "-.inf"], "loss.logit_std": [0, -1],
     "club.lr": [0, -1e-4, "nan"], "club.weight_decay": [-0.1], "club.hidden_dim": [0, -128], "club.main_every": [0, -10],
-    "club.estimator_steps": [0, -1], "club.warmup_steps": [-1],
+    "club.estimator_steps": [0, -1], "club.warmup_steps": [-1], "club.margin": [-0.1, "nan"],
     "optim.lr": [0, -1e-5, "nan"], "optim.weight_decay": [-0.01], "optim.betas": ["[0.9,1.0]", "[-0.1,0.999]", "[1.5,0.9]"],
     "optim.warmup_steps": [-10], "optim.grad_clip": [-1],
     "train.max_steps": [0, -40], "train.seed": [-1, 2**32], "train.max_nonfinite": [0, -3], "train.grad_accum": [0, -2],

@@ -87,8 +87,10 @@ class Objective:
         loss = fm + lc.lambda_task * task_c + lc.lambda_emb * emb_c
         if apply_dis:
             # A negative bound means the estimator, frozen for this step, predicts worse than the marginal:
-            # its gradient would push z_task to anti-predict z_emb, not to forget it (club.hinge).
-            loss = loss + lc.lambda_dis * (dis.clamp(min=0) if self.cfg.club.hinge else dis)
+            # its gradient would push z_task to anti-predict z_emb, not to forget it (club.hinge). A bound within
+            # its batch noise (club.margin) is left alone too: stepping on noise slowed the task down.
+            c = self.cfg.club
+            loss = loss + lc.lambda_dis * ((dis - c.margin).clamp(min=0) if c.hinge else dis)
         parts = dict(loss=loss.detach(), loss_fm=fm.detach(), loss_task_contrast=task_c.detach(),
                      loss_emb_contrast=emb_c.detach(), loss_disentangle=dis.detach(), club_learning_loss=club_loss)
         for space, z, labels in (("task", z_task, task_labels), ("emb", z_emb, emb_labels)):

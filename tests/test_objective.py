@@ -1,0 +1,52 @@
+"""What L_disentangle adds to the main loss: the CLUB bound past club.margin (club.hinge), or the bound itself."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from core.config import Config
+from core.config_io import load_config
+from model.club import CLUBEstimator
+from train.objective import Objective
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _loss_parts(overrides, *, apply_dis=True):
+    cfg = load_config(Config, ["--config", str(ROOT / "configs" / "demo.yaml"), *overrides])
+    torch.manual_seed(0)
+    objective = Objective(cfg, CLUBEstimator(x_dim=8, y_dim=6, hidden_dim=16), device=torch.device("cpu"))
+    g = torch.Generator().manual_seed(1)
+    z_task = torch.randn(12, 8, generator=g).requires_grad_(True)
+    z_emb = (z_task[:, :6] + 0.1 * torch.randn(12, 6, generator=g)).detach()  # z_task knows z_emb: a positive bound
+    for _ in range(200):  # the estimator learns q(z_emb | z_task) on this batch
+        objective.opt.zero_grad()
+        objective.club.learning_loss(z_task, z_emb).backward()
+        objective.opt.step()
+    latents = torch.randn(12, 4, 2, 2, 2, generator=g)
+    out = SimpleNamespace(z_task=z_task, z_emb=z_emb, pred=torch.zeros_like(latents))
+    batch = dict(task_label=torch.arange(12) % 4, embodiment_label=torch.arange(12) % 3)
+    parts, loss = objective.losses(out, latents=latents, noise=torch.zeros_like(latents), batch=batch,
+                                   apply_dis=apply_dis)
+    lc = cfg.loss
+    rest = parts["loss_fm"] + lc.lambda_task * parts["loss_task_contrast"] + lc.lambda_emb * parts["loss_emb_contrast"]
+    return cfg, float(parts["loss_disentangle"]), float(loss.detach() - rest)
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.2])
+def test_the_bound_counts_past_the_margin(margin):
+    cfg, bound, added = _loss_parts([f"club.margin={margin}"])
+    assert bound > margin
+    assert added == pytest.approx(cfg.loss.lambda_dis * (bound - margin), rel=1e-5)
+
+
+def test_a_bound_within_the_margin_adds_nothing_and_the_paper_form_adds_the_bound():
+    _, bound, added = _loss_parts(["club.margin=1000"])
+    assert bound < 1000 and added == 0
+    cfg, bound, added = _loss_parts(["club.hinge=false", "club.margin=1000"])  # the paper's form ignores the margin
+    assert added == pytest.approx(cfg.loss.lambda_dis * bound, rel=1e-5)
+    assert _loss_parts([], apply_dis=False)[2] == 0  # not a disentangle step
