@@ -45,6 +45,9 @@ loss:
 club:
   lr: 1.0e-4
   main_every: 10
+  # L_disentangle leaves a bound below club.margin (default 0.2) alone: the bound's noise over a batch of 12 on
+  # the synthetic benchmark (README, Evaluation). At a global batch of 40 the noise is smaller; measure
+  # loss_disentangle over a run with loss.lambda_dis=0 to set it. The paper's bound: hinge: false.
 optim:
   lr: 1.0e-5
   weight_decay: 0.01
