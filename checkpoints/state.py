@@ -122,11 +122,14 @@ def read_meta(path: Path) -> dict:
     return meta
 
 
-def find_resume(run_dir: str | Path, resume: str, config_hash: str, *, legacy_hash=None, explain=None) -> Path | None:
+def find_resume(run_dir: str | Path, resume: str, config_hash: str, *, legacy_hash=None, explain=None,
+                predating_hash=None) -> Path | None:
     """The checkpoint to resume from for train.resume = auto | never | PATH, checked against the run's hash.
 
     `legacy_hash(path)` gives the hash a checkpoint of identity version 1 was written with for this config;
-    `explain(path)` says how this config differs from the checkpoint's (text for the refusal)."""
+    `predating_hash(path)` the hash it has if it was written before keys this config sets to their old behaviour
+    (None: not such a checkpoint); `explain(path)` says how this config differs from the checkpoint's (text for
+    the refusal)."""
     if resume == "never":
         return None
     if resume == "auto":
@@ -143,6 +146,8 @@ def find_resume(run_dir: str | Path, resume: str, config_hash: str, *, legacy_ha
     if theirs == config_hash:
         return path
     if meta.get("identity_version", 1) < IDENTITY_VERSION and legacy_hash is not None and legacy_hash(path) == theirs:
+        return path
+    if predating_hash is not None and predating_hash(path) == theirs:
         return path
     why = explain(path) if explain is not None else ""
     raise CheckpointError(

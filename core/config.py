@@ -245,6 +245,10 @@ RESUMABLE_CHANGES = (
     "checkpoint", "eval", "logging",
 )
 
+# Keys added after runs were written, each with the value that behaves as those runs did: a checkpoint whose
+# config.yaml lacks the key resumes in a run that sets that value (train/setup.py `predating_identity`).
+PREDATING = {"club.margin": 0.0}
+
 # Where a run sits and what it is called, not what it is: outside the hash too, so that a run directory can move
 # (scratch <-> project storage), be named by a relative or an absolute path, or continue another run's checkpoint
 # (train.resume=PATH). Checkpoints written while these were hashed are matched the old way (train/trainer.py).

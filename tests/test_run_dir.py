@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 from checkpoints import state as ckpt
-from core.config import RESUMABLE_CHANGES, Config
+from core.config import LOCATION, RESUMABLE_CHANGES, Config
 from core.config_io import config_hash, load_config
 from core.lock import Busy, FolderLock
 from train.trainer import Trainer
@@ -178,6 +178,27 @@ def test_checkpoints_hashed_with_their_location_still_resume_after_a_move(tiny_s
     assert trainer.step == 2
     trainer.close()
     assert yaml.safe_load((moved / "config.yaml").read_text())["train"]["output_dir"] == str(moved)
+
+
+def test_a_checkpoint_from_before_a_key_resumes_with_the_value_that_behaves_as_it_did(tiny_shards, tmp_path):
+    """A checkpoint written before club.margin existed (config.yaml without it, hashed without it) resumes with
+    club.margin=0, the old behaviour; with the default the refusal says which value continues it."""
+    out = tmp_path / "run"
+    _run(tiny_shards, out, "train.stop_after_steps=2", "club.margin=0")
+    path = ckpt.step_dir(out, 2)
+    config = yaml.safe_load((path / "config.yaml").read_text())
+    del config["club"]["margin"]
+    (path / "config.yaml").write_text(yaml.safe_dump(config))
+    meta = json.loads((path / "meta.json").read_text())
+    written = load_config(Config, ["--config", str(path / "config.yaml"), "club.margin=0"])
+    meta["config_hash"] = config_hash(written, exclude=RESUMABLE_CHANGES + LOCATION + ("club.margin",))
+    (path / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ckpt.CheckpointError) as exc:
+        Trainer(load_config(Config, _args(tiny_shards, out)))
+    assert "club.margin (0.2 here; the checkpoint predates the key; club.margin=0.0 behaves as it did)" in str(exc.value)
+    trainer = Trainer(load_config(Config, _args(tiny_shards, out, "club.margin=0")))
+    assert trainer.step == 2
+    trainer.close()
 
 
 # ----------------------------------------------------------------------------- Ctrl-C

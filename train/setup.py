@@ -17,7 +17,7 @@ import yaml
 
 from core import distributed as dist_utils
 from checkpoints import state as ckpt
-from core.config import LOCATION, RESUMABLE_CHANGES, Config
+from core.config import LOCATION, PREDATING, RESUMABLE_CHANGES, Config
 from core.config_io import ConfigError, config_hash, dump_yaml, to_dict
 from core.lock import Busy, FolderLock
 from data.shards import list_shards
@@ -137,6 +137,18 @@ def _flat(tree: dict, prefix: str = "") -> dict:
     return out
 
 
+def predating_identity(cfg: Config, path: Path) -> str | None:
+    """The hash a checkpoint written before some keys of core.config.PREDATING existed would match: this config's
+    hash without those keys, when each holds the value that behaves as before; None when none is absent there or
+    one holds another value."""
+    theirs = _flat(_checkpoint_config(path))
+    absent = [k for k in PREDATING if theirs and k not in theirs]
+    ours = _flat(to_dict(cfg))
+    if not absent or any(ours.get(k) != PREDATING[k] for k in absent):
+        return None
+    return config_hash(cfg, exclude=RESUMABLE_CHANGES + LOCATION + tuple(absent))
+
+
 def identity_diff(cfg: Config, path: Path) -> str:
     """`; it differs in optim.lr (0.0005 here, 0.001 there): set them back to continue it` for a refused
     checkpoint, from its config.yaml ("" when that cannot be read)."""
@@ -149,7 +161,13 @@ def identity_diff(cfg: Config, path: Path) -> str:
                   if ours.get(k) != theirs.get(k) and not any(k == f or k.startswith(f + ".") for f in free))
     if not keys:
         return ""
-    shown = ", ".join(f"{k} ({ours.get(k)!r} here, {theirs.get(k)!r} there)" for k in keys[:4])
+    def one(k: str) -> str:
+        if k in theirs:
+            return f"{k} ({ours.get(k)!r} here, {theirs.get(k)!r} there)"
+        before = f"; {k}={PREDATING[k]} behaves as it did" if k in PREDATING else ""
+        return f"{k} ({ours.get(k)!r} here; the checkpoint predates the key{before})"
+
+    shown = ", ".join(one(k) for k in keys[:4])
     more = f" and {len(keys) - 4} more" if len(keys) > 4 else ""
     return f"; it differs in {shown}{more}: set them back to continue it"
 
@@ -175,7 +193,8 @@ def resume_point(cfg: Config, run_dir: Path, identity: str) -> tuple[Path | None
 
     train.resume=PATH outside the run directory seeds a new one: it must hold no checkpoints yet, except those
     of this very seeding (a requeued or restarted job, which continues from its own newest)."""
-    check = dict(legacy_hash=lambda p: legacy_identity(cfg, p), explain=lambda p: identity_diff(cfg, p))
+    check = dict(legacy_hash=lambda p: legacy_identity(cfg, p), explain=lambda p: identity_diff(cfg, p),
+                 predating_hash=lambda p: predating_identity(cfg, p))
     resume, own = cfg.train.resume, ckpt.complete_checkpoints(run_dir)
     if resume in ("auto", "never"):
         path = ckpt.find_resume(run_dir, resume, identity, **check)
