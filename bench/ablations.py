@@ -185,7 +185,7 @@ def table(results: dict[int, dict], args, *, per_seed: int | None = None) -> str
         for slug in args.variant_list:
             row = [VARIANTS[slug][0], str(count)]
             for name, (_, digits) in COLUMNS.items():
-                row.append(summary([results[s][f"{slug}@{count}"][name] for s in seeds], digits))
+                row.append(summary([results[s][f"{slug}@{count}"].get(name) for s in seeds], digits))  # - if absent
             lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
