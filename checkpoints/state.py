@@ -11,18 +11,14 @@ one more entry in one of them.
         dcp/             torch.distributed.checkpoint: one key per tensor part
         rng-rank-00000.pt  one per rank: python, numpy, torch (CPU and CUDA) RNG states
                          (torch.save of tensors, ints and lists: weights_only loads it)
-        meta.json        the records, the config hash, the world size, the format; written last
-        config.yaml      the resolved config
+        meta.json        the records, the world size, the format; written last
+        config.yaml      the resolved config (what checkpoints/resume.py compares a resuming run with)
     <run>/checkpoints/latest   the name of the newest complete checkpoint, updated after it is complete
-
-Format 1 (before the parts) had the estimator under the DCP keys `club` / `club_optim` and the schedules,
-stream and counters at the top of meta.json; `load` reads it into today's parts (`_V1`).
 
 Every rank writes into `step-N.tmp/`; when all are done rank 0 writes meta.json and renames the directory,
 then updates `latest`, then deletes the oldest complete checkpoints beyond `keep` (never before the new
 one is complete). A directory without meta.json, or still named *.tmp, is incomplete and never loaded;
-one whose config hash differs from the run's is refused. The hash is of what the run is, not of where it sits
-(core.config.LOCATION), so a run directory can move and a checkpoint can seed a new one.
+whether a run may continue one is checkpoints/resume.py's rule.
 """
 
 from __future__ import annotations
@@ -52,9 +48,6 @@ from core import distributed as dist_utils
 
 FORMAT = "xembody-checkpoint"
 FORMAT_VERSION = 2
-# meta.json's identity_version: 2 = config_hash leaves out where the run sits (core.config.LOCATION);
-# 1 (absent) = it hashed train.output_dir and train.name too.
-IDENTITY_VERSION = 2
 _NAME = re.compile(r"^step-(\d{8})$")
 
 
@@ -117,43 +110,10 @@ def read_meta(path: Path) -> dict:
         meta = json.loads((path / "meta.json").read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise CheckpointError(f"checkpoint {path}: unreadable meta.json ({exc})") from None
-    if meta.get("format") != FORMAT or meta.get("format_version", 0) > FORMAT_VERSION:
-        raise CheckpointError(f"checkpoint {path}: not a {FORMAT} v{FORMAT_VERSION} checkpoint")
+    if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint {path}: not a {FORMAT} v{FORMAT_VERSION} checkpoint (format "
+                              f"{meta.get('format')!r} v{meta.get('format_version')})")
     return meta
-
-
-def find_resume(run_dir: str | Path, resume: str, config_hash: str, *, legacy_hash=None, explain=None,
-                predating_hash=None) -> Path | None:
-    """The checkpoint to resume from for train.resume = auto | never | PATH, checked against the run's hash.
-
-    `legacy_hash(path)` gives the hash a checkpoint of identity version 1 was written with for this config;
-    `predating_hash(path)` the hash it has if it was written before keys this config sets to their old behaviour
-    (None: not such a checkpoint); `explain(path)` says how this config differs from the checkpoint's (text for
-    the refusal)."""
-    if resume == "never":
-        return None
-    if resume == "auto":
-        found = complete_checkpoints(run_dir)
-        if not found:
-            return None
-        path = found[-1].path
-    else:
-        path = Path(resume)
-        if not is_complete(path):
-            raise CheckpointError(f"train.resume: {path} is not a complete checkpoint (step-NNNNNNNN with meta.json and dcp/)")
-    meta = read_meta(path)
-    theirs = meta["config_hash"]
-    if theirs == config_hash:
-        return path
-    if meta.get("identity_version", 1) < IDENTITY_VERSION and legacy_hash is not None and legacy_hash(path) == theirs:
-        return path
-    if predating_hash is not None and predating_hash(path) == theirs:
-        return path
-    why = explain(path) if explain is not None else ""
-    raise CheckpointError(
-        f"train.resume: checkpoint {path} is from another run (config hash {theirs}, this run {config_hash}){why}; "
-        "or start a new run in another, empty train.output_dir"
-    )
 
 
 def _options(full: bool = False, strict: bool = True) -> StateDictOptions:
@@ -235,11 +195,12 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def save(run_dir: str | Path, step: int, parts: Parts, *, meta: dict, keep: int, config_yaml: str = "",
+def save(run_dir: str | Path, step: int, parts: Parts, *, meta: dict, keep: int, config_yaml: str,
          async_group=None):
     """Write checkpoint `step` collectively; returns its path (after the rename) on every rank.
 
-    `meta` (the config hash, the wandb run id, ...) is stored beside the records. With `async_group` (a
+    `meta` (where the run was seeded from, ...) is stored beside the records; `config_yaml`, the resolved
+    config, is what a resuming run is compared with (checkpoints/resume.py). With `async_group` (a
     process group of its own, so that the writer thread's collectives never interleave with training's)
     the tensor files are written by a background thread once the state is staged in host memory, and a
     pending save is returned: `finish(pending)` (collective) waits for it and completes the rename; call it
@@ -253,11 +214,11 @@ def save(run_dir: str | Path, step: int, parts: Parts, *, meta: dict, keep: int,
     dist_utils.barrier()
     r = dist_utils.rank()
     torch.save(rng_state(), tmp / f"rng-rank-{r:05d}.pt")
-    if r == 0 and config_yaml:
+    if r == 0:
         (tmp / "config.yaml").write_text(config_yaml)
     state = {name: part.state_dict() for name, part in parts.tensors.items()}
     records = {name: part.state_dict() for name, part in parts.records.items()}  # may be collectives
-    meta = dict(meta, format=FORMAT, format_version=FORMAT_VERSION, identity_version=IDENTITY_VERSION, step=step,
+    meta = dict(meta, format=FORMAT, format_version=FORMAT_VERSION, step=step,
                 world_size=dist_utils.world_size(),
                 engine="deepspeed" if parts.engine is not None else "dcp", records=records)
     if parts.engine is not None:
@@ -304,39 +265,11 @@ def _complete(tmp: Path, final: Path, meta: dict, keep: int, run_dir) -> None:
     dist_utils.barrier()
 
 
-# Format 1: DCP key of a part's entry -> (the part, the entry of its state dict); meta.json key of a record.
-_V1_TENSORS = {"model": ("model", None), "optim": ("optim", None), "club": ("objective", "estimator"),
-               "club_optim": ("objective", "optim")}
-
-
-def _v1_records(meta: dict) -> dict:
-    return dict(schedule=meta["schedulers"]["main"], stream=meta["stream"],
-                train_state=dict(step=meta["step"], samples_seen=meta.get("samples_seen"),
-                                 skipped_steps=meta["counters"]["skipped_steps"],
-                                 nonfinite_in_a_row=meta["counters"]["nonfinite_in_a_row"],
-                                 wandb_id=meta.get("wandb_id")))
-
-
-def _load_tensors(path: Path, parts: Parts, meta: dict) -> None:
+def _load_tensors(path: Path, parts: Parts) -> None:
     """Read the tensor parts in place (DCP reshards them onto this run's ranks), then hand them over."""
     states = {name: part.state_dict() for name, part in parts.tensors.items()}
-    if meta.get("format_version", 1) >= 2:
-        with _single_process_quiet():
-            dcp.load(states, checkpoint_id=str(path / "dcp"), no_dist=not dist_utils.is_distributed())
-    else:
-        old = {}
-        for key, (name, entry) in _V1_TENSORS.items():
-            if name in states:
-                old[key] = states[name] if entry is None else states[name][entry]
-        with _single_process_quiet():
-            dcp.load(old, checkpoint_id=str(path / "dcp"), no_dist=not dist_utils.is_distributed())
-        for key, (name, entry) in _V1_TENSORS.items():
-            if key in old and entry is not None:
-                states[name][entry] = old[key]
-            elif key in old:
-                states[name] = old[key]
-        if "objective" in states:
-            states["objective"]["schedule"] = meta["schedulers"]["club"]
+    with _single_process_quiet():
+        dcp.load(states, checkpoint_id=str(path / "dcp"), no_dist=not dist_utils.is_distributed())
     for name, part in parts.tensors.items():
         part.load_state_dict(states[name])
 
@@ -356,13 +289,12 @@ def load(path: Path, parts: Parts) -> dict:
     if engine is not None and meta["world_size"] != dist_utils.world_size():
         raise CheckpointError(f"checkpoint {path}: a DeepSpeed ZeRO checkpoint of {meta['world_size']} ranks cannot "
                               f"resume on {dist_utils.world_size()} (FSDP2 checkpoints can)")
-    _load_tensors(path, parts, meta)
+    _load_tensors(path, parts)
     if engine is not None:
         engine.load_checkpoint(str(path / "deepspeed"), tag="state", load_optimizer_states=True,
                                load_lr_scheduler_states=False, load_module_strict=False)
-    records = meta["records"] if meta.get("format_version", 1) >= 2 else _v1_records(meta)
     for name, part in parts.records.items():
-        part.load_state_dict(records[name])
+        part.load_state_dict(meta["records"][name])
     rng_file = path / f"rng-rank-{dist_utils.rank():05d}.pt"
     if meta["world_size"] == dist_utils.world_size() and rng_file.is_file():
         set_rng_state(torch.load(rng_file, weights_only=True))
@@ -389,11 +321,9 @@ def load_trainable_weights(path: Path, model) -> None:
 
 
 def load_estimator_weights(path: Path, club) -> None:
-    """Load only the CLUB estimator's weights of a checkpoint (for export), of either format."""
-    if read_meta(path).get("format_version", 1) >= 2:
-        state = {"objective": {"estimator": get_model_state_dict(club)}}
-    else:
-        state = {"club": get_model_state_dict(club)}
+    """Load only the CLUB estimator's weights of a checkpoint (for export)."""
+    read_meta(path)
+    state = {"objective": {"estimator": get_model_state_dict(club)}}
     with _single_process_quiet():
         dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=True)
-    set_model_state_dict(club, state["objective"]["estimator"] if "objective" in state else state["club"])
+    set_model_state_dict(club, state["objective"]["estimator"])

@@ -236,20 +236,21 @@ class Config:
     logging: LoggingConfig = doc(factory=LoggingConfig, help="metrics, console and wandb")
 
 
-# Settings a resumed run may change; every other key must match the checkpoint's run (config hash).
+# Settings a resumed run may change; every other key must equal the checkpoint's config.yaml (checkpoints/resume.py).
 RESUMABLE_CHANGES = (
     "train.max_steps", "train.resume", "train.stop_after_steps", "train.device",
     "train.max_nonfinite", "train.record_keys", "train.peak_tflops", "data.num_workers", "data.shards", "model.pretrained", "model.image_encoder",
-    # Where the frozen weights are read from (added later: outside the hash, so older checkpoints still resume).
+    # Where the frozen weights are read from.
     "model.pretrained_revision", "model.image_encoder_revision", "model.image_processor",
     "checkpoint", "eval", "logging",
 )
 
 # Keys added after runs were written, each with the value that behaves as those runs did: a checkpoint whose
-# config.yaml lacks the key resumes in a run that sets that value (train/setup.py `predating_identity`).
+# config.yaml lacks the key resumes in a run that sets that value (checkpoints/resume.py). A new key that changes
+# what a run does gets an entry here.
 PREDATING = {"club.margin": 0.0}
 
-# Where a run sits and what it is called, not what it is: outside the hash too, so that a run directory can move
+# Where a run sits and what it is called, not what it is: not compared either, so that a run directory can move
 # (scratch <-> project storage), be named by a relative or an absolute path, or continue another run's checkpoint
-# (train.resume=PATH). Checkpoints written while these were hashed are matched the old way (train/trainer.py).
+# (train.resume=PATH).
 LOCATION = ("train.output_dir", "train.name")

@@ -150,7 +150,7 @@ def test_incomplete_checkpoints_are_skipped_and_foreign_ones_refused(tiny_shards
     printed = capsys.readouterr().out
     assert "step-00000006.tmp: incomplete" in printed and "step-00000008: incomplete" in printed
     trainer.close()  # frees the run directory's lock for the next Trainer in this process
-    with pytest.raises(ckpt.CheckpointError, match=r"another run .*; it differs in optim.lr \(0.0005 here, 0.001 there\)"):
+    with pytest.raises(ckpt.CheckpointError, match=r"another run; it differs in optim.lr \(0.0005 here, 0.001 there\)"):
         Trainer(_cfg(tiny_shards, out, "optim.lr=5e-4"))
     with pytest.raises(ckpt.CheckpointError, match="not a complete checkpoint"):
         Trainer(_cfg(tiny_shards, out, f"train.resume={ckpt.root(out) / 'step-00000008'}"))
@@ -158,53 +158,15 @@ def test_incomplete_checkpoints_are_skipped_and_foreign_ones_refused(tiny_shards
         Trainer(_cfg(tiny_shards, out, "train.resume=never"))
 
 
-def _as_format_1(path: Path, tmp: Path) -> None:
-    """Rewrite a checkpoint in place the way format 1 laid it out: the estimator and its AdamW under the DCP keys
-    club / club_optim, the schedules, stream, counters and wandb id at the top of meta.json."""
-    import shutil
-
-    import torch.distributed.checkpoint as dcp
-    from torch.distributed.checkpoint.format_utils import dcp_to_torch_save
-
-    dcp_to_torch_save(str(path / "dcp"), str(tmp / "v2.pt"))
-    state = torch.load(tmp / "v2.pt", weights_only=True)
-    objective = state.pop("objective")
-    state.update(club=objective["estimator"], club_optim=objective["optim"])
-    shutil.rmtree(path / "dcp")
-    dcp.save(state, checkpoint_id=str(path / "dcp"), no_dist=True)
-    meta = json.loads((path / "meta.json").read_text())
-    records = meta.pop("records")
-    t = records["train_state"]
-    meta.update(format_version=1, samples_seen=t["samples_seen"], wandb_id=t["wandb_id"], stream=records["stream"],
-                schedulers=dict(main=records["schedule"], club=objective["schedule"]),
-                counters=dict(skipped_steps=t["skipped_steps"], nonfinite_in_a_row=t["nonfinite_in_a_row"]))
-    (path / "meta.json").write_text(json.dumps(meta))
-
-
-def test_format_1_checkpoints_resume_like_todays(tiny_shards, tmp_path):
-    """A checkpoint written before the named Stateful parts continues exactly as today's checkpoint of the same step,
-    and exports the same estimator."""
-    import shutil
-
-    run, kept = tmp_path / "run", tmp_path / "stopped"
-    Trainer(_cfg(tiny_shards, run, "train.stop_after_steps=3", "train.max_steps=5")).run()
-    shutil.copytree(run, kept)
-    results = {}
-    for fmt in (2, 1):
-        shutil.rmtree(run)
-        shutil.copytree(kept, run)
-        stopped = ckpt.complete_checkpoints(run)[-1].path
-        if fmt == 1:
-            _as_format_1(stopped, tmp_path)
-            assert ckpt.read_meta(stopped)["format_version"] == 1
-        assert export_main([str(stopped), "--out", str(tmp_path / f"stopped-{fmt}")]) == 0
-        Trainer(_cfg(tiny_shards, run, "train.max_steps=5")).run()
-        results[fmt] = {f"{where}/{name}": load_file(path / name)
-                        for where, path in (("final", run / "export"), ("stopped", tmp_path / f"stopped-{fmt}"))
-                        for name in ("model.safetensors", "club.safetensors")}
-    for name, a in results[2].items():
-        b = results[1][name]
-        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
+def test_a_checkpoint_of_another_format_is_refused_naming_it(tiny_shards, tmp_path):
+    """Format 1 was written only during the package's own development: it is refused, not read."""
+    run = tmp_path / "run"
+    Trainer(_cfg(tiny_shards, run, "train.stop_after_steps=1", "train.max_steps=3")).run()
+    stopped = ckpt.complete_checkpoints(run)[-1].path
+    meta = json.loads((stopped / "meta.json").read_text())
+    (stopped / "meta.json").write_text(json.dumps(dict(meta, format_version=1)))
+    with pytest.raises(ckpt.CheckpointError, match=r"not a xembody-checkpoint v2 checkpoint \(format 'xembody-checkpoint' v1\)"):
+        Trainer(_cfg(tiny_shards, run, "train.max_steps=3"))
 
 
 def test_keep_deletes_only_older_complete_checkpoints(tiny_shards, tmp_path):

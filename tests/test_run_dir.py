@@ -16,8 +16,8 @@ import pytest
 import yaml
 
 from checkpoints import state as ckpt
-from core.config import LOCATION, RESUMABLE_CHANGES, Config
-from core.config_io import config_hash, load_config
+from core.config import Config
+from core.config_io import load_config
 from core.lock import Busy, FolderLock
 from train.trainer import Trainer
 
@@ -163,36 +163,15 @@ def test_a_refused_checkpoint_says_what_differs_and_the_advice_works(tiny_shards
     _run(tiny_shards, tmp_path / "another", "loss.lambda_emb=0.25", "train.max_steps=1")  # the advice works
 
 
-def test_checkpoints_hashed_with_their_location_still_resume_after_a_move(tiny_shards, tmp_path):
-    """Identity version 1 hashed train.output_dir and train.name: such a checkpoint is matched by that hash."""
-    old, moved = tmp_path / "old", tmp_path / "moved"
-    _run(tiny_shards, old, "train.stop_after_steps=2")
-    path = ckpt.step_dir(old, 2)
-    meta = json.loads((path / "meta.json").read_text())
-    written = load_config(Config, ["--config", str(path / "config.yaml")])
-    meta["config_hash"] = config_hash(written, exclude=RESUMABLE_CHANGES)
-    del meta["identity_version"]
-    (path / "meta.json").write_text(json.dumps(meta))
-    shutil.move(old, moved)
-    trainer = Trainer(load_config(Config, _args(tiny_shards, moved)))
-    assert trainer.step == 2
-    trainer.close()
-    assert yaml.safe_load((moved / "config.yaml").read_text())["train"]["output_dir"] == str(moved)
-
-
 def test_a_checkpoint_from_before_a_key_resumes_with_the_value_that_behaves_as_it_did(tiny_shards, tmp_path):
-    """A checkpoint written before club.margin existed (config.yaml without it, hashed without it) resumes with
-    club.margin=0, the old behaviour; with the default the refusal says which value continues it."""
+    """A checkpoint written before club.margin existed (config.yaml without it) resumes with club.margin=0, the
+    old behaviour (core.config.PREDATING); with the default the refusal says which value continues it."""
     out = tmp_path / "run"
     _run(tiny_shards, out, "train.stop_after_steps=2", "club.margin=0")
     path = ckpt.step_dir(out, 2)
     config = yaml.safe_load((path / "config.yaml").read_text())
     del config["club"]["margin"]
     (path / "config.yaml").write_text(yaml.safe_dump(config))
-    meta = json.loads((path / "meta.json").read_text())
-    written = load_config(Config, ["--config", str(path / "config.yaml"), "club.margin=0"])
-    meta["config_hash"] = config_hash(written, exclude=RESUMABLE_CHANGES + LOCATION + ("club.margin",))
-    (path / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ckpt.CheckpointError) as exc:
         Trainer(load_config(Config, _args(tiny_shards, out)))
     assert "club.margin (0.2 here; the checkpoint predates the key; club.margin=0.0 behaves as it did)" in str(exc.value)

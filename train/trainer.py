@@ -26,6 +26,7 @@ from accelerate.utils import DistributedType
 
 from checkpoints import state as ckpt
 from checkpoints.export import write_export
+from checkpoints.resume import resume_point
 from core import distributed as dist_utils
 from core.config import Config
 from core.config_io import ConfigError, yaml_text
@@ -96,8 +97,7 @@ class Trainer:
             raise
 
     def _build(self, cfg: Config, shards: list[str]) -> None:
-        self.config_hash = setup.run_identity(cfg)
-        resume_from, self.seeded_from = setup.resume_point(cfg, self.run_dir, self.config_hash)
+        resume_from, self.seeded_from = resume_point(cfg, self.run_dir)
         # A run seeded from another run's checkpoint starts its own records, as a fresh one does.
         own = resume_from is not None and resume_from.resolve().parent == ckpt.root(self.run_dir).resolve()
         setup.prepare_run_dir(cfg, self.run_dir, fresh=not own)
@@ -196,7 +196,7 @@ class Trainer:
         self._pending_save = None
         self.state.samples_seen = self.step * self.cfg.data.batch_size * self.world * self.cfg.train.grad_accum
         result = ckpt.save(self.run_dir, self.step, self.checkpoint_parts(),
-                           meta=dict(config_hash=self.config_hash, seeded_from=self.seeded_from),
+                           meta=dict(seeded_from=self.seeded_from),
                            keep=self.cfg.checkpoint.keep, config_yaml=yaml_text(self.cfg),
                            async_group=None if wait else self._async_group)
         if isinstance(result, Path):

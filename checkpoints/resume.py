@@ -1,0 +1,137 @@
+"""Which checkpoint a run continues from (`train.resume`), and the one rule that says whether it may.
+
+The rule: the run's resolved config is compared key by key with the config.yaml the checkpoint recorded.
+
+- keys a resumed run may change (`core.config.RESUMABLE_CHANGES`: max_steps, devices, paths to the frozen
+  weights, checkpoint/eval/logging settings) and where the run sits (`core.config.LOCATION`: train.output_dir,
+  train.name) are skipped, so a run directory can move and a checkpoint can seed a new one;
+- a key the checkpoint's config.yaml lacks (it was written before the key existed) is taken at its declared
+  old-behaviour value (`core.config.PREDATING`);
+- every other key must be equal. The same comparison that decides also explains: a refusal names each key
+  that differs with both values.
+
+`train.resume=auto` continues from the newest complete checkpoint of the run directory, `never` starts afresh
+(refused where checkpoints of an earlier run would mix with the new one), a path resumes from that checkpoint;
+a checkpoint of another run directory seeds a new, empty one (recorded as `seeded_from`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+
+from checkpoints import state as ckpt
+from checkpoints.state import CheckpointError
+from core import distributed as dist_utils
+from core.config import LOCATION, PREDATING, RESUMABLE_CHANGES, Config
+from core.config_io import ConfigError, yaml_text
+
+SHOWN = 4  # differing keys named in a refusal (then "and N more")
+
+
+def flat(tree: dict, prefix: str = "") -> dict:
+    """{'optim.lr': 1e-5, ...} of a nested config dict (an empty dict is a value)."""
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict) and value:
+            out.update(flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _free(key: str) -> bool:
+    return any(key == f or key.startswith(f + ".") for f in RESUMABLE_CHANGES + LOCATION)
+
+
+def differences(ours: dict, theirs: dict) -> list[str]:
+    """What keeps a run (`ours`, flat) from resuming a checkpoint of `theirs` (flat), one phrase per key."""
+    out = []
+    for key in sorted(ours.keys() | theirs.keys()):
+        if _free(key):
+            continue
+        if key not in theirs:
+            if key in PREDATING:
+                if ours[key] != PREDATING[key]:
+                    out.append(f"{key} ({ours[key]!r} here; the checkpoint predates the key; "
+                               f"{key}={PREDATING[key]} behaves as it did)")
+            else:
+                out.append(f"{key} ({ours[key]!r} here; the checkpoint has no such key)")
+        elif key not in ours:
+            out.append(f"{key} (no such key here, {theirs[key]!r} there)")
+        elif ours[key] != theirs[key]:
+            out.append(f"{key} ({ours[key]!r} here, {theirs[key]!r} there)")
+    return out
+
+
+def recorded_config(path: Path) -> dict:
+    """The resolved config a checkpoint was written with (its config.yaml), flat."""
+    try:
+        config = yaml.safe_load((path / "config.yaml").read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {path}: no config.yaml, so which run it belongs to cannot be told") from None
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+        raise CheckpointError(f"checkpoint {path}: config.yaml unreadable ({type(e).__name__}: {e})") from None
+    if not isinstance(config, dict):
+        raise CheckpointError(f"checkpoint {path}: config.yaml does not hold a config")
+    return flat(config)
+
+
+def check_same_run(cfg: Config, path: Path) -> None:
+    """Refuse a checkpoint that `cfg` may not continue, naming what differs."""
+    ours = flat(yaml.safe_load(yaml_text(cfg)))  # through YAML, as config.yaml was written
+    found = differences(ours, recorded_config(path))
+    if found:
+        more = f" and {len(found) - SHOWN} more" if len(found) > SHOWN else ""
+        raise CheckpointError(
+            f"train.resume: checkpoint {path} is from another run; it differs in {', '.join(found[:SHOWN])}{more}: "
+            "set them back to continue it, or start a new run in another, empty train.output_dir")
+
+
+def find_resume(cfg: Config, run_dir: Path, resume: str) -> Path | None:
+    """The checkpoint to resume from for `resume` = auto | never | PATH, checked against the run's config."""
+    if resume == "never":
+        return None
+    if resume == "auto":
+        found = ckpt.complete_checkpoints(run_dir)
+        if not found:
+            return None
+        path = found[-1].path
+    else:
+        path = Path(resume)
+        if not ckpt.is_complete(path):
+            raise CheckpointError(f"train.resume: {path} is not a complete checkpoint (step-NNNNNNNN with meta.json and dcp/)")
+    ckpt.read_meta(path)  # a checkpoint of this package's format
+    check_same_run(cfg, path)
+    return path
+
+
+def resume_point(cfg: Config, run_dir: Path) -> tuple[Path | None, str | None]:
+    """(the checkpoint to load, the checkpoint of another run this one was seeded from) for train.resume.
+
+    train.resume=PATH outside the run directory seeds a new one: it must hold no checkpoints yet, except those
+    of this very seeding (a requeued or restarted job, which continues from its own newest)."""
+    resume, own = cfg.train.resume, ckpt.complete_checkpoints(run_dir)
+    if resume in ("auto", "never"):
+        path = find_resume(cfg, run_dir, resume)
+        if path is None and own:
+            raise ConfigError(
+                f"train.resume: {resume}, but {run_dir} holds checkpoints of an earlier run; a fresh run there would mix "
+                "with them: resume it (train.resume=auto), remove them, or choose another train.output_dir")
+        return path, ckpt.read_meta(path).get("seeded_from") if path is not None else None
+    given = Path(resume)
+    if given.resolve().parent == ckpt.root(run_dir).resolve():  # one of this run's own checkpoints
+        path = find_resume(cfg, run_dir, resume)
+        return path, ckpt.read_meta(path).get("seeded_from")
+    seed = str(given.resolve())
+    if own:
+        newest = own[-1].path
+        if ckpt.read_meta(newest).get("seeded_from") != seed:
+            raise ConfigError(
+                f"train.resume: {resume} would seed {run_dir}, which holds checkpoints already (not seeded from it); "
+                "choose a new, empty train.output_dir, or resume this one with train.resume=auto")
+        if dist_utils.rank() == 0:
+            print(f"train.resume: {resume} seeded this run; continuing from its own newest checkpoint {newest}", flush=True)
+        return find_resume(cfg, run_dir, "auto"), seed
+    return find_resume(cfg, run_dir, resume), seed
