@@ -1,4 +1,4 @@
-# GPU image for training on CUDA hosts (no Docker engine on the CPU dev/CI machine; see README).
+# GPU image for training on CUDA hosts (no Docker engine on the CPU dev/CI machine; see docs/training.md).
 #   docker build -t xembody .
 #   docker run --gpus all --ipc=host -v /models:/models -v /data:/data xembody \
 #       --config_file launch/accelerate/single.yaml train/main.py --config configs/ph2d.yaml \

@@ -25,7 +25,7 @@ package's code: a rerun of the same code with the same settings reuses them (a s
 from the seeds it finished); other settings or code retrain. `--jobs N` trains N seeds at once, each in its own process with its share of the CPU threads.
 
 Two step counts, because on this balanced benchmark the task contrast alone also removes the
-embodiment from z_task given time; L_disentangle removes it sooner (README, "Evaluation").
+embodiment from z_task given time; L_disentangle removes it sooner (results/ablations-cpu2-2026-12-16-7d850ef.md).
 tests/test_ablations.py runs the same functions at a smaller size.
 """
 

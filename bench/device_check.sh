@@ -9,8 +9,8 @@
 # Steps: offline install of .whl/ and the versions; the training step at 81x480x832 bf16 (full checkpointing
 # batch 1 and 2; DiffSynth-Studio's step side by side; the real data stream's wait; batch 5; selective
 # checkpointing; torch.compile); inference (skipped until the inference package exists). With $OUT set (the
-# device tool) the whole log is also written to $OUT/device_check.log. Paste the tables into BENCHMARKS.md with
-# the card, date and commit printed at the top.
+# device tool) the whole log is also written to $OUT/device_check.log. Keep the tables as a dated report under
+# results/ (docs/benchmarks.md), with the card, date and commit printed at the top.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-python3}

@@ -18,8 +18,8 @@ PRESETS = (TINY_PRESET, REAL_PRESET)
 # The trainable parameters' groups (model.conditioned.PARAM_GROUPS says which parameters each holds).
 PARAM_GROUP_NAMES = ("gate", "cond_attn", "cond_tokens", "encoders", "vace")
 # A group's own defaults, where it is not optim.lr and optim.weight_decay: the injection gates learn 100x faster
-# and are not decayed, so that a scalar gate can open at the paper's learning rate (README, Conditioning strength;
-# optim.groups.gate.lr_scale=1 is the paper's single rate).
+# and are not decayed, so that a scalar gate can open at the paper's learning rate (docs/architecture.md,
+# Conditioning injection; optim.groups.gate.lr_scale=1 is the paper's single rate).
 GROUP_DEFAULTS = {"gate": dict(lr_scale=100.0, weight_decay=0.0)}
 
 
@@ -48,7 +48,7 @@ class ModelConfig:
     injection: Literal["gate", "channel_gate", "zero_proj"] = doc(
         "gate", "how the decoupled cross-attention starts closed (the model is pretrained VACE) and opens: gate = its "
         "output times a zero-initialised scalar, channel_gate = one such gate per channel, zero_proj = a "
-        "zero-initialised output projection (ControlNet); README, Conditioning strength")
+        "zero-initialised output projection (ControlNet); docs/architecture.md, Conditioning injection")
     max_text_len: int | None = doc(None, "UMT5 prompt length; none = 512 (real) or 16 (tiny)", domain=AT_LEAST_1)
     backbone_dtype: Literal["float32", "bfloat16"] = doc("float32", "dtype of the frozen backbone and encoders")
     activation_checkpointing: Literal["none", "full", "selective"] = doc(
@@ -117,15 +117,15 @@ class ClubConfig:
     hidden_dim: int = doc(128, "hidden width of the estimator's mean and log-variance heads", domain=AT_LEAST_1)
     main_every: int = doc(10, "the main model gets lambda_dis * L_disentangle every this many steps (paper: 10)", domain=AT_LEAST_1)
     estimator_steps: int = doc(10, "AdamW steps of the estimator per training step, on the step's embeddings "
-                                   "(DESIGN.md: 1; one is too few for the bound's gradient to remove anything, README)", domain=AT_LEAST_1)
+                                   "(the paper: 1; one is too few for the bound's gradient to remove anything, docs/architecture.md)", domain=AT_LEAST_1)
     standardize: bool = doc(True, "the estimator reads batch-standardised z_task and predicts L2-normalised z_emb, "
                                   "so the bound is scale-free; false = raw embeddings, as in the CLUB reference")
     hinge: bool = doc(True, "the main model minimises max(bound - club.margin, 0): no gradient from a bound below "
-                            "the margin (README, Evaluation); false = the bound itself, as in the paper")
+                            "the margin (docs/architecture.md, Departures from the paper); false = the bound itself, as in the paper")
     margin: float = doc(0.2, "with club.hinge, the bound L_disentangle leaves alone: the bound's noise over a batch "
                              "(sd 0.10-0.18 at batch 12 on the synthetic benchmark where z_task holds no embodiment); "
-                             "chasing it slowed the task on 2 training seeds of 5, 0 = the plain hinge (README, "
-                             "Evaluation)", domain=NON_NEGATIVE)
+                             "chasing it slowed the task on 2 training seeds of 5, 0 = the plain hinge (results/"
+                             "ablations-cpu2-2026-12-16-7d850ef.md)", domain=NON_NEGATIVE)
     warmup_steps: int = doc(0, "linear warm-up of the estimator's learning rate", domain=NON_NEGATIVE)
 
 

@@ -3,8 +3,8 @@
 A prompt reaches the generator twice: through z_task (the task encoder reads it) and through the frozen
 backbone's own text cross-attention, which a transfer keeps unchanged. A prompt that names the agent ("a human
 hand lifts the red box") may then draw the source's agent whatever z_emb says; `neutral_prompt` replaces
-each agent phrase by one neutral phrase, so that only z_emb names the embodiment (README, "Conditioning
-strength", measured there).
+each agent phrase by one neutral phrase, so that only z_emb names the embodiment (docs/evaluation.md, "Agent
+words in the prompt"; measured in results/conditioning-strength-cpu2-2026-12-16-a095093.md).
 """
 
 from __future__ import annotations

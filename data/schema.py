@@ -1,4 +1,4 @@
-"""The shard sample schema (DESIGN.md section 4): one WebDataset sample per clip.
+"""The shard sample schema (docs/architecture.md, "The sample and the VACE context"): one WebDataset sample per clip.
 
 `encode_sample` turns arrays into the bytes members `webdataset.TarWriter.write` stores;
 `decode_sample` turns a raw sample read back by webdataset into checked numpy arrays, raising

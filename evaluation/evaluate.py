@@ -430,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="clips rendered again with another embodiment's z_emb (the embodiment-swap effect)")
     parser.add_argument("--agent-words", choices=AGENT_WORDS, default="keep",
                         help="transfers: the backbone reads the source prompt as it is (keep) or with its agent words "
-                             "replaced by 'the agent' (neutral; README, Conditioning strength)")
+                             "replaced by 'the agent' (neutral; docs/evaluation.md, Agent words in the prompt)")
     parser.add_argument("--embodiment-image", default=None,
                         help="a target robot's end-effector image: transfers to it, with background preservation")
     parser.add_argument("--dilate", type=NON_NEGATIVE.arg(int), default=8,

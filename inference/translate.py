@@ -91,7 +91,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--vace-scale", type=float, default=None, help="adapter hint scale (default: the export's, 1.0)")
     p.add_argument("--agent-words", choices=AGENT_WORDS, default=None,
                    help="the backbone reads the prompt as it is (keep) or with its agent words replaced by 'the agent' "
-                        "(neutral); default: the export's (README, Conditioning strength)")
+                        "(neutral); default: the export's (docs/evaluation.md, Agent words in the prompt)")
     p.add_argument("--num-frames", type=int, default=None, help="cut clips to this many frames (default: whole clips)")
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--width", type=int, default=None)

@@ -1,7 +1,7 @@
 """CLUB variational estimator q(z_emb | z_task) (paper, appendix "CLUB Variational Model Details").
 
 Trained by its own optimizer on detached embeddings (`learning_loss`); the main model minimises
-`bound`, whose gradient reaches the encoders but never the estimator (DESIGN.md section 3).
+`bound`, whose gradient reaches the encoders but never the estimator (docs/architecture.md, "Objective").
 
 With `standardize` (the default, `club.standardize`) the estimator reads z_task standardised per
 dimension over the batch and predicts the L2-normalised z_emb, the direction the embodiment
@@ -10,7 +10,7 @@ embedding is rescaled, as the mutual information does not. On raw embeddings (`s
 the CLUB reference's form) the bound can be lowered by shrinking z_emb, which the encoders did
 instead of removing what z_task knows of the embodiment. On the synthetic benchmark L_disentangle
 lowered the embodiment probe on z_task only with both maps; with either alone, or neither, it did
-not (README, "Evaluation").
+not (results/club-paper-form-cpu2-2026-12-14.md).
 """
 
 from __future__ import annotations

@@ -44,7 +44,7 @@ INJECTIONS = ("gate", "channel_gate", "zero_proj")
 class DecoupledCrossAttention(nn.Module):
     """A second cross-attention to the condition tokens whose output starts at exactly zero.
 
-    `kind` says how it starts closed and how it opens (README, "Conditioning strength"):
+    `kind` says how it starts closed and how it opens (docs/architecture.md, "Conditioning injection"):
     - "gate": the output times a scalar gate initialised to zero. AdamW moves the gate by about the learning
       rate per step, so the injection can open no faster than lr x steps.
     - "channel_gate": a gate per channel of the output, initialised to zero (the same bound per channel).

@@ -1,4 +1,4 @@
-"""The trainable task and embodiment encoders (paper Sec. 3.3, DESIGN.md section 2).
+"""The trainable task and embodiment encoders (paper Sec. 3.3; docs/architecture.md, "Task and embodiment encoders").
 
 Each branch is the paper's "[CLS] + one self-attention layer of width 64": a linear projection of
 its input tokens, a learnable [CLS] token prepended, one pre-norm transformer encoder layer, and

@@ -16,8 +16,8 @@ club.margin; issue 20). Measured on the 2-core CPU machine (bench.ablations --se
   step 200, task <- z_task:       full 0.95, 0.97                without L_disentangle 0.97, 0.97
   step 200, embodiment <- z_task: full 0.31, 0.28                without L_disentangle 0.27, 0.30
   step 200, task <- z_task:       full 0.95 (seed 0)             without L_contrast    0.36
-Seeds 3 and 4 miss the step-40 margin (README, Evaluation: on seed 3 the leak without L_disentangle is 0.40
-at step 40, too close to chance for a margin of 0.15).
+Seeds 3 and 4 miss the step-40 margin (results/ablations-cpu2-2026-12-16-7d850ef.md: on seed 3 the leak without
+L_disentangle is 0.40 at step 40, too close to chance for a margin of 0.15).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ TASK_COST = 0.10  # task <- z_task at STEPS, full objective at most this below w
 LEAK_SLACK = 0.05  # embodiment <- z_task at STEPS, full objective at most this above w/o L_disentangle's mean
 EMBODIMENT_CHANCE_BAND = 0.50  # embodiment <- z_task of the full objective at STEPS stays below this (chance 0.33)
 OPENING = 3.0  # the default injection's embodiment-swap effect in the agent mask at STEPS, over the scalar gate's
-SLOW_LR = "optim.lr=1e-4"  # where the scalar gate's limit (lr x steps) binds: README, Conditioning strength
+SLOW_LR = "optim.lr=1e-4"  # where the scalar gate's limit (lr x steps) binds: results/conditioning-strength-cpu2-2026-12-16-a095093.md
 SWAP_CLIPS = 24
 
 # The module's fixtures train seven runs (about 8 min here, idle) before the first test: pytest-timeout counts

@@ -186,7 +186,7 @@ def _ph2d(vace, image_encoder, shards, *extra) -> list[str]:
 
 
 def test_dry_run_on_ph2d_at_the_real_dimensions(real_layout, paper_shards, capsys):
-    """The README's command with --dry-run: the real preset on the meta device, placeholder weights never read."""
+    """docs/training.md's command with --dry-run: the real preset on the meta device, placeholder weights never read."""
     vace, i2v = real_layout
     started = time.perf_counter()
     main(_ph2d(vace, i2v / "image_encoder", paper_shards, "--world-size", "8"))

@@ -1,4 +1,4 @@
-"""Training objectives (DESIGN.md section 3): flow matching and SupCon (the CLUB bound is model/club.py).
+"""Training objectives (docs/architecture.md, "Objective"): flow matching and SupCon (the CLUB bound is model/club.py).
 
 Pure functions of tensors; no module state. Everything reduces to a float32 scalar.
 

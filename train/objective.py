@@ -1,4 +1,4 @@
-"""The training objective (DESIGN.md section 3) and the CLUB estimator's own optimisation, as one unit.
+"""The training objective (docs/architecture.md, "Objective") and the CLUB estimator's own optimisation, as one unit.
 
     L = L_FM + lambda_task * L_task_contrast + lambda_emb * L_emb_contrast  [+ lambda_dis * L_disentangle]
 
@@ -8,7 +8,7 @@ club.hinge) joins on steps 0, club.main_every, 2 * club.main_every, ...; the con
 detached embeddings (gathered from all ranks: the batches the bound is taken over, since its
 standardisation uses the batch's statistics) and takes club.estimator_steps AdamW steps on them after
 every applied step: the bound's gradient only removes information while the estimator keeps up with the
-encoders (README, "Evaluation").
+encoders (results/club-paper-form-cpu2-2026-12-14.md).
 
 `Objective` owns everything of the estimator's optimisation -- the estimator, its AdamW, its learning-rate
 schedule and the step's buffer of embeddings -- and checkpoints it as one Stateful part

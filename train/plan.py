@@ -39,7 +39,7 @@ from model.conditioned import ConditionedVACE
 from model.frozen import FrozenModels
 from train import optim, setup
 
-MFU = 0.40  # the utilisation the time estimate assumes (DESIGN.md's target is 50% at the paper's shape)
+MFU = 0.40  # the utilisation the time estimate assumes (the target: 50% at the paper's shape, docs/benchmarks.md, Targets)
 FALLBACK_DEVICE = "H100"  # whose peak the estimate uses when no GPU is visible
 
 

@@ -1,4 +1,4 @@
-"""Real episodes (PH2D, EgoDex) -> shards in the sample schema (DESIGN.md section 4).
+"""Real episodes (PH2D, EgoDex) -> shards in the sample schema (docs/architecture.md, The sample and the VACE context).
 
     python -m data.ingest ph2d   --input DIR --out DIR [options]
     python -m data.ingest egodex --input DIR --out DIR [options]
