@@ -46,7 +46,7 @@ club:
   lr: 1.0e-4
   main_every: 10
   # L_disentangle leaves a bound below club.margin (default 0.2) alone: the bound's noise over a batch of 12 on
-  # the synthetic benchmark (README, Evaluation). At a global batch of 40 the noise is smaller; measure
+  # the synthetic benchmark (results/ablations-cpu2-2026-12-16-7d850ef.md). At a global batch of 40 the noise is smaller; measure
   # loss_disentangle over a run with loss.lambda_dis=0 to set it. The paper's bound: hinge: false.
 optim:
   lr: 1.0e-5
@@ -54,7 +54,7 @@ optim:
   schedule: constant
   grad_clip: 1.0
   # The injection gates train at 100x optim.lr without decay (their group default): at 1e-5 a gate at the one
-  # rate can reach at most 0.1 in 10,000 steps (README, Conditioning strength). The paper's single rate:
+  # rate can reach at most 0.1 in 10,000 steps (results/conditioning-strength-cpu2-2026-12-16-a095093.md). The paper's single rate:
   #   groups: {gate: {lr_scale: 1.0, weight_decay: 0.01}}
 train:
   name: ph2d
