@@ -1,6 +1,7 @@
 """The synthetic benchmark of the method: the full objective and the three ablations, over training seeds.
 
-    python -m bench.ablations [--out runs/ablations] [--steps 40,200] [--seeds 0,1,2,3,4] [--jobs 2]
+    python -m bench.ablations [--out runs/ablations] [--steps 40,200] [--seeds 0,1,2,3,4] [--held-out-seeds 100,101]
+                              [--check [bench/claims.yaml]] [--jobs 2]
                               [--clips 96] [--held-out 96] [--frames 9 --size 32 --batch-size 12]
                               [--variants full,no_disentangle] [--set KEY=VALUE ...] [--agent-words neutral]
                               [--lpips-weights PATH]
@@ -24,9 +25,14 @@ A seed's results are kept in OUT/seed-<seed>/cells.json with the identity of the
 package's code: a rerun of the same code with the same settings reuses them (a stopped benchmark goes on
 from the seeds it finished); other settings or code retrain. `--jobs N` trains N seeds at once, each in its own process with its share of the CPU threads.
 
+`--check` holds the results against the claims of bench/claims.yaml (each a difference of two objectives' cells at
+a step count, with its margin and the share of seeds it must hold on): OUT/claims-<date>-<commit>.md says, per
+claim and per seed group, on how many seeds it holds and by how much; the exit status is 1 when a claim fails.
+Tuning seeds (`--seeds`) are those any default or setting was chosen on; held-out seeds (`--held-out-seeds`) are
+fixed before a claim is measured and never used to choose anything: the table and the check give them apart.
+
 Two step counts, because on this balanced benchmark the task contrast alone also removes the
 embodiment from z_task given time; L_disentangle removes it sooner (results/ablations-cpu2-2026-12-16-7d850ef.md).
-tests/test_ablations.py runs the same functions at a smaller size.
 """
 
 from __future__ import annotations
@@ -36,11 +42,17 @@ import hashlib
 import io
 import json
 import os
+import platform
 import shutil
 import statistics
+import subprocess
+import sys
+from datetime import date
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
+
+import yaml
 
 from core.cli import Parser
 from core.config import Config
@@ -136,7 +148,8 @@ def _identity(args) -> str:
     code = hashlib.sha256()
     for path in sorted(p for folder in SOURCES for p in (ROOT / folder).rglob("*") if p.suffix in (".py", ".yaml")):
         code.update(str(path.relative_to(ROOT)).encode() + b"\0" + path.read_bytes())
-    settings = {k: v for k, v in vars(args).items() if k not in ("out", "seeds", "jobs", "seed")}
+    settings = {k: v for k, v in vars(args).items()
+                if k not in ("out", "seeds", "held_out_seeds", "jobs", "seed", "check")}
     return config_hash(dict(settings, code=code.hexdigest()))
 
 
@@ -217,7 +230,85 @@ def margins(results: dict[int, dict], args) -> list[str]:
     return rows
 
 
-def main(argv=None) -> None:
+CLAIM_KEYS = {"name", "cell", "step", "a", "b", "margin", "share"}
+
+
+def load_claims(path: str | Path, args) -> list[dict]:
+    """The claims of a claims file, each checked against the benchmark's variants, cells and step counts."""
+    try:
+        claims = yaml.safe_load(Path(path).read_text(encoding="utf-8"))["claims"]
+    except (OSError, yaml.YAMLError, TypeError, KeyError) as e:
+        raise ValueError(f"--check: {path} is not a readable claims file ({type(e).__name__}: {e})") from None
+    for i, claim in enumerate(claims):
+        where = f"--check: {path}, claim {i + 1}"
+        if not isinstance(claim, dict) or set(claim) != CLAIM_KEYS:
+            raise ValueError(f"{where}: needs exactly the keys {', '.join(sorted(CLAIM_KEYS))}")
+        if claim["cell"] not in COLUMNS:
+            raise ValueError(f"{where}: cell {claim['cell']!r} is not one of {', '.join(COLUMNS)}")
+        for side in ("a", "b"):
+            if claim[side] not in args.variant_list:
+                raise ValueError(f"{where}: variant {claim[side]!r} is not among --variants ({args.variants})")
+        if claim["step"] not in args.step_counts:
+            raise ValueError(f"{where}: step {claim['step']} is not among --steps ({args.steps})")
+        if not 0 < float(claim["share"]) <= 1:
+            raise ValueError(f"{where}: share {claim['share']} is not in (0, 1]")
+    return claims
+
+
+def check(results: dict[int, dict], claims: list[dict], groups: dict[str, list[int]]) -> list[dict]:
+    """Per claim and seed group: the margin on each seed (cell(a) - cell(b)), the seeds it holds on, the verdict."""
+    out = []
+    for claim in claims:
+        for group, seeds in groups.items():
+            if not seeds:
+                continue
+            cell, step = claim["cell"], claim["step"]
+            diffs = {}
+            for seed in seeds:
+                a = results[seed].get(f"{claim['a']}@{step}", {}).get(cell)
+                b = results[seed].get(f"{claim['b']}@{step}", {}).get(cell)
+                diffs[seed] = None if a is None or b is None else a - b
+            held = [s for s, d in diffs.items() if d is not None and d >= claim["margin"]]
+            measured = [s for s, d in diffs.items() if d is not None]
+            holds = bool(measured) and len(held) >= claim["share"] * len(seeds)
+            out.append(dict(claim=claim, group=group, diffs=diffs, held=held, measured=measured, holds=holds))
+    return out
+
+
+def _commit() -> str:
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+changes" if dirty else "")
+
+
+def machine() -> str:
+    import torch
+
+    gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"
+    return f"{platform.machine()}, {os.cpu_count()} cores, {gpu}, torch {torch.__version__}"
+
+
+def claims_report(verdicts: list[dict], *, command: str, note: str) -> str:
+    """The dated report of a check: command, machine, date, commit, then a line per claim and seed group."""
+    lines = [f"# Claims on the synthetic benchmark, {date.today().isoformat()}", "",
+             f"- command: `{command}`", f"- machine: {machine()}", f"- commit: {_commit()}", f"- settings: {note}", "",
+             "| claim | seed group | cell at step | margin | holds on | required | verdict | per seed (a - b) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for v in verdicts:
+        c = v["claim"]
+        per_seed = ", ".join(f"{s}: {'-' if d is None else f'{d:+.2f}'}" for s, d in v["diffs"].items())
+        lines.append(f"| {c['name']} ({VARIANTS[c['a']][0]} minus {VARIANTS[c['b']][0]}) | {v['group']} | "
+                     f"{c['cell']} at {c['step']} | {c['margin']:+.2f} | {len(v['held'])} of {len(v['diffs'])} | "
+                     f"{c['share']:.0%} | {'holds' if v['holds'] else 'FAILS'} | {per_seed} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
     parser = Parser(prog="python -m bench.ablations", description=__doc__.split("\n\n")[0])
     count = AT_LEAST_1.arg(int)
     parser.add_argument("--out", default="runs/ablations")
@@ -226,6 +317,11 @@ def main(argv=None) -> None:
                         help="comma-separated training seeds (weights, order, noise), each the same for every variant; "
                              "default: --seed")
     parser.add_argument("--seed", type=SEED.arg(int), default=0, help="one training seed (when --seeds is not given)")
+    parser.add_argument("--held-out-seeds", default="",
+                        help="comma-separated training seeds fixed before the claims are measured and never used to "
+                             "choose a setting; reported apart from --seeds (the tuning seeds)")
+    parser.add_argument("--check", nargs="?", const=str(ROOT / "bench" / "claims.yaml"), default=None, metavar="FILE",
+                        help="hold the results against the claims of FILE (default bench/claims.yaml); exit 1 if one fails")
     parser.add_argument("--jobs", type=count, default=1, help="seeds trained at once, each in its own process")
     parser.add_argument("--clips", type=count, default=96, help="training clips (data seed 0)")
     parser.add_argument("--held-out", type=count, default=96, help="held-out clips (data seed 1)")
@@ -243,16 +339,26 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     try:
         args.step_counts = [int(s) for s in args.steps.split(",")]
-        seeds = [int(s) for s in args.seeds.split(",")] if args.seeds is not None else [args.seed]
+        tuning = [int(s) for s in args.seeds.split(",")] if args.seeds is not None else [args.seed]
+        held_seeds = [int(s) for s in args.held_out_seeds.split(",")] if args.held_out_seeds else []
     except ValueError:
-        parser.error(f"--steps and --seeds: comma-separated integers, got {args.steps!r} and {args.seeds!r}")
+        parser.error(f"--steps, --seeds and --held-out-seeds: comma-separated integers, got {args.steps!r}, "
+                     f"{args.seeds!r} and {args.held_out_seeds!r}")
+    seeds = tuning + held_seeds
     if args.step_counts != sorted(set(args.step_counts)) or args.step_counts[0] < 1:
         parser.error(f"--steps: increasing positive step counts, got {args.steps!r}")
     if len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        parser.error(f"--seeds: distinct non-negative seeds, got {args.seeds!r}")
+        parser.error(f"--seeds, --held-out-seeds: distinct non-negative seeds, got {args.seeds!r} and "
+                     f"{args.held_out_seeds!r}")
     args.variant_list = args.variants.split(",")
     if set(args.variant_list) - set(VARIANTS) or len(set(args.variant_list)) != len(args.variant_list):
         parser.error(f"--variants: distinct names of {', '.join(VARIANTS)}, got {args.variants!r}")
+    claims = []
+    if args.check is not None:
+        try:
+            claims = load_claims(args.check, args)
+        except ValueError as e:
+            parser.error(str(e))
     out = Path(args.out)
     train_data, held_out = write_benchmark(out, clips=args.clips, held_out=args.held_out, frames=args.frames,
                                            size=args.size, prompts=args.prompts, counterparts=True)
@@ -265,22 +371,43 @@ def main(argv=None) -> None:
             futures = {seed: pool.submit(run_seed, seed, args, train_data, held_out, threads=threads, quiet=True)
                        for seed in seeds}
             results = {seed: future.result() for seed, future in futures.items()}
-    note = (f"{args.clips} training clips, steps of {args.batch_size}, training seeds {', '.join(map(str, seeds))}"
-            f"{' (mean (min..max) over the seeds)' if len(seeds) > 1 else ''}, {args.frames}x{args.size}x{args.size}, "
+    groups = {"tuning": tuning, "held-out": held_seeds}
+    note = (f"{args.clips} training clips, steps of {args.batch_size}, "
+            + "; ".join(f"{g} seeds {', '.join(map(str, s))}" for g, s in groups.items() if s)
+            + f"{' (mean (min..max) over the seeds)' if len(seeds) > 1 else ''}, {args.frames}x{args.size}x{args.size}, "
             f"{args.prompts} prompts; probes 4-fold cross-validated over {args.held_out} held-out clips; "
             f"{args.sample_steps} sampling steps; embodiment swap and transfers against counterparts over "
             f"{args.swap_clips} clips, agent words {args.agent_words}; overrides: {' '.join(args.overrides) or 'none'}")
-    text = table(results, args) + "\n\n" + note + "\n"
-    lines = margins(results, args)
-    if lines:
-        text += "\nPer seed:\n" + "\n".join(lines) + "\n"
+    text = ""
+    for group, members in groups.items():
+        if members:
+            part = {s: results[s] for s in members}
+            heading = f"{group.capitalize()} seeds {', '.join(map(str, members))}:\n\n" if held_seeds else ""
+            text += heading + table(part, args) + "\n\n"
+            lines = margins(part, args)
+            if lines:
+                text += "Per seed:\n" + "\n".join(lines) + "\n\n"
+    text += note + "\n"
     (out / "table.md").write_text(text)
     (out / "per_seed.md").write_text("\n\n".join(f"Training seed {s}:\n\n{table(results, args, per_seed=s)}"
                                                  for s in sorted(results)) + "\n")
-    (out / "results.json").write_text(json.dumps(dict(settings={k: v for k, v in vars(args).items()},
+    settings = {k: v for k, v in vars(args).items()}
+    (out / "results.json").write_text(json.dumps(dict(settings=settings, groups=groups,
                                                       results={str(s): r for s, r in results.items()}), indent=1))
     print(text, end="")
+    if not claims:
+        return 0
+    verdicts = check(results, claims, groups)
+    command = "python -m bench.ablations " + " ".join(argv if argv is not None else sys.argv[1:])
+    report = out / f"claims-{date.today().isoformat()}-{_commit()}.md"
+    report.write_text(claims_report(verdicts, command=command, note=note))
+    failed = [v for v in verdicts if not v["holds"]]
+    for v in verdicts:
+        print(f"{'holds' if v['holds'] else 'FAILS'}: {v['claim']['name']} ({v['group']} seeds: "
+              f"{len(v['held'])} of {len(v['diffs'])})")
+    print(f"claims report: {report}")
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

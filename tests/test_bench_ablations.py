@@ -1,5 +1,6 @@
-"""bench.ablations over several training seeds: the summary of a cell, the table, the per-seed margins, the reuse
-of a finished seed, and its refusals. The demo-scale claims are tests/test_ablations.py."""
+"""bench.ablations over several training seeds: the summary of a cell, the table, the per-seed margins, the claims
+check, the reuse of a finished seed, and its refusals. The claims themselves are measured by the benchmark
+(`python -m bench.ablations --check`), not by the test suite."""
 
 from __future__ import annotations
 
@@ -57,8 +58,52 @@ def test_the_cells_are_read_from_an_evaluation():
     assert (cells["own_agent_psnr"], cells["transfer_probe"]) == (10.5, 0.75)
 
 
+def _claim(**kw):
+    return dict(dict(name="L_dis lowers the leak", cell="embodiment_from_z_task", step=40, a="no_disentangle", b="full",
+                     margin=0.15, share=0.5), **kw)
+
+
+def test_a_claim_holds_on_a_share_of_each_seed_group_and_the_report_names_them():
+    results = {s: {"full@40": _cells(embodiment_from_z_task=0.30), "no_disentangle@40": _cells(embodiment_from_z_task=v)}
+               for s, v in ((0, 0.60), (1, 0.40), (7, 0.50), (8, 0.31))}
+    verdicts = A.check(results, [_claim()], {"tuning": [0, 1], "held-out": [7, 8]})
+    tuning, held = verdicts
+    assert (tuning["group"], tuning["held"], tuning["holds"]) == ("tuning", [0], True)  # 1 of 2 >= 50%
+    assert (held["group"], held["held"], held["holds"]) == ("held-out", [7], True)
+    assert held["diffs"][8] == pytest.approx(0.01)
+    strict = A.check(results, [_claim(share=1.0)], {"tuning": [0, 1], "held-out": []})
+    assert len(strict) == 1 and not strict[0]["holds"]
+    report = A.claims_report(verdicts, command="python -m bench.ablations --check", note="tiny")
+    assert "| L_dis lowers the leak (w/o L_disentangle minus full objective) | tuning |" in report
+    assert "1 of 2 | 50% | holds | 0: +0.30, 1: +0.10 |" in report and "- commit: " in report
+    missing = A.check({0: {"full@40": _cells()}}, [_claim()], {"tuning": [0]})
+    assert missing[0]["measured"] == [] and not missing[0]["holds"]  # a variant that did not run proves nothing
+
+
+def test_the_shipped_claims_file_loads_against_the_default_benchmark():
+    args = SimpleNamespace(step_counts=[40, 200], variant_list=list(A.VARIANTS), variants=",".join(A.VARIANTS),
+                           steps="40,200")
+    claims = A.load_claims(A.ROOT / "bench" / "claims.yaml", args)
+    assert claims and all(c["a"] != c["b"] for c in claims)
+
+
+@pytest.mark.parametrize("edit, what", [(dict(cell="nope"), "cell 'nope'"), (dict(step=7), "step 7"),
+                                        (dict(a="nope"), "variant 'nope'"), (dict(share=0), "share 0"),
+                                        (dict(extra=1), "needs exactly the keys")])
+def test_a_bad_claim_is_refused_naming_the_file_and_the_claim(tmp_path, capsys, edit, what):
+    claims = tmp_path / "claims.yaml"
+    claims.write_text(__import__("yaml").safe_dump({"claims": [_claim(), _claim(**edit)]}))
+    with pytest.raises(SystemExit) as exc:
+        A.main(["--out", str(tmp_path / "out"), "--check", str(claims)])
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and len(err.splitlines()) == 1
+    assert f"{claims}, claim 2: " in err and what in err
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize("argv, what", [(["--seeds", "0,0"], "--seeds"), (["--seeds", "0,x"], "--seeds"),
-                                        (["--steps", "200,40"], "--steps"), (["--variants", "full,nope"], "--variants"),
+                                        (["--steps", "200,40"], "--steps"),
+                                        (["--seeds", "0,1", "--held-out-seeds", "1"], "--held-out-seeds"), (["--variants", "full,nope"], "--variants"),
                                         (["--jobs", "0"], "--jobs")])
 def test_bad_arguments_are_refused_in_one_line(tmp_path, capsys, argv, what):
     with pytest.raises(SystemExit) as exc:
@@ -72,25 +117,32 @@ def test_bad_arguments_are_refused_in_one_line(tmp_path, capsys, argv, what):
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_two_seeds_in_two_processes_then_a_rerun_reuses_them(tmp_path, capsys):
-    """A tiny benchmark (2 variants, 2 step counts, 2 seeds, 2 jobs; about 80 s here): the table's cells span both
-    seeds, per_seed.md and results.json hold each; a rerun with the same settings trains nothing, and one with
-    other settings retrains."""
+    """A tiny benchmark (2 variants, 2 step counts, a tuning and a held-out seed, 2 jobs; about 80 s here): the
+    tables give each group, per_seed.md and results.json hold each seed, the check writes its dated report; a rerun
+    with the same settings trains nothing, and one with other settings retrains."""
     out = tmp_path / "ablations"
+    claims = tmp_path / "claims.yaml"
+    claims.write_text(__import__("yaml").safe_dump({"claims": [
+        _claim(step=2, margin=-1.0, share=1.0, name="always"), _claim(step=2, margin=2.0, share=1.0, name="never")]}))
     argv = ["--out", str(out), "--clips", "12", "--held-out", "12", "--frames", "5", "--size", "16", "--batch-size", "4",
-            "--steps", "1,2", "--variants", "full,no_disentangle", "--seeds", "0,1", "--jobs", "2", "--swap-clips", "4",
-            "--sample-steps", "2"]
-    A.main(argv)
+            "--steps", "1,2", "--variants", "full,no_disentangle", "--seeds", "0", "--held-out-seeds", "1", "--jobs", "2",
+            "--swap-clips", "4", "--check", str(claims), "--sample-steps", "2"]
+    assert A.main(argv) == 1  # the claim "never" fails
     first = capsys.readouterr().out
+    assert "holds: always (tuning seeds: 1 of 1)" in first and "FAILS: never (held-out seeds: 0 of 1)" in first
+    report = next(out.glob("claims-*.md")).read_text()
+    assert "| always (w/o L_disentangle minus full objective) | held-out |" in report and "- machine: " in report
     results = json.loads((out / "results.json").read_text())["results"]
     assert set(results) == {"0", "1"} and set(results["0"]) == {"full@1", "no_disentangle@1", "full@2",
                                                                "no_disentangle@2"}
     assert results["0"]["full@2"]["transfer_psnr"] is not None  # the held-out clips have counterparts
-    assert "training seeds 0, 1 (mean (min..max) over the seeds)" in first
+    assert "Tuning seeds 0:" in first and "Held-out seeds 1:" in first
+    assert "tuning seeds 0; held-out seeds 1 (mean (min..max) over the seeds)" in first
     assert "Training seed 1:" in (out / "per_seed.md").read_text()
     kept = out / "seed-1" / "cells.json"
     stamp = kept.stat().st_mtime_ns
     A.main(argv[:-2] + ["--sample-steps", "2"])  # the same settings: reused
     assert capsys.readouterr().out == first and kept.stat().st_mtime_ns == stamp
-    A.main([*argv[:-2], "--sample-steps", "1", "--seeds", "1", "--jobs", "1"])  # other settings: seed 1 retrained
+    A.main([*argv[:-2], "--sample-steps", "1", "--seeds", "1", "--held-out-seeds", "", "--jobs", "1"])  # retrained
     assert kept.stat().st_mtime_ns != stamp
     assert json.loads(kept.read_text())["cells"]["full@2"] != results["1"]["full@2"]

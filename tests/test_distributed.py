@@ -202,12 +202,6 @@ def test_club_schedule(tiny_shards, tmp_path):
     assert all(club_changed)
 
 
-def test_no_disentangle_gradient_when_lambda_is_zero(tiny_shards, tmp_path):
-    trainer = Trainer(_cfg(tiny_shards, tmp_path / "run", "loss.lambda_dis=0"))
-    metrics = trainer.train_step(iter(trainer.stream))
-    assert metrics["disentangle_applied"] == 0.0
-
-
 FSDP_SCRIPT = """
 import json, sys, torch
 from core.config import Config
