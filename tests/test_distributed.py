@@ -27,7 +27,6 @@ from tests.run_checks import assert_same_run, free_port, keys
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 8  # 3 steps per epoch at 2 ranks x 2 clips over 12 clips: the runs cross two epoch boundaries
 
-pytestmark = pytest.mark.slow
 
 
 def _args(shards, out, *extra) -> list[str]:
@@ -64,6 +63,7 @@ def reference(tiny_shards, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stop", [3, 4], ids=["epoch-boundary", "mid-epoch"])
 def test_stopped_and_resumed_run_is_bit_identical(reference, tiny_shards, tmp_path, stop):
     out = tmp_path / "run"
@@ -97,6 +97,7 @@ def _worker_pids(pid: int) -> list[int]:
     return found
 
 
+@pytest.mark.slow
 def test_sigusr1_saves_at_the_next_step_and_resume_matches(reference, tiny_shards, tmp_path):
     out = tmp_path / "run"
     proc = subprocess.Popen(_command(2, _args(tiny_shards, out)), cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
@@ -118,6 +119,7 @@ def test_sigusr1_saves_at_the_next_step_and_resume_matches(reference, tiny_shard
     assert_same_run(reference, out, STEPS)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("before, after", [(2, 1), (1, 2)])
 def test_checkpoint_resumes_on_another_number_of_processes(tiny_shards, tmp_path, before, after):
     out = tmp_path / "run"
@@ -227,6 +229,7 @@ du.shutdown()
 """
 
 
+@pytest.mark.slow
 def test_fsdp_and_single_process_agree_on_the_first_steps(tiny_shards, tmp_path):
     """The same global batches (4 clips, split 2 + 2 over two processes): fp32 on CPU, so the first steps'
     losses agree to 1e-5 relative or 1e-5 absolute (FSDP2 sums gradients in another order; the CLUB bound is
@@ -281,6 +284,7 @@ def test_export_from_checkpoint_and_load_exported_prediction(tiny_shards, tmp_pa
     assert torch.equal(ours, trained)
 
 
+@pytest.mark.slow
 def test_async_checkpoints_resume_exactly(reference, tiny_shards, tmp_path):
     out = tmp_path / "run"
     _launch(2, _args(tiny_shards, out, "checkpoint.every_steps=2", "checkpoint.async_save=true",
@@ -338,19 +342,22 @@ def _torchrun(nproc: int, args: list[str]) -> subprocess.CompletedProcess:
     return result
 
 
+@pytest.mark.slow
 def test_deepspeed_zero2_stop_and_resume_is_bit_identical(tiny_shards, tmp_path):
     """ZeRO-2 on 2 CPU processes (plain torchrun: accelerate's DeepSpeed launch checks batch sizes against
     one process on CPU); the export CLI reads its checkpoints too."""
     ds = ["train.parallelism=deepspeed", "train.max_steps=4"]
-    _torchrun(2, _args(tiny_shards, tmp_path / "ref", *ds))
-    _torchrun(2, _args(tiny_shards, tmp_path / "res", *ds, "train.stop_after_steps=2"))
-    assert (ckpt.step_dir(tmp_path / "res", 2) / "deepspeed").is_dir()
-    second = _torchrun(2, _args(tiny_shards, tmp_path / "res", *ds))
+    # The uninterrupted run also leaves its step-2 checkpoint, which a second launch continues in a new directory
+    # (two launches instead of three: each costs DeepSpeed's start-up).
+    _torchrun(2, _args(tiny_shards, tmp_path / "ref", *ds, "checkpoint.every_steps=2", "checkpoint.keep=3"))
+    stopped = ckpt.step_dir(tmp_path / "ref", 2)
+    assert (stopped / "deepspeed").is_dir()
+    second = _torchrun(2, _args(tiny_shards, tmp_path / "res", *ds, f"train.resume={stopped}"))
     assert "resumed from" in second.stdout
     for name in ("model.safetensors", "club.safetensors"):
         a, b = load_file(tmp_path / "ref" / "export" / name), load_file(tmp_path / "res" / "export" / name)
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
-    assert keys(tmp_path / "ref") == keys(tmp_path / "res")
+    assert {rank: records[2:] for rank, records in keys(tmp_path / "ref").items()} == keys(tmp_path / "res")
     assert export_main([str(tmp_path / "res"), "--out", str(tmp_path / "from-ckpt")]) == 0
     a, b = load_file(tmp_path / "res" / "export" / "model.safetensors"), load_file(tmp_path / "from-ckpt" / "model.safetensors")
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -394,6 +401,7 @@ def test_periodic_validation_in_one_process(tiny_shards, tmp_path):
     assert not any(k.startswith("val_transfer") for r in val for k in r)  # no counterparts in these shards
 
 
+@pytest.mark.slow
 def test_validation_over_a_set_that_does_not_divide_across_ranks(tiny_shards, counterpart_shards, tmp_path):
     """5 held-out clips with counterparts over 2 ranks: rank 0 swaps clips 0 and 2 (human_hand) to clip 4's z_emb
     (gripper_grey) and compares them with their gripper_grey counterparts; rank 1's clips are all human_hand, so
