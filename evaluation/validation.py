@@ -13,10 +13,11 @@ embodiment (same seed), and the mean absolute pixel change (0-255) inside and ou
 all-reduced over the real clips that had one. Every rank runs the same number of swaps.
 
 Transfer fidelity: when the held-out shards hold counterparts (data.synthetic --counterparts, read once with the
-clips, as evaluation.evaluate reads them: evaluation/transfers.py), each swap of a real clip whose counterpart of
-the target embodiment exists is also compared against it: full-frame PSNR, and PSNR and SSIM in the agent region
-(the union of both agents' dilated masks), summed and all-reduced over those clips (val_transfer_psnr,
-val_transfer_agent_psnr, val_transfer_agent_ssim; val_transfer_clips counts them; absent without counterparts).
+clips, as evaluation.evaluate reads them), each swap of a real clip whose counterpart of the target embodiment
+exists is also compared against it (evaluation/transfers.py `measure_swap`, as the evaluation measures a swap):
+full-frame PSNR, and PSNR and SSIM in the agent region (the union of both agents' dilated masks), summed and
+all-reduced over those clips (val_transfer_psnr, val_transfer_agent_psnr, val_transfer_agent_ssim;
+val_transfer_clips counts them; absent without counterparts).
 Pixels only: no model call is added, so the ranks' model calls stay equal.
 
 With a media directory, rank 0 also writes comparison videos of its first clips (source | masked
@@ -36,7 +37,7 @@ from evaluation import media as media_files
 from evaluation import metrics as M
 from evaluation.heldout import Embeddings, embed, held_out_batches, labels
 from evaluation.probes import probe_accuracies
-from evaluation.transfers import against_counterpart, cut_counterparts
+from evaluation.transfers import cut_counterparts, measure_swap
 from inference.sampler import sample_latents
 from model.conditioned import injection_ratios, recording_injection
 from core import distributed as dist_utils
@@ -109,12 +110,13 @@ class Validator:
             latents = sample_latents(model, vace_context=x["vace_context"], text_features=x["text_features"],
                                      z_task=z_task, z_emb=z_other, steps=self.steps, seed=self.seed)
             fake = frozen.decode_video(latents).cpu()[0]
-            inside, outside = M.masked_change(fake, own[0], clip["mask"][0])
+            target = self.counterparts.get(clip["key"][0], {}).get(other[3][0]) if real and other is not None else None
+            swap = measure_swap(fake, own[0], clip["mask"][0], target)
+            inside, outside = swap["inside"], swap["outside"]
             if real and other is not None and inside is not None and outside is not None:
                 swap_sums += torch.tensor([inside, outside, 1.0], dtype=torch.float64, device=device)
-            target = self.counterparts.get(clip["key"][0], {}).get(other[3][0]) if real and other is not None else None
             if target is not None:
-                row = against_counterpart(fake, target, clip["mask"][0])
+                row = swap["counterpart"]
                 values = [row["psnr"], row["agent_psnr"], row["agent_ssim"]]
                 pairs = [(v, 1.0) if v is not None else (0.0, 0.0) for v in values]  # (sum, count) per metric
                 transfer_sums += torch.tensor(pairs, dtype=torch.float64, device=device).flatten()

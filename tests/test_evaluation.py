@@ -267,13 +267,13 @@ def test_sampling_is_seeded_and_decodes_to_video():
 
 @pytest.mark.slow
 def test_transfers_are_measured_against_counterparts_in_the_agent_region_and_over_the_frame(tmp_path):
-    """`_transfers` on synthetic clips with counterparts, through the evaluation's stream cut, with stand-in renders:
+    """`swap_transfers` on synthetic clips with counterparts, through the evaluation's stream cut, with stand-in renders:
     a perfect transfer (the counterpart itself) and one that changes nothing (the source)."""
     from types import SimpleNamespace
 
     from data.counterparts import counterparts_of, cut_like
     from data.synthetic import write_dataset
-    from evaluation.evaluate import _transfers
+    from evaluation.transfers import swap_transfers
     from evaluation.heldout import held_out_batches, labels
 
     shards = tmp_path / "shards"
@@ -308,14 +308,14 @@ def test_transfers_are_measured_against_counterparts_in_the_agent_region_and_ove
 
     own = [r["batch"]["video"][0] for r in records]
     unavailable = {}
-    best, transfers = _transfers(args, records, perfect, own, None, unavailable, tmp_path / "a")
+    best, transfers = swap_transfers(args, records, perfect, own, None, unavailable, tmp_path / "a")
     c = best["counterpart"]
     assert c["clips"] == 9 and c["psnr"] > 99 and c["agent_psnr"] > 99 and c["ssim"] > 0.999
     assert "transfer_vs_counterpart" not in unavailable
     assert [t["index"] for t in transfers] == list(range(9)) and all(t["source"] != t["target"] for t in transfers)
     assert best["background"]["psnr"] is not None and 0 < best["background"]["fraction"] < 1
     unavailable = {}
-    none = _transfers(args, records, unchanged, own, None, unavailable, tmp_path / "b")[0]["counterpart"]
+    none = swap_transfers(args, records, unchanged, own, None, unavailable, tmp_path / "b")[0]["counterpart"]
     # A transfer that keeps the source agent is wrong only where the agents are: worse there than over the frame.
     assert none["agent_psnr"] < none["psnr"] < 99 and none["agent_ssim"] < none["ssim"]
     assert 0 < none["agent_fraction"] < 1
@@ -330,23 +330,24 @@ def test_transfers_are_measured_against_counterparts_in_the_agent_region_and_ove
     with pytest.raises(ValueError, match=f"{shards}: sample {records[0]['key']}: its counterparts cannot be cut"):
         cut_counterparts(str(shards), [records[0]["batch"]], num_frames=9, height=32, width=32)
     # The transfer probe names what it lacks before it encodes anything: too few clips, no agent pixels.
-    from evaluation.evaluate import _transfer_probe
+    from evaluation.transfers import transfer_probe
 
     args.probe_folds, args.seed = 4, 0
-    assert _transfer_probe(args, records[:5], own, transfers[:5], None, None, unavailable) is None
+    assert transfer_probe(args, records[:5], own, transfers[:5], None, None, unavailable) is None
     assert "5 held-out clips with agent pixels in their mask (of 5), of 2 embodiment(s)" in unavailable["transfer_probe"]
     blind = [dict(r, batch=dict(r["batch"], mask=torch.zeros_like(r["batch"]["mask"]))) for r in records]
-    assert _transfer_probe(args, blind, own, transfers, None, None, unavailable) is None
+    assert transfer_probe(args, blind, own, transfers, None, None, unavailable) is None
     assert unavailable["transfer_probe"].startswith("0 held-out clips with agent pixels in their mask (of 9)")
 
 
 def test_transfer_fvd_per_target_embodiment_with_a_stand_in_i3d(tmp_path):
-    """`_transfer_fvd` with the stand-in I3D (StandInI3D): per target embodiment with --fvd-min-clips transfers and
+    """`transfer_fvd` with the stand-in I3D (StandInI3D): per target embodiment with --fvd-min-clips transfers and
     held-out clips or more, 0 for the held-out clips of the target against themselves, the transfer-weighted mean;
     the reason named when no embodiment has enough; a detector whose output is not [N, D] refused by name."""
     from types import SimpleNamespace
 
-    from evaluation.evaluate import _load_i3d, _transfer_fvd
+    from evaluation.evaluate import _load_i3d
+    from evaluation.transfers import transfer_fvd
 
     i3d = _load_i3d(stand_in_i3d(tmp_path / "i3d.pt"), torch.device("cpu"))
     g = torch.Generator().manual_seed(0)
@@ -359,18 +360,18 @@ def test_transfer_fvd_per_target_embodiment_with_a_stand_in_i3d(tmp_path):
                  + [dict(index=k, source="a", target="b", video=noisy[4 + k]) for k in range(3)])
     unavailable = {}
     args = SimpleNamespace(fvd_min_clips=3)
-    result = _transfer_fvd(args, records, transfers, i3d, real_features, unavailable)
+    result = transfer_fvd(args, records, transfers, i3d, real_features, unavailable)
     rows = result["per_embodiment"]
     assert rows["a"]["fvd"] == pytest.approx(0, abs=1e-6) and rows["a"]["real_clips"] == 4
     assert np.isfinite(rows["b"]["fvd"]) and rows["b"]["fvd"] > 1e-3 and rows["b"]["transfers"] == 3
     assert result["fvd"] == pytest.approx(3 * rows["b"]["fvd"] / 7) and result["transfers"] == 7 and not unavailable
     # 4 clips of b are needed: b is left out, with its counts; 5: no embodiment, and the reason.
-    result = _transfer_fvd(SimpleNamespace(fvd_min_clips=4), records, transfers, i3d, real_features, unavailable)
+    result = transfer_fvd(SimpleNamespace(fvd_min_clips=4), records, transfers, i3d, real_features, unavailable)
     assert set(result["per_embodiment"]) == {"a"} and result["left_out"] == ["b: 3 transfers, 3 held-out clips"]
-    assert _transfer_fvd(SimpleNamespace(fvd_min_clips=5), records, transfers, i3d, real_features, unavailable) is None
+    assert transfer_fvd(SimpleNamespace(fvd_min_clips=5), records, transfers, i3d, real_features, unavailable) is None
     assert "--fvd-min-clips 5" in unavailable["transfer_fvd"] and "a: 4 transfers, 4 held-out clips" in \
         unavailable["transfer_fvd"]
-    assert _transfer_fvd(args, records, transfers, None, None, unavailable) is None and "--i3d" in unavailable["transfer_fvd"]
+    assert transfer_fvd(args, records, transfers, None, None, unavailable) is None and "--i3d" in unavailable["transfer_fvd"]
 
     class Flat(torch.nn.Module):
         def forward(self, x: torch.Tensor, rescale: bool = False, resize: bool = True,
