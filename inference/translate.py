@@ -23,6 +23,10 @@ drawn from (--seed, key), as data.precompute does), else taken whole.
 - The out folder follows core.outputs: one that holds anything else (another translation's results,
   another command's output, foreign files) is refused.
 
+This module reads, edits and writes the clips (`Translator`) and is the command; the job's bookkeeping (its
+identity, the out folder, the per-clip records a rerun resumes from, the split, packing and report) is
+inference/job.py.
+
 Report (OUT/report.json, and one line on stdout): clips done, failed (with shard, key and reason: bad
 samples are not retried, a failed generation is retried by a rerun), seconds per clip generated.
 Exit status: 0 when the set is complete (failed clips listed), 2 for bad input (one line naming it).
@@ -31,47 +35,25 @@ Exit status: 0 when the set is complete (failed clips listed), 2 for bad input (
 from __future__ import annotations
 
 import argparse
-import hashlib
-import json
 import os
-import shutil
 import sys
 import time
 import zlib
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from checkpoints.export import export_hash, read_export_config, sampler_defaults
-from core import distributed as D
-from core.atomic import write_text
-from core.outputs import OutputError, check, claim, read_marker
 from data.clips import cut_clip
 from data.collate import collate
 from data.prompts import AGENT_WORDS
 from data.schema import FEATURES, VIDEO, SampleError, decode_sample, encode_sample
-from data.shards import list_shards, shard_name, write_manifest, write_shard
+from data.shards import list_shards, shard_name
 from data.tarindex import ShardIndex, index_shard, is_local, read_sample
+from inference.job import Clip, InputError, Job, check_out, clips_of, gather_timings, job_identity, rank_batches
 from inference.pipeline import Pipeline, Settings, image_hash, load, read_image
 from inference.sampler import SCHEDULERS, clip_seed
-
-WRITER = "inference.translate"
-PARTS = "parts"
-REPORT = "report.json"
-MANIFEST_FORMAT = "xembody-translation"
-
-
-class InputError(ValueError):
-    """Bad input to the command: reported as one line, exit status 2."""
-
-
-@dataclass(frozen=True)
-class Clip:
-    shard: int  # index into the shard list
-    position: int  # sample position in that shard
-    key: str
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -136,64 +118,13 @@ def _index(shards: list[str]) -> list[ShardIndex]:
     return indexes
 
 
-def _identity(*, export: str, settings: Settings, args, clip: dict | None, image: np.ndarray, shards: list[str]) -> dict:
-    return dict(export=export, settings=settings.to_dict(), seed=args.seed, batch_size=args.batch_size,
-                embodiment=args.embodiment, embodiment_image=image_hash(image), clip=clip,
-                shards=[os.path.abspath(s) for s in shards])
-
-
-def _identity_hash(identity: dict) -> str:
-    return "sha256:" + hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
-
-
-def _check_out(out: Path, identity: str) -> str:
-    """'new', 'resume' or 'complete' for an out folder this translation may use; InputError otherwise (nothing written).
-    The folder policy is core.outputs' (foreign files, another writer's output); a translation of another identity
-    is refused rather than replaced, since its clips may have cost hours."""
-    try:
-        owned = check(out, writer=WRITER, identity=identity)
-    except OutputError as exc:
-        raise InputError(f"--out {exc}") from None
-    if not owned:
-        return "new"
-    marker = read_marker(out)
-    if marker.get("identity") != identity:
-        raise InputError(f"--out {out}: holds another translation's results ({marker.get('identity')}, this one is "
-                         f"{identity}: another export, settings, image or inputs); choose another folder or remove it")
-    # The manifest is written once every output shard is: complete, even if the cleanup after it was cut short.
-    manifest = out / "manifest.json"
-    if manifest.is_file() and json.loads(manifest.read_text()).get("identity") == identity:
-        return "complete"
-    return "resume"
-
-
-def _part(out: Path, shards: list[str], clip: Clip, suffix: str = ".tar") -> Path:
-    stem = shard_name(shards[clip.shard]).removesuffix(".tar")
-    return out / PARTS / stem / f"{clip.position:06d}{suffix}"
-
-
-def _state(out: Path, shards: list[str], clip: Clip) -> str:
-    """'done', 'bad' (a bad sample: not retried) or 'todo'."""
-    if _part(out, shards, clip).is_file():
-        return "done"
-    failed = _part(out, shards, clip, ".failed.json")
-    if failed.is_file() and json.loads(failed.read_text()).get("kind") == "bad_sample":
-        return "bad"
-    return "todo"
-
-
-def _fail(out: Path, shards: list[str], clip: Clip, kind: str, reason: str) -> None:
-    record = dict(shard=shards[clip.shard], key=clip.key, position=clip.position, kind=kind, reason=reason)
-    write_text(_part(out, shards, clip, ".failed.json"), json.dumps(record, sort_keys=True))
-    print(f"failed: {shards[clip.shard]}: {clip.key}: {reason}", file=sys.stderr, flush=True)
-
-
 class Translator:
-    def __init__(self, *, pipe: Pipeline, args, shards: list[str], indexes: list[ShardIndex], settings: Settings,
-                 clip: dict | None, image: np.ndarray, export: str):
-        self.pipe, self.args, self.shards, self.indexes = pipe, args, shards, indexes
-        self.settings, self.clip, self.image, self.export = settings, clip, image, export
-        self.out = Path(args.out)
+    """Reads a batch's clips, edits them through the pipeline, writes each translated clip as the job's record."""
+
+    def __init__(self, *, pipe: Pipeline, args, job: Job, indexes: list[ShardIndex], settings: Settings,
+                 clip: dict | None, image: np.ndarray):
+        self.pipe, self.args, self.job, self.shards, self.indexes = pipe, args, job, job.shards, indexes
+        self.settings, self.clip, self.image, self.export = settings, clip, image, job.identity["export"]
         self.z_emb = pipe.embodiment_embedding(image)  # once per run: the target is the same for every clip
         self.generated = 0
         self.generate_s = 0.0
@@ -221,7 +152,7 @@ class Translator:
 
     def run_batch(self, clips: list[Clip]) -> None:
         """Generate the clips of one batch that are not done (the whole batch if any is missing) and write them."""
-        states = [_state(self.out, self.shards, c) for c in clips]
+        states = [self.job.state(c) for c in clips]
         if "todo" not in states:
             return
         good: list[tuple[Clip, dict, str]] = []
@@ -231,7 +162,7 @@ class Translator:
             try:
                 good.append((c, self._read(c), state))
             except (SampleError, ValueError, OSError) as exc:
-                _fail(self.out, self.shards, c, "bad_sample", " ".join(str(exc).split()))
+                self.job.fail(c, "bad_sample", " ".join(str(exc).split()))
         # Clips of one shape are batched together (whole clips may differ in length or size).
         groups: dict[tuple, list] = {}
         for item in good:
@@ -244,43 +175,14 @@ class Translator:
                                             settings=self.settings)["frames"]
             except (RuntimeError, ValueError) as exc:  # e.g. out of memory: a rerun tries again
                 for c, _, _ in group:
-                    _fail(self.out, self.shards, c, "generation", f"{type(exc).__name__}: {' '.join(str(exc).split())}")
+                    self.job.fail(c, "generation", f"{type(exc).__name__}: {' '.join(str(exc).split())}")
                 continue
             self.generate_s += time.perf_counter() - t0
             for (c, source, state), clip_frames, seed in zip(group, frames.numpy(), seeds):
                 if state == "done":
                     continue
-                sample = self._sample(c, source, clip_frames, seed)
-                with write_shard(_part(self.out, self.shards, c)) as writer:
-                    writer.write(sample)
-                _part(self.out, self.shards, c, ".failed.json").unlink(missing_ok=True)
+                self.job.write(c, self._sample(c, source, clip_frames, seed))
                 self.generated += 1
-
-
-def _pack(out: Path, shards: list[str], clips: list[Clip], identity: dict, identity_hash: str) -> dict:
-    """The parts -> OUT/<input shard name> tars in order, the manifest; returns what the report needs."""
-    counts: dict[str, int] = {}
-    failed = []
-    for s, url in enumerate(shards):
-        mine = [c for c in clips if c.shard == s]
-        done = [c for c in mine if _part(out, shards, c).is_file()]
-        for c in mine:
-            path = _part(out, shards, c, ".failed.json")
-            if not _part(out, shards, c).is_file() and path.is_file():
-                failed.append(json.loads(path.read_text()))
-        if not done:
-            continue
-        name = shard_name(url)
-        with write_shard(out / name) as writer:
-            for c in done:
-                part = _part(out, shards, c)
-                raw = read_sample(index_shard(str(part)), 0)
-                writer.write({k: v for k, v in raw.items() if k != "__url__"})
-        counts[name] = len(done)
-    manifest = dict(format=MANIFEST_FORMAT, identity=identity_hash, clips=sum(counts.values()), shards=counts,
-                    failed=len(failed), run=identity)
-    write_manifest(out, manifest)
-    return dict(done=sum(counts.values()), failed=failed)
 
 
 def prepare(args) -> dict:
@@ -303,13 +205,11 @@ def prepare(args) -> dict:
         raise InputError(f"--shards: {exc}") from None
     clip = _clip_settings(args)
     settings = _settings(args, config)
-    identity = _identity(export=export_hash(args.export), settings=settings, args=args, clip=clip, image=image,
-                         shards=shards)
-    identity_hash = _identity_hash(identity)
-    status = _check_out(Path(args.out), identity_hash)
+    job = Job(args.out, shards, job_identity(export=export_hash(args.export), settings=settings, args=args, clip=clip,
+                                             image=image, shards=shards))
+    status = check_out(Path(args.out), job.identity_hash)
     indexes = _index(shards) if status != "complete" else []
-    return dict(image=image, shards=shards, indexes=indexes, clip=clip, settings=settings, identity=identity,
-                identity_hash=identity_hash, status=status)
+    return dict(image=image, indexes=indexes, clip=clip, settings=settings, job=job, status=status)
 
 
 def _device(args) -> torch.device:
@@ -320,21 +220,11 @@ def _device(args) -> torch.device:
     return torch.device("cpu")
 
 
-def _finish(out: Path, held) -> None:
-    """After the manifest: remove the parts, mark the folder finished (core.outputs)."""
-    shutil.rmtree(out / PARTS, ignore_errors=True)
-    held.done()
-
-
 def run(args) -> dict:
-    job = prepare(args)
-    out = Path(args.out)
-    if job["status"] == "complete":
-        if (out / PARTS).exists() or read_marker(out).get("state") != "done":
-            _finish(out, claim(out, writer=WRITER, identity=job["identity_hash"], resume=True, say=lambda _: None))
-        report = json.loads((out / REPORT).read_text()) if (out / REPORT).is_file() else {}
-        print(f"{WRITER}: {out} is complete already ({report.get('done', '?')} clips)", file=sys.stderr)
-        return report
+    checked = prepare(args)
+    job: Job = checked["job"]
+    if checked["status"] == "complete":
+        return job.complete()
     device = _device(args)
     if device.type == "cuda":
         torch.cuda.set_device(device)
@@ -344,25 +234,11 @@ def run(args) -> dict:
 
     state = PartialState(cpu=device.type == "cpu")
     rank, world = state.process_index, state.num_processes
-    error, held = None, None
-    if rank == 0:
-        try:
-            held = claim(out, writer=WRITER, identity=job["identity_hash"], resume=True)
-        except OutputError as exc:
-            error = str(exc)
-    if D.is_distributed():
-        box = [error]
-        torch.distributed.broadcast_object_list(box, src=0)
-        error = box[0]
-    if error:
-        raise InputError(f"--out {error}")
-
-    shards, clips = job["shards"], [Clip(s, i, e.key) for s, index in enumerate(job["indexes"])
-                                    for i, e in enumerate(index.samples)]
-    batches = [clips[i:i + args.batch_size] for i in range(0, len(clips), args.batch_size)]
-    mine = batches[rank::world]
-    translator = Translator(pipe=pipe, args=args, shards=shards, indexes=job["indexes"], settings=job["settings"],
-                            clip=job["clip"], image=job["image"], export=job["identity"]["export"])
+    held = job.claim(rank)
+    clips = clips_of(checked["indexes"])
+    mine = rank_batches(clips, args.batch_size, rank, world)
+    translator = Translator(pipe=pipe, args=args, job=job, indexes=checked["indexes"], settings=checked["settings"],
+                            clip=checked["clip"], image=checked["image"])
     t0 = time.perf_counter()
     from tqdm import tqdm
 
@@ -372,22 +248,8 @@ def run(args) -> dict:
             translator.run_batch(batch)
             bar.update(len(batch))
     timing = dict(generated=translator.generated, generate_s=translator.generate_s, wall_s=time.perf_counter() - t0)
-    timings = [timing]
-    if D.is_distributed():
-        timings = [None] * world
-        torch.distributed.all_gather_object(timings, timing)  # every rank is done: no collective after this one
-        torch.distributed.destroy_process_group()
-    report = {}
-    if rank == 0:
-        packed = _pack(out, shards, clips, job["identity"], job["identity_hash"])
-        generated = sum(t["generated"] for t in timings)
-        report = dict(done=packed["done"], failed=packed["failed"], clips=len(clips), generated_this_call=generated,
-                      seconds_per_clip=(sum(t["generate_s"] for t in timings) / generated) if generated else None,
-                      wall_s=max(t["wall_s"] for t in timings), world_size=world, device=str(device),
-                      identity=job["identity_hash"], export=job["identity"]["export"], settings=job["settings"].to_dict())
-        write_text(out / REPORT, json.dumps(report, indent=1, default=str))
-        _finish(out, held)
-    return report
+    timings = gather_timings(timing, world)
+    return job.finish(held, clips, timings, device=device) if rank == 0 else {}
 
 
 def main(argv: list[str] | None = None) -> int:
