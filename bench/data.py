@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 from core.cli import Parser
+from core.clip_shape import latent_shape
 from core.config_io import AT_LEAST_1, NON_NEGATIVE
 from data import synthetic
 from data.schema import encode_precomputed
@@ -41,7 +42,7 @@ def write_raw(out: Path, size: dict, clips: int) -> None:
 
 def write_precomputed(out: Path, size: dict, clips: int) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    t, h, w = (size["frames"] - 1) // 4 + 1, size["height"] // 8, size["width"] // 8
+    t, h, w = latent_shape(size["frames"], size["height"], size["width"])
     g = torch.Generator().manual_seed(0)
     bf16 = dict(dtype=torch.bfloat16)
     with write_shard(out / "shard-000000.tar") as writer:

@@ -45,6 +45,7 @@ import torch
 
 from bench import train as bench_train
 from core.cli import Parser
+from core.clip_shape import latent_shape
 from core.config import REAL_PRESET
 from model import flops as flop_model
 from model import presets
@@ -98,7 +99,7 @@ def diffsynth_step(args, batch: int, device: torch.device):
     scheduler = torch.optim.lr_scheduler.ConstantLR(optimizer)
 
     # The cached inputs of its sft:data_process task, at our shape (random values; the cost does not depend on them).
-    t, h, w = (args.frames - 1) // 4 + 1, args.height // 8, args.width // 8
+    t, h, w = latent_shape(args.frames, args.height, args.width)
     text_len, text_dim = bench_train.TEXT[args.preset]
     g = torch.Generator(device=device).manual_seed(0)
     rnd = lambda *shape: torch.randn(*shape, generator=g, device=device).to(dtype)  # noqa: E731

@@ -32,6 +32,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from core.config import REAL_PRESET, Config
 from core.cli import Parser
+from core.clip_shape import latent_shape, shape_problem
 from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, ConfigError, Domain, load_config
 from model import build, presets
 from model import flops as flop_model
@@ -84,7 +85,7 @@ def random_batches(cfg: Config, device, dtype):
     """Endless precomputed-kind batches of cfg's shape (the same batch each time)."""
     d, preset = cfg.data, cfg.model.preset
     batch, frames = d.batch_size, d.num_frames
-    t, h, w = (frames - 1) // 4 + 1, d.height // 8, d.width // 8
+    t, h, w = latent_shape(frames, d.height, d.width)
     g = torch.Generator(device=device).manual_seed(0)
     L, td = TEXT[preset]
     n_img, idim = IMAGE[preset]
@@ -222,10 +223,10 @@ def step_arguments(parser: argparse.ArgumentParser, *, batch: str, steps: int, c
 
 
 def check_shape(parser: argparse.ArgumentParser, args) -> None:
-    """The shape the model takes: frames 4k+1 (the VAE), sides multiples of 16 (the VAE and the patch)."""
-    if (args.frames - 1) % 4 or args.height % 16 or args.width % 16:
-        parser.error(f"--frames must be 4k+1 and --height, --width multiples of 16, got "
-                     f"{args.frames}x{args.height}x{args.width}")
+    """The shape the model takes (core/clip_shape.py): frames 4k+1, sides multiples of 16."""
+    problem = shape_problem(args.frames, args.height, args.width, names=("--frames", "--height", "--width"))
+    if problem:
+        parser.error(problem)
 
 
 def main(argv=None) -> None:

@@ -55,6 +55,7 @@ import torch
 
 from checkpoints.export import load_exported
 from core.cli import Parser
+from core.clip_shape import shape_problem
 from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, SEED, Domain, config_hash
 from core.outputs import claim
 from data.prompts import AGENT_WORDS, neutral_prompt
@@ -254,9 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--probe-folds", type=Domain(lo=2).arg(int), default=4,
                         help="k-fold cross-validation of the linear probes over the held-out clips (each tested once)")
     args = parser.parse_args(argv)
-    if (args.num_frames - 1) % 4 or args.height % 16 or args.width % 16:
-        parser.error(f"--num-frames must be 4k+1 and --height, --width multiples of 16 (the VAE and the patch), got "
-                     f"{args.num_frames}x{args.height}x{args.width}")
+    problem = shape_problem(args.num_frames, args.height, args.width, names=("--num-frames", "--height", "--width"))
+    if problem:
+        parser.error(problem)
     try:
         result = evaluate(args)
     except (FileNotFoundError, ValueError, RuntimeError) as exc:

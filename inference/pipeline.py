@@ -29,6 +29,7 @@ import torch
 from diffusers import WanVACETransformer3DModel
 
 from checkpoints.export import SAMPLER_DEFAULTS, export_hash, load_exported, read_export_config, sampler_defaults
+from core.clip_shape import shape_problem
 from data.prompts import AGENT_WORDS, neutral_prompt
 from inference.sampler import SCHEDULERS, clip_noise, sample_latents
 from model.conditioned import ConditionedVACE
@@ -143,11 +144,13 @@ class Pipeline:
         return self._negative[prompt]
 
     def check_size(self, frames: int, height: int, width: int) -> None:
+        """ValueError unless the model takes clips of this shape (core/clip_shape.py, with its VAE's and patch's own
+        strides)."""
         t, s = self.frozen.latent_stride
-        p = self.model.backbone.config.patch_size
-        if (frames - 1) % t or height % (s * p[1]) or width % (s * p[2]):
-            raise ValueError(f"clip of {frames} frames at {height}x{width}: needs frames = {t}k + 1 and height, width "
-                             f"divisible by {s * p[1]} (e.g. 81 frames at 480x832)")
+        patch = self.model.backbone.config.patch_size[1]  # Wan's patch, 1x2x2, is square in space
+        problem = shape_problem(frames, height, width, time_stride=t, vae_stride=s, patch=patch)
+        if problem:
+            raise ValueError(f"clip of {frames} frames at {height}x{width}: {problem}")
 
     @torch.no_grad()
     def generate(self, batch: dict, *, seeds: list[int], z_emb: torch.Tensor | None = None,

@@ -33,6 +33,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from core.clip_shape import PATCH, latent_shape, shape_problem
+
 # Dense bf16 peak (no sparsity) per device; override with train.peak_tflops.
 PEAK_TFLOPS = {"H100": 989.0, "H200": 989.0, "A100": 312.0, "L40S": 362.0, "B200": 2250.0}
 
@@ -201,8 +203,8 @@ def setting(preset: str = "wan2.1-vace-1.3b", *, frames: int = 81, height: int =
         clip = presets.TINY_CLIP
         text_tokens, image_dim = presets.TINY_MAX_TEXT_LEN, clip["hidden_size"]
         image_tokens = (clip["image_size"] // clip["patch_size"]) ** 2 + 1
-    latent_frames = (frames - 1) // 4 + 1  # the VAE: 4x in time, 8x in space; the patch: 1x2x2
-    return Dims(tokens=latent_frames * (height // 16) * (width // 16), text_tokens=text_tokens,
+    latent_frames, latent_height, latent_width = latent_shape(frames, height, width)
+    return Dims(tokens=latent_frames * (latent_height // PATCH) * (latent_width // PATCH), text_tokens=text_tokens,
                 dim=c["num_attention_heads"] * c["attention_head_dim"], ffn=c["ffn_dim"], layers=c["num_layers"],
                 vace_layers=list(c["vace_layers"]), in_channels=16, vace_in_channels=96, out_channels=16, patch=4,
                 freq_dim=c["freq_dim"], text_dim=c["text_dim"], cond_tokens=2 * num_cond_tokens, embed_dim=embed_dim,
@@ -228,9 +230,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--width", type=Domain(lo=16).arg(int), default=832, help="a multiple of 16")
     parser.add_argument("--no-checkpointing", action="store_true", help="count without activation-checkpoint recompute")
     args = parser.parse_args(argv)
-    if (args.frames - 1) % 4 or args.height % 16 or args.width % 16:
-        parser.error(f"--frames must be 4k+1 and --height, --width multiples of 16, got "
-                     f"{args.frames}x{args.height}x{args.width}")
+    problem = shape_problem(args.frames, args.height, args.width, names=("--frames", "--height", "--width"))
+    if problem:
+        parser.error(problem)
     dims = setting(args.preset, frames=args.frames, height=args.height, width=args.width)
     s = step_flops(dims, checkpointing=not args.no_checkpointing)
     shape = f"{args.preset} at {args.frames}x{args.height}x{args.width} ({dims.tokens:,} tokens)"

@@ -104,7 +104,7 @@ def test_edit_one_clip_seeded_and_z_emb_equals_image(pipe):
     assert a.dtype == np.uint8 and a.shape == clip.video.shape
     assert np.array_equal(a, pipe.edit(**kw, z_emb=pipe.embodiment_embedding(robot), seed=1))
     assert not np.array_equal(a, pipe.edit(**kw, embodiment_image=robot, seed=2))
-    with pytest.raises(ValueError, match="frames = 4k \\+ 1"):
+    with pytest.raises(ValueError, match="frames: 4 is not 4k\\+1"):
         pipe.edit(**dict(kw, video=clip.video[:4], mask=clip.mask[:4]), embodiment_image=robot)
     with pytest.raises(ValueError, match="scheduler"):
         pipe.edit(**kw, embodiment_image=robot, scheduler="ddim")
