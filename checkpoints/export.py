@@ -264,15 +264,13 @@ def load_exported(
 
 def main(argv: list[str] | None = None) -> int:
     """python -m checkpoints.export RUN_OR_STEP_DIR --out DIR: an export from a training checkpoint."""
-    import argparse
-    import sys
-
     from checkpoints import state as ckpt
+    from core.cli import Parser, fail
     from core.config import Config
     from core.config_io import load_config
     from core.outputs import OutputError, check
 
-    parser = argparse.ArgumentParser(prog="python -m checkpoints.export", description=main.__doc__)
+    parser = Parser(prog="python -m checkpoints.export", description=main.__doc__)
     parser.add_argument("source", help="a run directory (its newest complete checkpoint) or a step-N directory")
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
@@ -282,14 +280,12 @@ def main(argv: list[str] | None = None) -> int:
     else:
         found = ckpt.complete_checkpoints(source)
         if not found:
-            print(f"error: {source}: no complete checkpoint (neither a step-N directory nor a run with one)", file=sys.stderr)
-            return 2
+            return fail(f"{source}: no complete checkpoint (neither a step-N directory nor a run with one)")
         path = found[-1].path
     try:
         check(args.out, writer=WRITER, adopt=_unmarked_export)  # refused before the model is built
     except OutputError as exc:
-        print(f"error: --out {exc}", file=sys.stderr)
-        return 2
+        return fail(f"--out {exc}")
     meta = ckpt.read_meta(path)
     cfg = load_config(Config, ["--config", str(path / "config.yaml")])
     model, frozen = build.build(cfg.model, torch.device("cpu"))

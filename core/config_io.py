@@ -23,6 +23,8 @@ from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_
 
 import yaml
 
+from core.cli import fail
+
 __all__ = [
     "AT_LEAST_1",
     "ConfigError",
@@ -544,6 +546,4 @@ def run_cli(
     try:
         return fn(load_config(cls, sys.argv[1:] if argv is None else argv))
     except (ConfigError, *user_errors) as e:
-        message = " ".join(str(e).splitlines()) or type(e).__name__
-        print(f"error: {message}", file=sys.stderr)
-        raise SystemExit(2) from None
+        raise SystemExit(fail(e)) from None

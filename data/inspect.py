@@ -34,7 +34,7 @@ from collections import Counter
 from collections.abc import Iterable
 
 from core.atomic import write_text
-from core.cli import Parser
+from core.cli import Parser, fail
 from data.clips import frame_step
 from data.schema import MEMBERS, META, VIDEO, SampleError, decode_sample
 from data.tarindex import index_shard, is_local, iter_raw_samples, read_sample
@@ -395,26 +395,22 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2, message already printed)
         return int(exc.code or 0)
 
-    def usage(message: str) -> int:
-        print(f"error: {message}", file=sys.stderr)
-        return 2
-
     if args.num_frames is not None and args.num_frames < 1:
-        return usage(f"--num-frames must be positive, got {args.num_frames}")
+        return fail(f"--num-frames must be positive, got {args.num_frames}")
     if args.fps is not None and args.num_frames is None:
-        return usage("--fps needs --num-frames")
+        return fail("--fps needs --num-frames")
     if args.fps is not None and not args.fps > 0:
-        return usage(f"--fps must be positive, got {args.fps:g}")
+        return fail(f"--fps must be positive, got {args.fps:g}")
     if args.workers < 1:
-        return usage(f"--workers must be positive, got {args.workers}")
+        return fail(f"--workers must be positive, got {args.workers}")
     if args.json and not os.path.isdir(os.path.dirname(os.path.abspath(args.json))):
-        return usage(f"--json {args.json}: its directory does not exist")
+        return fail(f"--json {args.json}: its directory does not exist")
     from data.shards import list_shards
 
     try:
         shards = list_shards(args.shards)
     except FileNotFoundError as exc:
-        return usage(str(exc))
+        return fail(str(exc))
     results = inspect_shards(shards, workers=args.workers, progress=sys.stderr.isatty())
     report = build_report(args.shards, results, num_frames=args.num_frames, fps=args.fps)
     print(format_report(report))

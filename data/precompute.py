@@ -33,7 +33,7 @@ from data.schema import SampleError, decode_sample, encode_precomputed
 from data.shards import list_shards, shard_name, write_shard
 from data.tarindex import iter_raw_samples
 from core.atomic import write_text
-from core.cli import Parser
+from core.cli import Parser, fail
 from core.config import Config
 from core.config_io import AT_LEAST_1, ConfigError, config_hash, load_config
 from core.outputs import OutputError, check, claim
@@ -111,8 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(Config, rest)
         shards = list_shards(args.shards)
     except (ConfigError, FileNotFoundError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return fail(exc)
     from accelerate import PartialState
 
     state = PartialState(cpu=cfg.train.device == "cpu")
@@ -122,8 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check(out, writer=WRITER, identity=identity)
     except OutputError as exc:
-        print(f"error: --out {exc}", file=sys.stderr)
-        return 2
+        return fail(f"--out {exc}")
     state.wait_for_everyone()
     output = claim(out, writer=WRITER, identity=identity) if state.is_main_process else None
     state.wait_for_everyone()

@@ -27,6 +27,7 @@ from data.shards import list_shards, shard_name
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.pipeline import model_dirs
 from data.trajectory.run import REPORT, iter_samples, merge, process, wait_for_ranks, world
+from core.cli import ENVIRONMENT, Parser, fail
 from core.config_io import ConfigError, config_hash, field_help, load_config, to_dict
 from core.outputs import OutputError, check, claim, read_marker, wait_for_claim
 
@@ -39,7 +40,7 @@ LAUNCH_SKEW_S = 60.0
 def main(argv: list[str] | None = None) -> int:
     started = time.time()
     settings = "\n".join(f"  {key}: {text}" for key, text in field_help(TrajectoryConfig).items() if text)
-    parser = argparse.ArgumentParser(prog="python -m data.trajectories", description=__doc__.split("\n\n")[0],
+    parser = Parser(prog="python -m data.trajectories", description=__doc__.split("\n\n")[0],
                                      epilog=f"settings (--config FILE, dotted.key=value):\n{settings}",
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--input", required=True, help="raw shards: a directory, glob or brace pattern")
@@ -60,17 +61,14 @@ def main(argv: list[str] | None = None) -> int:
         if catalogue is not None and catalogue.required:
             _check_required(catalogue, shards)
     except (ConfigError, FileNotFoundError, CatalogueError) as exc:
-        print(f"error: {' '.join(str(exc).splitlines())}", file=sys.stderr)
-        return 2
+        return fail(exc)
     out = Path(args.out)
     inputs = {os.path.realpath(s) for s in shards if "://" not in s and not s.startswith("pipe:")}
     names = [shard_name(s) for s in shards]
     if any(os.path.realpath(out / n) in inputs for n in names):
-        print(f"error: --out {args.out!r} would overwrite the input shards", file=sys.stderr)
-        return 2
+        return fail(f"--out {args.out!r} would overwrite the input shards")
     if len(set(names)) != len(names):
-        print("error: input shards with the same file name cannot be merged into one directory", file=sys.stderr)
-        return 2
+        return fail("input shards with the same file name cannot be merged into one directory")
     rank, world_size, _ = world()
     # The folder is claimed (core/outputs.py) for these settings and inputs: a rerun with the same ones resumes
     # (finished clips kept), other ones replace what this command wrote there; other files are refused.
@@ -82,8 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.merge and (marker is None or marker.get("identity") != identity):
             raise OutputError(f"{out}: holds no clips processed with these settings and inputs; run without --merge")
     except OutputError as exc:
-        print(f"error: --out {' '.join(str(exc).splitlines())}", file=sys.stderr)
-        return 2
+        return fail(f"--out {exc}")
     output = None
     if rank == 0:
         output = claim(out, writer=WRITER, identity=identity, resume=True)
@@ -97,9 +94,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         missing = wait_for_ranks(out, world_size, cfg.run.merge_timeout_s, since=started - LAUNCH_SKEW_S)
         if missing:
-            print(f"error: ranks {missing} did not finish within run.merge_timeout_s; rerun them, then --merge",
-                  file=sys.stderr)
-            return 1
+            return fail(f"ranks {missing} did not finish within run.merge_timeout_s; rerun them, then --merge",
+                        ENVIRONMENT)
     report = merge(cfg, shards, out, catalogue=catalogue)
     if output is not None:
         output.done()

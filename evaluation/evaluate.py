@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -54,7 +53,7 @@ from pathlib import Path
 import torch
 
 from checkpoints.export import load_exported
-from core.cli import Parser
+from core.cli import Parser, refusing
 from core.clip_shape import shape_problem
 from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, SEED, Domain, config_hash
 from core.outputs import claim
@@ -221,6 +220,7 @@ def evaluate(args) -> dict:
     return result
 
 
+@refusing(FileNotFoundError, ValueError, RuntimeError)
 def main(argv: list[str] | None = None) -> int:
     parser = Parser(prog="python -m evaluation.evaluate", description=__doc__.split("\n\n")[0])
     count, size = AT_LEAST_1.arg(int), Domain(lo=16).arg(int)
@@ -258,11 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     problem = shape_problem(args.num_frames, args.height, args.width, names=("--num-frames", "--height", "--width"))
     if problem:
         parser.error(problem)
-    try:
-        result = evaluate(args)
-    except (FileNotFoundError, ValueError, RuntimeError) as exc:
-        print(f"error: {' '.join(str(exc).splitlines())}", file=sys.stderr)
-        return 2
+    result = evaluate(args)
     print(json.dumps({k: v for k, v in result.items() if k != "unavailable"}, indent=1))
     print(f"unavailable: {', '.join(result['unavailable']) or 'none'}; written to {args.out}")
     return 0

@@ -45,6 +45,7 @@ import numpy as np
 import torch
 
 from checkpoints.export import export_hash, read_export_config, sampler_defaults
+from core.cli import Parser, refusing
 from data.clips import cut_clip
 from data.collate import collate
 from data.prompts import AGENT_WORDS
@@ -57,7 +58,7 @@ from inference.sampler import SCHEDULERS, clip_seed
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m inference.translate", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="python -m inference.translate", description=__doc__.split("\n\n")[0])
     p.add_argument("--export", required=True, help="an export directory (python -m checkpoints.export)")
     p.add_argument("--shards", required=True, help="raw human shards: a directory of .tar files, a glob or a brace pattern")
     p.add_argument("--embodiment-image", required=True, help="the target robot's end-effector image (PNG, JPEG)")
@@ -252,13 +253,10 @@ def run(args) -> dict:
     return job.finish(held, clips, timings, device=device) if rank == 0 else {}
 
 
+@refusing(InputError, FileNotFoundError, ValueError)
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    try:
-        report = run(args)
-    except (InputError, FileNotFoundError, ValueError) as exc:
-        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
+    report = run(args)
     if report:
         spc = report.get("seconds_per_clip")
         print(f"translated {report.get('done')} of {report.get('clips')} clips, {len(report.get('failed', []))} failed"

@@ -17,6 +17,7 @@ import signal
 import sys
 
 from core import distributed as dist_utils
+from core.cli import fail
 from core.config import Config
 from core.config_io import field_help, run_cli
 from checkpoints.state import CheckpointError
@@ -66,14 +67,12 @@ def _preflight_args(argv: list[str]) -> tuple[list[str], bool, int | None]:
         elif arg == "--world-size" or arg.startswith("--world-size="):
             value = arg.split("=", 1)[1] if "=" in arg else next(args, "")
             if not value.isdigit() or int(value) < 1:
-                print(f"error: --world-size: expected a number of processes >= 1, got {value!r}", file=sys.stderr)
-                raise SystemExit(2)
+                raise SystemExit(fail(f"--world-size: expected a number of processes >= 1, got {value!r}"))
             world_size = int(value)
         else:
             rest.append(arg)
     if world_size is not None and not dry:
-        print("error: --world-size: only with --dry-run (a run's world size is its launcher's)", file=sys.stderr)
-        raise SystemExit(2)
+        raise SystemExit(fail("--world-size: only with --dry-run (a run's world size is its launcher's)"))
     return rest, dry, world_size
 
 

@@ -18,7 +18,7 @@ from collections.abc import Iterator
 import cv2
 
 import data.ingest
-from core.cli import Parser
+from core.cli import Parser, fail
 from core.config_io import config_hash
 from core.outputs import OutputError, check, claim
 from data.ingest.egodex import EGODEX_DEFAULT_HEIGHT, find_egodex, ingest_egodex_episode
@@ -210,8 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     def usage(message: str) -> int:
-        print(f"{parser.prog} {args.source}: error: {message}", file=sys.stderr)
-        return 2
+        return fail(f"{parser.prog} {args.source}: {message}")
 
     if not os.path.isdir(args.input):
         return usage(f"input directory {args.input!r} does not exist")
