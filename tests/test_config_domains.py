@@ -91,3 +91,31 @@ def test_from_the_shell_too():
                             env=dict(os.environ, PYTHONPATH=str(ROOT), PYTHONWARNINGS="ignore"))
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == ["error: data.height: must be >= 16, got 0"], result.stderr
+
+
+# The trajectory config (data/trajectory/config.py) declares its domains the same way, with its edges inside.
+TRAJECTORY_BAD = {
+    "detection.max_agents": [0, -2], "detection.search_frames": [0], "depth.batch_size": [0, -8],
+    "depth.ema": [1, -0.1, "nan"], "camera.min_anchors": [0], "icp.trim_fraction": [0, 1.5, "nan"],
+    "quality.min_good_fraction": [-0.1, 1.5], "agent.dilate_px": [-1],
+}
+TRAJECTORY_MODELS = [f"{stage}.model=x" for stage in ("detection", "tracking", "depth")]
+
+
+@pytest.mark.parametrize("key, value", [(k, v) for k, values in TRAJECTORY_BAD.items() for v in values])
+def test_a_trajectory_value_outside_its_domain_is_one_line_naming_it(key, value, capsys):
+    from data.trajectory.config import TrajectoryConfig
+
+    with pytest.raises(SystemExit) as exc:
+        run_cli(TrajectoryConfig, [*TRAJECTORY_MODELS, f"{key}={value}"], lambda cfg: pytest.fail(f"{key}={value}"))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {key}: must be "), err
+
+
+def test_the_trajectory_domains_edges_load():
+    from data.trajectory.config import TrajectoryConfig
+
+    cfg = load_config(TrajectoryConfig, [*TRAJECTORY_MODELS, "detection.max_agents=1", "depth.ema=0",
+                                         "icp.trim_fraction=1", "quality.min_good_fraction=0", "agent.dilate_px=0"])
+    assert (cfg.depth.ema, cfg.icp.trim_fraction, cfg.agent.dilate_px) == (0, 1, 0)

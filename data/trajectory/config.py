@@ -1,7 +1,8 @@
 """The trajectory pipeline's configuration: defaults <- YAML (`--config FILE`) <- `dotted.key=value`.
 
 Loaded by core/config_io.py like the training config, so unknown keys, wrong types and
-impossible values are refused with one line naming the key (exit status 2).
+impossible values are refused with one line naming the key (exit status 2); a number's domain is declared
+with its field (`doc(..., domain=...)`, core.config_io.Domain), as in core/config.py.
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from core.config_io import doc
+from core.config_io import AT_LEAST_1, NON_NEGATIVE, UNIT, Domain, doc
 
 
 @dataclass(kw_only=True)
@@ -20,12 +21,9 @@ class DetectionConfig:
     agent_text: str = doc("hand. robot gripper.", "Grounding DINO phrases of the agent (the end effector to redraw)")
     box_threshold: float = doc(0.3, "least box score kept (Grounding DINO's threshold)")
     text_threshold: float = doc(0.25, "least token score for a box's phrase")
-    max_agents: int = doc(2, "agent boxes tracked at most (two hands)")
-    search_frames: int = doc(4, "frames tried, evenly spaced from the first, until the object is detected")
-
-    def __post_init__(self):
-        if self.max_agents < 1 or self.search_frames < 1:
-            raise ValueError("detection.max_agents and detection.search_frames must be >= 1")
+    max_agents: int = doc(2, "agent boxes tracked at most (two hands)", domain=AT_LEAST_1)
+    search_frames: int = doc(4, "frames tried, evenly spaced from the first, until the object is detected",
+                             domain=AT_LEAST_1)
 
 
 @dataclass(kw_only=True)
@@ -37,16 +35,11 @@ class TrackingConfig:
 @dataclass(kw_only=True)
 class DepthConfig:
     model: str | None = doc(None, "Depth Anything directory or hub id (DepthAnythingForDepthEstimation + processor)")
-    batch_size: int = doc(8, "frames per depth-model call")
+    batch_size: int = doc(8, "frames per depth-model call", domain=AT_LEAST_1)
     align: bool = doc(True, "fit each frame's scale/shift to the previous frame on the static pixels (anti-flicker)")
-    ema: float = doc(0.5, "weight of the past in the EMA over static pixels after alignment; 0 = no smoothing")
+    ema: float = doc(0.5, "weight of the past in the EMA over static pixels after alignment; 0 = no smoothing",
+                     domain=Domain(lo=0, hi=1, hi_open=True))
     min_static_fraction: float = doc(0.05, "least fraction of static pixels for a frame alignment (else kept as is)")
-
-    def __post_init__(self):
-        if self.batch_size < 1:
-            raise ValueError(f"depth.batch_size: must be >= 1, got {self.batch_size}")
-        if not 0 <= self.ema < 1:
-            raise ValueError(f"depth.ema: must be in [0, 1), got {self.ema}")
 
 
 @dataclass(kw_only=True)
@@ -57,14 +50,12 @@ class CameraConfig:
     anchor_offset_m: float = doc(
         0.01, "depth of the wrist joint behind the hand's visible surface (subtracted from the anchor depth)")
     anchor_window_px: int = doc(2, "half side of the window whose median depth is read at a projected wrist")
-    min_anchors: int = doc(3, "least (frame, hand) anchors for the metric scale of relative depth")
+    min_anchors: int = doc(3, "least (frame, hand) anchors for the metric scale of relative depth", domain=AT_LEAST_1)
     fit_shift: bool = doc(True, "fit 1/z = a d + b to the anchors (else a d, b = 0); needs anchor depths that vary")
 
     def __post_init__(self):
         if self.intrinsics is not None and (len(self.intrinsics) != 3 or any(len(r) != 3 for r in self.intrinsics)):
             raise ValueError("camera.intrinsics: expected a 3x3 matrix")
-        if self.min_anchors < 1:
-            raise ValueError(f"camera.min_anchors: must be >= 1, got {self.min_anchors}")
 
 
 @dataclass(kw_only=True)
@@ -76,7 +67,8 @@ class LiftConfig:
 
 @dataclass(kw_only=True)
 class IcpConfig:
-    trim_fraction: float = doc(0.5, "least fraction of correspondences kept per iteration (1 and no lambda = plain ICP)")
+    trim_fraction: float = doc(0.5, "least fraction of correspondences kept per iteration (1 and no lambda = plain ICP)",
+                               domain=Domain(lo=0, hi=1, lo_open=True))
     overlap_lambda: float | None = doc(2.0, "keep the closest fraction f minimising rms(f)/f^lambda; none = exactly trim_fraction")
     max_iterations: int = doc(100, "ICP iterations at most")
     tolerance_m: float = doc(1e-5, "convergence: an update moves a unit sphere's points less than this")
@@ -85,30 +77,19 @@ class IcpConfig:
     voxel_m: float = doc(0.002, "voxel of the object model the frames are refined against")
     model_overlap: float = doc(0.7, "least inlier fraction of a frame on the model for the refinement to be used")
 
-    def __post_init__(self):
-        if not 0 < self.trim_fraction <= 1:
-            raise ValueError(f"icp.trim_fraction: must be in (0, 1], got {self.trim_fraction}")
-
 
 @dataclass(kw_only=True)
 class QualityConfig:
     min_points: int = doc(50, "a frame needs this many object points to be registered")
     max_rms_m: float = doc(0.008, "a registered frame's fit RMS at most")
     min_inlier_fraction: float = doc(0.5, "a registered frame's inlier fraction at least")
-    min_good_fraction: float = doc(0.8, "a clip is kept when at least this fraction of its frames is good")
-
-    def __post_init__(self):
-        if not 0 <= self.min_good_fraction <= 1:
-            raise ValueError(f"quality.min_good_fraction: must be in [0, 1], got {self.min_good_fraction}")
+    min_good_fraction: float = doc(0.8, "a clip is kept when at least this fraction of its frames is good", domain=UNIT)
 
 
 @dataclass(kw_only=True)
 class AgentConfig:
-    dilate_px: int = doc(8, "dilation radius of the tracked agent mask in pixels (covers tracking error at the edge)")
-
-    def __post_init__(self):
-        if self.dilate_px < 0:
-            raise ValueError(f"agent.dilate_px: must be >= 0, got {self.dilate_px}")
+    dilate_px: int = doc(8, "dilation radius of the tracked agent mask in pixels (covers tracking error at the edge)",
+                         domain=NON_NEGATIVE)
 
 
 @dataclass(kw_only=True)
