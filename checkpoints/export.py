@@ -14,15 +14,15 @@ Written into a temporary sibling directory and renamed when complete, so a reade
 is claimed first (core.outputs: a folder holding anything but an earlier export is refused, an earlier export
 is replaced and the command says so).
 
-Format versions: 2 added backbone.weights_hash, conditioning.version and sampler; a version-1 export
-still loads (its backbone unchecked, with a warning, and the sampler defaults of this package).
+Format version 2 is the one this package writes and reads (it added backbone.weights_hash, conditioning.version
+and sampler to version 1, which only this repository's development wrote): an export of another version is
+refused, as one of another format is.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import sys
 from pathlib import Path
 
 import torch
@@ -153,9 +153,9 @@ Training: {json.dumps({k: v for k, v in t.items() if k != 'final_metrics'}, defa
 """
 
 
-# What a format-2 config must hold beyond version 1 (section.key).
-_REQUIRED_V2 = ("backbone.weights_hash", "conditioning.version", "sampler.scheduler", "sampler.steps",
-                "sampler.guidance_scale", "sampler.shift", "sampler.negative_prompt", "sampler.vace_scale")
+# What a config must hold that version 1 lacked (section.key).
+_REQUIRED = ("backbone.weights_hash", "conditioning.version", "sampler.scheduler", "sampler.steps",
+             "sampler.guidance_scale", "sampler.shift", "sampler.negative_prompt", "sampler.vace_scale")
 
 
 def read_export_config(export_dir: str | Path) -> dict:
@@ -176,13 +176,15 @@ def read_export_config(export_dir: str | Path) -> dict:
         raise ValueError(f"{path}: not JSON ({exc})") from None
     if not isinstance(config, dict) or config.get("format") != FORMAT:
         raise ValueError(f"{path}: format {config.get('format') if isinstance(config, dict) else None!r} is not {FORMAT!r}")
-    if config.get("format_version", 0) > FORMAT_VERSION:
-        raise ValueError(f"{path}: format_version {config['format_version']} is newer than this package reads")
-    if config.get("format_version", 0) >= 2:
-        absent = [k for k in _REQUIRED_V2 if k.split(".")[1] not in (config.get(k.split(".")[0]) or {})]
-        if absent:
-            raise ValueError(f"{path}: format_version {config['format_version']} but no {', '.join(absent)}")
-    version = (config.get("conditioning") or {}).get("version", 1)
+    version = config.get("format_version")
+    if version != FORMAT_VERSION:
+        newer = isinstance(version, int) and version > FORMAT_VERSION
+        raise ValueError(f"{path}: format_version {version!r} is {'newer than' if newer else 'not'} the one this "
+                         f"package reads ({FORMAT!r} version {FORMAT_VERSION})")
+    absent = [k for k in _REQUIRED if k.split(".")[1] not in (config.get(k.split(".")[0]) or {})]
+    if absent:
+        raise ValueError(f"{path}: format_version {version} but no {', '.join(absent)}")
+    version = config["conditioning"]["version"]
     if version != CONDITIONING_VERSION:
         raise ValueError(f"{path}: conditioning modules of version {version}, this package builds version "
                          f"{CONDITIONING_VERSION}")
@@ -190,8 +192,8 @@ def read_export_config(export_dir: str | Path) -> dict:
 
 
 def sampler_defaults(config: dict) -> dict:
-    """An export's sampler defaults (SAMPLER_DEFAULTS with the model's VACE scale for a version-1 export)."""
-    return {**SAMPLER_DEFAULTS, "vace_scale": config["model"]["vace_scale"], **config.get("sampler", {})}
+    """An export's sampler defaults: its config's sampler, over SAMPLER_DEFAULTS for a key added since it was written."""
+    return {**SAMPLER_DEFAULTS, **config["sampler"]}
 
 
 def export_hash(export_dir: str | Path) -> str:
@@ -231,7 +233,7 @@ def load_exported(
                     seed=bb.get("seed", 0), backbone_dtype=str(dtype).removeprefix("torch."),
                     embed_dim=settings["embed_dim"], encoder_heads=settings["encoder_heads"],
                     num_cond_tokens=settings["num_cond_tokens"], vace_scale=settings["vace_scale"],
-                    injection=settings.get("injection", "gate"))  # exports before model.injection had gates
+                    injection=settings["injection"])
     backbone, frozen = build.frozen_models(m, torch.device(device))
     expected, actual = bb["transformer_config"], _public_config(backbone.config)
     diff = sorted(k for k in expected.keys() | actual.keys() if expected.get(k) != actual.get(k))
@@ -242,12 +244,9 @@ def load_exported(
         raise ValueError(f"{export_dir}: trained with encoder widths {dict((k, settings[k]) for k in dims)}, "
                          f"the frozen encoders give {dims}")
     model = build.conditioned_model(m, backbone, frozen, torch.device(device))
-    expected_hash, actual_hash = bb.get("weights_hash"), build.weights_hash(model.backbone)
+    expected_hash, actual_hash = bb["weights_hash"], build.weights_hash(model.backbone)
     where = m.pretrained or f"the {m.preset} preset (seed {m.seed})"
-    if expected_hash is None:
-        print(f"warning: {export_dir}: format_version {config.get('format_version', 0)} records no backbone weights "
-              f"hash; {where} is used unchecked", file=sys.stderr)
-    elif expected_hash != actual_hash:
+    if expected_hash != actual_hash:
         raise ValueError(f"{export_dir}: the backbone {where} has weights {actual_hash}, the export was trained "
                          f"against {expected_hash} (config.json backbone.weights_hash)")
     weights = load_file(export_dir / "model.safetensors")
@@ -256,8 +255,7 @@ def load_exported(
     if missing or unexpected:
         raise ValueError(f"{export_dir}/model.safetensors: missing {missing[:5]}, unexpected {unexpected[:5]}")
     model.load_state_dict(weights, strict=False)
-    # Exports written before club.standardize existed came from an estimator on raw embeddings.
-    club = CLUBEstimator(**{"standardize": False, **config["club"]})
+    club = CLUBEstimator(**config["club"])
     club.load_state_dict(load_file(export_dir / "club.safetensors"))
     return model, club.to(device), frozen
 

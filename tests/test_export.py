@@ -50,15 +50,11 @@ def _inputs(batch=1):
 
 
 @pytest.mark.parametrize("standardize", [True, False])
-def test_club_settings_round_trip_and_older_exports_load_as_raw(tmp_path, standardize):
+def test_club_settings_round_trip(tmp_path, standardize):
     model, _, _ = _trained_like()
     club = CLUBEstimator(x_dim=16, y_dim=16, hidden_dim=8, standardize=standardize)
     out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={})
     assert load_exported(out)[1].standardize is standardize
-    config = json.loads((out / "config.json").read_text())
-    del config["club"]["standardize"]  # as written before club.standardize existed
-    (out / "config.json").write_text(json.dumps(config))
-    assert load_exported(out)[1].standardize is False
 
 
 def test_round_trip_same_weights_and_predictions(tmp_path):

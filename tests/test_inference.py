@@ -124,13 +124,15 @@ def test_missing_files_and_keys_are_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="missing model.safetensors"):
         inference.load(out)
     (tmp_path / "moved").rename(out / "model.safetensors")
-    config = json.loads((out / "config.json").read_text())
+    original = (out / "config.json").read_text()
+    config = json.loads(original)
     del config["backbone"]["weights_hash"], config["sampler"]["steps"]
     (out / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match="no backbone.weights_hash, sampler.steps"):
         inference.load(out)
+    config = json.loads(original)
     config["conditioning"]["version"] = 99
-    (out / "config.json").write_text(json.dumps(dict(config, format_version=1)))
+    (out / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match="conditioning modules of version 99"):
         inference.load(out)
 
@@ -146,17 +148,21 @@ def test_a_backbone_with_other_weights_and_the_same_config_is_refused(tmp_path):
     assert expected in str(err.value) and "\n" not in str(err.value)
 
 
-def test_a_format_1_export_still_loads_unchecked(tmp_path, capsys):
+def test_an_export_of_another_format_version_is_refused_in_one_line_naming_it(tmp_path):
+    """Format 1 (before the backbone's weights hash, the conditioning version and the sampler) is refused as an
+    unknown format is, by both loaders; so is one newer than this package."""
     out = _fresh_export(tmp_path / "export")
     config = json.loads((out / "config.json").read_text())
     for key in ("sampler", "conditioning"):
         del config[key]
     del config["backbone"]["weights_hash"]
-    (out / "config.json").write_text(json.dumps(dict(config, format_version=1)))
-    pipe = inference.load(out)
-    assert "records no backbone weights hash" in capsys.readouterr().err
-    assert pipe.settings == inference.Settings()  # this package's defaults (WanVACEPipeline's)
-    load_exported(out)  # the trainer-side loader too
+    for version, words in ((1, "format_version 1 is not the one this package reads ('xembody-export' version 2)"),
+                           (3, "format_version 3 is newer than the one this package reads")):
+        (out / "config.json").write_text(json.dumps(dict(config, format_version=version)))
+        for load in (inference.load, load_exported):
+            with pytest.raises(ValueError) as err:
+                load(out)
+            assert words in str(err.value) and "config.json" in str(err.value) and "\n" not in str(err.value)
 
 
 def test_neutral_agent_words_reach_the_backbone_without_the_agent(pipe):
