@@ -473,11 +473,8 @@ def write_dataset(
         raise ValueError(f"counterparts need at least two embodiments, got {len(chosen)} "
                          f"({', '.join(e.name for e in chosen)})")
     args = {"num_clips": num_clips, "seed": seed, "frames": frames, "height": height, "width": width,
-            "fps": fps, "image_size": image_size, "clips_per_shard": clips_per_shard, "prompts": prompts}
-    if chosen != EMBODIMENTS:  # only when set: the identity of the default output stays what it was
-        args["embodiments"] = [e.name for e in chosen]
-    if counterparts:
-        args["counterparts"] = True
+            "fps": fps, "image_size": image_size, "clips_per_shard": clips_per_shard, "prompts": prompts,
+            "embodiments": [e.name for e in chosen], "counterparts": bool(counterparts)}
     output = claim(out, writer="data.synthetic", identity=config_hash(args))
     counts = {"per_task": {}, "per_embodiment": {}, "per_pair": {}}
     with ShardSetWriter(out, max_count=clips_per_shard) as shards:

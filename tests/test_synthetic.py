@@ -63,7 +63,8 @@ def test_cli_writes_shards_and_manifest(datasets):
     assert manifest["embodiments"] == [e.name for e in synthetic.EMBODIMENTS]
     assert [t["name"] for t in manifest["tasks"]] == [t.name for t in synthetic.TASKS]
     assert manifest["args"] == {"num_clips": NUM_CLIPS, "seed": 0, "fps": 15.0,
-                                "clips_per_shard": CLIPS_PER_SHARD, "prompts": "named", **SIZE}
+                                "clips_per_shard": CLIPS_PER_SHARD, "prompts": "named", **SIZE,
+                                "embodiments": list(synthetic.EMBODIMENT_NAMES), "counterparts": False}
     np.testing.assert_allclose(manifest["intrinsics"], synthetic.intrinsics(height=32, width=32))
 
 
