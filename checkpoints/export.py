@@ -192,7 +192,7 @@ def read_export_config(export_dir: str | Path) -> dict:
 
 
 def sampler_defaults(config: dict) -> dict:
-    """An export's sampler defaults: its config's sampler, over SAMPLER_DEFAULTS for a key added since it was written."""
+    """An export's sampler defaults: its config's sampler, over SAMPLER_DEFAULTS (for a key added since)."""
     return {**SAMPLER_DEFAULTS, **config["sampler"]}
 
 

@@ -185,8 +185,9 @@ def _crop_embeddings(model, frozen, crops: list[np.ndarray]) -> torch.Tensor:
 
 def transfer_probe(args, records, generated: list, transfers: list[dict], model, frozen,
                     unavailable: dict) -> dict | None:
-    """Does the generated agent read as the target embodiment? Each clip's agent crop (`agent_crop`, the crop data.trajectories stores: the source clip's agent mask, which the transfer keeps) of the
-    source, of its reconstruction and of its transfers, each encoded to z_emb; a linear embodiment probe fit on the
+    """Does the generated agent read as the target embodiment? Each clip's agent crop (`agent_crop`, the crop
+    data.trajectories stores: the source clip's agent mask, which the transfer keeps) of the source, of its
+    reconstruction and of its transfers, each encoded to z_emb; a linear embodiment probe fit on the
     source crops (k-fold, --probe-folds) classifies every reconstruction and transfer with the fold's probe that
     never saw its source clip (whose scene the transfer keeps), the folds stratified by embodiment (else that
     probe leans against the source's embodiment: linear_probe). None, with the reason in `unavailable`, when it
