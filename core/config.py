@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from core.clip_shape import shape_problem
 from core.config_io import AT_LEAST_1, FINITE, NON_NEGATIVE, POSITIVE, SEED, UNIT, Domain, doc
 
 # The model presets (model/presets.py builds them): the real dimensions, and a tiny twin built in code.
@@ -91,11 +92,10 @@ class DataConfig:
     def __post_init__(self):
         if not self.shards:
             raise ValueError("data.shards: required (a shard directory, glob or brace pattern)")
-        if (self.num_frames - 1) % 4:
-            raise ValueError(f"data.num_frames: {self.num_frames} is not 4k+1 (the VAE compresses time by 4)")
-        for name in ("height", "width"):
-            if getattr(self, name) % 16:
-                raise ValueError(f"data.{name}: {getattr(self, name)} is not a multiple of 16 (VAE 8x, patch 2x)")
+        problem = shape_problem(self.num_frames, self.height, self.width,
+                                names=("data.num_frames", "data.height", "data.width"))
+        if problem:
+            raise ValueError(problem)
 
 
 @dataclass(kw_only=True)
