@@ -52,7 +52,11 @@ ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
 
 def _launch(nproc: int, args: list[str], timeout: int = 300) -> subprocess.CompletedProcess:
     result = subprocess.run(_command(nproc, args), cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=ENV)
-    assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-4000:])
+    if result.returncode != 0:  # pytest cuts long messages: the lines that say why come first
+        why = [line for line in result.stderr.splitlines()
+               if any(w in line for w in ("Error", "error:", "terminate", "what()", "Signal", "Traceback", "Exception"))]
+        pytest.fail(f"launch exited {result.returncode}: " + " | ".join(why[:12]) + "\n--- stderr tail ---\n"
+                    + result.stderr[-3000:] + "\n--- stdout tail ---\n" + result.stdout[-1000:])
     return result
 
 
