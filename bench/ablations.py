@@ -42,10 +42,8 @@ import hashlib
 import io
 import json
 import os
-import platform
 import shutil
 import statistics
-import subprocess
 import sys
 from datetime import date
 from concurrent.futures import ProcessPoolExecutor
@@ -54,6 +52,7 @@ from pathlib import Path
 
 import yaml
 
+from bench.provenance import commit, machine
 from core.cli import Parser
 from core.config import Config
 from core.config_io import AT_LEAST_1, SEED, config_hash, load_config
@@ -275,28 +274,10 @@ def check(results: dict[int, dict], claims: list[dict], groups: dict[str, list[i
     return out
 
 
-def _commit() -> str:
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head + ("+changes" if dirty else "")
-
-
-def machine() -> str:
-    import torch
-
-    gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"
-    return f"{platform.machine()}, {os.cpu_count()} cores, {gpu}, torch {torch.__version__}"
-
-
 def claims_report(verdicts: list[dict], *, command: str, note: str) -> str:
     """The dated report of a check: command, machine, date, commit, then a line per claim and seed group."""
     lines = [f"# Claims on the synthetic benchmark, {date.today().isoformat()}", "",
-             f"- command: `{command}`", f"- machine: {machine()}", f"- commit: {_commit()}", f"- settings: {note}", "",
+             f"- command: `{command}`", f"- machine: {machine()}", f"- commit: {commit()}", f"- settings: {note}", "",
              "| claim | seed group | cell at step | margin | holds on | required | verdict | per seed (a - b) |",
              "|---|---|---|---|---|---|---|---|"]
     for v in verdicts:
@@ -399,7 +380,7 @@ def main(argv=None) -> int:
         return 0
     verdicts = check(results, claims, groups)
     command = "python -m bench.ablations " + " ".join(argv if argv is not None else sys.argv[1:])
-    report = out / f"claims-{date.today().isoformat()}-{_commit()}.md"
+    report = out / f"claims-{date.today().isoformat()}-{commit()}.md"
     report.write_text(claims_report(verdicts, command=command, note=note))
     failed = [v for v in verdicts if not v["holds"]]
     for v in verdicts:

@@ -12,10 +12,12 @@ from typing import Literal
 from core.clip_shape import shape_problem
 from core.config_io import AT_LEAST_1, FINITE, NON_NEGATIVE, POSITIVE, SEED, UNIT, Domain, doc
 
-# The model presets (model/presets.py builds them): the real dimensions, and a tiny twin built in code.
+# The model presets (model/presets.py holds their dimensions): the real ones, a tiny twin built in code, and the
+# small backbone this package pretrains on the synthetic world for its benchmark (bench/backbone.py).
 REAL_PRESET = "wan2.1-vace-1.3b"
 TINY_PRESET = "tiny"
-PRESETS = (TINY_PRESET, REAL_PRESET)
+SYNTHETIC_PRESET = "synthetic"
+PRESETS = (TINY_PRESET, REAL_PRESET, SYNTHETIC_PRESET)
 # The trainable parameters' groups (model.conditioned.PARAM_GROUPS says which parameters each holds).
 PARAM_GROUP_NAMES = ("gate", "cond_attn", "cond_tokens", "encoders", "vace")
 # A group's own defaults, where it is not optim.lr and optim.weight_decay: the injection gates learn 100x faster
@@ -26,7 +28,9 @@ GROUP_DEFAULTS = {"gate": dict(lr_scale=100.0, weight_decay=0.0)}
 
 @dataclass(kw_only=True)
 class ModelConfig:
-    preset: Literal["tiny", "wan2.1-vace-1.3b"] = doc("tiny", "model dimensions: 'tiny' (built in code) or the real 1.3B")
+    preset: Literal["tiny", "wan2.1-vace-1.3b", "synthetic"] = doc(
+        "tiny", "model dimensions: 'tiny' (built in code), the real 1.3B, or 'synthetic' (the benchmark's pretrained "
+        "small backbone, bench/backbone.py; weights from model.pretrained)")
     pretrained: str | None = doc(
         None, "diffusers Wan2.1-VACE directory (transformer/, vae/, text_encoder/, tokenizer/) or hub id "
         "(Wan-AI/Wan2.1-VACE-1.3B-diffusers, read from the hub cache; offline with HF_HUB_OFFLINE=1); none = tiny preset"

@@ -196,8 +196,8 @@ def setting(preset: str = "wan2.1-vace-1.3b", *, frames: int = 81, height: int =
     the real one with a 512-token prompt and CLIP ViT-H/14 at 224 (257 tokens), the tiny one with its own."""
     from model import presets
 
-    c = presets.WAN_VACE_1_3B if preset == "wan2.1-vace-1.3b" else presets.TINY_TRANSFORMER
-    if preset == "wan2.1-vace-1.3b":
+    c = presets.transformer_config(preset)
+    if preset == presets.REAL_PRESET:
         text_tokens, image_tokens, image_dim = presets.REAL_MAX_TEXT_LEN, 257, 1280
     else:
         clip = presets.TINY_CLIP
@@ -221,10 +221,11 @@ def main(argv: list[str] | None = None) -> None:
     """python -m model.flops [--preset P] [--frames F --height H --width W]: the FLOP count per sample of a
     training step at that preset and shape (default: the paper's setting), by part, and its floor per card."""
     from core.cli import Parser
+    from core.config import PRESETS
     from core.config_io import AT_LEAST_1, Domain
 
     parser = Parser(prog="python -m model.flops", description=main.__doc__)
-    parser.add_argument("--preset", default="wan2.1-vace-1.3b", choices=["tiny", "wan2.1-vace-1.3b"])
+    parser.add_argument("--preset", default="wan2.1-vace-1.3b", choices=list(PRESETS))
     parser.add_argument("--frames", type=AT_LEAST_1.arg(int), default=81, help="frames per clip (4k+1)")
     parser.add_argument("--height", type=Domain(lo=16).arg(int), default=480, help="a multiple of 16")
     parser.add_argument("--width", type=Domain(lo=16).arg(int), default=832, help="a multiple of 16")

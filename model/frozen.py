@@ -233,8 +233,7 @@ def build_frozen(
         src = sources.checked_sources(preset=preset, pretrained=pretrained, image_encoder=image_encoder,
                                       image_processor=image_processor, pretrained_revision=pretrained_revision,
                                       image_encoder_revision=image_encoder_revision)
-        default_len = presets.REAL_MAX_TEXT_LEN if preset == presets.REAL_PRESET else presets.TINY_MAX_TEXT_LEN
-        return load_pretrained(src, max_text_len=max_text_len or default_len, encoders=encoders)
+        return load_pretrained(src, max_text_len=max_text_len or presets.MAX_TEXT_LEN[preset], encoders=encoders)
     if preset != presets.TINY_PRESET:
         raise ConfigError(f"model.pretrained: preset {preset!r} has no built-in weights; give the Wan2.1-VACE "
                           "directory or hub id")

@@ -28,7 +28,7 @@ try:  # transformers >= 5: the PIL/numpy processor (same pixels with or without 
 except ImportError:  # transformers 4.x: CLIPImageProcessor is that processor
     from transformers import CLIPImageProcessor
 
-from core.config import PRESETS, REAL_PRESET, TINY_PRESET  # noqa: F401 (re-exported)
+from core.config import PRESETS, REAL_PRESET, SYNTHETIC_PRESET, TINY_PRESET  # noqa: F401 (re-exported)
 
 # Wan-AI/Wan2.1-VACE-1.3B-diffusers transformer/config.json.
 WAN_VACE_1_3B = dict(
@@ -70,6 +70,32 @@ TINY_CLIP = dict(
 )
 TINY_MAX_TEXT_LEN = 16
 REAL_MAX_TEXT_LEN = 512  # Wan's training length for UMT5 prompts
+
+# The synthetic benchmark's backbone (bench/backbone.py pretrains it; its weights are a directory in the published
+# layout, loaded through model.pretrained): Wan2.1-VACE's structure at a width that learns the synthetic world on a
+# CPU. 64x64 clips give 8x8 latents, 4x4 tokens a frame: the agent (its dilated mask ~9% of the frame) spans
+# several tokens. The text and image encoders are the tiny preset's, frozen and random, as UMT5 and CLIP are frozen.
+SYNTHETIC_TRANSFORMER = dict(
+    WAN_VACE_1_3B,
+    num_attention_heads=4,
+    attention_head_dim=32,
+    text_dim=TINY_TRANSFORMER["text_dim"],
+    freq_dim=64,
+    ffn_dim=512,
+    num_layers=6,
+    rope_max_seq_len=64,
+    vace_layers=[0, 2, 4],
+)
+SYNTHETIC_VAE = dict(base_dim=12, z_dim=16, dim_mult=[1, 2, 2, 2], num_res_blocks=1,
+                     temperal_downsample=[False, True, True])
+
+TRANSFORMERS = {REAL_PRESET: WAN_VACE_1_3B, TINY_PRESET: TINY_TRANSFORMER, SYNTHETIC_PRESET: SYNTHETIC_TRANSFORMER}
+MAX_TEXT_LEN = {REAL_PRESET: REAL_MAX_TEXT_LEN, TINY_PRESET: TINY_MAX_TEXT_LEN, SYNTHETIC_PRESET: TINY_MAX_TEXT_LEN}
+
+
+def transformer_config(preset: str) -> dict:
+    """The backbone dimensions of a preset (transformer/config.json's structural fields)."""
+    return TRANSFORMERS[preset]
 
 # A closed vocabulary for the tiny tokenizer: manipulation prompts of the synthetic set and PH2D-like
 # descriptions. Unknown words map to <unk>; ids 0/1/2 match UMT5's pad/eos/unk.
@@ -179,7 +205,7 @@ def save_tiny_published(root: str | Path, *, seed: int = 0) -> tuple[Path, Path]
 def random_backbone(preset: str = REAL_PRESET, device: str | torch.device = "meta") -> WanVACETransformer3DModel:
     """The backbone at a preset's dimensions with random weights made on `device` (no download); on `meta`
     nothing is allocated (parameter counts, FLOPs, FSDP plans)."""
-    config = WAN_VACE_1_3B if preset == REAL_PRESET else TINY_TRANSFORMER
+    config = transformer_config(preset)
     with torch.device(device):
         return WanVACETransformer3DModel(**config)
 

@@ -109,7 +109,7 @@ def check_backbone_dims(config: dict, preset: str, where: Path | str) -> None:
         raise ConfigError(f"model.pretrained: {where} is a {name}, not a {BACKBONE_CLASS} (a Wan2.1-VACE backbone)")
     defaults = {k: p.default for k, p in inspect.signature(WanVACETransformer3DModel.__init__).parameters.items()
                 if p.default is not inspect.Parameter.empty}
-    expected = presets.WAN_VACE_1_3B if preset == presets.REAL_PRESET else presets.TINY_TRANSFORMER
+    expected = presets.transformer_config(preset)
     found = {**defaults, **config}
     wrong = [f"{k} {_normalise(found.get(k))!r} (preset {_normalise(expected[k])!r})" for k in DIM_FIELDS
              if _normalise(found.get(k)) != _normalise(expected[k])]

@@ -235,8 +235,7 @@ def _largest_unit(model: ConditionedVACE) -> int:
 def _cost(cfg: Config, model: ConditionedVACE, facts: ModelFacts, sample: SampleFacts, latent, *, world: int,
           parallelism: str, encoders: int) -> tuple[flop_model.StepFlops, memory.MemoryEstimate, int]:
     """(FLOPs per sample, memory per GPU, text tokens) of the planned step."""
-    text_tokens = sample.text_tokens or cfg.model.max_text_len or (
-        presets.REAL_MAX_TEXT_LEN if cfg.model.preset == presets.REAL_PRESET else presets.TINY_MAX_TEXT_LEN)
+    text_tokens = sample.text_tokens or cfg.model.max_text_len or presets.MAX_TEXT_LEN[cfg.model.preset]
     dims = flop_model.dims_from_model(
         model, latent_frames=latent[0], latent_height=latent[1], latent_width=latent[2], text_tokens=text_tokens,
         image_tokens=sample.image_tokens or facts.image_tokens, motion_tokens=sample.motion_tokens,

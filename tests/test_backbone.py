@@ -1,0 +1,126 @@
+"""bench.backbone at a size of seconds: the published layout it writes loads as users load the real weights, a
+stopped pretraining resumes to the same weights, a finished one is reused, the held-out embodiment never reaches
+the transformer; and the committed backbone (bench/synthetic-backbone) draws, through the users' loading path."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from bench import backbone as B
+from data.masks import MASK_KINDS, coarse_mask, random_box_mask
+from model import build
+
+TINY = ["--clips", "12", "--frames", "5", "--size", "32", "--vae-frame-steps", "2", "--vae-clip-steps", "2",
+        "--dit-steps", "4", "--dit-batch", "4", "--report-clips", "3", "--report-steps", "2", "--save-every", "2",
+        "--quiet", "--threads", "1"]
+COMMITTED = Path(B.__file__).resolve().parent / "synthetic-backbone"
+
+
+def _weights(out: Path) -> dict[str, torch.Tensor]:
+    return {f"{part}/{k}": v for part in ("transformer", "vae")
+            for k, v in load_file(out / part / "diffusion_pytorch_model.safetensors").items()}
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("backbone") / "bb"
+    assert B.main(["--out", str(out), *TINY]) == 0
+    return out
+
+
+def test_the_layout_is_the_published_one_and_loads_through_model_build(pretrained):
+    for part in ("transformer", "vae", "text_encoder", "tokenizer", "scheduler", "image_encoder", "image_processor"):
+        assert (pretrained / part).is_dir(), part
+    index = json.loads((pretrained / "model_index.json").read_text())
+    assert index["_class_name"] == "WanVACEPipeline" and index["transformer"] == ["diffusers", "WanVACETransformer3DModel"]
+    vae_config = json.loads((pretrained / "vae" / "config.json").read_text())
+    assert len(vae_config["latents_mean"]) == len(vae_config["latents_std"]) == 16  # measured, not Wan's defaults
+    from diffusers import AutoencoderKLWan
+
+    assert vae_config["latents_mean"] != list(AutoencoderKLWan().config.latents_mean)
+    model, frozen = build.build(B.model_config(pretrained), torch.device("cpu"))
+    assert model.backbone.config.num_layers == 6 and frozen.vae.config.base_dim == 12
+    report = json.loads((pretrained / "report.json").read_text())
+    assert report["figures"]["held_out_embodiment"] == "gripper_black" and report["identity"]
+    assert "model.preset=synthetic model.pretrained=" in (pretrained / "README.md").read_text()
+    assert not (pretrained / "work").exists()
+
+
+def test_a_finished_backbone_is_reused_and_other_settings_retrain(pretrained, tmp_path, capsys):
+    before = (pretrained / "report.json").stat().st_mtime_ns
+    assert B.main(["--out", str(pretrained), *TINY]) == 0
+    assert "holds this backbone already" in capsys.readouterr().out
+    assert (pretrained / "report.json").stat().st_mtime_ns == before
+    assert B.identity_of(dict(B.DEFAULTS)) != B.identity_of(dict(B.DEFAULTS, dit_steps=1))
+
+
+def test_a_stopped_pretraining_resumes_to_the_same_weights(pretrained, tmp_path, monkeypatch):
+    out = tmp_path / "bb"
+    real_run = B.Stage.run
+
+    def stop_in_the_transformer_stage(self, loss_of, **kw):
+        if self.name == "dit":
+            steps, self.steps = self.steps, 2  # saved at step 2 (--save-every 2), then "killed"
+            real_run(self, loss_of, **kw)
+            self.steps = steps
+            raise KeyboardInterrupt
+        return real_run(self, loss_of, **kw)
+
+    monkeypatch.setattr(B.Stage, "run", stop_in_the_transformer_stage)
+    with pytest.raises(KeyboardInterrupt):
+        B.main(["--out", str(out), *TINY])
+    assert (out / "work" / "dit.pt").is_file() and not (out / "report.json").exists()
+    monkeypatch.setattr(B.Stage, "run", real_run)
+    assert B.main(["--out", str(out), *TINY]) == 0
+    a, b = _weights(pretrained), _weights(out)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_the_held_out_embodiment_is_never_a_training_clip_of_the_transformer():
+    data, _ = B.render(12, seed=0, frames=5, size=32)
+    seen = B.transformer_clips(data, "gripper_black")
+    assert "gripper_black" in data.embodiments and "gripper_black" not in seen.embodiments
+    assert len(seen.video) == sum(e != "gripper_black" for e in data.embodiments)
+
+
+def test_coarse_masks_cover_the_agent_and_hide_its_shape():
+    mask = np.zeros((3, 16, 16), bool)
+    mask[0, 2:5, 3:6] = mask[2, 8:10, 9:14] = True
+    box = coarse_mask(mask, "box")
+    assert box.all(0).sum() == (10 - 2) * (14 - 3) and (box[0] == box[2]).all() and (box >= mask).all()
+    frame_box = coarse_mask(mask, "frame_box")
+    assert frame_box[0].sum() == 9 and not frame_box[1].any() and (frame_box >= mask).all()
+    assert (coarse_mask(mask, "tracked") == mask).all() and set(MASK_KINDS) == {"tracked", "box", "frame_box"}
+    with pytest.raises(ValueError, match="not one of"):
+        coarse_mask(mask, "hull")
+    r = random_box_mask((2, 20, 30), np.random.default_rng(0))
+    assert (r[0] == r[1]).all() and 0.1 * 600 < 0 + r[0].sum() < 0.6 * 600
+
+
+def test_bad_arguments_are_refused_in_one_line(tmp_path, capsys):
+    for argv, what in ((["--held-out-embodiment", "robot"], "--held-out-embodiment"), (["--frames", "6"], "--frames"),
+                       (["--size", "40"], "--size"), (["--dit-steps", "0"], "--dit-steps")):
+        with pytest.raises(SystemExit) as exc:
+            B.main(["--out", str(tmp_path / "x"), *argv])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exc.value.code == 2 and len(err) == 1 and what in err[0]
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.skipif(not COMMITTED.is_dir(), reason="the committed backbone is not in this checkout")
+def test_the_committed_backbone_draws_through_the_users_loading_path():
+    """The committed weights (bench/synthetic-backbone) loaded with model.build as a run loads them: the VAE round
+    trip and the masked reconstruction outside the mask on a few held-out clips of another data seed."""
+    report = json.loads((COMMITTED / "report.json").read_text())
+    s = report["settings"]
+    figures = B.measure(COMMITTED, clips=3, seed=s["seed"] + 1, frames=s["frames"], size=s["size"],
+                        held_out_embodiment=s["held_out_embodiment"], steps=10, shift=s["shift"])
+    assert figures["vae_psnr"] >= 27.0, figures
+    assert figures["masked_psnr_outside"] >= 25.0, figures
+    assert figures["masked_psnr_outside"] > figures["masked_psnr_inside"], figures
