@@ -21,6 +21,7 @@ refused, as one of another format is.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -292,7 +293,9 @@ def main(argv: list[str] | None = None) -> int:
     ckpt.load_estimator_weights(path, club)
     out = write_export(
         args.out, model=model, club=club, backbone=build.backbone_record(cfg.model, frozen),
-        training=dict(num_steps=meta["step"], checkpoint=str(path), samples_seen=meta.get("samples_seen")),
+        training=dict(num_steps=meta["step"], checkpoint=str(path),
+                      samples_seen=meta["records"]["train_state"].get("samples_seen")),
+        sampler=dataclasses.asdict(cfg.sampler),
     )
     print(f"exported weights: {out}")
     return 0

@@ -20,3 +20,6 @@ train:
   device: cpu
 logging:
   every: 5
+sampler:  # the export's inference defaults: the tiny random backbone gains nothing from guidance or 50 steps
+  steps: 10
+  guidance_scale: 1.0

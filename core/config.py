@@ -200,6 +200,18 @@ class CheckpointConfig:
 
 
 @dataclass(kw_only=True)
+class SamplerConfig:
+    """The sampler an export records as its default (inference.Pipeline and evaluation.evaluate use it); the defaults
+    are diffusers' WanVACEPipeline's with its published UniPC scheduler at 480p."""
+
+    scheduler: Literal["unipc", "euler"] = doc("unipc", "unipc = WanVACEPipeline's UniPCMultistepScheduler; euler = "
+                                                        "FlowMatchEulerDiscreteScheduler")
+    steps: int = doc(50, "denoising steps (paper: 50)", domain=AT_LEAST_1)
+    guidance_scale: float = doc(5.0, "classifier-free guidance on the prompt (<= 1: off)", domain=NON_NEGATIVE)
+    shift: float = doc(3.0, "the scheduler's flow shift (Wan: 3.0 at 480p, 5.0 at 720p)", domain=POSITIVE)
+
+
+@dataclass(kw_only=True)
 class EvalConfig:
     shards: str | None = doc(None, "held-out raw shards for periodic validation; none = no validation")
     every_steps: int = doc(0, "validate every this many steps (0 = never)", domain=NON_NEGATIVE)
@@ -237,6 +249,7 @@ class Config:
     train: TrainRunConfig = doc(factory=TrainRunConfig, help="the run")
     checkpoint: CheckpointConfig = doc(factory=CheckpointConfig, help="checkpoints and resume")
     eval: EvalConfig = doc(factory=EvalConfig, help="periodic validation")
+    sampler: SamplerConfig = doc(factory=SamplerConfig, help="the sampler the export records for inference")
     logging: LoggingConfig = doc(factory=LoggingConfig, help="metrics, console and wandb")
 
 
@@ -246,7 +259,7 @@ RESUMABLE_CHANGES = (
     "train.max_nonfinite", "train.record_keys", "train.peak_tflops", "data.num_workers", "data.shards", "model.pretrained", "model.image_encoder",
     # Where the frozen weights are read from.
     "model.pretrained_revision", "model.image_encoder_revision", "model.image_processor",
-    "checkpoint", "eval", "logging",
+    "checkpoint", "eval", "logging", "sampler",
 )
 
 # Keys added after runs were written, each with the value that behaves as those runs did: a checkpoint whose

@@ -1,7 +1,8 @@
 """Evaluate an export on held-out clips: fidelity, cross-embodiment transfer, disentanglement.
 
     python -m evaluation.evaluate --export DIR --shards DIR --out DIR [--i3d PATH] [--lpips-weights PATH]
-                             [--steps 50] [--guidance 1.0] [--max-clips 64] [--num-frames 17 --height 64 --width 64]
+                             [--steps N] [--guidance G] [--scheduler unipc|euler] [--shift S] [--max-clips 64]
+                             [--num-frames 17 --height 64 --width 64]
                              [--swap-clips 16] [--fvd-min-clips 16]
 
 Writes OUT/metrics.json, OUT/videos/*.mp4 (source | masked context | generated | target, and the
@@ -9,6 +10,12 @@ cross-embodiment renderings) and OUT/plots/*.png (t-SNE of z_task and z_emb colo
 embodiment; the task/embodiment correlation heatmap). Every metric that cannot be computed here is
 named in metrics.json under "unavailable" with the reason, never faked. Exit status 0 when the
 evaluation ran.
+
+Every clip is sampled by the inference pipeline (inference.Pipeline) with the export's sampler settings (its
+config.json `sampler`: scheduler, steps, guidance, shift, negative prompt), which --steps, --guidance,
+--scheduler and --shift override; each clip's noise comes from (--seed, its key), as translate draws it. So the
+figures are those of the inference a user runs; metrics.json records the settings (`sampler`), the export (path
+and hash) and the shards it measured.
 
 - Reconstruction: each clip re-rendered from its own z_task and z_emb with its VACE context: PSNR,
   SSIM (evaluation/metrics.py), LPIPS (needs --lpips-weights; evaluation/lpips.py says which files), FVD
@@ -52,20 +59,20 @@ from pathlib import Path
 
 import torch
 
-from checkpoints.export import load_exported
+from checkpoints.export import load_exported, read_export_config, sampler_defaults
 from core.cli import Parser, refusing
 from core.clip_shape import shape_problem
 from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, SEED, Domain, config_hash
 from core.outputs import claim
-from data.prompts import AGENT_WORDS, neutral_prompt
+from data.prompts import AGENT_WORDS
 from evaluation import media
 from evaluation import metrics as M
 from evaluation.heldout import Embeddings, embed, held_out_batches, labels
 from evaluation.lpips import load_lpips, lpips_video
 from evaluation.probes import probe_accuracies
 from evaluation.transfers import NO_I3D, image_transfers, swap_transfers, transfer_fvd, transfer_probe
-from inference.pipeline import default_device, read_image
-from inference.sampler import sample_latents
+from inference.pipeline import Pipeline, Settings, default_device, read_image
+from inference.sampler import SCHEDULERS, clip_seed
 from model.conditioned import injection_ratios, recording_injection
 
 
@@ -179,31 +186,34 @@ def evaluate(args) -> dict:
     model.eval()
     if not frozen.loaded:
         raise RuntimeError("the export's frozen encoders could not be loaded")
+    # The inference a user runs: the export's sampler settings, unless the command overrides them.
+    settings = Settings(**sampler_defaults(read_export_config(args.export))).replace(
+        steps=args.steps, guidance_scale=args.guidance, scheduler=args.scheduler, shift=args.shift)
+    pipe = Pipeline(model, frozen, settings=settings, export_dir=args.export)
     records = _records(args, model, frozen)
-    negative = frozen.encode_text([""])[0] if args.guidance > 1 else None
     real_features = i3d(torch.stack([r["batch"]["video"][0] for r in records])) if i3d is not None else None
+    neutral_words = settings.replace(agent_words="neutral")
 
-    def render(r, z_emb, text_features=None):
-        text = r["x"]["text_features"] if text_features is None else text_features
-        lat = sample_latents(model, vace_context=r["x"]["vace_context"], text_features=text,
-                             z_task=r["z_task"], z_emb=z_emb, steps=args.steps, guidance=args.guidance,
-                             negative_text_features=negative, seed=args.seed)
-        return frozen.decode_video(lat)[0].cpu()
-
-    def neutral_text(r):  # the backbone's text features of the prompt without its agent words
-        return frozen.encode_text([neutral_prompt(p) for p in r["batch"]["prompt"]])[0]
+    def render(r, z_emb, neutral: bool = False):
+        """Clip `r` sampled towards `z_emb` by the inference pipeline, its noise from (--seed, its key); with
+        `neutral` the backbone reads its prompt without the agent words (prepared once per clip and kind)."""
+        key = "prepared_neutral" if neutral else "prepared"
+        if key not in r:
+            r[key] = pipe.prepare(r["batch"], settings=neutral_words if neutral else settings)
+        out = pipe.sample(r[key], seeds=[clip_seed(args.seed, r["key"])], z_emb=z_emb, settings=settings)
+        return out["frames"][0]
 
     unavailable = {}
-    result = dict(clips=len(records), steps=args.steps, guidance=args.guidance, seed=args.seed)
+    result = dict(clips=len(records), export=dict(path=str(args.export), hash=pipe.export_hash),
+                  shards=str(args.shards), seed=args.seed, sampler=settings.to_dict())
     with recording_injection(model):  # cond_ratio over every denoising step of the reconstructions
         result["reconstruction"], generated = _reconstruction(args, records, render, lpips_model, i3d, real_features,
                                                               unavailable, out)
         ratios = injection_ratios(model)
     result["conditioning"] = dict(injection=model.injection, cond_ratio=float(ratios.mean()),
                                   cond_ratio_per_block=[round(float(v), 6) for v in ratios])
-    result["cross_embodiment"], transfers = swap_transfers(args, records, render, generated,
-                                                           neutral_text if args.agent_words == "neutral" else None,
-                                                           unavailable, out, lpips_model=lpips_model)
+    result["cross_embodiment"], transfers = swap_transfers(args, records, render, generated, unavailable, out,
+                                                           lpips_model=lpips_model)
     for name, value in (("transfer_probe", transfer_probe(args, records, generated, transfers, model, frozen,
                                                           unavailable)),
                         ("transfer_fvd", transfer_fvd(args, records, transfers, i3d, real_features, unavailable))):
@@ -233,8 +243,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lpips-weights", default=None,
                         help="LPIPS v0.1 AlexNet weights: a directory with alex.pth and alexnet-owt-7be5be79.pth, or one "
                              "file with both (local path; evaluation/lpips.py)")
-    parser.add_argument("--steps", type=count, default=50, help="denoising steps (paper: 50)")
-    parser.add_argument("--guidance", type=NON_NEGATIVE.arg(float), default=1.0)
+    parser.add_argument("--steps", type=count, default=None, help="denoising steps (default: the export's sampler; paper: 50)")
+    parser.add_argument("--guidance", type=NON_NEGATIVE.arg(float), default=None,
+                        help="classifier-free guidance scale (default: the export's sampler; <= 1: off)")
+    parser.add_argument("--scheduler", choices=SCHEDULERS, default=None, help="default: the export's sampler")
+    parser.add_argument("--shift", type=POSITIVE.arg(float), default=None, help="default: the export's sampler")
     parser.add_argument("--max-clips", type=count, default=64)
     parser.add_argument("--videos", type=NON_NEGATIVE.arg(int), default=4, help="clips whose videos are written")
     parser.add_argument("--swap-clips", type=NON_NEGATIVE.arg(int), default=16,

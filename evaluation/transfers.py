@@ -14,7 +14,8 @@ What a transfer is measured against:
   the frame where it is largest, letterboxed); the transfer probe's input.
 
 The evaluation's transfer metrics (evaluation.evaluate's docstring says what each reports; `args` is that
-command's arguments, `records` its held-out clips, `render(record, z_emb[, text_features])` its sampler):
+command's arguments, `records` its held-out clips, `render(record, z_emb[, neutral=True])` its sampler, the
+inference pipeline's):
 - `swap_transfers`: the embodiment-swap effect, background preservation, fidelity against counterparts.
 - `transfer_probe`: does the generated agent read as the target embodiment?
 - `transfer_fvd`: FVD of the transfers to each target embodiment against its held-out clips.
@@ -97,7 +98,7 @@ def agent_crop(video: torch.Tensor, mask: torch.Tensor, size: int) -> np.ndarray
     return box_crop(np.ascontiguousarray(video[frame].numpy()), box, size)
 
 
-def swap_transfers(args, records, render, generated: list, neutral_text, unavailable: dict, out: Path,
+def swap_transfers(args, records, render, generated: list, unavailable: dict, out: Path,
                    lpips_model=None) -> tuple[dict, list[dict]]:
     """The embodiment-swap effect: the first --swap-clips clips rendered again with the z_emb of a clip of another
     embodiment (same seed, same context); the mean absolute pixel change against the clip's own rendering inside
@@ -119,10 +120,9 @@ def swap_transfers(args, records, render, generated: list, neutral_text, unavail
             continue
         other = others[i % len(others)]
         own = generated[i]
-        if neutral_text is not None:
-            text = neutral_text(r)
-            own = render(r, r["z_emb"], text)
-            fake = render(r, other["z_emb"], text)
+        if args.agent_words == "neutral":
+            own = render(r, r["z_emb"], neutral=True)
+            fake = render(r, other["z_emb"], neutral=True)
         else:
             fake = render(r, other["z_emb"])
         rendered.append(dict(index=i, source=r["embodiment"], target=other["embodiment"], video=fake))

@@ -10,10 +10,10 @@ the adapter and the text and image encoders run in bf16 (Wan's float32 modules k
 `from_pretrained(torch_dtype=bf16)` does) while the VAE stays float32 (as the published Wan examples load
 it) and so do the small task and embodiment encoders.
 
-One call of `generate` edits a batch: the prompt's UMT5 features, the VACE context of the source with the
-agent masked out, z_task, and z_emb (from the target image's CLIP features, or given) are computed once per
-clip; then the sampler (inference/sampler.py) runs `steps` steps on the device without a host sync, and the
-VAE decodes. Each clip's noise comes from its own seed, so a clip's result does not depend on the batch
+One call of `generate` edits a batch: `prepare` computes the prompt's UMT5 features, the VACE context of the
+source with the agent masked out and z_task once per clip; `sample` takes z_emb (from the target image's CLIP
+features, or given), runs the sampler (inference/sampler.py) `steps` steps on the device without a host sync, and
+the VAE decodes. A prepared batch can be sampled towards several targets (evaluation.evaluate does). Each clip's noise comes from its own seed, so a clip's result does not depend on the batch
 it is in beyond float rounding.
 """
 
@@ -153,23 +153,15 @@ class Pipeline:
             raise ValueError(f"clip of {frames} frames at {height}x{width}: {problem}")
 
     @torch.no_grad()
-    def generate(self, batch: dict, *, seeds: list[int], z_emb: torch.Tensor | None = None,
-                 embodiment_image: np.ndarray | None = None, settings: Settings | None = None) -> dict:
-        """A batch in data.collate's format (video uint8 [B, F, H, W, 3], mask bool [B, F, H, W], motion, objects,
-        prompt) -> {latents [B, 16, T', H', W'] float32, frames uint8 [B, F, H, W, 3] (CPU)}. The target embodiment
-        is `z_emb` ([1 or B, E]) or `embodiment_image`; `seeds` gives each clip's noise seed."""
+    def prepare(self, batch: dict, *, settings: Settings | None = None) -> dict:
+        """What sampling a batch needs besides the target embodiment, computed once however often it is sampled: the
+        backbone's text features (per `settings.agent_words`), z_task, the VACE context of the source with the agent
+        masked out. `batch` is in data.collate's format (video uint8 [B, F, H, W, 3], mask bool [B, F, H, W],
+        motion, objects, prompt)."""
         s = settings or self.settings
         b, f, h, w, _ = batch["video"].shape
         self.check_size(f, h, w)
-        if len(seeds) != b:
-            raise ValueError(f"{len(seeds)} seeds for a batch of {b} clips")
-        if (z_emb is None) == (embodiment_image is None):
-            raise ValueError("give the target embodiment as exactly one of z_emb or embodiment_image")
         device, model = self.device, self.model
-        if z_emb is None:
-            z_emb = self.embodiment_embedding(embodiment_image)
-        z_emb = z_emb.to(device=device, dtype=torch.float32).expand(b, -1)
-
         text_features, text_mask = self.frozen.encode_text(list(batch["prompt"]))
         z_task = model.task_encoder(text_features=text_features.float(), text_mask=text_mask,
                                     motion=batch["motion"].to(device).float(), objects=batch["objects"].to(device).float())
@@ -177,15 +169,44 @@ class Pipeline:
             text_features = self.frozen.encode_text([neutral_prompt(p) for p in batch["prompt"]])[0]
         video, mask = pixels(batch, device=device, dtype=self.frozen.vae.dtype)
         vace_context = self.frozen.vace_context(conditioning_video(video, mask), mask)
+        return dict(text_features=text_features, z_task=z_task, vace_context=vace_context, clips=b)
+
+    @torch.no_grad()
+    def sample(self, prepared: dict, *, seeds: list[int], z_emb: torch.Tensor | None = None,
+               embodiment_image: np.ndarray | None = None, settings: Settings | None = None) -> dict:
+        """A prepared batch (`prepare`) sampled towards a target embodiment, `z_emb` ([1 or B, E]) or
+        `embodiment_image`, each clip's noise from its seed -> {latents [B, 16, T', H', W'] float32, frames uint8
+        [B, F, H, W, 3] (CPU)}."""
+        s = settings or self.settings
+        b, device, model = prepared["clips"], self.device, self.model
+        if len(seeds) != b:
+            raise ValueError(f"{len(seeds)} seeds for a batch of {b} clips")
+        if (z_emb is None) == (embodiment_image is None):
+            raise ValueError("give the target embodiment as exactly one of z_emb or embodiment_image")
+        if z_emb is None:
+            z_emb = self.embodiment_embedding(embodiment_image)
+        z_emb = z_emb.to(device=device, dtype=torch.float32).expand(b, -1)
+        vace_context = prepared["vace_context"]
         noise = clip_noise((model.backbone.config.in_channels, *vace_context.shape[2:]), seeds)
         guided = s.guidance_scale > 1
         latents = sample_latents(
-            model, vace_context=vace_context, text_features=text_features, z_task=z_task, z_emb=z_emb,
-            steps=s.steps, scheduler=s.scheduler, shift=s.shift, vace_scale=s.vace_scale, guidance=s.guidance_scale,
-            negative_text_features=self._negative_features(s.negative_prompt) if guided else None,
+            model, vace_context=vace_context, text_features=prepared["text_features"], z_task=prepared["z_task"],
+            z_emb=z_emb, steps=s.steps, scheduler=s.scheduler, shift=s.shift, vace_scale=s.vace_scale,
+            guidance=s.guidance_scale, negative_text_features=self._negative_features(s.negative_prompt) if guided else None,
             noise=noise.to(device, non_blocking=True))
         frames = self.frozen.decode_video(latents)
         return dict(latents=latents.cpu(), frames=frames.cpu())
+
+    def generate(self, batch: dict, *, seeds: list[int], z_emb: torch.Tensor | None = None,
+                 embodiment_image: np.ndarray | None = None, settings: Settings | None = None) -> dict:
+        """A batch in data.collate's format -> {latents, frames}: `prepare`, then `sample` towards the target
+        embodiment (`z_emb` or `embodiment_image`); `seeds` gives each clip's noise seed."""
+        if len(seeds) != len(batch["prompt"]):
+            raise ValueError(f"{len(seeds)} seeds for a batch of {len(batch['prompt'])} clips")
+        if (z_emb is None) == (embodiment_image is None):
+            raise ValueError("give the target embodiment as exactly one of z_emb or embodiment_image")
+        prepared = self.prepare(batch, settings=settings)
+        return self.sample(prepared, seeds=seeds, z_emb=z_emb, embodiment_image=embodiment_image, settings=settings)
 
     def edit(self, *, video: np.ndarray, mask: np.ndarray, motion: np.ndarray, objects: np.ndarray, prompt: str,
              embodiment_image: np.ndarray | None = None, z_emb: torch.Tensor | None = None, seed: int = 0,

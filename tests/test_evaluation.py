@@ -115,6 +115,10 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert code == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["clips"] == 8
+    # Sampled as a user's inference samples: the export's settings, --steps overriding one of them; what ran is recorded.
+    exported = json.loads((export / "config.json").read_text())["sampler"]
+    assert m["sampler"] == dict(exported, steps=2) and m["sampler"]["scheduler"] == "unipc"
+    assert m["export"]["path"] == str(export) and m["export"]["hash"] and m["shards"] == str(tiny_shards)
     assert 0 < m["reconstruction"]["psnr"] < 100 and -1 <= m["reconstruction"]["ssim"] <= 1
     assert set(m["unavailable"]) >= {"lpips", "fvd"} and "--i3d" in m["unavailable"]["fvd"]
     probes = m["disentanglement"]["probes"]
@@ -297,25 +301,25 @@ def test_transfers_are_measured_against_counterparts_in_the_agent_region_and_ove
                                            r["batch"]["video"][0].float() / 255, union, dilate=1)
             assert kept["psnr"] > 30, r["key"]  # the two mp4 encodings differ by codec noise only
 
-    def perfect(r, z_emb, text=None):  # the transfer to embodiment z_emb is exactly the counterpart
+    def perfect(r, z_emb, neutral=False):  # the transfer to embodiment z_emb is exactly the counterpart
         if z_emb == r["embodiment"]:
             return r["batch"]["video"][0]
         return torch.from_numpy(cut_like(found[r["key"]][z_emb], r["batch"]["meta"][0], num_frames=5, height=32,
                                          width=32)["video"])
 
-    def unchanged(r, z_emb, text=None):
+    def unchanged(r, z_emb, neutral=False):
         return r["batch"]["video"][0]
 
     own = [r["batch"]["video"][0] for r in records]
     unavailable = {}
-    best, transfers = swap_transfers(args, records, perfect, own, None, unavailable, tmp_path / "a")
+    best, transfers = swap_transfers(args, records, perfect, own, unavailable, tmp_path / "a")
     c = best["counterpart"]
     assert c["clips"] == 9 and c["psnr"] > 99 and c["agent_psnr"] > 99 and c["ssim"] > 0.999
     assert "transfer_vs_counterpart" not in unavailable
     assert [t["index"] for t in transfers] == list(range(9)) and all(t["source"] != t["target"] for t in transfers)
     assert best["background"]["psnr"] is not None and 0 < best["background"]["fraction"] < 1
     unavailable = {}
-    none = swap_transfers(args, records, unchanged, own, None, unavailable, tmp_path / "b")[0]["counterpart"]
+    none = swap_transfers(args, records, unchanged, own, unavailable, tmp_path / "b")[0]["counterpart"]
     # A transfer that keeps the source agent is wrong only where the agents are: worse there than over the frame.
     assert none["agent_psnr"] < none["psnr"] < 99 and none["agent_ssim"] < none["ssim"]
     assert 0 < none["agent_fraction"] < 1

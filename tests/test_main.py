@@ -107,7 +107,7 @@ def test_shipped_configs_load(name):
 
 def test_tiny_run_writes_config_metrics_and_loadable_export(tiny_shards, tmp_path):
     out = tmp_path / "run"
-    cfg = load_config(Config, _tiny_args(tiny_shards, out))
+    cfg = load_config(Config, _tiny_args(tiny_shards, out, "sampler.steps=7", "sampler.guidance_scale=1"))
     result = train(cfg)
     assert result.run_dir == out and result.num_steps == 3
     # The resolved config, loadable again, equals what ran.
@@ -119,6 +119,9 @@ def test_tiny_run_writes_config_metrics_and_loadable_export(tiny_shards, tmp_pat
     assert records[0]["disentangle_applied"] == 1 and records[1]["disentangle_applied"] == 0
     exported = json.loads((result.export_dir / "config.json").read_text())
     assert exported["training"]["num_steps"] == 3
+    # The run's sampler settings are the export's defaults, which inference.load and evaluation.evaluate use.
+    assert exported["sampler"]["steps"] == 7 and exported["sampler"]["guidance_scale"] == 1.0
+    assert exported["sampler"]["scheduler"] == "unipc" and exported["sampler"]["shift"] == 3.0
     model, club, frozen = load_exported(result.export_dir)
     assert any(a.gate.item() != 0 for a in model.cond_attn)
 
