@@ -68,7 +68,8 @@ VARIANTS = {  # run directory: (table row, overrides of configs/demo.yaml)
     "vace_finetuned": ("VACE-finetuned (FM only)", ["loss.lambda_dis=0", "loss.lambda_task=0", "loss.lambda_emb=0"]),
 }
 PROBES = [("task_from_z_task", "task <- z_task"), ("embodiment_from_z_task", "emb <- z_task"),
-          ("embodiment_from_z_emb", "emb <- z_emb"), ("task_from_z_emb", "task <- z_emb")]
+          ("embodiment_from_z_emb", "emb <- z_emb"), ("task_from_z_emb", "task <- z_emb"),
+          ("embodiment_from_mask", "emb <- mask")]
 # cell name -> (column header, digits); the probe cells first, in PROBES' order
 COLUMNS = {**{name: (header, 2) for name, header in PROBES},
            "cross_correlation": ("\\|corr\\|", 3), "club_bound": ("CLUB bound", 3),

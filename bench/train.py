@@ -117,7 +117,7 @@ def stream_batches(cfg: Config, root):
         data_bench.write_precomputed(shards, size, max(4, 2 * d.batch_size))
     stream = ShardStream(str(shards), batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames,
                          height=d.height, width=d.width, fps=d.fps, num_workers=d.num_workers, shuffle=d.shuffle,
-                         chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction)
+                         chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction, mask_kind=d.mask)
     return iter(stream)
 
 

@@ -92,6 +92,9 @@ class DataConfig:
     num_workers: int = doc(0, "loader worker processes per rank (0 = read in the training process)", domain=NON_NEGATIVE)
     chunk_size: int = doc(64, "samples per shuffled read chunk (the in-shard shuffle window)", domain=AT_LEAST_1)
     max_bad_fraction: float = doc(0.05, "stop when more than this fraction of samples is bad", domain=UNIT)
+    mask: Literal["tracked", "box", "frame_box"] = doc(
+        "tracked", "the agent mask the model redraws: tracked = as stored (its shape shows the agent); box = the box "
+        "the agent sweeps over the clip; frame_box = each frame's box (data/masks.py)")
 
     def __post_init__(self):
         if not self.shards:

@@ -16,6 +16,7 @@ import math
 import cv2
 import numpy as np
 
+from data.masks import coarse_mask
 from data.schema import SampleError
 
 
@@ -40,8 +41,10 @@ def resize_crop(frames: np.ndarray, height: int, width: int, interpolation: int)
     return out
 
 
-def cut_clip(sample: dict, *, num_frames: int, fps: float, height: int, width: int, rng: np.random.Generator) -> dict:
-    """A decoded sample (data/schema.py) -> the same dict cut to the training clip; SampleError if it cannot be."""
+def cut_clip(sample: dict, *, num_frames: int, fps: float, height: int, width: int, rng: np.random.Generator,
+             mask_kind: str = "tracked") -> dict:
+    """A decoded sample (data/schema.py) -> the same dict cut to the training clip, its agent mask of `mask_kind`
+    (data/masks.py: tracked as stored, or a coarse box); SampleError if it cannot be."""
     meta = sample["meta"]
     try:
         step = frame_step(float(meta["fps"]), fps)
@@ -63,6 +66,8 @@ def cut_clip(sample: dict, *, num_frames: int, fps: float, height: int, width: i
     mask = sample["mask"][index]
     if mask.shape[1:] != (height, width):
         mask = resize_crop(mask.astype(np.uint8), height, width, cv2.INTER_NEAREST).astype(bool)
+    if mask_kind != "tracked":
+        mask = coarse_mask(mask, mask_kind)
     return dict(
         sample,
         video=resize_crop(sample["video"][index], height, width, cv2.INTER_AREA),

@@ -51,7 +51,7 @@ def clip_rng(key: str, seed: int) -> np.random.Generator:
 
 def clip_settings(cfg: Config) -> dict:
     d = cfg.data
-    return dict(num_frames=d.num_frames, height=d.height, width=d.width, fps=d.fps)
+    return dict(num_frames=d.num_frames, height=d.height, width=d.width, fps=d.fps, mask=d.mask)
 
 
 def frozen_settings(cfg: Config) -> dict:
@@ -89,7 +89,8 @@ def precompute_shard(url: str, out_path: Path, cfg: Config, frozen: FrozenModels
         for _, raw in iter_raw_samples(url, errors=errors):
             try:
                 sample = cut_clip(decode_sample(raw), num_frames=clip["num_frames"], fps=clip["fps"],
-                                  height=clip["height"], width=clip["width"], rng=clip_rng(raw["__key__"], cfg.train.seed))
+                                  height=clip["height"], width=clip["width"], rng=clip_rng(raw["__key__"], cfg.train.seed),
+                                  mask_kind=clip["mask"])
             except SampleError as exc:
                 bad.append(dict(shard=url, key=exc.key, why=str(exc)))
                 print(f"skipping bad sample: {exc}", file=sys.stderr)

@@ -194,6 +194,7 @@ class ShardStream:
         max_bad_fraction: float = 0.05,
         min_samples_for_bad_check: int = 50,
         counts: dict[str, int] | None = None,
+        mask_kind: str = "tracked",
     ):
         if batch_size < 1 or chunk_size < 1 or world_size < 1 or not 0 <= rank < world_size:
             raise ValueError(f"bad stream layout: batch_size={batch_size} chunk_size={chunk_size} "
@@ -201,6 +202,7 @@ class ShardStream:
         self.urls = list_shards(shards) if isinstance(shards, str) else list(shards)
         self.batch_size, self.seed, self.rank, self.world_size = batch_size, seed, rank, world_size
         self.num_frames, self.height, self.width, self.fps = num_frames, height, width, fps
+        self.mask_kind = mask_kind
         self.num_workers, self.shuffle, self.chunk_size = num_workers, shuffle, chunk_size
         self.max_bad_fraction, self.min_samples_for_bad_check = max_bad_fraction, min_samples_for_bad_check
         self.indexes: dict[str, ShardIndex] = {}
@@ -278,7 +280,8 @@ class ShardStream:
                         sample = self._check_precomputed(decode_precomputed(raw))
                     else:
                         sample = cut_clip(decode_sample(raw), num_frames=self.num_frames, fps=self.fps,
-                                          height=self.height, width=self.width, rng=_rng(self.seed, epoch, 2, positions[k]))
+                                          height=self.height, width=self.width, rng=_rng(self.seed, epoch, 2, positions[k]),
+                                          mask_kind=self.mask_kind)
                 except SampleError as exc:
                     bad.append((exc.url or "?", exc.key or "?", str(exc)))
             else:
@@ -289,8 +292,9 @@ class ShardStream:
 
     def _check_precomputed(self, sample: dict) -> dict:
         clip = sample["meta"]["clip"]
-        want = dict(num_frames=self.num_frames, height=self.height, width=self.width, fps=self.fps)
-        if {k: clip.get(k) for k in want} != want:
+        want = dict(num_frames=self.num_frames, height=self.height, width=self.width, fps=self.fps,
+                    mask=self.mask_kind)
+        if {k: clip.get(k, "tracked" if k == "mask" else None) for k in want} != want:
             raise SampleError(url=sample["url"], key=sample["key"], member="meta.json",
                               problem=f"precomputed for {clip}, the stream is set to {want}")
         return sample

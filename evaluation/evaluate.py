@@ -46,7 +46,9 @@ and hash) and the shards it measured.
   --dilate pixels, against the source clip.
 - Disentanglement: held-out linear-probe accuracy of task and embodiment from each space (k-fold
   cross-validated over the held-out clips, so each is tested once), the mean absolute
-  cross-correlation of the two spaces, and the CLUB bound.
+  cross-correlation of the two spaces, and the CLUB bound. The baseline beside them: embodiment <- mask, the
+  same probe on the agent mask alone (its frames' mean pooled to 16x16: its shape; and its area, mean and std),
+  a path to the embodiment outside z_task and z_emb that no loss controls (--mask box hides it).
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ from core.cli import Parser, refusing
 from core.clip_shape import shape_problem
 from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, SEED, Domain, config_hash
 from core.outputs import claim
+from data.masks import MASK_KINDS
 from data.prompts import AGENT_WORDS
 from evaluation import media
 from evaluation import metrics as M
@@ -109,6 +112,7 @@ def _records(args, model, frozen) -> list[dict]:
     """Each held-out clip's batch, frozen features and embeddings (raw shards only: videos to compare against)."""
     records = []
     for batch in held_out_batches(args.shards, num_frames=args.num_frames, height=args.height, width=args.width,
+                                  mask_kind=args.mask,
                                   fps=args.fps, max_clips=args.max_clips, seed=args.seed):
         if "features" in batch:
             raise RuntimeError("evaluation needs raw shards (videos to compare against), not precomputed ones")
@@ -149,6 +153,18 @@ def _reconstruction(args, records, render, lpips_model, i3d, real_features, unav
     return result, generated
 
 
+def mask_features(masks_bfhw: torch.Tensor, side: int = 16) -> torch.Tensor:
+    """[B, side * side]: each clip's agent mask averaged over its frames and pooled to side x side (its shape)."""
+    mean = masks_bfhw.float().mean(1, keepdim=True)
+    return torch.nn.functional.adaptive_avg_pool2d(mean, side).flatten(1)
+
+
+def mask_area_features(masks_bfhw: torch.Tensor) -> torch.Tensor:
+    """[B, 2]: the share of the frame the mask covers, mean and std over the clip's frames."""
+    area = masks_bfhw.float().mean((2, 3))
+    return torch.stack([area.mean(1), area.std(1)], 1)
+
+
 def _disentanglement(args, records, club, unavailable: dict, out: Path) -> dict:
     """Linear probes (k-fold), the spaces' mean absolute cross-correlation, the CLUB bound; the Figure-4 plots."""
     e = Embeddings.of([(r["z_task"].cpu(), r["z_emb"].cpu(), [r["task"]], [r["embodiment"]]) for r in records])
@@ -156,6 +172,13 @@ def _disentanglement(args, records, club, unavailable: dict, out: Path) -> dict:
     probes = {}
     if len(records) >= 6:
         probes = probe_accuracies(e, folds=args.probe_folds, seed=args.seed)
+        if len(set(e.embodiments)) > 1:  # the baseline: what the agent mask alone (its shape, its area) tells
+            masks = torch.stack([r["batch"]["mask"][0] for r in records])
+            folds = min(args.probe_folds, len(records))
+            probes["embodiment_from_mask"] = M.linear_probe(mask_features(masks), e.embodiments, folds=folds,
+                                                            seed=args.seed)
+            probes["embodiment_from_mask_area"] = M.linear_probe(mask_area_features(masks), e.embodiments,
+                                                                 folds=folds, seed=args.seed)
     if not probes:
         unavailable["probes"] = "fewer than 6 clips or a single label"
     corr_mean, _ = M.cross_correlation(e.z_task, e.z_emb)
@@ -257,6 +280,9 @@ def main(argv: list[str] | None = None) -> int:
                              "replaced by 'the agent' (neutral; docs/evaluation.md, Agent words in the prompt)")
     parser.add_argument("--embodiment-image", default=None,
                         help="a target robot's end-effector image: transfers to it, with background preservation")
+    parser.add_argument("--mask", choices=MASK_KINDS, default="tracked",
+                        help="the agent mask the model redraws: as stored, or a coarse box that hides the agent's shape "
+                             "(data/masks.py; train with the same data.mask)")
     parser.add_argument("--dilate", type=NON_NEGATIVE.arg(int), default=8,
                         help="pixels the agent mask is dilated by for background metrics")
     parser.add_argument("--device", default=None, help="default: cuda when present, else cpu")

@@ -32,10 +32,12 @@ class Embeddings:
 
 
 def held_out_batches(shards: str, *, num_frames: int, height: int, width: int, fps: float = 15.0,
-                     max_clips: int | None = None, batch_size: int = 1, seed: int = 0) -> Iterator[dict]:
-    """The first epoch of `shards` in shard order, batch by batch, stopping after `max_clips` clips."""
+                     max_clips: int | None = None, batch_size: int = 1, seed: int = 0,
+                     mask_kind: str = "tracked") -> Iterator[dict]:
+    """The first epoch of `shards` in shard order, batch by batch, stopping after `max_clips` clips; agent masks of
+    `mask_kind` (data/masks.py)."""
     stream = ShardStream(shards, batch_size=batch_size, seed=seed, num_frames=num_frames, height=height, width=width,
-                         fps=fps, shuffle=False)
+                         fps=fps, shuffle=False, mask_kind=mask_kind)
     total = sum(stream.counts) if max_clips is None else min(max_clips, sum(stream.counts))
     seen = 0
     for batch in stream:

@@ -52,9 +52,9 @@ class ValidationResult:
 
 class Validator:
     def __init__(self, shards: str, *, max_clips: int, steps: int, num_frames: int, height: int, width: int,
-                 fps: float, seed: int, swap_clips: int = 0):
+                 fps: float, seed: int, swap_clips: int = 0, mask_kind: str = "tracked"):
         clips = list(held_out_batches(shards, num_frames=num_frames, height=height, width=width, fps=fps,
-                                      max_clips=max_clips, seed=seed))
+                                      max_clips=max_clips, seed=seed, mask_kind=mask_kind))
         if not clips:
             raise ValueError(f"eval.shards: no usable clip in {shards}")
         self.num_clips, self.steps, self.seed = len(clips), steps, seed

@@ -65,7 +65,7 @@ def rank_batches(clips: list[Clip], batch_size: int, rank: int, world: int) -> l
 def job_identity(*, export: str, settings: Settings, args, clip: dict | None, image: np.ndarray,
                  shards: list[str]) -> dict:
     return dict(export=export, settings=settings.to_dict(), seed=args.seed, batch_size=args.batch_size,
-                embodiment=args.embodiment, embodiment_image=image_hash(image), clip=clip,
+                embodiment=args.embodiment, embodiment_image=image_hash(image), clip=clip, mask=args.mask,
                 shards=[os.path.abspath(s) for s in shards])
 
 

@@ -47,6 +47,7 @@ import torch
 from checkpoints.export import export_hash, read_export_config, sampler_defaults
 from core.cli import Parser, refusing
 from data.clips import cut_clip
+from data.masks import MASK_KINDS, coarse_mask
 from data.collate import collate
 from data.prompts import AGENT_WORDS
 from data.schema import FEATURES, VIDEO, SampleError, decode_sample, encode_sample
@@ -75,6 +76,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--agent-words", choices=AGENT_WORDS, default=None,
                    help="the backbone reads the prompt as it is (keep) or with its agent words replaced by 'the agent' "
                         "(neutral); default: the export's (docs/evaluation.md, Agent words in the prompt)")
+    p.add_argument("--mask", choices=MASK_KINDS, default="tracked",
+                   help="the agent mask redrawn: as stored, or a coarse box (data/masks.py; as the export was trained)")
     p.add_argument("--num-frames", type=int, default=None, help="cut clips to this many frames (default: whole clips)")
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--width", type=int, default=None)
@@ -138,6 +141,8 @@ class Translator:
             rng = np.random.default_rng([self.args.seed, zlib.crc32(clip.key.encode("utf-8"))])
             sample = cut_clip(sample, num_frames=c["num_frames"], fps=c["fps"] or float(sample["meta"]["fps"]),
                               height=c["height"], width=c["width"], rng=rng)
+        if self.args.mask != "tracked":  # the region redrawn: a coarse box hides the human hand's shape
+            sample = dict(sample, mask=coarse_mask(sample["mask"], self.args.mask))
         f, h, w = sample["video"].shape[:3]
         self.pipe.check_size(f, h, w)
         return sample

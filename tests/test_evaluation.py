@@ -123,6 +123,7 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert set(m["unavailable"]) >= {"lpips", "fvd"} and "--i3d" in m["unavailable"]["fvd"]
     probes = m["disentanglement"]["probes"]
     assert {"task_from_z_task", "embodiment_from_z_task", "task_from_z_emb", "embodiment_from_z_emb"} <= set(probes)
+    assert 0 <= probes["embodiment_from_mask"]["accuracy"] <= 1 and "embodiment_from_mask_area" in probes
     assert 0 <= m["disentanglement"]["mean_abs_cross_correlation"] <= 1
     assert (out / "videos" / "reconstruction-000.mp4").stat().st_size > 0
     assert any(p.name.startswith("transfer-") for p in (out / "videos").iterdir())

@@ -38,7 +38,7 @@ def test_precompute_writes_every_sample_with_its_settings(tiny_shards, precomput
     assert [len(index_shard(str(p))) for p in out] == [len(index_shard(str(p))) for p in raw]
     summary = json.loads((precomputed / "precompute-rank-000.json").read_text())
     assert summary["samples"] == 12 and summary["bad"] == 0
-    assert summary["clip"] == dict(num_frames=5, height=32, width=32, fps=15.0)
+    assert summary["clip"] == dict(num_frames=5, height=32, width=32, fps=15.0, mask="tracked")
 
 
 def test_stream_reads_precomputed_and_refuses_other_settings(precomputed):

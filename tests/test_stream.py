@@ -260,3 +260,12 @@ def test_training_on_planted_bad_data_runs_to_the_end(planted, tmp_path):
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert len(records) == 4
     assert records[-1]["bad_samples"] == bad and records[-1]["bad_shards"] == 2
+
+
+def test_a_coarse_mask_kind_gives_each_clip_the_box_its_agent_sweeps(tiny_shards):
+    """data.mask=box (data/masks.py): the stream's masks are the union box of the tracked ones, the same in every
+    frame and covering every tracked pixel; precomputed shards must have been cut with the same kind."""
+    kw = dict(batch_size=2, seed=0, num_frames=5, height=32, width=32, shuffle=False)
+    tracked = next(iter(ShardStream(str(tiny_shards), **kw)))["mask"]
+    box = next(iter(ShardStream(str(tiny_shards), mask_kind="box", **kw)))["mask"]
+    assert (box >= tracked).all() and (box == box[:, :1]).all() and box.sum() > tracked.sum()

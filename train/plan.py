@@ -158,7 +158,8 @@ def open_shards(cfg: Config, world: int) -> ShardStream:
     urls = setup.run_shards(cfg)
     d = cfg.data
     return ShardStream(urls, batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames, height=d.height,
-                       width=d.width, fps=d.fps, rank=0, world_size=world, shuffle=d.shuffle, chunk_size=d.chunk_size)
+                       width=d.width, fps=d.fps, rank=0, world_size=world, shuffle=d.shuffle, chunk_size=d.chunk_size,
+                       mask_kind=d.mask)
 
 
 def meta_model(cfg: Config, facts: ModelFacts) -> ConditionedVACE:

@@ -105,14 +105,14 @@ class Trainer:
         self.stream = ShardStream(
             shards, batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames, height=d.height,
             width=d.width, fps=d.fps, rank=self.rank, world_size=self.world, num_workers=d.num_workers,
-            shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction,
+            shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction, mask_kind=d.mask,
         )
         setup.check_samples(cfg, self.world, sum(self.stream.counts))
         self.validator = None
         if cfg.eval.shards and cfg.eval.every_steps:
             self.validator = Validator(cfg.eval.shards, max_clips=cfg.eval.max_clips, steps=cfg.eval.steps,
                                        num_frames=d.num_frames, height=d.height, width=d.width, fps=d.fps,
-                                       seed=cfg.train.seed, swap_clips=cfg.eval.swap_clips)
+                                       seed=cfg.train.seed, swap_clips=cfg.eval.swap_clips, mask_kind=d.mask)
         setup.seed_everything(cfg.train.seed)  # the same on every rank: identical initial weights
         # Precomputed shards carry the frozen encoders' outputs: then only the backbone is loaded.
         encoders = self.stream.kind != "precomputed" or self.validator is not None  # validation reads raw clips
