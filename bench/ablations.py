@@ -77,7 +77,10 @@ COLUMNS = {**{name: (header, 2) for name, header in PROBES},
            "swap_in": ("swap in", 2), "swap_out": ("swap out", 2),
            "transfer_agent_psnr": ("transfer agent PSNR", 2), "transfer_agent_ssim": ("transfer agent SSIM", 3),
            "own_agent_psnr": ("own agent PSNR", 2), "transfer_psnr": ("transfer PSNR", 2),
-           "transfer_probe": ("transfer probe", 2)}
+           "transfer_probe": ("transfer probe", 2),
+           # transfers to the embodiment the backbone never drew (the backbone's held_out_embodiment)
+           "novel_agent_psnr": ("-> novel emb agent PSNR", 2), "novel_probe": ("-> novel emb probe", 2)}
+COMMITTED_BACKBONE = ROOT / "bench" / "synthetic-backbone"
 
 
 def write_benchmark(out: Path, *, clips: int, held_out: int, frames: int, size: int, prompts: str = "generic",
@@ -89,6 +92,40 @@ def write_benchmark(out: Path, *, clips: int, held_out: int, frames: int, size: 
     write_dataset(out=str(train_data), num_clips=clips, seed=0, **kw)
     write_dataset(out=str(held), num_clips=held_out, seed=1, counterparts=counterparts, **kw)
     return train_data, held
+
+
+def resolve_backbone(args) -> None:
+    """args.backbone -> 'tiny' or a bench.backbone folder; sets the config overrides it needs (model, sampler, data
+    size and mask), the embodiment it never drew and its identity (part of a seed's identity)."""
+    if args.backbone is None:
+        args.backbone = str(COMMITTED_BACKBONE) if (COMMITTED_BACKBONE / "report.json").is_file() else "tiny"
+    mask = [f"data.mask={args.mask}"]
+    if args.backbone == "tiny":
+        args.size = args.size or 32
+        args.backbone_overrides, args.novel_embodiment, args.backbone_identity = mask, None, "tiny"
+        return
+    report = json.loads((Path(args.backbone) / "report.json").read_text())
+    folder = Path(args.backbone).resolve()
+    args.size = args.size or report["settings"]["size"]
+    args.novel_embodiment = report["figures"]["held_out_embodiment"]
+    args.backbone_identity = report["identity"]
+    args.backbone_overrides = [
+        "model.preset=synthetic", f"model.pretrained={folder}", f"model.image_encoder={folder / 'image_encoder'}",
+        # the export's sampler: the backbone's scheduler and shift, no guidance (evaluation samples with it)
+        "sampler.scheduler=unipc", f"sampler.shift={report['settings']['shift']}", "sampler.guidance_scale=1",
+        f"sampler.steps={args.sample_steps}", *mask]
+
+
+def precompute(raw: Path, out: Path, args) -> Path:
+    """The training shards' frozen features (data.precompute, with the backbone's VAE and encoders), once."""
+    from data.precompute import main as precompute_main
+
+    status = precompute_main(["--shards", str(raw), "--out", str(out), "--config", str(ROOT / "configs" / "demo.yaml"),
+                              f"data.num_frames={args.frames}", f"data.height={args.size}", f"data.width={args.size}",
+                              *args.backbone_overrides])
+    if status != 0:
+        raise RuntimeError(f"precompute of {raw} failed (status {status})")
+    return out
 
 
 def train_variant(run: Path, overrides: list[str], *, train_data: Path, steps: int, seed: int, frames: int, size: int,
@@ -105,8 +142,9 @@ def train_variant(run: Path, overrides: list[str], *, train_data: Path, steps: i
         return train(cfg).export_dir
 
 
-def cells_of(metrics: dict) -> dict[str, float | None]:
-    """One table row's values from an evaluation's metrics.json (None where the evaluation has none)."""
+def cells_of(metrics: dict, novel: str | None = None) -> dict[str, float | None]:
+    """One table row's values from an evaluation's metrics.json (None where the evaluation has none); `novel`: the
+    embodiment the backbone never drew, whose transfers get their own cells."""
     probes, rec = metrics["disentanglement"]["probes"], metrics["reconstruction"]
     swap = metrics["cross_embodiment"]
     counterpart = swap.get("counterpart", {})
@@ -118,7 +156,9 @@ def cells_of(metrics: dict) -> dict[str, float | None]:
                  swap_in=swap.get("swap_change_inside_mask"), swap_out=swap.get("swap_change_outside_mask"),
                  transfer_agent_psnr=counterpart.get("agent_psnr"), transfer_agent_ssim=counterpart.get("agent_ssim"),
                  own_agent_psnr=own.get("agent_psnr"), transfer_psnr=counterpart.get("psnr"),
-                 transfer_probe=swap.get("transfer_probe", {}).get("target_accuracy"))
+                 transfer_probe=swap.get("transfer_probe", {}).get("target_accuracy"),
+                 novel_agent_psnr=counterpart.get("by_target", {}).get(novel, {}).get("agent_psnr"),
+                 novel_probe=swap.get("transfer_probe", {}).get("target_accuracy_by_target", {}).get(novel))
     return cells
 
 
@@ -132,11 +172,11 @@ def evaluate_variant(run: Path, overrides: list[str], steps: int, *, resume: boo
             "--export", str(export), "--shards", str(held_out), "--out", str(run / f"eval-step-{steps}"),
             "--steps", str(args.sample_steps), "--max-clips", str(args.held_out), "--videos", "2", "--seed", str(seed),
             "--num-frames", str(args.frames), "--height", str(args.size), "--width", str(args.size),
-            "--swap-clips", str(args.swap_clips), "--agent-words", args.agent_words,
+            "--swap-clips", str(args.swap_clips), "--agent-words", args.agent_words, "--mask", args.mask,
             *(["--lpips-weights", args.lpips_weights] if args.lpips_weights else [])])
     if status != 0:
         raise RuntimeError(f"evaluation of {run} at step {steps} failed (status {status})")
-    return cells_of(json.loads((run / f"eval-step-{steps}" / "metrics.json").read_text()))
+    return cells_of(json.loads((run / f"eval-step-{steps}" / "metrics.json").read_text()), args.novel_embodiment)
 
 
 SOURCES = ("core", "model", "data", "checkpoints", "inference", "evaluation", "train", "configs")
@@ -149,8 +189,8 @@ def _identity(args) -> str:
     for path in sorted(p for folder in SOURCES for p in (ROOT / folder).rglob("*") if p.suffix in (".py", ".yaml")):
         code.update(str(path.relative_to(ROOT)).encode() + b"\0" + path.read_bytes())
     settings = {k: v for k, v in vars(args).items()
-                if k not in ("out", "seeds", "held_out_seeds", "jobs", "seed", "check")}
-    return config_hash(dict(settings, code=code.hexdigest()))
+                if k not in ("out", "seeds", "held_out_seeds", "jobs", "seed", "check", "figure")}
+    return config_hash(dict(settings, code=code.hexdigest(), backbone=args.backbone_identity))
 
 
 def run_seed(seed: int, args, train_data: Path, held_out: Path, *, threads: int | None = None,
@@ -170,7 +210,8 @@ def run_seed(seed: int, args, train_data: Path, held_out: Path, *, threads: int 
     for count in args.step_counts:
         for slug in args.variant_list:
             cells[f"{slug}@{count}"] = evaluate_variant(
-                folder / slug, VARIANTS[slug][1] + args.overrides, count, resume=count != args.step_counts[0],
+                folder / slug, args.backbone_overrides + VARIANTS[slug][1] + args.overrides, count,
+                resume=count != args.step_counts[0],
                 train_data=train_data, held_out=held_out, seed=seed, args=args, quiet=quiet)
     kept.write_text(json.dumps(dict(identity=identity, seed=seed, cells=cells), indent=1))
     return cells
@@ -307,8 +348,16 @@ def main(argv=None) -> int:
     parser.add_argument("--jobs", type=count, default=1, help="seeds trained at once, each in its own process")
     parser.add_argument("--clips", type=count, default=96, help="training clips (data seed 0)")
     parser.add_argument("--held-out", type=count, default=96, help="held-out clips (data seed 1)")
+    parser.add_argument("--backbone", default=None,
+                        help="the frozen backbone: 'tiny' (random, built in code) or a bench.backbone folder (default: "
+                             "the committed bench/synthetic-backbone when present, else tiny)")
+    parser.add_argument("--mask", choices=("tracked", "box", "frame_box"), default="tracked",
+                        help="the agent mask trained and evaluated with (data.mask; data/masks.py)")
+    parser.add_argument("--figure", action="store_true",
+                        help="also draw OUT/figure.png: a held-out human clip, its transfers and their counterparts")
     parser.add_argument("--frames", type=count, default=9)
-    parser.add_argument("--size", type=count, default=32, help="frame height and width")
+    parser.add_argument("--size", type=count, default=None,
+                        help="frame height and width (default: the backbone's, 64; 32 with the tiny one)")
     parser.add_argument("--batch-size", type=count, default=12)
     parser.add_argument("--prompts", choices=("generic", "named", "agent"), default="generic")
     parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
@@ -335,6 +384,10 @@ def main(argv=None) -> int:
     args.variant_list = args.variants.split(",")
     if set(args.variant_list) - set(VARIANTS) or len(set(args.variant_list)) != len(args.variant_list):
         parser.error(f"--variants: distinct names of {', '.join(VARIANTS)}, got {args.variants!r}")
+    try:
+        resolve_backbone(args)
+    except (OSError, ValueError, KeyError) as e:
+        parser.error(f"--backbone {args.backbone}: {e}")
     claims = []
     if args.check is not None:
         try:
@@ -344,6 +397,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     train_data, held_out = write_benchmark(out, clips=args.clips, held_out=args.held_out, frames=args.frames,
                                            size=args.size, prompts=args.prompts, counterparts=True)
+    if args.backbone != "tiny":  # the frozen encoders' work done once: every run trains from the features
+        train_data = precompute(train_data, out / "train-features", args)
     jobs = min(args.jobs, len(seeds))
     if jobs == 1:
         results = {seed: run_seed(seed, args, train_data, held_out) for seed in seeds}
@@ -359,7 +414,9 @@ def main(argv=None) -> int:
             + f"{' (mean (min..max) over the seeds)' if len(seeds) > 1 else ''}, {args.frames}x{args.size}x{args.size}, "
             f"{args.prompts} prompts; probes 4-fold cross-validated over {args.held_out} held-out clips; "
             f"{args.sample_steps} sampling steps; embodiment swap and transfers against counterparts over "
-            f"{args.swap_clips} clips, agent words {args.agent_words}; overrides: {' '.join(args.overrides) or 'none'}")
+            f"{args.swap_clips} clips, agent words {args.agent_words}; backbone {args.backbone}"
+            f"{f' (never drew {args.novel_embodiment})' if args.novel_embodiment else ''}; mask {args.mask}; "
+            f"overrides: {' '.join(args.overrides) or 'none'}")
     text = ""
     for group, members in groups.items():
         if members:
@@ -377,6 +434,13 @@ def main(argv=None) -> int:
     (out / "results.json").write_text(json.dumps(dict(settings=settings, groups=groups,
                                                       results={str(s): r for s, r in results.items()}), indent=1))
     print(text, end="")
+    export = out / f"seed-{seeds[0]}" / "full" / "export"
+    if args.figure and "full" in args.variant_list and export.is_dir():
+        from bench.figure import transfer_figure
+
+        figure = transfer_figure(export, held_out, out / "figure.png", frames=args.frames, size=args.size,
+                                 seed=seeds[0], mask_kind=args.mask)
+        print(f"figure: {figure} (the full objective, training seed {seeds[0]}, step {args.step_counts[-1]})")
     if not claims:
         return 0
     verdicts = check(results, claims, groups)

@@ -135,7 +135,7 @@ def swap_transfers(args, records, render, generated: list, unavailable: dict, ou
         background.append(M.background_preservation(fake.float() / 255, source.float() / 255, mask, dilate=args.dilate))
         panels = [source.numpy(), own.numpy(), fake.numpy()]
         if target is not None:
-            fidelity.append(swap["counterpart"])
+            fidelity.append(dict(swap["counterpart"], target=other["embodiment"]))
             references["own"].append(against_counterpart(own, target, mask))
             references["unchanged"].append(against_counterpart(source, target, mask))
             panels.append(target["video"])
@@ -160,7 +160,12 @@ def swap_transfers(args, records, render, generated: list, unavailable: dict, ou
             references={"about": "the same measures of the clip's own rendering (own z_emb: what the swap starts from) "
                                  "and of the source clip itself (an edit that changes nothing) against the counterpart",
                         **{name: {k: _mean(rows, k) for k in ("psnr", "ssim", "agent_psnr", "agent_ssim")}
-                           for name, rows in references.items()}})
+                           for name, rows in references.items()}},
+            # per target embodiment: transfers to one the backbone never drew are read apart (bench.ablations)
+            by_target={t: dict(clips=len(rows), **{k: _mean(rows, k) for k in ("psnr", "agent_psnr", "agent_ssim",
+                                                                               "agent_lpips")})
+                       for t in sorted({f["target"] for f in fidelity})
+                       for rows in [[f for f in fidelity if f["target"] == t]]})
     else:
         unavailable["transfer_vs_counterpart"] = why or (
             "no transferred clip has a counterpart of its target embodiment (data.synthetic --counterparts)")
@@ -232,6 +237,10 @@ def transfer_probe(args, records, generated: list, transfers: list[dict], model,
         clips=len(crops), folds=probe["folds"], transfers=len(moved),
         left_out=len(transfers) - len(moved),
         target_accuracy=sum(p == t["target"] for p, t in zip(moved_pred, moved)) / len(moved),
+        target_accuracy_by_target={c: (sum(p == c for p, t in pairs) / len(pairs))
+                                   for c in classes
+                                   for pairs in [[(p, t) for p, t in zip(moved_pred, moved) if t["target"] == c]]
+                                   if pairs},
         source_rate=sum(p == t["source"] for p, t in zip(moved_pred, moved)) / len(moved),
         source_crop_accuracy=probe["accuracy"],
         reconstruction_accuracy=sum(p == e for p, (_, e) in zip(recon, own)) / len(own))

@@ -124,3 +124,21 @@ def test_the_committed_backbone_draws_through_the_users_loading_path():
     assert figures["vae_psnr"] >= 27.0, figures
     assert figures["masked_psnr_outside"] >= 25.0, figures
     assert figures["masked_psnr_outside"] > figures["masked_psnr_inside"], figures
+
+
+@pytest.mark.slow
+def test_the_benchmark_runs_on_a_pretrained_backbone_and_draws_the_edit(pretrained, tmp_path):
+    """bench.ablations --backbone DIR (about 40 s here): training from features precomputed with the backbone, the
+    transfers to the embodiment it never drew in their own cells, and the figure."""
+    from bench import ablations as A
+
+    out = tmp_path / "ablations"
+    assert A.main(["--out", str(out), "--backbone", str(pretrained), "--clips", "12", "--held-out", "12", "--frames",
+                   "5", "--batch-size", "4", "--steps", "1", "--variants", "full", "--sample-steps", "2",
+                   "--swap-clips", "6", "--figure"]) == 0
+    assert any((out / "train-features").glob("*.tar"))  # the training features, precomputed once
+    cells = json.loads((out / "results.json").read_text())["results"]["0"]["full@1"]
+    assert cells["novel_agent_psnr"] is not None and cells["embodiment_from_mask"] is not None
+    exported = json.loads((out / "seed-0" / "full" / "export" / "config.json").read_text())
+    assert exported["backbone"]["preset"] == "synthetic" and exported["sampler"]["guidance_scale"] == 1.0
+    assert (out / "figure.png").stat().st_size > 0

@@ -316,6 +316,8 @@ def test_transfers_are_measured_against_counterparts_in_the_agent_region_and_ove
     best, transfers = swap_transfers(args, records, perfect, own, unavailable, tmp_path / "a")
     c = best["counterpart"]
     assert c["clips"] == 9 and c["psnr"] > 99 and c["agent_psnr"] > 99 and c["ssim"] > 0.999
+    assert sum(t["clips"] for t in c["by_target"].values()) == 9 and len(c["by_target"]) == 3
+    assert all(t["agent_psnr"] > 99 for t in c["by_target"].values())
     assert "transfer_vs_counterpart" not in unavailable
     assert [t["index"] for t in transfers] == list(range(9)) and all(t["source"] != t["target"] for t in transfers)
     assert best["background"]["psnr"] is not None and 0 < best["background"]["fraction"] < 1
