@@ -9,14 +9,17 @@ An export is a directory:
     config.json         format version, the backbone (preset, hub id or path, its diffusers config and the
                         sha256 of its weights), the image encoder, every dimension and setting needed to
                         rebuild, the conditioning modules' version, the sampler defaults (those of diffusers'
-                        WanVACEPipeline), training summary.
+                        WanVACEPipeline), training summary, and `files`: the size and sha256 of each weights
+                        file, checked whenever the export is loaded (a copy cut short or a flipped byte is
+                        refused in one line naming the file).
 Written into a temporary sibling directory and renamed when complete, so a reader never sees half; the folder
 is claimed first (core.outputs: a folder holding anything but an earlier export is refused, an earlier export
 is replaced and the command says so).
 
-Format version 2 is the one this package writes and reads (it added backbone.weights_hash, conditioning.version
-and sampler to version 1, which only this repository's development wrote): an export of another version is
-refused, as one of another format is.
+Format version 3 is the one this package writes (it added `files` to version 2, which added
+backbone.weights_hash, conditioning.version and sampler to version 1, which only this repository's development
+wrote); versions 2 and 3 are read (a version 2 export has no checksums to check: a weights file it cannot parse
+is still refused in one line); an export of another version is refused, as one of another format is.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import json
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from core.config import ModelConfig
@@ -38,8 +42,10 @@ from model.conditioned import CONDITIONING_VERSION, ConditionedVACE
 from model.frozen import FrozenModels
 
 FORMAT = "xembody-export"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
+READ_VERSIONS = (2, 3)  # version 2: without `files`, the weights files' checksums
 FILES = ("config.json", "model.safetensors", "club.safetensors")
+WEIGHTS_FILES = ("model.safetensors", "club.safetensors")  # what config.json `files` records and load checks
 
 # Wan's default negative prompt, in the English that diffusers' Wan pipeline examples pass (Wan's own
 # `sample_neg_prompt` is the Chinese original of the same list).
@@ -121,9 +127,49 @@ def write_export(
     with claim_whole(out_dir, writer=WRITER, identity=config_hash(config), adopt=_unmarked_export) as tmp:
         save_file(weights, tmp / "model.safetensors", metadata={"format": FORMAT})
         save_file(club_weights, tmp / "club.safetensors", metadata={"format": FORMAT})
+        config["files"] = {name: file_record(tmp / name) for name in WEIGHTS_FILES}
         (tmp / "config.json").write_text(json.dumps(config, indent=2, default=str))
         (tmp / "README.md").write_text(_model_card(config, weights))
     return out_dir
+
+
+def sha256_of(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 24):
+            digest.update(chunk)
+    return "sha256:" + digest.hexdigest()
+
+
+def file_record(path: Path) -> dict:
+    """What config.json `files` records of a file: its size and sha256."""
+    return dict(bytes=path.stat().st_size, sha256=sha256_of(path))
+
+
+def check_files(export_dir: str | Path, config: dict) -> None:
+    """ValueError, one line naming the file, unless every weights file is as config.json `files` records it (a
+    version 2 export records nothing: nothing to check)."""
+    export_dir = Path(export_dir)
+    for name, want in (config.get("files") or {}).items():
+        path = export_dir / name
+        size = path.stat().st_size
+        if size != want["bytes"]:
+            how = "truncated" if size < want["bytes"] else "longer than it was written"
+            raise ValueError(f"{path}: {how} ({size} bytes, config.json files records {want['bytes']}); the export "
+                             "is damaged: copy it again or export it again (python -m checkpoints.export)")
+        actual = sha256_of(path)
+        if actual != want["sha256"]:
+            raise ValueError(f"{path}: damaged, its {actual[:19]}... is not the {want['sha256'][:19]}... config.json "
+                             "files records; copy it again or export it again (python -m checkpoints.export)")
+
+
+def _weights(path: Path) -> dict[str, torch.Tensor]:
+    """A safetensors file's tensors; ValueError naming the file when it does not parse (cut short, say)."""
+    try:
+        return load_file(path)
+    except SafetensorError as exc:
+        raise ValueError(f"{path}: not a readable safetensors file ({' '.join(str(exc).split())}); the export is "
+                         "damaged: copy it again or export it again (python -m checkpoints.export)") from None
 
 
 def _model_card(config: dict, weights: dict) -> str:
@@ -178,11 +224,12 @@ def read_export_config(export_dir: str | Path) -> dict:
     if not isinstance(config, dict) or config.get("format") != FORMAT:
         raise ValueError(f"{path}: format {config.get('format') if isinstance(config, dict) else None!r} is not {FORMAT!r}")
     version = config.get("format_version")
-    if version != FORMAT_VERSION:
+    if version not in READ_VERSIONS:
         newer = isinstance(version, int) and version > FORMAT_VERSION
         raise ValueError(f"{path}: format_version {version!r} is {'newer than' if newer else 'not'} the one this "
-                         f"package reads ({FORMAT!r} version {FORMAT_VERSION})")
-    absent = [k for k in _REQUIRED if k.split(".")[1] not in (config.get(k.split(".")[0]) or {})]
+                         f"package reads ({FORMAT!r} version {' or '.join(map(str, READ_VERSIONS))})")
+    required = _REQUIRED + tuple(f"files.{name}" for name in WEIGHTS_FILES) * (version >= 3)
+    absent = [k for k in required if k.split(".", 1)[1] not in (config.get(k.split(".")[0]) or {})]
     if absent:
         raise ValueError(f"{path}: format_version {version} but no {', '.join(absent)}")
     version = config["conditioning"]["version"]
@@ -198,7 +245,8 @@ def sampler_defaults(config: dict) -> dict:
 
 
 def export_hash(export_dir: str | Path) -> str:
-    """sha256 of an export's config.json and model.safetensors: what identifies the model it rebuilds."""
+    """sha256 of an export's config.json and model.safetensors: what identifies the model it rebuilds (not the
+    files' checksums, config.json `files`, which say whether the files are whole)."""
     digest = hashlib.sha256()
     for name in ("config.json", "model.safetensors"):
         with open(Path(export_dir) / name, "rb") as f:
@@ -222,6 +270,7 @@ def load_exported(
     """
     export_dir = Path(export_dir)
     config = read_export_config(export_dir)
+    check_files(export_dir, config)  # before anything is built: a damaged copy is refused at once
     bb, settings = config["backbone"], config["model"]
     # A path given here replaces the recorded reference with its revision (and, for the image encoder, the
     # recorded processor override); exports older than the revision keys record none.
@@ -250,14 +299,14 @@ def load_exported(
     if expected_hash != actual_hash:
         raise ValueError(f"{export_dir}: the backbone {where} has weights {actual_hash}, the export was trained "
                          f"against {expected_hash} (config.json backbone.weights_hash)")
-    weights = load_file(export_dir / "model.safetensors")
+    weights = _weights(export_dir / "model.safetensors")
     expected_keys = set(model.trainable_state_dict())
     missing, unexpected = sorted(expected_keys - set(weights)), sorted(set(weights) - expected_keys)
     if missing or unexpected:
         raise ValueError(f"{export_dir}/model.safetensors: missing {missing[:5]}, unexpected {unexpected[:5]}")
     model.load_state_dict(weights, strict=False)
     club = CLUBEstimator(**config["club"])
-    club.load_state_dict(load_file(export_dir / "club.safetensors"))
+    club.load_state_dict(_weights(export_dir / "club.safetensors"))
     return model, club.to(device), frozen
 
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from checkpoints.export import load_exported, read_export_config, write_export
+from checkpoints.export import file_record, load_exported, read_export_config, write_export
 from core.outputs import MARKER, OutputError
 from model import presets
 from model.club import CLUBEstimator
@@ -139,8 +139,48 @@ def test_bad_exports_are_refused_with_their_path(tmp_path):
     weights = load_file(out / "model.safetensors")
     weights.pop("cond_attn.0.gate")
     save_file(weights, out / "model.safetensors")
+    with pytest.raises(ValueError, match="model.safetensors: truncated"):  # not the file config.json records
+        load_exported(out)
+    config["files"]["model.safetensors"] = file_record(out / "model.safetensors")
+    (out / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match="cond_attn.0.gate"):
         load_exported(out)
+
+
+def test_an_export_records_each_files_checksum_and_a_damaged_copy_is_refused_naming_the_file(tmp_path):
+    """Issue 26: a model.safetensors cut short, or with a byte flipped, is refused in one line naming the file
+    (before the backbone is built); an export of version 2 (no checksums) whose weights do not parse too."""
+    model, club, _ = _trained_like()
+    out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={})
+    config = read_export_config(out)
+    assert config["format_version"] == 3 and sorted(config["files"]) == ["club.safetensors", "model.safetensors"]
+    assert config["files"]["model.safetensors"] == file_record(out / "model.safetensors")
+    whole = (out / "model.safetensors").read_bytes()
+    (out / "model.safetensors").write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(ValueError) as err:
+        load_exported(out)
+    assert str(err.value).startswith(f"{out / 'model.safetensors'}: truncated ({len(whole) // 2} bytes, config.json "
+                                     f"files records {len(whole)})") and "\n" not in str(err.value)
+    flipped = bytearray(whole)
+    flipped[-10] ^= 0xFF
+    (out / "model.safetensors").write_bytes(bytes(flipped))
+    with pytest.raises(ValueError, match=r"model.safetensors: damaged, its sha256:[0-9a-f]{12}\.\.\. is not the "):
+        load_exported(out)
+    club_bytes = (out / "club.safetensors").read_bytes()
+    (out / "model.safetensors").write_bytes(whole)
+    (out / "club.safetensors").write_bytes(club_bytes[:-4])
+    with pytest.raises(ValueError, match="club.safetensors: truncated"):
+        load_exported(out)
+    # Version 2 recorded no checksums: a weights file that does not parse is still one line naming it.
+    v2 = {k: v for k, v in config.items() if k != "files"} | dict(format_version=2)
+    (out / "config.json").write_text(json.dumps(v2))
+    (out / "club.safetensors").write_bytes(club_bytes)
+    (out / "model.safetensors").write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(ValueError, match=r"model.safetensors: not a readable safetensors file \(") as err:
+        load_exported(out)
+    assert "\n" not in str(err.value)
+    (out / "model.safetensors").write_bytes(whole)
+    load_exported(out)  # a whole version 2 export still loads
 
 
 def test_an_export_refuses_a_foreign_folder_and_replaces_its_own_saying_so(tmp_path, capsys):
