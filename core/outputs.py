@@ -13,7 +13,9 @@ once the call has finished, the files it wrote. Then:
   same, when the files stay and the caller carries on (a translation that was stopped midway);
 - files present that the finished marker does not list were put there by someone else: refused.
 
-Every refusal is an `OutputError` naming the folder and what is in the way, with advice that works.
+Every refusal is an `OutputError` naming the folder and what is in the way, with advice that works; a folder
+this process cannot write (a read-only file system, no permission) is an OSError naming it, found before
+anything is written (the environment's failure, exit status 1: core/cli.py).
 A writer that makes its folder whole in one rename (an export) uses `claim_whole`; the ranks of a launch
 writing one folder `check` it, then rank 0 claims it and the others `wait_for_claim`.
 """
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import json
 import os
 import sys
@@ -90,6 +93,19 @@ class Claim:
         self._write(_DONE, _files(self.path))
 
 
+def check_writable(folder: str | Path) -> None:
+    """OSError (EROFS or EACCES) naming `folder`, or the nearest folder above it that exists, when this process
+    cannot create or write files there."""
+    target = Path(os.path.abspath(folder))
+    while not target.exists() and target != target.parent:
+        target = target.parent
+    if not target.is_dir():
+        return  # a file in the way: the policy's refusal names it
+    if not os.access(target, os.W_OK | os.X_OK):
+        code = errno.EROFS if os.statvfs(target).f_flag & os.ST_RDONLY else errno.EACCES
+        raise OSError(code, os.strerror(code), str(target))
+
+
 def _owned(folder: Path, writer: str, identity: str, adopt=None) -> tuple[list[str], dict | None]:
     """(the files present that `writer` wrote there before, its marker); raises the refusals."""
     if folder.exists() and not folder.is_dir():
@@ -102,6 +118,7 @@ def _owned(folder: Path, writer: str, identity: str, adopt=None) -> tuple[list[s
         if present:
             raise OutputError(f"{folder}: not empty and not written by {writer} ({_some(present)}); "
                               f"choose an empty or new folder, or remove these files")
+        check_writable(folder)
         return [], None
     other = marker["writer"]
     if other != writer:
@@ -112,6 +129,7 @@ def _owned(folder: Path, writer: str, identity: str, adopt=None) -> tuple[list[s
     if foreign:
         raise OutputError(f"{folder}: holds files {writer} did not write ({_some(foreign)}); "
                           f"remove them or choose another folder")
+    check_writable(folder)
     return sorted(owned & set(present)), marker
 
 

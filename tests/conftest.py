@@ -24,3 +24,27 @@ def counterpart_shards(tmp_path_factory):
     out = tmp_path_factory.mktemp("counterpart-shards")
     write_dataset(out=str(out), **dict(TINY_DATA, num_clips=6), counterparts=True)
     return out
+
+
+@pytest.fixture
+def read_only_dir(tmp_path):
+    """A folder this process cannot write into: a read-only tmpfs when running as root (root ignores modes) and
+    mount works, else a folder of mode 0555; skipped when neither is possible."""
+    import os
+    import subprocess
+
+    folder = tmp_path / "read-only"
+    folder.mkdir()
+    if os.geteuid() != 0:
+        folder.chmod(0o555)
+        yield folder
+        folder.chmod(0o755)
+        return
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(folder)],
+                             capture_output=True).returncode == 0
+    if not mounted:
+        pytest.skip("root, and a read-only tmpfs cannot be mounted here")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", str(folder)], check=False)

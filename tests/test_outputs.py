@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from core.outputs import MARKER, OutputError, claim
+from core.outputs import MARKER, OutputError, check, claim
 
 
 def _lines():
@@ -76,3 +76,17 @@ def test_a_file_in_place_of_the_folder_and_a_broken_marker_are_named(tmp_path):
     (tmp_path / "d" / MARKER).write_text("{not json")
     with pytest.raises(OutputError, match="unreadable output marker"):
         claim(tmp_path / "d", writer="w")
+
+
+def test_a_folder_that_cannot_be_written_is_an_os_error_naming_it_before_anything_is_written(read_only_dir):
+    """Issue 26: the environment's failure (exit status 1 in the commands), found by the check, not by a traceback
+    midway."""
+    import errno
+
+    for folder in (read_only_dir, read_only_dir / "new" / "deeper"):
+        with pytest.raises(OSError) as err:
+            check(folder, writer="w")
+        assert err.value.errno in (errno.EROFS, errno.EACCES) and err.value.filename == str(read_only_dir)
+        with pytest.raises(OSError):
+            claim(folder, writer="w")
+    assert list(read_only_dir.iterdir()) == []

@@ -18,7 +18,7 @@ from pathlib import Path
 from checkpoints import state as ckpt
 
 SIGNALS = (signal.SIGUSR1, signal.SIGTERM, signal.SIGINT)
-INTERRUPTED = 128 + signal.SIGINT  # the exit status of a command stopped by Ctrl-C
+from core.cli import INTERRUPTED  # noqa: E402 - the exit status of a command stopped by Ctrl-C (130)
 
 
 class PreemptionFlag:
