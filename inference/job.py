@@ -10,7 +10,11 @@
   temporary name, then rename), a failed one OUT/parts/<shard>/<pos>.failed.json (`Job.state`, `Job.fail`,
   `Job.write`). A rerun keeps the finished clips and bad samples, and tries the failed generations again.
 - Packing: rank 0 packs the parts into OUT/<input shard name>, writes OUT/manifest.json and OUT/report.json, and
-  removes OUT/parts (`Job.finish`); a job whose manifest is written is complete (`Job.complete`).
+  removes OUT/parts (`Job.finish`); a job whose manifest is written is complete (`Job.complete`). A job with
+  failed generations beyond the share it accepts is not packed: its report is written, its parts stay, and a
+  rerun tries those clips again.
+- Outcome: the share of the input that failed (`failed_share`: failed clips and unreadable shards, each of those
+  counted as one clip) against --max-failed-fraction decides the exit status (`verdict`).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import torch
 
 from core import distributed as D
 from core.atomic import write_text
+from core.cli import BAD_INPUT, ENVIRONMENT
 from core.outputs import Claim, OutputError, check, claim, read_marker
 from data.shards import shard_name, write_manifest, write_shard
 from data.tarindex import ShardIndex, index_shard, read_sample
@@ -73,10 +78,16 @@ def identity_hash(identity: dict) -> str:
     return "sha256:" + hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
 
 
+def _holds_no_clips(out: Path) -> bool:
+    """An earlier translation in `out` that translated nothing (every clip failed): nothing of value to keep."""
+    return not any(out.glob("*.tar")) and not any((out / PARTS).rglob("*.tar"))
+
+
 def check_out(out: Path, identity: str) -> str:
-    """'new', 'resume' or 'complete' for an out folder this translation may use; InputError otherwise (nothing written).
-    The folder policy is core.outputs' (foreign files, another writer's output); a translation of another identity
-    is refused rather than replaced, since its clips may have cost hours."""
+    """'new', 'resume', 'complete' or 'replace' for an out folder this translation may use; InputError otherwise
+    (nothing written). The folder policy is core.outputs' (foreign files, another writer's output); a translation
+    of another identity is refused rather than replaced, since its clips may have cost hours -- unless it
+    translated none ('replace': a corrected rerun after a job whose every clip failed)."""
     try:
         owned = check(out, writer=WRITER, identity=identity)
     except OutputError as exc:
@@ -85,6 +96,8 @@ def check_out(out: Path, identity: str) -> str:
         return "new"
     marker = read_marker(out)
     if marker.get("identity") != identity:
+        if _holds_no_clips(out):
+            return "replace"
         raise InputError(f"--out {out}: holds another translation's results ({marker.get('identity')}, this one is "
                          f"{identity}: another export, settings, image or inputs); choose another folder or remove it")
     # The manifest is written once every output shard is: complete, even if the cleanup after it was cut short.
@@ -92,6 +105,39 @@ def check_out(out: Path, identity: str) -> str:
     if manifest.is_file() and json.loads(manifest.read_text()).get("identity") == identity:
         return "complete"
     return "resume"
+
+
+def failed_share(report: dict) -> float:
+    """The share of the input a translation lost: failed clips and unreadable shards (each counted as one clip)
+    over the clips plus those shards."""
+    damaged = len(report.get("damaged_shards", []))
+    items = report.get("clips", 0) + damaged
+    return (len(report.get("failed", [])) + damaged) / items if items else 0.0
+
+
+def verdict(report: dict, out: Path, max_failed_fraction: float) -> tuple[int, str] | None:
+    """(exit status, the one line saying why) of a translation whose report is `report`, or None when it did what
+    was asked: every clip translated, or the failed share within `max_failed_fraction`."""
+    share = failed_share(report)
+    if share <= max_failed_fraction:
+        return None
+    failed, damaged = report.get("failed", []), report.get("damaged_shards", [])
+    lost = []
+    if failed:
+        kinds = sorted({f.get("kind", "?") for f in failed})
+        lost.append(f"{len(failed)} clip{'s' * (len(failed) != 1)} failed ({', '.join(kinds)})")
+    if damaged:
+        lost.append(f"{len(damaged)} shard{'s' * (len(damaged) != 1)} unreadable")
+    first = (f"{failed[0]['shard']}: {failed[0]['key']}: {failed[0]['reason']}" if failed
+             else f"{damaged[0]['shard']}: {damaged[0]['reason']}")
+    head = (f"translated {report.get('done', 0)} of {report.get('clips', 0)} clips: {' and '.join(lost)}, "
+            f"{share:.0%} of the input, more than --max-failed-fraction {max_failed_fraction:g} accepts "
+            f"(first: {first})")
+    if not report.get("complete", True):
+        return ENVIRONMENT, (f"{head}; rerun the same command to generate the failed clips again (the finished "
+                             f"ones in {out / PARTS} are kept); report: {out / REPORT}")
+    status = BAD_INPUT if damaged or any(f.get("kind") != "generation" for f in failed) else ENVIRONMENT
+    return status, f"{head}; {out} holds the rest; report: {out / REPORT}"
 
 
 class Job:
@@ -148,34 +194,46 @@ class Job:
         if (out / PARTS).exists() or read_marker(out).get("state") != "done":
             self._finish(claim(out, writer=WRITER, identity=self.identity_hash, resume=True, say=lambda _: None))
         report = json.loads((out / REPORT).read_text()) if (out / REPORT).is_file() else {}
-        print(f"{WRITER}: {out} is complete already ({report.get('done', '?')} clips)", file=sys.stderr)
+        lost = len(report.get("failed", [])), len(report.get("damaged_shards", []))
+        print(f"{WRITER}: {out} is complete already ({report.get('done', '?')} of {report.get('clips', '?')} clips"
+              + (f", {lost[0]} failed" if lost[0] else "") + (f", {lost[1]} shards unreadable" if lost[1] else "")
+              + ")", file=sys.stderr)
         return report
 
-    def finish(self, held: Claim, clips: list[Clip], timings: list[dict], *, device: torch.device) -> dict:
-        """Rank 0, once every rank is done: the parts packed, the manifest and OUT/report.json written (clips done,
-        failed, seconds per clip generated over the ranks' `timings`), the parts removed; returns the report."""
-        packed = self._pack(clips)
+    def finish(self, held: Claim, clips: list[Clip], timings: list[dict], *, device: torch.device,
+               damaged: list[dict], max_failed_fraction: float) -> dict:
+        """Rank 0, once every rank is done: the report (clips done, failed, unreadable input shards, seconds per clip
+        generated over the ranks' `timings`) written to OUT/report.json; then the parts packed, the manifest written
+        and the parts removed -- unless generations failed beyond `max_failed_fraction`, when the parts stay for a
+        rerun to try again (report["complete"] False). Returns the report."""
+        failed = self._failures(clips)
         generated = sum(t["generated"] for t in timings)
-        report = dict(done=packed["done"], failed=packed["failed"], clips=len(clips), generated_this_call=generated,
+        report = dict(done=sum(self.part(c).is_file() for c in clips), failed=failed, damaged_shards=damaged,
+                      clips=len(clips), generated_this_call=generated,
                       seconds_per_clip=(sum(t["generate_s"] for t in timings) / generated) if generated else None,
                       wall_s=max(t["wall_s"] for t in timings), world_size=len(timings), device=str(device),
                       identity=self.identity_hash, export=self.identity["export"], settings=self.identity["settings"])
+        retry = any(f["kind"] == "generation" for f in failed)
+        report["complete"] = not (retry and failed_share(report) > max_failed_fraction)
+        if not report["complete"]:
+            write_text(self.out / REPORT, json.dumps(report, indent=1, default=str))
+            return report
+        report["done"] = self._pack(clips, failed, damaged)
         write_text(self.out / REPORT, json.dumps(report, indent=1, default=str))
         self._finish(held)
         return report
 
-    def _pack(self, clips: list[Clip]) -> dict:
-        """The parts -> OUT/<input shard name> tars in order, the manifest; returns what the report needs."""
+    def _failures(self, clips: list[Clip]) -> list[dict]:
+        """The failure records of the clips not done, in shard order."""
+        return [json.loads(self.part(c, ".failed.json").read_text()) for c in clips
+                if not self.part(c).is_file() and self.part(c, ".failed.json").is_file()]
+
+    def _pack(self, clips: list[Clip], failed: list[dict], damaged: list[dict]) -> int:
+        """The parts -> OUT/<input shard name> tars in order, the manifest; returns the clips packed."""
         out, shards = self.out, self.shards
         counts: dict[str, int] = {}
-        failed = []
         for s, url in enumerate(shards):
-            mine = [c for c in clips if c.shard == s]
-            done = [c for c in mine if self.part(c).is_file()]
-            for c in mine:
-                path = self.part(c, ".failed.json")
-                if not self.part(c).is_file() and path.is_file():
-                    failed.append(json.loads(path.read_text()))
+            done = [c for c in clips if c.shard == s and self.part(c).is_file()]
             if not done:
                 continue
             name = shard_name(url)
@@ -185,9 +243,9 @@ class Job:
                     writer.write({k: v for k, v in raw.items() if k != "__url__"})
             counts[name] = len(done)
         manifest = dict(format=MANIFEST_FORMAT, identity=self.identity_hash, clips=sum(counts.values()), shards=counts,
-                        failed=len(failed), run=self.identity)
+                        failed=len(failed), damaged_shards=[d["shard"] for d in damaged], run=self.identity)
         write_manifest(out, manifest)
-        return dict(done=sum(counts.values()), failed=failed)
+        return sum(counts.values())
 
     def _finish(self, held: Claim) -> None:
         """After the manifest: remove the parts, mark the folder finished (core.outputs)."""

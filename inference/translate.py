@@ -21,15 +21,23 @@ drawn from (--seed, key), as data.precompute does), else taken whole.
   image as embodiment.png, meta.embodiment = --embodiment, and meta.translation: the export hash, the
   settings, the clip's seed, its source key and shard. The set passes `python -m data.inspect` and trains.
 - The out folder follows core.outputs: one that holds anything else (another translation's results,
-  another command's output, foreign files) is refused.
+  another command's output, foreign files) is refused; an earlier translation there that translated no clip
+  (every one failed) is replaced, so that a corrected command can use the same folder.
 
 This module reads, edits and writes the clips (`Translator`) and is the command; the job's bookkeeping (its
 identity, the out folder, the per-clip records a rerun resumes from, the split, packing and report) is
 inference/job.py.
 
 Report (OUT/report.json, and one line on stdout): clips done, failed (with shard, key and reason: bad
-samples are not retried, a failed generation is retried by a rerun), seconds per clip generated.
-Exit status: 0 when the set is complete (failed clips listed), 2 for bad input (one line naming it).
+samples are not retried, a failed generation is retried by a rerun), input shards that could not be read
+(`damaged_shards`: a tar broken midway gives the clips before the damage), seconds per clip generated.
+
+Exit status (core/cli.py): 0 when every clip was translated, or when the failed share of the input (failed
+clips, and each unreadable shard counted as one clip) is within --max-failed-fraction (default 0: none may
+fail); 2 for bad input with nothing written (one line naming it), and for a set completed without clips or
+shards it could not read; 1 when generations failed (out of memory, say: the finished clips are kept and a
+rerun generates the failed ones again) or the environment failed (a disk full or read-only: one line naming
+the path). Ctrl-C: one line, 130, the finished clips kept for a rerun.
 """
 
 from __future__ import annotations
@@ -45,7 +53,8 @@ import numpy as np
 import torch
 
 from checkpoints.export import export_hash, read_export_config, sampler_defaults
-from core.cli import Parser, refusing
+from core.cli import Parser, fail, refusing
+from core.config_io import AT_LEAST_1, POSITIVE, SEED, UNIT
 from data.clips import cut_clip
 from data.masks import MASK_KINDS, coarse_mask
 from data.collate import collate
@@ -53,7 +62,8 @@ from data.prompts import AGENT_WORDS
 from data.schema import FEATURES, VIDEO, SampleError, decode_sample, encode_sample
 from data.shards import list_shards, shard_name
 from data.tarindex import ShardIndex, index_shard, is_local, read_sample
-from inference.job import Clip, InputError, Job, check_out, clips_of, gather_timings, job_identity, rank_batches
+from inference.job import (Clip, InputError, Job, check_out, clips_of, gather_timings, job_identity, rank_batches,
+                           verdict)
 from inference.pipeline import Pipeline, Settings, image_hash, load, read_image
 from inference.sampler import SCHEDULERS, clip_seed
 
@@ -65,9 +75,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--embodiment-image", required=True, help="the target robot's end-effector image (PNG, JPEG)")
     p.add_argument("--embodiment", required=True, help="the target embodiment's label (meta.embodiment of the output)")
     p.add_argument("--out", required=True, help="output folder (created; a rerun with the same settings resumes)")
-    p.add_argument("--batch-size", type=int, default=1, help="clips per model call")
-    p.add_argument("--seed", type=int, default=0, help="the run's seed; each clip's noise seed is drawn from it and the key")
-    p.add_argument("--steps", type=int, default=None, help="denoising steps (default: the export's, 50)")
+    p.add_argument("--batch-size", type=AT_LEAST_1.arg(int), default=1, help="clips per model call")
+    p.add_argument("--seed", type=SEED.arg(int), default=0,
+                   help="the run's seed; each clip's noise seed is drawn from it and the key")
+    p.add_argument("--steps", type=AT_LEAST_1.arg(int), default=None, help="denoising steps (default: the export's, 50)")
     p.add_argument("--guidance-scale", type=float, default=None, help="classifier-free guidance (default: the export's, 5.0)")
     p.add_argument("--negative-prompt", default=None, help="default: the export's (Wan's negative prompt)")
     p.add_argument("--scheduler", choices=SCHEDULERS, default=None, help="default: the export's (unipc)")
@@ -78,10 +89,15 @@ def _parser() -> argparse.ArgumentParser:
                         "(neutral); default: the export's (docs/evaluation.md, Agent words in the prompt)")
     p.add_argument("--mask", choices=MASK_KINDS, default="tracked",
                    help="the agent mask redrawn: as stored, or a coarse box (data/masks.py; as the export was trained)")
-    p.add_argument("--num-frames", type=int, default=None, help="cut clips to this many frames (default: whole clips)")
-    p.add_argument("--height", type=int, default=None)
-    p.add_argument("--width", type=int, default=None)
-    p.add_argument("--fps", type=float, default=None, help="frame rate of the cut clips (default: each sample's own)")
+    p.add_argument("--num-frames", type=AT_LEAST_1.arg(int), default=None,
+                   help="cut clips to this many frames (default: whole clips)")
+    p.add_argument("--height", type=AT_LEAST_1.arg(int), default=None)
+    p.add_argument("--width", type=AT_LEAST_1.arg(int), default=None)
+    p.add_argument("--fps", type=POSITIVE.arg(float), default=None,
+                   help="frame rate of the cut clips (default: each sample's own)")
+    p.add_argument("--max-failed-fraction", type=UNIT.arg(float), default=0.0,
+                   help="the share of the input that may fail (failed clips; an unreadable shard counts as one) "
+                        "with exit status 0 (default 0: a translation with any failure exits non-zero)")
     p.add_argument("--device", default=None, help="default: cuda (this rank's GPU) when present, else cpu")
     p.add_argument("--pretrained", default=None, help="the backbone in place of the one the export records")
     p.add_argument("--image-encoder", default=None, help="the CLIP image encoder in place of the recorded one")
@@ -107,8 +123,10 @@ def _clip_settings(args) -> dict | None:
     return dict(num_frames=args.num_frames, height=args.height, width=args.width, fps=args.fps)
 
 
-def _index(shards: list[str]) -> list[ShardIndex]:
-    indexes = []
+def _index(shards: list[str]) -> tuple[list[ShardIndex], list[dict]]:
+    """(each shard's index, the shards that could not be read whole: shard, reason, clips read before the damage);
+    InputError for a shard translation cannot take, or when no clip can be read at all."""
+    indexes, damaged = [], []
     for url in shards:
         if not is_local(url):
             raise InputError(f"--shards: {url} is not a local tar (translation reads shards by position)")
@@ -118,8 +136,17 @@ def _index(shards: list[str]) -> list[ShardIndex]:
             if FEATURES in first or VIDEO not in first:
                 raise InputError(f"--shards: {url} holds precomputed features ({', '.join(sorted(first))}), not raw "
                                  "clips; translation needs the raw shards (videos to edit)")
+        if index.error:
+            damaged.append(dict(shard=url, reason=index.error, clips_read=len(index.samples)))
         indexes.append(index)
-    return indexes
+    if not any(index.samples for index in indexes):
+        why = f"; {damaged[0]['shard']}: {damaged[0]['reason']}" if damaged else ""
+        raise InputError(f"--shards: no clip to translate in {len(shards)} shard{'s' * (len(shards) != 1)}"
+                         f"{' (' + str(len(damaged)) + ' unreadable)' if damaged else ''}{why}")
+    for d in damaged:
+        print(f"unreadable shard: {d['shard']}: {d['reason']} ({d['clips_read']} clips before the damage are "
+              "translated)", file=sys.stderr, flush=True)
+    return indexes, damaged
 
 
 class Translator:
@@ -214,8 +241,8 @@ def prepare(args) -> dict:
     job = Job(args.out, shards, job_identity(export=export_hash(args.export), settings=settings, args=args, clip=clip,
                                              image=image, shards=shards))
     status = check_out(Path(args.out), job.identity_hash)
-    indexes = _index(shards) if status != "complete" else []
-    return dict(image=image, indexes=indexes, clip=clip, settings=settings, job=job, status=status)
+    indexes, damaged = _index(shards) if status != "complete" else ([], [])
+    return dict(image=image, indexes=indexes, damaged=damaged, clip=clip, settings=settings, job=job, status=status)
 
 
 def _device(args) -> torch.device:
@@ -235,6 +262,12 @@ def run(args) -> dict:
     if device.type == "cuda":
         torch.cuda.set_device(device)
     pipe = load(args.export, device=device, pretrained=args.pretrained, image_encoder=args.image_encoder)
+    if checked["clip"] is not None:  # a cut this model cannot take fails every clip: refused before anything is written
+        c = checked["clip"]
+        try:
+            pipe.check_size(c["num_frames"], c["height"], c["width"])
+        except ValueError as exc:
+            raise InputError(f"--num-frames, --height, --width: {exc}") from None
 
     from accelerate import PartialState
 
@@ -255,18 +288,25 @@ def run(args) -> dict:
             bar.update(len(batch))
     timing = dict(generated=translator.generated, generate_s=translator.generate_s, wall_s=time.perf_counter() - t0)
     timings = gather_timings(timing, world)
-    return job.finish(held, clips, timings, device=device) if rank == 0 else {}
+    if rank != 0:
+        return {}
+    return job.finish(held, clips, timings, device=device, damaged=checked["damaged"],
+                      max_failed_fraction=args.max_failed_fraction)
 
 
-@refusing(InputError, FileNotFoundError, ValueError)
+@refusing(InputError, FileNotFoundError, ValueError,
+          interrupted_say="the clips finished so far are kept; rerun the same command to go on")
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     report = run(args)
-    if report:
-        spc = report.get("seconds_per_clip")
-        print(f"translated {report.get('done')} of {report.get('clips')} clips, {len(report.get('failed', []))} failed"
-              + (f", {spc:.2f} s per clip" if spc else "") + f"; written to {args.out}", flush=True)
-    return 0
+    if not report:  # a rank other than 0: rank 0 reports
+        return 0
+    spc, damaged = report.get("seconds_per_clip"), report.get("damaged_shards", [])
+    print(f"translated {report.get('done')} of {report.get('clips')} clips, {len(report.get('failed', []))} failed"
+          + (f", {len(damaged)} shards unreadable" if damaged else "")
+          + (f", {spc:.2f} s per clip" if spc else "") + f"; written to {args.out}", flush=True)
+    outcome = verdict(report, Path(args.out), args.max_failed_fraction)
+    return fail(outcome[1], outcome[0]) if outcome else 0
 
 
 if __name__ == "__main__":

@@ -184,7 +184,7 @@ def test_bad_input_is_one_line_exit_2_and_nothing_written(setup, capsys, tmp_pat
     _refused(capsys, _args(setup, done, "--steps", "1", "--seed", "1"), names="another translation's results",
              out=done, before=before)
     assert translate(_args(setup, done, "--steps", "1")) == 0  # the same run again: complete, nothing to do
-    assert "complete already (8 clips)" in capsys.readouterr().err
+    assert "complete already (8 of 8 clips)" in capsys.readouterr().err
     other = tmp_path / "other"
     other.mkdir()
     (other / "notes.txt").write_text("mine")
@@ -197,3 +197,109 @@ def test_a_backbone_whose_hash_differs_is_refused(setup, capsys, tmp_path):
     err = _refused(capsys, _args(setup, out, "--pretrained", str(wan), "--image-encoder", str(clip)),
                    names="the export was trained against sha256:", out=out)
     assert err.count("sha256:") == 2
+
+
+# ----------------------------------------------------------------------------- issue 26: failures that tell the truth
+
+
+def _outcome(capsys, argv) -> tuple[int, list[str], str]:
+    """(exit status, the error lines, stderr) of one in-process call."""
+    capsys.readouterr()
+    code = translate(argv)
+    err = capsys.readouterr().err
+    return code, [line for line in err.splitlines() if line.startswith("error: ")], err
+
+
+def test_a_cut_the_model_cannot_take_and_a_damaged_export_are_refused_before_anything_is_written(setup, capsys,
+                                                                                                 tmp_path):
+    out = tmp_path / "out"
+    _refused(capsys, _args(setup, out, "--num-frames", "5", "--height", "-64", "--width", "32"),
+             names="argument --height: must be >= 1, got -64", out=out)
+    _refused(capsys, _args(setup, out, "--num-frames", "5", "--height", "24", "--width", "32"),
+             names="--num-frames, --height, --width: clip of 5 frames at 24x32", out=out)
+    broken = tmp_path / "broken-export"
+    shutil.copytree(setup["export"], broken)
+    whole = (broken / "model.safetensors").read_bytes()
+    (broken / "model.safetensors").write_bytes(whole[:-100])
+    args = _args(setup, out)
+    args[args.index("--export") + 1] = str(broken)
+    _refused(capsys, args, names=f"{broken / 'model.safetensors'}: truncated", out=out)
+
+
+def test_an_unreadable_shard_is_reported_and_not_a_success_unless_accepted(setup, capsys, tmp_path):
+    shards = tmp_path / "human"
+    shutil.copytree(setup["shards"], shards)
+    (shards / "shard-000003.tar").write_text("a text file, renamed")
+    out = tmp_path / "out"
+    args = [*_args(setup, out, "--steps", "1"), "--shards", str(shards)]
+    code, errors, err = _outcome(capsys, args)
+    assert code == 2 and len(errors) == 1, err
+    assert errors[0].startswith(f"error: translated 8 of 8 clips: 1 shard unreadable, 11% of the input, more than "
+                                f"--max-failed-fraction 0 accepts (first: {shards / 'shard-000003.tar'}: ReadError")
+    assert f"unreadable shard: {shards / 'shard-000003.tar'}" in err
+    report = json.loads((out / "report.json").read_text())
+    assert [d["shard"] for d in report["damaged_shards"]] == [str(shards / "shard-000003.tar")]
+    assert report["done"] == 8 and len(_tars(out)) == 3 and (out / "manifest.json").is_file()
+    code, errors, err = _outcome(capsys, args)  # the same call again: complete, and still not a success
+    assert code == 2 and "complete already (8 of 8 clips, 1 shards unreadable)" in err
+    assert errors[0].startswith("error: translated 8 of 8 clips: 1 shard unreadable")
+    assert _outcome(capsys, [*args, "--max-failed-fraction", "0.2"])[0] == 0  # a share accepted: 1 of 9 is 11%
+
+
+def test_a_job_whose_every_clip_failed_exits_2_and_the_corrected_command_replaces_it(setup, capsys, tmp_path):
+    out = tmp_path / "out"
+    too_long = _args(setup, out, "--steps", "1", "--num-frames", "9", "--height", "32", "--width", "32")
+    code, errors, err = _outcome(capsys, too_long)  # 5-frame clips cannot give 9 frames: every clip is a bad sample
+    assert code == 2 and len(errors) == 1, err
+    assert errors[0].startswith("error: translated 0 of 8 clips: 8 clips failed (bad_sample), 100% of the input")
+    assert json.loads((out / "manifest.json").read_text())["clips"] == 0 and not _tars(out)
+    code, errors, err = _outcome(capsys, too_long)
+    assert code == 2 and "complete already (0 of 8 clips, 8 failed)" in err
+    code, errors, err = _outcome(capsys, _args(setup, out, "--steps", "1"))  # corrected: whole clips
+    assert code == 0 and not errors and "inference.translate: replacing" in err, err
+    assert json.loads((out / "manifest.json").read_text())["clips"] == 8
+
+
+def test_failed_generations_exit_1_keep_the_finished_clips_and_a_rerun_generates_only_them(setup, capsys, tmp_path,
+                                                                                             monkeypatch):
+    from inference.pipeline import Pipeline
+
+    out = tmp_path / "out"
+    generate, calls = Pipeline.generate, []
+
+    def out_of_memory_once(self, batch, **kw):
+        calls.append(list(batch["key"]))
+        if len(calls) == 2:
+            raise RuntimeError("CUDA out of memory. Tried to allocate 2.00 GiB")
+        return generate(self, batch, **kw)
+
+    monkeypatch.setattr(Pipeline, "generate", out_of_memory_once)
+    code, errors, err = _outcome(capsys, _args(setup, out, "--steps", "1"))
+    assert code == 1 and len(errors) == 1, err
+    assert errors[0].startswith("error: translated 6 of 8 clips: 2 clips failed (generation), 25% of the input")
+    assert errors[0].endswith(f"rerun the same command to generate the failed clips again (the finished ones in "
+                              f"{out / 'parts'} are kept); report: {out / 'report.json'}")
+    assert json.loads((out / "report.json").read_text())["complete"] is False
+    assert len(list((out / "parts").rglob("*.tar"))) == 6 and not (out / "manifest.json").exists() and not _tars(out)
+    monkeypatch.setattr(Pipeline, "generate", generate)
+    code, errors, err = _outcome(capsys, _args(setup, out, "--steps", "1"))
+    assert code == 0 and not errors, err
+    report = json.loads((out / "report.json").read_text())
+    assert report["generated_this_call"] == 2 and report["done"] == 8 and report["failed"] == []
+    assert not (out / "parts").exists() and len(_tars(out)) == 3
+
+
+def test_ctrl_c_and_a_read_only_out_are_one_line_each(setup, capsys, tmp_path, read_only_dir, monkeypatch):
+    code, errors, err = _outcome(capsys, _args(setup, read_only_dir / "out"))
+    assert code == 1 and errors == [err.strip().splitlines()[-1]], err
+    assert errors[0].startswith(f"error: {read_only_dir}: ") and "Traceback" not in err
+    assert list(read_only_dir.iterdir()) == []
+    from inference import translate as command
+
+    def interrupted(self, clips):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(command.Translator, "run_batch", interrupted)
+    code, errors, err = _outcome(capsys, _args(setup, tmp_path / "out"))
+    assert code == 130 and not errors and "Traceback" not in err
+    assert err.strip().splitlines()[-1] == "interrupted: the clips finished so far are kept; rerun the same command to go on"
