@@ -111,8 +111,10 @@ class FrozenModels:
 
     @torch.no_grad()
     def encode_image(self, images_bhwc: torch.Tensor) -> torch.Tensor:
-        """uint8 [B, h, w, 3] end-effector images -> CLIP patch features [B, N, D] (penultimate layer)."""
-        pixels = self.image_processor(images=list(images_bhwc.cpu().numpy()), return_tensors="pt").pixel_values
+        """uint8 [B, h, w, 3] end-effector images -> CLIP patch features [B, N, D] (penultimate layer). The channels
+        are said to be last: the processor would guess channels-first for an image 3 or 4 pixels high."""
+        pixels = self.image_processor(images=list(images_bhwc.cpu().numpy()), return_tensors="pt",
+                                      input_data_format="channels_last").pixel_values
         pixels = pixels.to(self.image_encoder.device, self.image_encoder.dtype)
         return self.image_encoder(pixel_values=pixels, output_hidden_states=True).hidden_states[-2]
 

@@ -177,3 +177,15 @@ def test_neutral_agent_words_reach_the_backbone_without_the_agent(pipe):
     assert np.array_equal(named, neutral) and not np.array_equal(named, kept)
     with pytest.raises(ValueError, match="agent_words: 'drop' is not one of keep, neutral"):
         pipe.settings.replace(agent_words="drop")
+
+
+@pytest.mark.parametrize("size", [3, 4])
+def test_a_tiny_embodiment_image_is_read_channels_last(pipe, size):
+    """Issue 26: the CLIP processor guessed channels-first for an image 3 or 4 pixels high; a uniform red image
+    of any size is the same picture once resized, so it gives the features of a large one."""
+    red = np.zeros((size, size, 3), np.uint8)
+    red[..., 0] = 255
+    large = np.zeros((32, 32, 3), np.uint8)
+    large[..., 0] = 255
+    features = pipe.frozen.encode_image(torch.from_numpy(np.stack([red]))).float()
+    assert torch.allclose(features, pipe.frozen.encode_image(torch.from_numpy(large[None])).float(), atol=1e-5)
