@@ -8,8 +8,11 @@
 Writes OUT/metrics.json, OUT/videos/*.mp4 (source | masked context | generated | target, and the
 cross-embodiment renderings) and OUT/plots/*.png (t-SNE of z_task and z_emb coloured by task and by
 embodiment; the task/embodiment correlation heatmap). Every metric that cannot be computed here is
-named in metrics.json under "unavailable" with the reason, never faked. Exit status 0 when the
-evaluation ran.
+named in metrics.json under "unavailable" with the reason, never faked. Each stage is announced on stderr
+with the time so far. Exit status (core/cli.py): 0 when the evaluation ran; 2 for bad input (a damaged export,
+shards it cannot read, a bad argument), refused with nothing written: --out is claimed only once the export,
+the weights files given and the held-out clips are read; 1 for the environment (--out cannot be written, a
+disk full: one line naming the path); Ctrl-C: one line, 130.
 
 Every clip is sampled by the inference pipeline (inference.Pipeline) with the export's sampler settings (its
 config.json `sampler`: scheduler, steps, guidance, shift, negative prompt), which --steps, --guidance,
@@ -55,6 +58,8 @@ from __future__ import annotations
 
 import json
 import os
+import sys
+import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -65,7 +70,7 @@ from checkpoints.export import load_exported, read_export_config, sampler_defaul
 from core.cli import Parser, refusing
 from core.clip_shape import shape_problem
 from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, SEED, Domain, config_hash
-from core.outputs import claim
+from core.outputs import check, claim
 from data.masks import MASK_KINDS
 from data.prompts import AGENT_WORDS
 from evaluation import media
@@ -194,17 +199,29 @@ def _disentanglement(args, records, club, unavailable: dict, out: Path) -> dict:
 WRITER = "evaluation.evaluate"
 
 
+class _Stages:
+    """One line on stderr as each stage of the evaluation starts, with the seconds since the command began."""
+
+    def __init__(self) -> None:
+        self.t0 = time.perf_counter()
+
+    def __call__(self, text: str) -> None:
+        print(f"evaluate: [{time.perf_counter() - self.t0:5.0f} s] {text}", file=sys.stderr, flush=True)
+
+
 def evaluate(args) -> dict:
-    """Writes --out (claimed first, core/outputs.py: a folder holding other files is refused, an earlier
-    evaluation there is replaced, and the command says so)."""
+    """Writes --out (core/outputs.py: a folder holding other files is refused, an earlier evaluation there is
+    replaced, and the command says so). The folder is checked first and claimed only once every input is read,
+    so that a refusal leaves nothing behind."""
     out = Path(args.out)
-    output = claim(out, writer=WRITER, identity=config_hash({k: v for k, v in vars(args).items() if k != "out"}))
-    (out / "videos").mkdir(parents=True, exist_ok=True)
-    (out / "plots").mkdir(parents=True, exist_ok=True)
+    identity = config_hash({k: v for k, v in vars(args).items() if k != "out"})
+    check(out, writer=WRITER, identity=identity)  # the folder's refusals (and whether it can be written) first
+    stage = _Stages()
     lpips_model = load_lpips(args.lpips_weights) if args.lpips_weights else None  # a bad path fails before sampling
     image = read_image(args.embodiment_image) if args.embodiment_image else None  # not an image: refused first
     args.device = torch.device(args.device) if args.device else default_device()
     i3d = _load_i3d(args.i3d, args.device) if args.i3d else None  # a bad path fails before sampling
+    stage(f"loading the export {args.export} on {args.device}")
     model, club, frozen = load_exported(args.export, device=args.device)
     model.eval()
     if not frozen.loaded:
@@ -213,7 +230,9 @@ def evaluate(args) -> dict:
     settings = Settings(**sampler_defaults(read_export_config(args.export))).replace(
         steps=args.steps, guidance_scale=args.guidance, scheduler=args.scheduler, shift=args.shift)
     pipe = Pipeline(model, frozen, settings=settings, export_dir=args.export)
+    stage(f"reading and embedding up to {args.max_clips} held-out clips of {args.shards}")
     records = _records(args, model, frozen)
+    output = claim(out, writer=WRITER, identity=identity)
     real_features = i3d(torch.stack([r["batch"]["video"][0] for r in records])) if i3d is not None else None
     neutral_words = settings.replace(agent_words="neutral")
 
@@ -229,31 +248,38 @@ def evaluate(args) -> dict:
     unavailable = {}
     result = dict(clips=len(records), export=dict(path=str(args.export), hash=pipe.export_hash),
                   shards=str(args.shards), seed=args.seed, sampler=settings.to_dict())
+    stage(f"reconstruction: {len(records)} clips, {settings.steps} denoising steps each")
     with recording_injection(model):  # cond_ratio over every denoising step of the reconstructions
         result["reconstruction"], generated = _reconstruction(args, records, render, lpips_model, i3d, real_features,
                                                               unavailable, out)
         ratios = injection_ratios(model)
     result["conditioning"] = dict(injection=model.injection, cond_ratio=float(ratios.mean()),
                                   cond_ratio_per_block=[round(float(v), 6) for v in ratios])
+    stage(f"embodiment swaps: up to {args.swap_clips} clips")
     result["cross_embodiment"], transfers = swap_transfers(args, records, render, generated, unavailable, out,
                                                            lpips_model=lpips_model)
+    stage("transfer probe and transfer FVD")
     for name, value in (("transfer_probe", transfer_probe(args, records, generated, transfers, model, frozen,
                                                           unavailable)),
                         ("transfer_fvd", transfer_fvd(args, records, transfers, i3d, real_features, unavailable))):
         if value is not None:
             result["cross_embodiment"][name] = value
     if image is not None:
+        stage(f"transfers to --embodiment-image {args.embodiment_image}")
         result["image_transfer"] = image_transfers(args, records, render, model, frozen, image, out)
     else:
         unavailable["image_transfer"] = "no --embodiment-image given (the target robot's end-effector image)"
+    stage("disentanglement: probes, cross-correlation, CLUB bound, plots")
     result["disentanglement"] = _disentanglement(args, records, club, unavailable, out)
     result["unavailable"] = unavailable
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     output.done()
+    stage(f"done: {out / 'metrics.json'}")
     return result
 
 
-@refusing(FileNotFoundError, ValueError, RuntimeError)
+@refusing(FileNotFoundError, ValueError, RuntimeError,
+          interrupted_say="the evaluation in --out is unfinished; the same command replaces it")
 def main(argv: list[str] | None = None) -> int:
     parser = Parser(prog="python -m evaluation.evaluate", description=__doc__.split("\n\n")[0])
     count, size = AT_LEAST_1.arg(int), Domain(lo=16).arg(int)

@@ -242,9 +242,7 @@ def test_background_preservation_counts_only_the_background():
 def test_bad_arguments_are_one_line_and_exit_2(args, words, tmp_path, capsys):
     from evaluation.evaluate import main as evaluate_main
 
-    with pytest.raises(SystemExit) as exc:
-        evaluate_main(["--export", "e", "--shards", "s", "--out", str(tmp_path / "out"), *args])
-    assert exc.value.code == 2
+    assert evaluate_main(["--export", "e", "--shards", "s", "--out", str(tmp_path / "out"), *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and all(w in err[0] for w in words), err
     assert not (tmp_path / "out").exists()
@@ -424,3 +422,65 @@ def test_stratified_folds_do_not_lean_against_the_origin_of_uninformative_derive
             rates[stratified].append(sum(p != y for p, y in zip(applied, labels)) / 30)
     plain, stratified = (sum(rates[k]) / 10 for k in (False, True))
     assert plain > 0.69 and abs(stratified - 2 / 3) < 0.01, (plain, stratified)  # measured 0.707, 0.667
+
+
+# ----------------------------------------------------------------------------- issue 26: refusals leave nothing behind
+
+
+@pytest.fixture(scope="module")
+def tiny_export(tmp_path_factory):
+    from checkpoints.export import write_export
+    from core.config import ClubConfig, ModelConfig
+    from model import build
+
+    m = ModelConfig(preset="tiny")
+    net, frozen = build.build(m, torch.device("cpu"))
+    return write_export(tmp_path_factory.mktemp("eval-export") / "export", model=net,
+                        club=build.club_estimator(m, ClubConfig()), backbone=build.backbone_record(m, frozen),
+                        training={})
+
+
+def _evaluate(capsys, export, shards, out, *extra) -> tuple[int, list[str]]:
+    from evaluation.evaluate import main as evaluate_main
+
+    capsys.readouterr()
+    code = evaluate_main(["--export", str(export), "--shards", str(shards), "--out", str(out), "--steps", "1",
+                          "--max-clips", "2", "--swap-clips", "0", "--videos", "0", "--num-frames", "5", "--height",
+                          "32", "--width", "32", *extra])
+    return code, capsys.readouterr().err.strip().splitlines()
+
+
+def test_a_refused_evaluation_leaves_nothing_and_a_running_one_says_what_it_does(tiny_export, tiny_shards, tmp_path,
+                                                                               capsys, read_only_dir, monkeypatch):
+    import shutil
+
+    out = tmp_path / "eval"
+    broken = tmp_path / "broken-export"
+    shutil.copytree(tiny_export, broken)
+    (broken / "model.safetensors").write_bytes((broken / "model.safetensors").read_bytes()[:64])
+    code, err = _evaluate(capsys, broken, tiny_shards, out)
+    assert code == 2 and err[-1].startswith(f"error: {broken / 'model.safetensors'}: truncated"), err
+    assert not out.exists()
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / "shard-000000.tar").write_text("a text file, renamed")
+    code, err = _evaluate(capsys, tiny_export, damaged, out)
+    assert code == 2 and err[-1].startswith("error: ") and "Traceback" not in "\n".join(err), err
+    assert not out.exists()  # nothing claimed: no plots/, videos/ or marker
+    code, err = _evaluate(capsys, tiny_export, tiny_shards, read_only_dir / "eval")
+    assert code == 1 and err == [f"error: {read_only_dir}: {err[0].split(': ', 2)[2]}"], err
+    assert list(read_only_dir.iterdir()) == []
+    # A run that works says each stage as it starts (no two silent minutes).
+    code, err = _evaluate(capsys, tiny_export, tiny_shards, out)
+    stages = [line for line in err if line.startswith("evaluate: [")]
+    assert code == 0 and len(stages) >= 5 and "loading the export" in stages[0] and "done" in stages[-1], err
+    # Ctrl-C: one line and 130, no traceback.
+    from evaluation import evaluate as command
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(command, "_reconstruction", interrupted)
+    code, err = _evaluate(capsys, tiny_export, tiny_shards, tmp_path / "eval-stopped")
+    assert code == 130 and err[-1].startswith("interrupted: the evaluation in --out is unfinished") and not any(
+        "Traceback" in line for line in err), err
