@@ -18,8 +18,12 @@ lists the samples too short for such a training clip: one needs (num_frames - 1)
 with step = round(source_fps / fps) (data/clips.py; a source fps that is not an integer multiple of
 --fps cannot be sampled at all and is listed too).
 
-Exit status: 0 when everything is good, 1 when anything is bad (a bad sample, a damaged shard,
-a clip too short or at an unusable fps when asked), 2 for usage errors (no shards match, ...).
+The verdict is OK only for a set training would read: one with no sample at all (empty shards, or every
+shard damaged before its first sample) is not OK, as training refuses it.
+
+Exit status (core/cli.py): 0 when everything is good; 2 when anything is bad (no sample, a bad sample, a
+damaged shard, a clip too short or at an unusable fps when asked: the input is bad) and for usage errors (no
+shards match, ...), which print one line and no report.
 `--json OUT` writes the same report as JSON (key names are stable; see `build_report`).
 """
 
@@ -34,7 +38,7 @@ from collections import Counter
 from collections.abc import Iterable
 
 from core.atomic import write_text
-from core.cli import Parser, fail
+from core.cli import BAD_INPUT, Parser, fail
 from data.clips import frame_step
 from data.schema import MEMBERS, META, VIDEO, SampleError, decode_sample
 from data.tarindex import index_shard, is_local, iter_raw_samples, read_sample
@@ -269,7 +273,8 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
         "clip_check": None if num_frames is None else _clip_check(good, num_frames, fps),
     }
     check = report["clip_check"]
-    report["ok"] = not (bad or damaged or (check and (check["too_short"] or check["unusable_fps"])))
+    report["ok"] = bool(good or not_raw) and not (bad or damaged or (check and (check["too_short"]
+                                                                                or check["unusable_fps"])))
     return report
 
 
@@ -337,8 +342,11 @@ def format_report(report: dict) -> str:
 
 
 def _problem_lines(r: dict) -> list[str]:
-    """Duplicate keys, bad samples, damaged shards and the clip check, where there are any."""
+    """No sample at all, duplicate keys, bad samples, damaged shards and the clip check, where there are any."""
     lines = []
+    if not r["num_good"] and not r["num_not_raw"]:
+        lines += ["", f"NO SAMPLES: the {r['num_shards']} shards hold no sample to train on (training refuses "
+                      "the set)"]
     if r["duplicate_keys"]:
         lines += ["", f"keys seen more than once: {len(r['duplicate_keys'])}"]
         lines += [f"  {d['key']} x{d['count']}" for d in r["duplicate_keys"]]
@@ -416,7 +424,7 @@ def main(argv: list[str] | None = None) -> int:
     print(format_report(report))
     if args.json:
         write_text(args.json, json.dumps(report, indent=2) + "\n")  # through a symlink such as /dev/stdout
-    return 0 if report["ok"] else 1
+    return 0 if report["ok"] else BAD_INPUT
 
 
 if __name__ == "__main__":

@@ -119,7 +119,7 @@ def test_json_is_written_atomically_and_through_a_symlink(good, tmp_path, capsys
 def test_every_planted_fault_is_named_with_its_reason(planted, tmp_path, capsys):
     root, bad, short_key, extra_key, not_raw_key, damaged = planted
     code, text, _ = _run(capsys, root, "--json", tmp_path / "r.json")
-    assert code == 1
+    assert code == 2  # bad input (core/cli.py)
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["ok"] is False
     by_key = {b["key"]: b for b in report["bad_samples"]}
@@ -157,7 +157,7 @@ def test_too_short_clips_are_counted_when_asked(planted, good, tmp_path, capsys)
     root, _, short_key, *_ = planted
     code, text, _ = _run(capsys, root, "--num-frames", 5, "--json", tmp_path / "r.json")
     check = json.loads((tmp_path / "r.json").read_text())["clip_check"]
-    assert code == 1
+    assert code == 2
     assert [(t["key"], t["frames"], t["needed"]) for t in check["too_short"]] == [(short_key, 3, 5)]
     assert f"key {short_key!r}: 3 frames at 15 fps, needs 5" in text
 
@@ -166,13 +166,13 @@ def test_too_short_clips_are_counted_when_asked(planted, good, tmp_path, capsys)
     assert _run(capsys, out, "--num-frames", 3, "--fps", 7.5)[0] == 0
     code, text, _ = _run(capsys, out, "--num-frames", 4, "--fps", 7.5, "--json", tmp_path / "r.json")
     check = json.loads((tmp_path / "r.json").read_text())["clip_check"]
-    assert code == 1 and len(check["too_short"]) == 8
+    assert code == 2 and len(check["too_short"]) == 8
     assert {(t["step"], t["needed"]) for t in check["too_short"]} == {(2, 7)}
     assert "8 samples too short" in text
     # 10 fps cannot be sampled from 15 fps (step 1.5): every sample is listed as unusable.
     code, text, _ = _run(capsys, out, "--num-frames", 2, "--fps", 10, "--json", tmp_path / "r.json")
     check = json.loads((tmp_path / "r.json").read_text())["clip_check"]
-    assert code == 1 and len(check["unusable_fps"]) == 8 and check["too_short"] == []
+    assert code == 2 and len(check["unusable_fps"]) == 8 and check["too_short"] == []
     assert "cannot sample 10 fps from a 15 fps source" in text
 
 
@@ -219,7 +219,7 @@ def test_cli_exit_codes_through_a_subprocess(good, planted, tmp_path):
     assert ok.returncode == 0, ok.stderr
     assert "8 samples (8 good" in ok.stdout and json.loads((tmp_path / "r.json").read_text())["ok"] is True
     bad = cli(planted[0])
-    assert bad.returncode == 1 and "BAD SAMPLES: 5" in bad.stdout and "DAMAGED SHARDS: 2" in bad.stdout
+    assert bad.returncode == 2 and "BAD SAMPLES: 5" in bad.stdout and "DAMAGED SHARDS: 2" in bad.stdout
     missing = cli(tmp_path / "missing")
     assert missing.returncode == 2 and missing.stdout == ""
     assert missing.stderr.startswith("error: no shards match") and missing.stderr.count("\n") == 1
@@ -234,3 +234,20 @@ def test_pipe_shards_are_read_sequentially(good, capsys, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     assert _run(capsys, empty)[0] == 2
+
+
+def test_a_set_training_refuses_is_not_ok(tmp_path, capsys):
+    """Issue 26: an empty shard set (tars without samples) and one whose only shard is a text file named .tar were
+    "OK" (exit 0) here while training refuses them."""
+    import tarfile
+
+    empty, damaged = tmp_path / "empty", tmp_path / "damaged"
+    empty.mkdir()
+    damaged.mkdir()
+    tarfile.open(empty / "shard-000000.tar", "w").close()
+    (damaged / "shard-000000.tar").write_text("a text file, renamed")
+    for folder in (empty, damaged):
+        code, text, _ = _run(capsys, folder, "--json", tmp_path / "r.json")
+        assert code == 2 and text.strip().splitlines()[-1] == "PROBLEMS FOUND (see above)", text
+        assert "NO SAMPLES: the 1 shards hold no sample to train on (training refuses the set)" in text
+        assert json.loads((tmp_path / "r.json").read_text())["ok"] is False
