@@ -175,7 +175,7 @@ class OptimConfig:
 
 @dataclass(kw_only=True)
 class TrainRunConfig:
-    name: str = doc("demo", "run name; the run directory is output_dir or runs/<name>")
+    name: str = doc("default", "run name; the run directory is output_dir or runs/<name> (configs/demo.yaml: demo)")
     output_dir: str | None = doc(None, "run directory (config, metrics, export); none = runs/<name>")
     max_steps: int = doc(40, "optimizer steps to run", domain=AT_LEAST_1)
     seed: int = doc(0, "seed of data order, noise and sigma sampling", domain=SEED)

@@ -399,7 +399,7 @@ def _parse_argv(argv: Iterable[str]) -> tuple[str | None, list[tuple[str, str]]]
             parts = key.split(".")
             if not sep or key.startswith("-") or any(not p or p != p.strip() for p in parts):
                 raise ConfigError(
-                    f"{arg}: expected a key=value override (e.g. train.lr=1e-4) or --config FILE"
+                    f"{arg}: expected a key=value override (e.g. optim.lr=1e-4) or --config FILE"
                 )
             overrides.append((key, raw))
         i += 1
@@ -511,21 +511,38 @@ def config_hash(cfg: Any, *, exclude: Iterable[str] = ()) -> str:
     return hashlib.sha256(canonical.encode()).hexdigest()[:16]
 
 
-def field_help(cls: type) -> dict[str, str]:
-    """Dotted path -> ``metadata["help"]`` ("" when absent) for every field, nested dataclasses included."""
+def field_help(cls: type, *, defaults: bool = False) -> dict[str, str]:
+    """Dotted path -> ``metadata["help"]`` ("" when absent) for every field, nested dataclasses included; with
+    ``defaults``, each leaf's text ends with ``(default: VALUE)``, the value as YAML would write it."""
     out: dict[str, str] = {}
 
     def walk(tp: type, prefix: str) -> None:
         hints = get_type_hints(tp)
         for name, f in _init_fields(tp).items():
             path = _join(prefix, name)
-            out[path] = f.metadata.get("help", "")
+            text = f.metadata.get("help", "")
             inner = _strip_optional(hints[name])
-            if dataclasses.is_dataclass(inner):
+            nested = dataclasses.is_dataclass(inner)
+            if defaults and not nested:
+                value = _field_default(f)
+                shown = yaml.safe_dump(_plain(value), default_flow_style=True, width=10**6).strip()
+                shown = shown.removesuffix("\n...").strip()
+                text = f"{text} (default: {shown})" if text else f"(default: {shown})"
+            out[path] = text
+            if nested:
                 walk(inner, path)
 
     walk(cls, "")
     return out
+
+
+def _plain(value: Any) -> Any:
+    """A default as plain YAML data (tuples as lists)."""
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
 
 
 # --------------------------------------------------------------------------- CLI

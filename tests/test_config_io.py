@@ -292,10 +292,10 @@ def test_future_annotations_are_resolved():
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--lr=1"], "--lr=1: expected a key=value override (e.g. train.lr=1e-4) or --config FILE"),
-        (["train.lr"], "train.lr: expected a key=value override (e.g. train.lr=1e-4) or --config FILE"),
-        (["=3"], "=3: expected a key=value override (e.g. train.lr=1e-4) or --config FILE"),
-        (["a..b=3"], "a..b=3: expected a key=value override (e.g. train.lr=1e-4) or --config FILE"),
+        (["--lr=1"], "--lr=1: expected a key=value override (e.g. optim.lr=1e-4) or --config FILE"),
+        (["train.lr"], "train.lr: expected a key=value override (e.g. optim.lr=1e-4) or --config FILE"),
+        (["=3"], "=3: expected a key=value override (e.g. optim.lr=1e-4) or --config FILE"),
+        (["a..b=3"], "a..b=3: expected a key=value override (e.g. optim.lr=1e-4) or --config FILE"),
         (["--config"], "--config: missing file argument"),
         (["--config="], "--config: missing file argument"),
         (["--config", "a.yaml", "--config", "b.yaml"], "--config: given more than once"),

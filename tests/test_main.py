@@ -84,6 +84,42 @@ def test_help_lists_every_key(capsys):
         assert key in out
 
 
+def test_help_shows_the_defaults_and_answers_without_loading_torch():
+    """Issue 26: --help showed no defaults and took 14 s (it imported the trainer)."""
+    script = ("import runpy, sys; sys.argv = ['train/main.py', '--help']; runpy.run_path('train/main.py', "
+              "run_name='__main__'); print('torch loaded' if 'torch' in sys.modules else 'torch not loaded')")
+    result = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert lines[-1] == "torch not loaded"
+    assert any(line.split() == ["train.max_steps", "optimizer", "steps", "to", "run", "(default:", "40)"] for line in lines)
+    assert any(line.split()[:1] == ["optim.betas"] and line.endswith("(default: [0.9, 0.999])") for line in lines)
+
+
+def test_the_built_in_defaults_are_not_the_demo_run_and_the_override_hint_is_a_key():
+    """Issue 26: `python train/main.py` after `make demo` was refused as "from another run" (the defaults named the
+    demo's run directory), and a malformed override was told to look like train.lr=1e-4, which is no key."""
+    from train.setup import run_dir_of
+
+    defaults, demo = load_config(Config, []), load_config(Config, ["--config", str(CONFIGS / "demo.yaml")])
+    assert run_dir_of(defaults) != run_dir_of(demo) == Path("runs/demo")
+    with pytest.raises(SystemExit) as exc:
+        main(["lr"])
+    assert exc.value.code == 2
+    assert load_config(Config, ["optim.lr=1e-4"]).optim.lr == 1e-4  # the hint's example is a key
+
+
+def test_a_failure_prints_its_traceback_when_asked(tmp_path, capsys, monkeypatch):
+    from core import cli
+
+    monkeypatch.setattr(cli, "_debug", False)
+    with pytest.raises(SystemExit) as exc:
+        main(["--debug", "train.max_steps=abc"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.startswith("Traceback") and err.splitlines()[-1].startswith("error: train.max_steps")
+
+
 @pytest.mark.parametrize("name", ["demo.yaml", "ph2d.yaml", "ablations/no_disentangle.yaml",
                                   "ablations/no_contrast.yaml", "ablations/vace_finetuned.yaml"])
 def test_shipped_configs_load(name):

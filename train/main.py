@@ -4,6 +4,12 @@
                        dimensions, shards, batch sizes, GPUs) without reading a weight, print the plan
                        (parameters, tokens, FLOPs, memory per GPU, time per epoch) and exit: 0 = it would start
     --world-size N     with --dry-run: plan an N-process run (default: the launcher's WORLD_SIZE, else 1)
+    --debug            a failure prints its traceback too (or set XEMBODY_DEBUG=1)
+
+Exit status (core/cli.py): 0 trained to train.max_steps and exported, or stopped by a preemption signal (a
+checkpoint to resume from), or nothing left to train (said in one line, nothing rewritten); 2 bad input, in one
+line, with nothing written; 1 the environment (a disk full or read-only: one line naming the path; a checkpoint
+that cannot be written leaves the previous one the newest); 130 Ctrl-C (after a checkpoint).
 
     core/config.py          what can be set (defaults, help)   train/trainer.py     the loop and its stop policy
     model/conditioned.py    the conditioned Wan2.1-VACE model  train/step.py        one optimizer step
@@ -16,21 +22,28 @@ from __future__ import annotations
 import signal
 import sys
 
-from core import distributed as dist_utils
-from core.cli import fail
+# Only the config's modules at import time, so that --help answers at once; the run's (torch, diffusers) load in
+# main().
+from core.cli import EnvironmentFailure, fail, set_debug
 from core.config import Config
-from core.config_io import field_help, run_cli
-from checkpoints.state import CheckpointError
-from data.stream import DataError
-from train import plan, setup
-from train.preemption import INTERRUPTED, PreemptionFlag
-from train.trainer import TrainingError, train
+from core.config_io import ConfigError, field_help, run_cli
 
 
 def _run(cfg: Config) -> None:
+    from core import distributed as dist_utils
+    from train import setup
+    from train.preemption import INTERRUPTED, PreemptionFlag
+    from train.trainer import NothingToTrain, train
+
     # From start-up: a SIGUSR1/SIGTERM/SIGINT while the models load is kept.
     with PreemptionFlag(run_dir=setup.run_dir_of(cfg)) as preemption:
-        result = train(cfg, preemption)
+        try:
+            result = train(cfg, preemption)
+        except NothingToTrain as done:
+            if dist_utils.rank() == 0:
+                print(done, flush=True)
+            dist_utils.shutdown()
+            return
     rank = dist_utils.rank()
     dist_utils.shutdown()
     if rank == 0:
@@ -44,26 +57,49 @@ def _run(cfg: Config) -> None:
         raise SystemExit(INTERRUPTED)
 
 
+def _help() -> None:
+    print(__doc__)
+    print("Config keys (dotted.key=value on the command line; after --config FILE, which sets them first):")
+    for key, text in field_help(Config, defaults=True).items():
+        print(f"  {key:32s} {text}")
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     if "-h" in argv or "--help" in argv:
-        print(__doc__)
-        for key, text in field_help(Config).items():
-            print(f"  {key:32s} {text}")
+        _help()
         return
     argv, dry, world_size = _preflight_args(argv)
+    cfg = run_cli(Config, argv, lambda cfg: cfg)  # a bad config is one line at once, before torch loads
     if dry:
-        run_cli(Config, argv, lambda cfg: plan.dry_run(cfg, world_size=world_size), user_errors=(FileNotFoundError,))
+        from train import plan
+
+        _reported(lambda: plan.dry_run(cfg, world_size=world_size), (FileNotFoundError, OSError, EnvironmentFailure))
         return
-    run_cli(Config, argv, _run, user_errors=(FileNotFoundError, TrainingError, DataError, CheckpointError))
+    from checkpoints.state import CheckpointError
+    from data.stream import DataError
+    from train.trainer import TrainingError
+
+    _reported(lambda: _run(cfg),
+              (FileNotFoundError, TrainingError, DataError, CheckpointError, OSError, EnvironmentFailure))
+
+
+def _reported(fn, errors: tuple[type[Exception], ...]) -> None:
+    """fn(); a ConfigError or one of `errors` escaping it is one line and its exit status (core/cli.py)."""
+    try:
+        fn()
+    except (ConfigError, *errors) as e:
+        raise SystemExit(fail(e)) from None
 
 
 def _preflight_args(argv: list[str]) -> tuple[list[str], bool, int | None]:
-    """(the config arguments, --dry-run given, --world-size N or None)."""
+    """(the config arguments, --dry-run given, --world-size N or None); --debug turns tracebacks on."""
     rest, dry, world_size, args = [], False, None, iter(argv)
     for arg in args:
         if arg == "--dry-run":
             dry = True
+        elif arg == "--debug":
+            set_debug(True)
         elif arg == "--world-size" or arg.startswith("--world-size="):
             value = arg.split("=", 1)[1] if "=" in arg else next(args, "")
             if not value.isdigit() or int(value) < 1:
