@@ -19,11 +19,17 @@ Every rank writes into `step-N.tmp/`; when all are done rank 0 writes meta.json 
 then updates `latest`, then deletes the oldest complete checkpoints beyond `keep` (never before the new
 one is complete). A directory without meta.json, or still named *.tmp, is incomplete and never loaded;
 whether a run may continue one is checkpoints/resume.py's rule.
+
+A checkpoint that cannot be written (a full disk: torch reports it as `unexpected pos ...`, DCP as an OSError)
+is a `CheckpointWriteError` (the environment's failure, exit status 1) naming the checkpoint, the cause, the
+space left on its disk against the size of the previous checkpoint, and the newest complete checkpoint, which
+stays the newest: its `*.tmp` is removed, nothing older is deleted.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import random
 import re
@@ -35,6 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed.checkpoint as dcp
+from torch.distributed.checkpoint.api import CheckpointException
 from torch.distributed.checkpoint.state_dict import (
     StateDictOptions,
     get_model_state_dict,
@@ -45,6 +52,7 @@ from torch.distributed.checkpoint.state_dict import (
 
 from core import atomic
 from core import distributed as dist_utils
+from core.cli import EnvironmentFailure, one_line
 
 FORMAT = "xembody-checkpoint"
 FORMAT_VERSION = 2
@@ -53,6 +61,39 @@ _NAME = re.compile(r"^step-(\d{8})$")
 
 class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used for this run (foreign, incomplete, unreadable)."""
+
+
+class CheckpointWriteError(EnvironmentFailure):
+    """A checkpoint that could not be written (a full disk, say); the previous complete one is still the newest."""
+
+
+def _size(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) if path.is_dir() else 0
+
+
+def _mib(n: int) -> str:
+    return f"{n / 2**20:.1f} MiB" if n >= 2**20 else f"{n / 2**10:.0f} KiB"
+
+
+def _write_failed(exc: BaseException, final: Path, tmp: Path, run_dir) -> CheckpointWriteError:
+    """The error of a checkpoint write that failed with `exc`, once its temporary directory is removed."""
+    if isinstance(exc, CheckpointException) and exc.failures:  # DCP's: each failed rank's exception inside
+        rank, (exc, _) = sorted(exc.failures.items())[0]
+    try:
+        free = shutil.disk_usage(root(run_dir)).free  # before the partial write goes: what the write met
+    except OSError:
+        free = None
+    shutil.rmtree(tmp, ignore_errors=True)
+    previous = latest_complete(run_dir)
+    needed = _size(previous) if previous is not None else 0
+    full = getattr(exc, "errno", None) == errno.ENOSPC or (free is not None and free < max(needed, 2**20))
+    cause = one_line(exc)
+    cause = cause if isinstance(exc, OSError) else f"{type(exc).__name__}: {cause[:300]}"
+    space = "" if free is None else (f"; {_mib(free)} was free on its disk" + (
+        f", the previous checkpoint took {_mib(needed)}" if needed else "") + (": the disk is full" if full else ""))
+    return CheckpointWriteError(
+        f"checkpoint {final} could not be written ({cause}){space}; the newest complete checkpoint is still "
+        f"{previous or 'none'}: {'free space there' if full else 'fix the cause'} and resume with the same command")
 
 
 @dataclass
@@ -208,6 +249,15 @@ def save(run_dir: str | Path, step: int, parts: Parts, *, meta: dict, keep: int,
     """
     final = step_dir(run_dir, step)
     tmp = atomic.tmp_sibling(final)
+    try:
+        return _save(run_dir, step, parts, meta=meta, keep=keep, config_yaml=config_yaml, async_group=async_group,
+                     final=final, tmp=tmp)
+    except (OSError, RuntimeError, CheckpointException) as exc:  # DCP's exception is a BaseException
+        raise _write_failed(exc, final, tmp, run_dir) from None
+
+
+def _save(run_dir, step: int, parts: Parts, *, meta: dict, keep: int, config_yaml: str, async_group, final: Path,
+          tmp: Path):
     if dist_utils.rank() == 0:
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
@@ -249,8 +299,11 @@ def finish(pending) -> Path | None:
     if pending is None or isinstance(pending, Path):
         return pending
     future = pending.future
-    (future.result if hasattr(future, "result") else future.upload_completion.result)()
-    _complete(pending.tmp, pending.final, pending.meta, pending.keep, pending.run_dir)
+    try:
+        (future.result if hasattr(future, "result") else future.upload_completion.result)()
+        _complete(pending.tmp, pending.final, pending.meta, pending.keep, pending.run_dir)
+    except (OSError, RuntimeError, CheckpointException) as exc:
+        raise _write_failed(exc, pending.final, pending.tmp, pending.run_dir) from None
     return pending.final
 
 

@@ -230,3 +230,106 @@ def test_a_second_ctrl_c_stops_at_once_naming_the_last_complete_checkpoint(tiny_
     assert last.startswith("interrupted again: stopped at once; last complete checkpoint: "), stderr
     named = Path(last.split("checkpoint: ")[1].split(" (resume")[0])
     assert ckpt.is_complete(named) and named == ckpt.complete_checkpoints(out)[-1].path
+
+
+# ----------------------------------------------------------------------------- issue 26: no silent no-ops, no leftovers
+
+
+def _snapshot(run: Path) -> dict[str, tuple[bytes, int]]:
+    """Every file of a run directory (bytes, mtime), the lock aside (taking it records the holder)."""
+    return {str(p.relative_to(run)): (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(run.rglob("*"))
+            if p.is_file() and p.name != "run.lock"}
+
+
+def _main(capsys, args) -> tuple[int, str, list[str]]:
+    """(exit status, stdout, stderr lines) of train/main.py's main, in process."""
+    from train.main import main
+
+    capsys.readouterr()
+    try:
+        main(args)
+        code = 0
+    except SystemExit as exc:
+        code = exc.code
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err.strip().splitlines()
+
+
+def test_a_finished_run_relaunched_trains_nothing_and_rewrites_nothing(reference, tiny_shards, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(reference, run)
+    before = _snapshot(run)
+    code, out, err = _main(capsys, _args(tiny_shards, run))
+    assert code == 0 and err == [], err
+    assert out.strip().splitlines()[-1] == (f"{run}: finished at step {STEPS} (train.max_steps {STEPS}): nothing to "
+                                            f"train, nothing rewritten; exported weights: {run / 'export'} (raise "
+                                            "train.max_steps to train on)")
+    assert _snapshot(run) == before
+    # Below the checkpoint's step: refused, nothing rewritten either (the export keeps its hash and world size).
+    code, out, err = _main(capsys, _args(tiny_shards, run, "train.max_steps=4"))
+    assert code == 2 and len(err) == 1, err
+    assert err[0].startswith(f"error: train.max_steps: 4, but {ckpt.step_dir(run, STEPS)} is at step {STEPS}: "
+                             "nothing to train and a run does not go back")
+    assert _snapshot(run) == before
+
+
+def test_a_refused_run_leaves_its_run_directory_as_it_found_it(tiny_shards, tmp_path, capsys, read_only_dir):
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / "shard-000000.tar").write_text("a text file, renamed")
+    code, out, err = _main(capsys, _args(damaged, tmp_path / "run"))
+    assert code == 2 and len(err) == 1 and err[0].startswith("error: "), err
+    assert not (tmp_path / "run").exists()  # neither config.yaml nor run.lock
+    existing = tmp_path / "existing"
+    existing.mkdir()
+    code, out, err = _main(capsys, _args(tiny_shards, existing, "model.pretrained=/no/such/wan",
+                                         "model.image_encoder=/no/such/clip"))
+    assert code == 2 and "/no/such/wan" in err[-1] and list(existing.iterdir()) == [], err
+    code, out, err = _main(capsys, _args(tiny_shards, read_only_dir / "run"))
+    assert code == 1 and len(err) == 1 and err[0].startswith(f"error: {read_only_dir / 'run'}: "), err
+    assert list(read_only_dir.iterdir()) == []
+
+
+def test_a_checkpoint_that_cannot_be_written_leaves_the_previous_one_the_newest_and_says_why(tiny_shards, tmp_path,
+                                                                                             capsys, monkeypatch):
+    import errno
+
+    out, saves = tmp_path / "run", []
+    save = ckpt.dcp.save
+
+    def full_at_the_second(state, checkpoint_id, **kw):
+        saves.append(checkpoint_id)
+        if len(saves) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device", f"{checkpoint_id}/__0_0.distcp")
+        return save(state, checkpoint_id=checkpoint_id, **kw)
+
+    monkeypatch.setattr(ckpt.dcp, "save", full_at_the_second)
+    code, _, err = _main(capsys, _args(tiny_shards, out, "checkpoint.every_steps=1", "train.max_steps=3"))
+    assert code == 1 and err[-1].startswith(f"error: checkpoint {ckpt.step_dir(out, 2)} could not be written ("
+                                            f"{ckpt.step_dir(out, 2)}.tmp/dcp/__0_0.distcp: no space left on device"), err
+    assert "; the newest complete checkpoint is still " + str(ckpt.step_dir(out, 1)) in err[-1]
+    assert "free space there and resume with the same command" in err[-1] and not any("Traceback" in e for e in err)
+    assert ckpt.latest_complete(out) == ckpt.step_dir(out, 1)
+    assert sorted(p.name for p in ckpt.root(out).iterdir()) == ["latest", "step-00000001"]  # no step-*.tmp
+
+
+def test_a_full_disk_during_a_checkpoint_is_named_as_such(full_disk):
+    """On a real small disk: torch's own error (`unexpected pos ...`) becomes one line that says the disk is full."""
+    import torch
+
+    class Counter:
+        def state_dict(self):
+            return {"n": 1}
+
+        def load_state_dict(self, state):
+            pass
+
+    run = full_disk / "run"
+    ckpt.save(run, 1, ckpt.Parts(tensors={"model": torch.nn.Linear(10, 10)}, records={"c": Counter()}), meta={},
+              keep=2, config_yaml="a: 1\n")
+    with pytest.raises(ckpt.CheckpointWriteError) as err:
+        ckpt.save(run, 2, ckpt.Parts(tensors={"model": torch.nn.Linear(1000, 1000)}, records={"c": Counter()}),
+                  meta={}, keep=2, config_yaml="a: 1\n")
+    assert str(err.value).startswith(f"checkpoint {ckpt.step_dir(run, 2)} could not be written (")
+    assert ": the disk is full; the newest complete checkpoint is still " + str(ckpt.step_dir(run, 1)) in str(err.value)
+    assert sorted(p.name for p in ckpt.root(run).iterdir()) == ["latest", "step-00000001"]

@@ -5,6 +5,10 @@ model -> objective -> both optimizers) -> metrics / checkpoints / export. This f
 the step: building it (train/setup.py), resuming it, the loop and its stop policy (max_steps, preemption,
 train.stop_after_steps, repeated non-finite steps), validation, checkpoints and the export.
 
+A run that would train no step (resumed at train.max_steps with its export written) says so and changes
+nothing (`NothingToTrain`); one whose train.max_steps is below its checkpoint's step is refused; a refusal
+before the first step leaves a run directory it created behind as it found it (none).
+
 A step whose loss or gradient is not finite on any rank is skipped on every rank, counted and logged;
 `train.max_nonfinite` in a row stop the run. Checkpoints (checkpoints/state.py) hold the run's named
 Stateful parts; `train.resume=auto` continues from the newest complete one. SIGUSR1/SIGTERM save and stop
@@ -16,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -42,6 +47,37 @@ from train.progress import Progress
 
 class TrainingError(RuntimeError):
     """A run that cannot go on (repeated non-finite steps, data that does not fit the config)."""
+
+
+class NothingToTrain(Exception):
+    """The run is at train.max_steps already and its export is that step's: nothing to do, nothing rewritten. The
+    message says so (train/main.py prints it and exits 0)."""
+
+
+def _exported_step(export_dir: Path) -> int | None:
+    """The step an export in `export_dir` was written at (its config.json training.num_steps), if it is one."""
+    try:
+        config = json.loads((export_dir / "config.json").read_text())
+        missing = [n for n in ("model.safetensors", "club.safetensors") if not (export_dir / n).is_file()]
+        return None if missing else int(config["training"]["num_steps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def steps_left(cfg: Config, run_dir: Path, checkpoint: Path) -> int:
+    """How many steps a run resuming from `checkpoint` trains. ConfigError when train.max_steps is below the
+    checkpoint's step (a run does not go back); NothingToTrain when it is that step and the run's export is that
+    step's (relaunching a finished run rewrites nothing)."""
+    step, max_steps = ckpt.read_meta(checkpoint)["step"], cfg.train.max_steps
+    if step > max_steps:
+        raise ConfigError(f"train.max_steps: {max_steps}, but {checkpoint} is at step {step}: nothing to train and a "
+                          f"run does not go back; raise train.max_steps above {step} to train on, or start a new run "
+                          "in another train.output_dir")
+    export = run_dir / "export"
+    if step == max_steps and _exported_step(export) == step:
+        raise NothingToTrain(f"{run_dir}: finished at step {step} (train.max_steps {max_steps}): nothing to train, "
+                             f"nothing rewritten; exported weights: {export} (raise train.max_steps to train on)")
+    return max_steps - step
 
 
 @dataclass
@@ -88,19 +124,7 @@ class Trainer:
             cfg, self.world, deepspeed_launch=self.accelerator.distributed_type == DistributedType.DEEPSPEED)
         self.run_dir = setup.run_dir_of(cfg)
         shards = setup.run_shards(cfg)
-        # One writer per run directory, taken before anything in it is touched; released by close().
-        self._lock = setup.lock_run_dir(self.run_dir, self.device)
-        try:
-            self._build(cfg, shards)
-        except BaseException:
-            self.close()
-            raise
-
-    def _build(self, cfg: Config, shards: list[str]) -> None:
-        resume_from, self.seeded_from = resume_point(cfg, self.run_dir)
-        # A run seeded from another run's checkpoint starts its own records, as a fresh one does.
-        own = resume_from is not None and resume_from.resolve().parent == ckpt.root(self.run_dir).resolve()
-        setup.prepare_run_dir(cfg, self.run_dir, fresh=not own)
+        # The data is checked before the run directory is touched: a refusal leaves nothing there.
         d = cfg.data
         self.stream = ShardStream(
             shards, batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames, height=d.height,
@@ -108,6 +132,32 @@ class Trainer:
             shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction, mask_kind=d.mask,
         )
         setup.check_samples(cfg, self.world, sum(self.stream.counts))
+        created = not self.run_dir.exists()
+        had_lock = (self.run_dir / "run.lock").exists()
+        # One writer per run directory, taken before anything in it is touched; released by close().
+        self._lock = setup.lock_run_dir(self.run_dir, self.device)
+        try:
+            self._build(cfg)
+        except BaseException:
+            self._undo(created, had_lock)
+            raise
+
+    def _undo(self, created: bool, had_lock: bool) -> None:
+        """After a refusal before the first step: the run directory as it was found (none, if this run made it)."""
+        if self.rank == 0 and self._lock is not None:
+            if created:
+                shutil.rmtree(self.run_dir, ignore_errors=True)
+            elif not had_lock:
+                (self.run_dir / "run.lock").unlink(missing_ok=True)  # while it is held: no one else holds this file
+        self.close()
+
+    def _build(self, cfg: Config) -> None:
+        resume_from, self.seeded_from = resume_point(cfg, self.run_dir)
+        if resume_from is not None:
+            steps_left(cfg, self.run_dir, resume_from)
+        # A run seeded from another run's checkpoint starts its own records, as a fresh one does.
+        own = resume_from is not None and resume_from.resolve().parent == ckpt.root(self.run_dir).resolve()
+        d = cfg.data
         self.validator = None
         if cfg.eval.shards and cfg.eval.every_steps:
             self.validator = Validator(cfg.eval.shards, max_clips=cfg.eval.max_clips, steps=cfg.eval.steps,
@@ -119,6 +169,7 @@ class Trainer:
         model, frozen = build.build(cfg.model, self.device, encoders=encoders)
         self.stepper = setup.training_step(cfg, model, frozen, self.device, parallelism=self.parallelism,
                                            accelerator=self.accelerator)
+        setup.prepare_run_dir(cfg, self.run_dir, fresh=not own)  # once the model is built: nothing to refuse after
         if cfg.train.record_keys:
             self.stepper.on_batch = self._record_keys
         # Noise and sigmas are drawn per sample from (seed, step, index in the global batch): the same for any
