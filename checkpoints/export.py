@@ -312,6 +312,12 @@ def load_exported(
 
 def main(argv: list[str] | None = None) -> int:
     """python -m checkpoints.export RUN_OR_STEP_DIR --out DIR: an export from a training checkpoint."""
+    from core.cli import refusing
+
+    return refusing(FileNotFoundError, ValueError, RuntimeError)(_main)(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     from checkpoints import state as ckpt
     from core.cli import Parser, fail
     from core.config import Config

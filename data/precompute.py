@@ -33,7 +33,7 @@ from data.schema import SampleError, decode_sample, encode_precomputed
 from data.shards import list_shards, shard_name, write_shard
 from data.tarindex import iter_raw_samples
 from core.atomic import write_text
-from core.cli import Parser, fail
+from core.cli import Parser, fail, refusing
 from core.config import Config
 from core.config_io import AT_LEAST_1, ConfigError, config_hash, load_config
 from core.outputs import OutputError, check, claim
@@ -102,6 +102,7 @@ def precompute_shard(url: str, out_path: Path, cfg: Config, frozen: FrozenModels
     return dict(shard=url, out=str(out_path), samples=written, bad=bad, tar_errors=[e[1] for e in errors])
 
 
+@refusing(FileNotFoundError, ValueError)
 def main(argv: list[str] | None = None) -> int:
     parser = Parser(prog="python -m data.precompute", description=__doc__.split("\n\n")[0])
     parser.add_argument("--shards", required=True, help="raw shards: a directory, glob or brace pattern")
@@ -123,10 +124,10 @@ def main(argv: list[str] | None = None) -> int:
         check(out, writer=WRITER, identity=identity)
     except OutputError as exc:
         return fail(f"--out {exc}")
+    _, frozen = build.frozen_models(cfg.model, state.device)  # before the claim: a bad model leaves no folder
     state.wait_for_everyone()
     output = claim(out, writer=WRITER, identity=identity) if state.is_main_process else None
     state.wait_for_everyone()
-    _, frozen = build.frozen_models(cfg.model, state.device)
     mine = [s for i, s in enumerate(shards) if i % state.num_processes == state.process_index]
     reports, t0 = [], time.perf_counter()
     for url in mine:

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from core.cli import Parser
+from core.cli import Parser, refusing
 from core.config_io import AT_LEAST_1, POSITIVE, SEED, config_hash
 from core.outputs import OutputError, claim
 from data.rotation import matrix_to_rotation_6d
@@ -507,7 +507,8 @@ def write_dataset(
     return manifest
 
 
-def main(argv: list[str] | None = None) -> None:
+@refusing(interrupted_say="the clips written so far are removed by the next call into --out")
+def main(argv: list[str] | None = None) -> int:
     parser = Parser(prog="python -m data.synthetic", description=__doc__.split("\n\n")[0])
     count = AT_LEAST_1.arg(int)
     parser.add_argument("--out", required=True)
@@ -548,7 +549,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--out {exc}")
     print(f"wrote {manifest['counts']['clips']} clips in {manifest['counts']['shards']} shards to {args.out}",
           file=sys.stderr)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -27,7 +27,7 @@ from data.shards import list_shards, shard_name
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.pipeline import model_dirs
 from data.trajectory.run import REPORT, iter_samples, merge, process, wait_for_ranks, world
-from core.cli import ENVIRONMENT, Parser, fail
+from core.cli import ENVIRONMENT, Parser, fail, refusing
 from core.config_io import ConfigError, config_hash, field_help, load_config, to_dict
 from core.outputs import OutputError, check, claim, read_marker, wait_for_claim
 
@@ -37,6 +37,7 @@ WRITER = "data.trajectories"
 LAUNCH_SKEW_S = 60.0
 
 
+@refusing()
 def main(argv: list[str] | None = None) -> int:
     started = time.time()
     settings = "\n".join(f"  {key}: {text}" for key, text in field_help(TrajectoryConfig).items() if text)

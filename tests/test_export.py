@@ -206,3 +206,18 @@ def test_an_export_refuses_a_foreign_folder_and_replaces_its_own_saying_so(tmp_p
     os.umask(mask)
     modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in out.iterdir()}
     assert set(modes.values()) == {0o666 & ~mask}, modes
+
+
+def test_the_export_command_refuses_in_one_line_and_a_read_only_out_is_the_environments(tmp_path, read_only_dir,
+                                                                                        capsys):
+    from checkpoints.export import main as export_main
+
+    assert export_main([str(tmp_path / "no-run"), "--out", str(tmp_path / "out")]) == 2
+    assert capsys.readouterr().err.startswith(f"error: {tmp_path / 'no-run'}: no complete checkpoint")
+    step = tmp_path / "run" / "checkpoints" / "step-00000001"
+    (step / "dcp").mkdir(parents=True)
+    (step / "meta.json").write_text("{}")
+    assert export_main([str(step), "--out", str(read_only_dir / "export")]) == 1  # refused before anything is read
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {read_only_dir}: "), err
+    assert list(read_only_dir.iterdir()) == [] and not (tmp_path / "out").exists()

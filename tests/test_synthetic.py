@@ -261,9 +261,7 @@ def test_a_rerun_replaces_its_own_output_and_a_foreign_folder_is_refused(tmp_pat
     assert f"data.synthetic: replacing 9 files it wrote earlier in {out} (it was " in capsys.readouterr().err
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "shard-000000.tar").write_bytes(b"someone else's")
-    with pytest.raises(SystemExit) as exc:
-        synthetic.main(["--out", str(tmp_path / "mine"), "--num-clips", "2", "--seed", "0"])
-    assert exc.value.code == 2
+    assert synthetic.main(["--out", str(tmp_path / "mine"), "--num-clips", "2", "--seed", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not empty and not written by data.synthetic (shard-000000.tar)" in err[0], err
     assert (tmp_path / "mine" / "shard-000000.tar").read_bytes() == b"someone else's"
@@ -282,9 +280,7 @@ def test_a_rerun_replaces_its_own_output_and_a_foreign_folder_is_refused(tmp_pat
     (["--num-clips", "2", "--embodiments", "gripper_grey,robot_arm"], ["--embodiments", "unknown", "robot_arm"]),
 ])
 def test_bad_arguments_are_one_line_and_exit_2(args, words, tmp_path, capsys):
-    with pytest.raises(SystemExit) as exc:
-        synthetic.main(["--out", str(tmp_path / "out"), "--seed", "0", *args])
-    assert exc.value.code == 2
+    assert synthetic.main(["--out", str(tmp_path / "out"), "--seed", "0", *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: python -m data.synthetic: "), err
     assert all(w in err[0] for w in words), err
@@ -340,3 +336,11 @@ def test_counterparts_are_stored_keyed_by_embodiment_and_training_still_reads_th
     with pytest.raises(ValueError, match="counterparts need at least two embodiments, got 1"):
         synthetic.write_dataset(out=str(tmp_path / "o"), num_clips=1, seed=0, counterparts=True,
                                 embodiments=("human_hand",), **SIZE)
+
+
+def test_a_read_only_out_is_one_line_naming_it_and_exit_1(read_only_dir, capsys):
+    """Issue 26: an OSError traceback before."""
+    assert synthetic.main(["--out", str(read_only_dir / "data"), "--num-clips", "2", "--seed", "0"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {read_only_dir}: "), err
+    assert list(read_only_dir.iterdir()) == []

@@ -18,7 +18,7 @@ from collections.abc import Iterator
 import cv2
 
 import data.ingest
-from core.cli import Parser, fail
+from core.cli import Parser, fail, refusing
 from core.config_io import config_hash
 from core.outputs import OutputError, check, claim
 from data.ingest.egodex import EGODEX_DEFAULT_HEIGHT, find_egodex, ingest_egodex_episode
@@ -205,6 +205,7 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+@refusing()
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
