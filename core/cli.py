@@ -124,18 +124,14 @@ def interrupted(what: str = "") -> int:
 def refusing(*errors: type[Exception], interrupted_say: str = "") -> Callable[[F], F]:
     """A decorator for a command's main(argv) -> int: one of `errors`, or a failure of the environment
     (`is_environment`), escaping it is reported by `fail` and its status returned; Ctrl-C is reported in one line
-    (`interrupted_say`: what the user has and can do then) and returns INTERRUPTED. A usage error's (or --help's)
-    SystemExit is returned as its status, so that main() returns every status."""
+    (`interrupted_say`: what the user has and can do then) and returns INTERRUPTED. A usage error (Parser) stays
+    a SystemExit with its status."""
 
     def wrap(main: F) -> F:
         @functools.wraps(main)
         def run(*args, **kwargs) -> int:
             try:
                 return main(*args, **kwargs)
-            except SystemExit as exc:
-                if exc.code is None or isinstance(exc.code, int):
-                    return exc.code or 0
-                raise
             except KeyboardInterrupt:
                 return interrupted(interrupted_say)
             except Exception as exc:

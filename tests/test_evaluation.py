@@ -242,7 +242,9 @@ def test_background_preservation_counts_only_the_background():
 def test_bad_arguments_are_one_line_and_exit_2(args, words, tmp_path, capsys):
     from evaluation.evaluate import main as evaluate_main
 
-    assert evaluate_main(["--export", "e", "--shards", "s", "--out", str(tmp_path / "out"), *args]) == 2
+    with pytest.raises(SystemExit) as exc:
+        evaluate_main(["--export", "e", "--shards", "s", "--out", str(tmp_path / "out"), *args])
+    assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and all(w in err[0] for w in words), err
     assert not (tmp_path / "out").exists()

@@ -103,7 +103,9 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
     assert main(["--shards", str(tmp_path), "--out", str(tmp_path / "o"), "model.bogus=1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert all(line.startswith("error: ") for line in err) and len(err) == 2
-    assert main(["--shards", str(tmp_path), "--out", str(tmp_path / "o"), "--batch-size", "0"]) == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["--shards", str(tmp_path), "--out", str(tmp_path / "o"), "--batch-size", "0"])
+    assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--batch-size: must be >= 1, got 0" in err[0], err
 

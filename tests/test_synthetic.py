@@ -261,7 +261,9 @@ def test_a_rerun_replaces_its_own_output_and_a_foreign_folder_is_refused(tmp_pat
     assert f"data.synthetic: replacing 9 files it wrote earlier in {out} (it was " in capsys.readouterr().err
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "shard-000000.tar").write_bytes(b"someone else's")
-    assert synthetic.main(["--out", str(tmp_path / "mine"), "--num-clips", "2", "--seed", "0"]) == 2
+    with pytest.raises(SystemExit) as exc:
+        synthetic.main(["--out", str(tmp_path / "mine"), "--num-clips", "2", "--seed", "0"])
+    assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not empty and not written by data.synthetic (shard-000000.tar)" in err[0], err
     assert (tmp_path / "mine" / "shard-000000.tar").read_bytes() == b"someone else's"
@@ -280,7 +282,9 @@ def test_a_rerun_replaces_its_own_output_and_a_foreign_folder_is_refused(tmp_pat
     (["--num-clips", "2", "--embodiments", "gripper_grey,robot_arm"], ["--embodiments", "unknown", "robot_arm"]),
 ])
 def test_bad_arguments_are_one_line_and_exit_2(args, words, tmp_path, capsys):
-    assert synthetic.main(["--out", str(tmp_path / "out"), "--seed", "0", *args]) == 2
+    with pytest.raises(SystemExit) as exc:
+        synthetic.main(["--out", str(tmp_path / "out"), "--seed", "0", *args])
+    assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: python -m data.synthetic: "), err
     assert all(w in err[0] for w in words), err

@@ -142,7 +142,11 @@ def test_output_passes_inspect_and_trains(setup, reference, capsys):
 
 def _refused(capsys, argv, *, names: str, out: Path, before: list[str] | None = None):
     capsys.readouterr()
-    assert translate(argv) == 2
+    try:
+        code = translate(argv)
+    except SystemExit as exc:  # a usage error (core.cli.Parser)
+        code = exc.code
+    assert code == 2
     lines = capsys.readouterr().err.strip().splitlines()  # loading the backbone may draw transformers' progress bars
     errors = [line for line in lines if "error" in line]
     assert len(errors) == 1 and lines[-1] == errors[0], lines
