@@ -265,6 +265,11 @@ def test_a_finished_run_relaunched_trains_nothing_and_rewrites_nothing(reference
                                             f"train, nothing rewritten; exported weights: {run / 'export'} (raise "
                                             "train.max_steps to train on)")
     assert _snapshot(run) == before
+    from train.trainer import train
+
+    result = train(load_config(Config, _args(tiny_shards, run)))  # the library call: the export as it stands
+    assert result.nothing_to_train.startswith(f"{run}: finished") and result.export_dir == run / "export"
+    assert result.num_steps == STEPS and _snapshot(run) == before
     # Below the checkpoint's step: refused, nothing rewritten either (the export keeps its hash and world size).
     code, out, err = _main(capsys, _args(tiny_shards, run, "train.max_steps=4"))
     assert code == 2 and len(err) == 1, err

@@ -33,19 +33,16 @@ def _run(cfg: Config) -> None:
     from core import distributed as dist_utils
     from train import setup
     from train.preemption import INTERRUPTED, PreemptionFlag
-    from train.trainer import NothingToTrain, train
+    from train.trainer import train
 
     # From start-up: a SIGUSR1/SIGTERM/SIGINT while the models load is kept.
     with PreemptionFlag(run_dir=setup.run_dir_of(cfg)) as preemption:
-        try:
-            result = train(cfg, preemption)
-        except NothingToTrain as done:
-            if dist_utils.rank() == 0:
-                print(done, flush=True)
-            dist_utils.shutdown()
-            return
+        result = train(cfg, preemption)
     rank = dist_utils.rank()
     dist_utils.shutdown()
+    if rank == 0 and result.nothing_to_train:
+        print(result.nothing_to_train, flush=True)
+        return
     if rank == 0:
         print(f"run directory: {result.run_dir}")
         if result.stopped_early:

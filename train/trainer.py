@@ -51,7 +51,11 @@ class TrainingError(RuntimeError):
 
 class NothingToTrain(Exception):
     """The run is at train.max_steps already and its export is that step's: nothing to do, nothing rewritten. The
-    message says so (train/main.py prints it and exits 0)."""
+    message says so; `train()` returns it as TrainResult.nothing_to_train (train/main.py prints it, exit 0)."""
+
+    def __init__(self, message: str, *, step: int, export_dir: Path):
+        super().__init__(message)
+        self.step, self.export_dir = step, export_dir
 
 
 def _exported_step(export_dir: Path) -> int | None:
@@ -76,7 +80,8 @@ def steps_left(cfg: Config, run_dir: Path, checkpoint: Path) -> int:
     export = run_dir / "export"
     if step == max_steps and _exported_step(export) == step:
         raise NothingToTrain(f"{run_dir}: finished at step {step} (train.max_steps {max_steps}): nothing to train, "
-                             f"nothing rewritten; exported weights: {export} (raise train.max_steps to train on)")
+                             f"nothing rewritten; exported weights: {export} (raise train.max_steps to train on)",
+                             step=step, export_dir=export)
     return max_steps - step
 
 
@@ -88,6 +93,7 @@ class TrainResult:
     metrics: dict
     stopped_early: bool = False
     checkpoint: Path | None = None
+    nothing_to_train: str | None = None  # the run was finished already: what was said, nothing rewritten
 
 
 @dataclass
@@ -393,4 +399,11 @@ class Trainer:
 
 
 def train(cfg: Config, preemption: PreemptionFlag | None = None) -> TrainResult:
-    return Trainer(cfg).run(preemption)
+    """Train `cfg`'s run to train.max_steps; a run finished already returns its export untouched (`nothing_to_train`
+    says so)."""
+    try:
+        trainer = Trainer(cfg)
+    except NothingToTrain as done:
+        return TrainResult(run_dir=setup.run_dir_of(cfg), export_dir=done.export_dir, num_steps=done.step, metrics={},
+                           nothing_to_train=str(done))
+    return trainer.run(preemption)
