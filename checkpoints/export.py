@@ -16,10 +16,9 @@ Written into a temporary sibling directory and renamed when complete, so a reade
 is claimed first (core.outputs: a folder holding anything but an earlier export is refused, an earlier export
 is replaced and the command says so).
 
-Format version 3 is the one this package writes (it added `files` to version 2, which added
-backbone.weights_hash, conditioning.version and sampler to version 1, which only this repository's development
-wrote); versions 2 and 3 are read (a version 2 export has no checksums to check: a weights file it cannot parse
-is still refused in one line); an export of another version is refused, as one of another format is.
+Format version 3 is the one this package writes and reads (`files`: each weights file's size and sha256,
+checked at load); versions 1 and 2 were written only during this repository's own development and are refused
+in one line naming the version, as an export of another format is.
 """
 
 from __future__ import annotations
@@ -43,7 +42,7 @@ from model.frozen import FrozenModels
 
 FORMAT = "xembody-export"
 FORMAT_VERSION = 3
-READ_VERSIONS = (2, 3)  # version 2: without `files`, the weights files' checksums
+READ_VERSIONS = (FORMAT_VERSION,)
 FILES = ("config.json", "model.safetensors", "club.safetensors")
 WEIGHTS_FILES = ("model.safetensors", "club.safetensors")  # what config.json `files` records and load checks
 
@@ -147,8 +146,7 @@ def file_record(path: Path) -> dict:
 
 
 def check_files(export_dir: str | Path, config: dict) -> None:
-    """ValueError, one line naming the file, unless every weights file is as config.json `files` records it (a
-    version 2 export records nothing: nothing to check)."""
+    """ValueError, one line naming the file, unless every weights file is as config.json `files` records it."""
     export_dir = Path(export_dir)
     for name, want in (config.get("files") or {}).items():
         path = export_dir / name
@@ -228,7 +226,7 @@ def read_export_config(export_dir: str | Path) -> dict:
         newer = isinstance(version, int) and version > FORMAT_VERSION
         raise ValueError(f"{path}: format_version {version!r} is {'newer than' if newer else 'not'} the one this "
                          f"package reads ({FORMAT!r} version {' or '.join(map(str, READ_VERSIONS))})")
-    required = _REQUIRED + tuple(f"files.{name}" for name in WEIGHTS_FILES) * (version >= 3)
+    required = _REQUIRED + tuple(f"files.{name}" for name in WEIGHTS_FILES)
     absent = [k for k in required if k.split(".", 1)[1] not in (config.get(k.split(".")[0]) or {})]
     if absent:
         raise ValueError(f"{path}: format_version {version} but no {', '.join(absent)}")

@@ -156,7 +156,8 @@ def test_an_export_of_another_format_version_is_refused_in_one_line_naming_it(tm
     for key in ("sampler", "conditioning"):
         del config[key]
     del config["backbone"]["weights_hash"]
-    for version, words in ((1, "format_version 1 is not the one this package reads ('xembody-export' version 2 or 3)"),
+    for version, words in ((1, "format_version 1 is not the one this package reads ('xembody-export' version 3)"),
+                           (2, "format_version 2 is not the one this package reads"),
                            (4, "format_version 4 is newer than the one this package reads")):
         (out / "config.json").write_text(json.dumps(dict(config, format_version=version)))
         for load in (inference.load, load_exported):
