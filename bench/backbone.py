@@ -173,9 +173,12 @@ def decode_for_training(vae: AutoencoderKLWan, z: torch.Tensor) -> torch.Tensor:
 
 
 def vae_loss(vae: AutoencoderKLWan, x: torch.Tensor, kl_weight: float) -> torch.Tensor:
+    """MSE of the reconstruction from the posterior's mode + kl_weight x KL. (Measured on this world at 32x32, 256
+    clips, 3000 AdamW steps at 3e-4: 27.4 dB held-out at base_dim 12, 29.7 at 24; L1 + MSE at 1e-3 stalled at
+    about 22 dB, the mean image.)"""
     posterior = vae.encode(x).latent_dist
     rec = decode_for_training(vae, posterior.mode())
-    return (rec - x).abs().mean() + (rec - x).square().mean() + kl_weight * posterior.kl().mean()
+    return (rec - x).square().mean() + kl_weight * posterior.kl().mean()
 
 
 @torch.no_grad()
@@ -361,8 +364,7 @@ def pretrain(out: Path, settings: dict, *, progress: bool = True, command: str =
     work.mkdir(exist_ok=True)
     torch.manual_seed(s["seed"])
     data, _ = render(s["clips"], seed=s["seed"], frames=s["frames"], size=s["size"])
-    video = _pixels(data.video)
-    frames = video.permute(0, 2, 1, 3, 4).reshape(-1, 3, 1, s["size"], s["size"])
+    frames_u8 = data.video.reshape(-1, 1, *data.video.shape[2:])  # [N * F, 1, H, W, 3], each frame a 1-frame clip
 
     parts = presets.tiny_components(seed=s["seed"])
     with torch.random.fork_rng(devices=[]):
@@ -370,22 +372,30 @@ def pretrain(out: Path, settings: dict, *, progress: bool = True, command: str =
         vae = AutoencoderKLWan(**presets.SYNTHETIC_VAE)
     common = dict(work=work, save_every=s["save_every"])
 
+    def crop_loss(step):  # random crops of single frames: a quarter of the pixels a sample, the same codec
+        g = _generator(s["seed"], "vae-crops", step)
+        n, c = s["vae_batch_crops"], s["crop"]
+        idx = torch.randint(len(frames_u8), (n,), generator=g).tolist()
+        corner = torch.randint(0, s["size"] - c + 1, (n, 2), generator=g).tolist()
+        crops = np.stack([frames_u8[i, :, y:y + c, x:x + c] for i, (y, x) in zip(idx, corner)])
+        return vae_loss(vae, _pixels(crops), s["kl_weight"])
+
     def frame_loss(step):
-        idx = torch.randint(len(frames), (s["vae_batch_frames"],), generator=_generator(s["seed"], "vae-frames", step))
-        return vae_loss(vae, frames[idx], s["kl_weight"])
+        idx = torch.randint(len(frames_u8), (s["vae_batch_frames"],), generator=_generator(s["seed"], "vae-frames", step))
+        return vae_loss(vae, _pixels(frames_u8[idx.numpy()]), s["kl_weight"])
 
     def clip_loss(step):
-        idx = torch.randint(len(video), (s["vae_batch_clips"],), generator=_generator(s["seed"], "vae-clips", step))
-        return vae_loss(vae, video[idx], s["kl_weight"])
+        idx = torch.randint(len(data.video), (s["vae_batch_clips"],), generator=_generator(s["seed"], "vae-clips", step))
+        return vae_loss(vae, _pixels(data.video[idx.numpy()]), s["kl_weight"])
 
+    # Each stage starts from the previous one's weights (in `vae` by then), or from its own state when resumed.
     history = {}
-    history["vae-frames"] = Stage("vae-frames", vae, steps=s["vae_frame_steps"], lr=s["vae_lr"], **common).run(
-        frame_loss, progress=progress)
-    # The clip stage starts from the frame stage's weights (in `vae` now), or from its own state when resumed.
-    history["vae-clips"] = Stage("vae-clips", vae, steps=s["vae_clip_steps"], lr=s["vae_lr"] / 2, **common).run(
-        clip_loss, progress=progress)
+    for name, loss_of, steps, lr in (("vae-crops", crop_loss, s["vae_crop_steps"], s["vae_lr"]),
+                                     ("vae-frames", frame_loss, s["vae_frame_steps"], s["vae_lr"] / 3),
+                                     ("vae-clips", clip_loss, s["vae_clip_steps"], s["vae_lr"] / 3)):
+        history[name] = Stage(name, vae, steps=steps, lr=lr, **common).run(loss_of, progress=progress)
     vae.requires_grad_(False)
-    mean, std = latent_statistics(vae, video)
+    mean, std = latent_statistics(vae, _pixels(data.video[:256]))
     vae.register_to_config(latents_mean=mean, latents_std=std)
 
     frozen = FrozenModels(vae=vae, text_encoder=parts["text_encoder"], tokenizer=parts["tokenizer"],
@@ -425,8 +435,9 @@ def pretrain(out: Path, settings: dict, *, progress: bool = True, command: str =
     return report
 
 
-DEFAULTS = dict(seed=0, clips=1024, frames=9, size=64, held_out_embodiment="gripper_black", vae_frame_steps=800,
-                vae_clip_steps=800, vae_batch_frames=16, vae_batch_clips=4, vae_lr=1e-3, kl_weight=1e-6, contexts=2,
+DEFAULTS = dict(seed=0, clips=2048, frames=9, size=64, held_out_embodiment="gripper_black", crop=32,
+                vae_crop_steps=6000, vae_frame_steps=600, vae_clip_steps=600, vae_batch_crops=16, vae_batch_frames=8,
+                vae_batch_clips=2, vae_lr=3e-4, kl_weight=1e-6, contexts=2,
                 dit_steps=4000, dit_batch=16, dit_lr=5e-4, shift=3.0, drop_prompt=0.1, report_clips=48, report_steps=20,
                 save_every=200)
 
@@ -450,6 +461,8 @@ def main(argv: list[str] | None = None) -> int:
     problem = shape_problem(args.frames, args.size, args.size, names=("--frames", "--size", "--size"))
     if problem:
         parser.error(problem)
+    if args.crop > args.size or args.crop % 16:
+        parser.error(f"--crop: {args.crop} is not a multiple of 16 up to --size {args.size}")
     if args.threads:
         torch.set_num_threads(args.threads)
     settings = {k: getattr(args, k) for k in DEFAULTS}

@@ -86,7 +86,7 @@ SYNTHETIC_TRANSFORMER = dict(
     rope_max_seq_len=64,
     vace_layers=[0, 2, 4],
 )
-SYNTHETIC_VAE = dict(base_dim=12, z_dim=16, dim_mult=[1, 2, 2, 2], num_res_blocks=1,
+SYNTHETIC_VAE = dict(base_dim=24, z_dim=16, dim_mult=[1, 2, 2, 2], num_res_blocks=1,
                      temperal_downsample=[False, True, True])
 
 TRANSFORMERS = {REAL_PRESET: WAN_VACE_1_3B, TINY_PRESET: TINY_TRANSFORMER, SYNTHETIC_PRESET: SYNTHETIC_TRANSFORMER}

@@ -16,7 +16,8 @@ from bench import backbone as B
 from data.masks import MASK_KINDS, coarse_mask, random_box_mask
 from model import build
 
-TINY = ["--clips", "12", "--frames", "5", "--size", "32", "--vae-frame-steps", "2", "--vae-clip-steps", "2",
+TINY = ["--clips", "12", "--frames", "5", "--size", "32", "--crop", "16", "--vae-crop-steps", "2",
+        "--vae-frame-steps", "2", "--vae-clip-steps", "2",
         "--dit-steps", "4", "--dit-batch", "4", "--report-clips", "3", "--report-steps", "2", "--save-every", "2",
         "--quiet", "--threads", "1"]
 COMMITTED = Path(B.__file__).resolve().parent / "synthetic-backbone"
@@ -45,7 +46,7 @@ def test_the_layout_is_the_published_one_and_loads_through_model_build(pretraine
 
     assert vae_config["latents_mean"] != list(AutoencoderKLWan().config.latents_mean)
     model, frozen = build.build(B.model_config(pretrained), torch.device("cpu"))
-    assert model.backbone.config.num_layers == 6 and frozen.vae.config.base_dim == 12
+    assert model.backbone.config.num_layers == 6 and frozen.vae.config.base_dim == 24
     report = json.loads((pretrained / "report.json").read_text())
     assert report["figures"]["held_out_embodiment"] == "gripper_black" and report["identity"]
     assert "model.preset=synthetic model.pretrained=" in (pretrained / "README.md").read_text()
@@ -73,8 +74,7 @@ def test_a_stopped_pretraining_resumes_to_the_same_weights(pretrained, tmp_path,
         return real_run(self, loss_of, **kw)
 
     monkeypatch.setattr(B.Stage, "run", stop_in_the_transformer_stage)
-    with pytest.raises(KeyboardInterrupt):
-        B.main(["--out", str(out), *TINY])
+    assert B.main(["--out", str(out), *TINY]) == 130  # Ctrl-C: one line, exit 130, the state kept
     assert (out / "work" / "dit.pt").is_file() and not (out / "report.json").exists()
     monkeypatch.setattr(B.Stage, "run", real_run)
     assert B.main(["--out", str(out), *TINY]) == 0
@@ -105,7 +105,8 @@ def test_coarse_masks_cover_the_agent_and_hide_its_shape():
 
 def test_bad_arguments_are_refused_in_one_line(tmp_path, capsys):
     for argv, what in ((["--held-out-embodiment", "robot"], "--held-out-embodiment"), (["--frames", "6"], "--frames"),
-                       (["--size", "40"], "--size"), (["--dit-steps", "0"], "--dit-steps")):
+                       (["--size", "40"], "--size"), (["--dit-steps", "0"], "--dit-steps"),
+                       (["--crop", "24"], "--crop")):
         with pytest.raises(SystemExit) as exc:
             B.main(["--out", str(tmp_path / "x"), *argv])
         err = capsys.readouterr().err.strip().splitlines()
