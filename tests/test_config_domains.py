@@ -37,6 +37,7 @@ BAD = {
     "eval.every_steps": [-1], "eval.max_clips": [0, -1], "eval.steps": [0, -10], "eval.videos": [-1],
     "eval.swap_clips": [-1], "optim.groups.gate.lr_scale": [0, -1, "nan"], "optim.groups.gate.weight_decay": [-0.01],
     "logging.every": [0, -5],
+    "sampler.steps": [0, -50], "sampler.guidance_scale": [-1.0, "nan"], "sampler.shift": [0, -3.0, "nan"],
 }
 
 
