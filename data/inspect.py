@@ -18,12 +18,17 @@ lists the samples too short for such a training clip: one needs (num_frames - 1)
 with step = round(source_fps / fps) (data/clips.py; a source fps that is not an integer multiple of
 --fps cannot be sampled at all and is listed too).
 
-The verdict is OK only for a set training would read: one with no sample at all (empty shards, or every
-shard damaged before its first sample) is not OK, as training refuses it.
+The verdict is training's (data/stream.py): a set is OK when training would read it to the end, and every
+problem found is listed either way. Training skips bad samples, the clips too short for its clip length and
+the unread rest of a damaged shard, and stops when more than `data.max_bad_fraction` of the samples it met
+were bad (after its first `min_samples_for_bad_check`); it refuses a set with no sample at all. So the set is
+NOT OK when it holds no sample, or when its bad share over the whole set (bad samples, plus the samples the
+clip check finds too short or at an unusable fps when asked) exceeds `--max-bad-fraction` (default: the
+config's `data.max_bad_fraction`, 5%). With `--strict` any problem makes it NOT OK (for a set meant to be
+pristine, such as one a converter just wrote).
 
-Exit status (core/cli.py): 0 when everything is good; 2 when anything is bad (no sample, a bad sample, a
-damaged shard, a clip too short or at an unusable fps when asked: the input is bad) and for usage errors (no
-shards match, ...), which print one line and no report.
+Exit status (core/cli.py): 0 when the verdict is OK (problems, if any, listed above it); 2 when it is not (the
+input is bad) and for usage errors (no shards match, ...), which print one line and no report.
 `--json OUT` writes the same report as JSON (key names are stable; see `build_report`).
 """
 
@@ -39,11 +44,13 @@ from collections.abc import Iterable
 
 from core.atomic import write_text
 from core.cli import BAD_INPUT, Parser, fail
+from core.config import DataConfig
 from data.clips import frame_step
 from data.schema import MEMBERS, META, VIDEO, SampleError, decode_sample
 from data.tarindex import index_shard, is_local, iter_raw_samples, read_sample
 
-REPORT_VERSION = 1
+REPORT_VERSION = 2  # 2: the verdict is training's (ok, verdict)
+MAX_BAD_FRACTION = DataConfig().max_bad_fraction  # training's default
 EXACT_HISTOGRAM_MAX = 20  # up to this many distinct clip lengths the histogram has one bin per length
 HISTOGRAM_BINS = 10
 
@@ -212,10 +219,12 @@ def _not_raw_summary(not_raw: list[tuple[str, dict]]) -> dict:
 
 
 def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None = None,
-                 fps: float | None = None) -> dict:
+                 fps: float | None = None, max_bad_fraction: float = MAX_BAD_FRACTION,
+                 strict: bool = False) -> dict:
     """The JSON-able report of `inspect_shard` results, in list order. Keys (stable):
 
-    version, spec, ok, num_shards, num_samples (all samples read), num_good, num_bad, num_not_raw,
+    version, spec, ok (the verdict, see the module's doc), verdict {max_bad_fraction, strict, bad_fraction,
+    problems, why}, num_shards, num_samples (all samples read), num_good, num_bad, num_not_raw,
     num_damaged_shards; per_shard [{shard, samples, good, bad, not_raw, error}]; per_task,
     per_embodiment, per_pair ("task/embodiment", as in synthetic's manifest.json) and per_source,
     over good samples; label_ids {task: {name: id}, embodiment: {name: id}} (data.collate.label_id);
@@ -239,6 +248,7 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
         "version": REPORT_VERSION,
         "spec": spec,
         "ok": None,
+        "verdict": None,
         "num_shards": len(per_shard),
         "num_samples": sum(s["samples"] for s in per_shard),
         "num_good": len(good),
@@ -272,10 +282,29 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
         "damaged_shards": damaged,
         "clip_check": None if num_frames is None else _clip_check(good, num_frames, fps),
     }
-    check = report["clip_check"]
-    report["ok"] = bool(good or not_raw) and not (bad or damaged or (check and (check["too_short"]
-                                                                                or check["unusable_fps"])))
+    report["verdict"] = _verdict(report, max_bad_fraction=max_bad_fraction, strict=strict)
+    report["ok"] = report["verdict"]["why"] is None
     return report
+
+
+def _verdict(r: dict, *, max_bad_fraction: float, strict: bool) -> dict:
+    """Training's verdict on the set (the module's doc): why it is not OK (None when it is), the bad share it
+    judged and whether any problem was found at all."""
+    check = r["clip_check"] or {"too_short": [], "unusable_fps": []}
+    unusable = r["num_bad"] + len(check["too_short"]) + len(check["unusable_fps"])
+    seen = r["num_bad"] + r["num_good"]
+    share = unusable / seen if seen else 0.0
+    problems = bool(unusable or r["num_damaged_shards"] or r["duplicate_keys"])
+    why = None
+    if not r["num_good"] and not r["num_not_raw"]:
+        why = "no sample to train on (training refuses the set)"
+    elif share > max_bad_fraction:
+        why = (f"{unusable} of {seen} samples cannot be trained on ({share:.1%} > max_bad_fraction "
+               f"{max_bad_fraction:.1%}): training would stop")
+    elif strict and problems:
+        why = "problems found (--strict)"
+    return {"max_bad_fraction": max_bad_fraction, "strict": strict, "bad_fraction": share, "problems": problems,
+            "why": why}
 
 
 # --- text -------------------------------------------------------------------------------------------
@@ -337,7 +366,14 @@ def format_report(report: dict) -> str:
         if nr["per_embodiment"]:
             lines += ["  per embodiment (from meta.json):", *_table(nr["per_embodiment"], "    ")]
     lines += _problem_lines(r)
-    lines += ["", "OK" if r["ok"] else "PROBLEMS FOUND (see above)"]
+    v = r["verdict"]
+    if not r["ok"]:
+        lines += ["", f"NOT OK: {v['why']}"]
+    elif v["problems"]:
+        lines += ["", f"OK for training, with the problems above: it skips them ({v['bad_fraction']:.1%} of the "
+                      f"samples, at most max_bad_fraction {v['max_bad_fraction']:.1%}; --strict refuses any)"]
+    else:
+        lines += ["", "OK"]
     return "\n".join(lines)
 
 
@@ -393,6 +429,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--num-frames", type=int, metavar="N", help="count samples too short for clips of this many frames")
     parser.add_argument("--fps", type=float, metavar="F", help="at this frame rate (with --num-frames; default: each sample's own)")
     parser.add_argument("--workers", type=int, default=1, metavar="W", help="shards read in parallel processes (default 1)")
+    parser.add_argument("--max-bad-fraction", type=float, default=MAX_BAD_FRACTION, metavar="F",
+                        help="the share of unusable samples training accepts (default: data.max_bad_fraction's, "
+                             f"{MAX_BAD_FRACTION:g})")
+    parser.add_argument("--strict", action="store_true", help="NOT OK on any problem, however few")
     return parser
 
 
@@ -409,6 +449,8 @@ def main(argv: list[str] | None = None) -> int:
         return fail("--fps needs --num-frames")
     if args.fps is not None and not args.fps > 0:
         return fail(f"--fps must be positive, got {args.fps:g}")
+    if not 0 <= args.max_bad_fraction <= 1:
+        return fail(f"--max-bad-fraction must be in [0, 1], got {args.max_bad_fraction:g}")
     if args.workers < 1:
         return fail(f"--workers must be positive, got {args.workers}")
     if args.json and not os.path.isdir(os.path.dirname(os.path.abspath(args.json))):
@@ -420,7 +462,8 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as exc:
         return fail(str(exc))
     results = inspect_shards(shards, workers=args.workers, progress=sys.stderr.isatty())
-    report = build_report(args.shards, results, num_frames=args.num_frames, fps=args.fps)
+    report = build_report(args.shards, results, num_frames=args.num_frames, fps=args.fps,
+                          max_bad_fraction=args.max_bad_fraction, strict=args.strict)
     print(format_report(report))
     if args.json:
         write_text(args.json, json.dumps(report, indent=2) + "\n")  # through a symlink such as /dev/stdout

@@ -124,8 +124,8 @@ def test_two_seeds_in_two_processes_then_a_rerun_reuses_them(tmp_path, capsys):
     claims = tmp_path / "claims.yaml"
     claims.write_text(__import__("yaml").safe_dump({"claims": [
         _claim(step=2, margin=-1.0, share=1.0, name="always"), _claim(step=2, margin=2.0, share=1.0, name="never")]}))
-    argv = ["--out", str(out), "--clips", "12", "--held-out", "12", "--frames", "5", "--size", "16", "--batch-size", "4",
-            "--steps", "1,2", "--variants", "full,no_disentangle", "--seeds", "0", "--held-out-seeds", "1", "--jobs", "2",
+    argv = ["--out", str(out), "--backbone", "tiny", "--clips", "12", "--held-out", "12", "--frames", "5", "--size", "16",
+            "--batch-size", "4", "--steps", "1,2", "--variants", "full,no_disentangle", "--seeds", "0", "--held-out-seeds", "1", "--jobs", "2",
             "--swap-clips", "4", "--check", str(claims), "--sample-steps", "2"]
     assert A.main(argv) == 1  # the claim "never" fails
     first = capsys.readouterr().out

@@ -94,12 +94,14 @@ def test_json_keys_are_stable(good, tmp_path, capsys):
     assert _run(capsys, out, "--num-frames", 3, "--json", tmp_path / "r.json")[0] == 0
     report = json.loads((tmp_path / "r.json").read_text())
     assert list(report) == [
-        "version", "spec", "ok", "num_shards", "num_samples", "num_good", "num_bad", "num_not_raw",
+        "version", "spec", "ok", "verdict", "num_shards", "num_samples", "num_good", "num_bad", "num_not_raw",
         "num_damaged_shards", "per_shard", "per_task", "per_embodiment", "per_pair", "per_source", "label_ids",
         "frames", "fps", "frame_sizes", "embodiment_image_sizes", "embodiment_image_sources", "hands", "objects", "members", "extra_members",
         "not_raw", "duplicate_keys", "bad_samples", "damaged_shards", "clip_check",
     ]
-    assert report["version"] == 1 and report["spec"] == str(out)
+    assert report["version"] == 2 and report["spec"] == str(out)
+    assert report["verdict"] == {"max_bad_fraction": 0.05, "strict": False, "bad_fraction": 0.0, "problems": False,
+                                 "why": None}
     assert set(report["per_shard"][0]) == {"shard", "samples", "good", "bad", "not_raw", "error"}
     assert set(report["not_raw"]) == {"count", "members", "per_task", "per_embodiment", "samples"}
     assert report["clip_check"] == {"num_frames": 3, "fps": None, "too_short": [], "unusable_fps": []}
@@ -248,6 +250,33 @@ def test_a_set_training_refuses_is_not_ok(tmp_path, capsys):
     (damaged / "shard-000000.tar").write_text("a text file, renamed")
     for folder in (empty, damaged):
         code, text, _ = _run(capsys, folder, "--json", tmp_path / "r.json")
-        assert code == 2 and text.strip().splitlines()[-1] == "PROBLEMS FOUND (see above)", text
+        assert code == 2 and text.strip().splitlines()[-1] == "NOT OK: no sample to train on (training refuses " \
+            "the set)", text
         assert "NO SAMPLES: the 1 shards hold no sample to train on (training refuses the set)" in text
         assert json.loads((tmp_path / "r.json").read_text())["ok"] is False
+
+
+def test_the_verdict_is_trainings(tmp_path, capsys):
+    """Issue 26: the verdict equals what training accepts. Training skips a bad sample and a damaged shard's unread
+    rest and stops only past data.max_bad_fraction; so does the verdict, listing every problem either way."""
+    faults = planted_samples()
+    root = tmp_path / "set"
+    root.mkdir()
+    write_tar(root / "shard-000000.tar", [encoded_clip(i) for i in range(20)])
+    write_tar(root / "shard-000001.tar", [encoded_clip(i) for i in range(20, 39)] + [faults["bad_video"]])
+    (root / "shard-000002.tar").write_bytes(b"this is not a tar file" * 100)
+    code, text, _ = _run(capsys, root, "--json", tmp_path / "r.json")
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert code == 0 and report["ok"] is True, text
+    assert "BAD SAMPLES: 1" in text and "DAMAGED SHARDS: 1" in text
+    assert text.strip().splitlines()[-1].startswith("OK for training, with the problems above: it skips them (2.5% ")
+    assert report["verdict"]["bad_fraction"] == pytest.approx(1 / 40) and report["verdict"]["problems"] is True
+    code, text, _ = _run(capsys, root, "--strict")
+    assert code == 2 and text.strip().splitlines()[-1] == "NOT OK: problems found (--strict)"
+    code, text, _ = _run(capsys, root, "--max-bad-fraction", 0.02)
+    assert code == 2 and text.strip().splitlines()[-1] == (
+        "NOT OK: 1 of 40 samples cannot be trained on (2.5% > max_bad_fraction 2.0%): training would stop")
+    # Clips too short for the asked clip length count as unusable too, as training skips them.
+    code, text, _ = _run(capsys, root, "--num-frames", 9)
+    assert code == 2 and "40 of 40 samples cannot be trained on (100.0%" in text.strip().splitlines()[-1]
+    assert _run(capsys, root, "--max-bad-fraction", 1.5)[0] == 2
