@@ -75,11 +75,14 @@ COLUMNS = {**{name: (header, 2) for name, header in PROBES},
            "cross_correlation": ("\\|corr\\|", 3), "club_bound": ("CLUB bound", 3),
            "psnr": ("PSNR", 2), "ssim": ("SSIM", 3), "lpips": ("LPIPS", 3), "cond_ratio": ("cond_ratio", 3),
            "swap_in": ("swap in", 2), "swap_out": ("swap out", 2),
+           "background_psnr": ("background PSNR", 2),
            "transfer_agent_psnr": ("transfer agent PSNR", 2), "transfer_agent_ssim": ("transfer agent SSIM", 3),
+           "transfer_agent_lpips": ("transfer agent LPIPS", 3),
            "own_agent_psnr": ("own agent PSNR", 2), "transfer_psnr": ("transfer PSNR", 2),
            "transfer_probe": ("transfer probe", 2),
            # transfers to the embodiment the backbone never drew (the backbone's held_out_embodiment)
-           "novel_agent_psnr": ("-> novel emb agent PSNR", 2), "novel_probe": ("-> novel emb probe", 2)}
+           "novel_agent_psnr": ("-> novel emb agent PSNR", 2), "novel_agent_ssim": ("-> novel emb agent SSIM", 3),
+           "novel_agent_lpips": ("-> novel emb agent LPIPS", 3), "novel_probe": ("-> novel emb probe", 2)}
 COMMITTED_BACKBONE = ROOT / "bench" / "synthetic-backbone"
 
 
@@ -149,15 +152,18 @@ def cells_of(metrics: dict, novel: str | None = None) -> dict[str, float | None]
     swap = metrics["cross_embodiment"]
     counterpart = swap.get("counterpart", {})
     own = counterpart.get("references", {}).get("own", {})
+    novel_cells = counterpart.get("by_target", {}).get(novel, {})
     cells = {name: probes[name]["accuracy"] if name in probes else None for name, _ in PROBES}
     cells.update(cross_correlation=metrics["disentanglement"]["mean_abs_cross_correlation"],
                  club_bound=metrics["disentanglement"]["club_bound"], psnr=rec["psnr"], ssim=rec["ssim"],
                  lpips=rec.get("lpips"), cond_ratio=metrics["conditioning"]["cond_ratio"],
                  swap_in=swap.get("swap_change_inside_mask"), swap_out=swap.get("swap_change_outside_mask"),
+                 background_psnr=swap.get("background", {}).get("psnr"),
                  transfer_agent_psnr=counterpart.get("agent_psnr"), transfer_agent_ssim=counterpart.get("agent_ssim"),
+                 transfer_agent_lpips=counterpart.get("agent_lpips"),
                  own_agent_psnr=own.get("agent_psnr"), transfer_psnr=counterpart.get("psnr"),
                  transfer_probe=swap.get("transfer_probe", {}).get("target_accuracy"),
-                 novel_agent_psnr=counterpart.get("by_target", {}).get(novel, {}).get("agent_psnr"),
+                 **{f"novel_agent_{m}": novel_cells.get(f"agent_{m}") for m in ("psnr", "ssim", "lpips")},
                  novel_probe=swap.get("transfer_probe", {}).get("target_accuracy_by_target", {}).get(novel))
     return cells
 

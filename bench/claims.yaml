@@ -34,3 +34,20 @@ claims:
     b: vace_finetuned
     margin: 0.30
     share: 1.0
+  # The paper's Table 2 (fixed before they were first measured on the pretrained backbone, 2026-12-17): the full
+  # objective against VACE fine-tuned with flow matching alone, on the transfers' fidelity in the agent region
+  # against the counterparts and on the transfer probe.
+  - name: the full objective beats FM only on transfer fidelity in the agent region
+    cell: transfer_agent_psnr
+    step: 200
+    a: full
+    b: vace_finetuned
+    margin: 0.0
+    share: 0.6
+  - name: the full objective beats FM only on the transfer probe
+    cell: transfer_probe
+    step: 200
+    a: full
+    b: vace_finetuned
+    margin: 0.0
+    share: 0.6
