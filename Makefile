@@ -22,7 +22,7 @@ demo: $(STAMP)
 	$(PY) train/main.py --config configs/demo.yaml eval.shards=runs/demo-heldout eval.every_steps=20
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=20
 
 # The device check rehearsed on this CPU with the GPU hosts' versions (not part of `make test`): a Python 3.12 venv
 # with the image's pins (bench/gpu_image.txt: torch 2.11.0, transformers 5.17.0, accelerate 1.15.0, ...), the
