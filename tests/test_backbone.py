@@ -114,7 +114,7 @@ def test_bad_arguments_are_refused_in_one_line(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
-@pytest.mark.skipif(not COMMITTED.is_dir(), reason="the committed backbone is not in this checkout")
+@pytest.mark.skipif(not (COMMITTED / "report.json").is_file(), reason="the committed backbone is not in this checkout")
 def test_the_committed_backbone_draws_through_the_users_loading_path():
     """The committed weights (bench/synthetic-backbone) loaded with model.build as a run loads them: the VAE round
     trip and the masked reconstruction outside the mask on a few held-out clips of another data seed."""
