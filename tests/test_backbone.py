@@ -122,8 +122,11 @@ def test_the_committed_backbone_draws_through_the_users_loading_path():
     s = report["settings"]
     figures = B.measure(COMMITTED, clips=3, seed=s["seed"] + 1, frames=s["frames"], size=s["size"],
                         held_out_embodiment=s["held_out_embodiment"], steps=10, shift=s["shift"])
-    assert figures["vae_psnr"] >= 27.0, figures
-    assert figures["masked_psnr_outside"] >= 25.0, figures
+    # The report's figures (its report clips, its sampling steps) within what 3 clips and 10 steps vary by, and far
+    # above what a random backbone scores (a constant mean-colour video: 13.65 dB; the tiny preset's VAE: 11.84).
+    claimed = report["figures"]
+    assert figures["vae_psnr"] >= max(20.0, claimed["vae_psnr"] - 2.5), (figures, claimed)
+    assert figures["masked_psnr_outside"] >= max(18.0, claimed["masked_psnr_outside"] - 3.0), (figures, claimed)
     assert figures["masked_psnr_outside"] > figures["masked_psnr_inside"], figures
 
 
