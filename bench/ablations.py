@@ -27,7 +27,8 @@ from the seeds it finished); other settings or code retrain. `--jobs N` trains N
 
 `--check` holds the results against the claims of bench/claims.yaml (each a difference of two objectives' cells at
 a step count, with its margin and the share of seeds it must hold on): OUT/claims-<date>-<commit>.md says, per
-claim and per seed group, on how many seeds it holds and by how much; the exit status is 1 when a claim fails.
+claim and per seed group, on how many seeds it holds and by how much (a claim whose variants or step count the run
+leaves out is listed as not run); the exit status is 1 when a measured claim fails.
 Tuning seeds (`--seeds`) are those any default or setting was chosen on; held-out seeds (`--held-out-seeds`) are
 fixed before a claim is measured and never used to choose anything: the table and the check give them apart.
 
@@ -45,6 +46,8 @@ import os
 import shutil
 import statistics
 import sys
+import threading
+import time
 from datetime import date
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
@@ -199,6 +202,17 @@ def _identity(args) -> str:
     return config_hash(dict(settings, code=code.hexdigest(), backbone=args.backbone_identity))
 
 
+def _exit_with(parent: int) -> None:
+    """A worker's initializer: the worker ends itself when its parent is gone (killed by SIGTERM or SIGKILL, which
+    leaves a ProcessPoolExecutor's workers training on otherwise)."""
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(130)
+
+    threading.Thread(target=watch, daemon=True, name="exit-with-parent").start()
+
+
 def run_seed(seed: int, args, train_data: Path, held_out: Path, *, threads: int | None = None,
              quiet: bool = False) -> dict[str, dict[str, float | None]]:
     """Every variant at every step count from training seed `seed`: {"<variant>@<steps>": cells}; reused from
@@ -281,7 +295,9 @@ CLAIM_KEYS = {"name", "cell", "step", "a", "b", "margin", "share"}
 
 
 def load_claims(path: str | Path, args) -> list[dict]:
-    """The claims of a claims file, each checked against the benchmark's variants, cells and step counts."""
+    """The claims of a claims file, each validated; a claim whose variants or step count this run leaves out is kept
+    with its reason in `not_run` (reported, never counted as holding), and a file none of whose claims can be
+    measured by this run is refused."""
     try:
         claims = yaml.safe_load(Path(path).read_text(encoding="utf-8"))["claims"]
     except (OSError, yaml.YAMLError, TypeError, KeyError) as e:
@@ -293,12 +309,19 @@ def load_claims(path: str | Path, args) -> list[dict]:
         if claim["cell"] not in COLUMNS:
             raise ValueError(f"{where}: cell {claim['cell']!r} is not one of {', '.join(COLUMNS)}")
         for side in ("a", "b"):
-            if claim[side] not in args.variant_list:
-                raise ValueError(f"{where}: variant {claim[side]!r} is not among --variants ({args.variants})")
-        if claim["step"] not in args.step_counts:
-            raise ValueError(f"{where}: step {claim['step']} is not among --steps ({args.steps})")
+            if claim[side] not in VARIANTS:
+                raise ValueError(f"{where}: variant {claim[side]!r} is not one of {', '.join(VARIANTS)}")
+        if not isinstance(claim["step"], int) or claim["step"] < 1:
+            raise ValueError(f"{where}: step {claim['step']!r} is not a positive step count")
         if not 0 < float(claim["share"]) <= 1:
             raise ValueError(f"{where}: share {claim['share']} is not in (0, 1]")
+        missing = [claim[side] for side in ("a", "b") if claim[side] not in args.variant_list]
+        reasons = ([f"variant {', '.join(missing)} not among --variants"] if missing else []) + (
+            [f"step {claim['step']} not among --steps"] if claim["step"] not in args.step_counts else [])
+        claim["not_run"] = "; ".join(reasons) or None
+    if claims and all(c["not_run"] for c in claims):
+        raise ValueError(f"--check: {path}: this run measures none of its claims (--variants {args.variants}, "
+                         f"--steps {args.steps}; claim 1: {claims[0]['not_run']})")
     return claims
 
 
@@ -306,6 +329,9 @@ def check(results: dict[int, dict], claims: list[dict], groups: dict[str, list[i
     """Per claim and seed group: the margin on each seed (cell(a) - cell(b)), the seeds it holds on, the verdict."""
     out = []
     for claim in claims:
+        if claim.get("not_run"):
+            out.append(dict(claim=claim, group="all", diffs={}, held=[], measured=[], holds=None))
+            continue
         for group, seeds in groups.items():
             if not seeds:
                 continue
@@ -331,9 +357,10 @@ def claims_report(verdicts: list[dict], *, command: str, note: str) -> str:
     for v in verdicts:
         c = v["claim"]
         per_seed = ", ".join(f"{s}: {'-' if d is None else f'{d:+.2f}'}" for s, d in v["diffs"].items())
+        verdict = f"not run ({c['not_run']})" if v["holds"] is None else "holds" if v["holds"] else "FAILS"
         lines.append(f"| {c['name']} ({VARIANTS[c['a']][0]} minus {VARIANTS[c['b']][0]}) | {v['group']} | "
                      f"{c['cell']} at {c['step']} | {c['margin']:+.2f} | {len(v['held'])} of {len(v['diffs'])} | "
-                     f"{c['share']:.0%} | {'holds' if v['holds'] else 'FAILS'} | {per_seed} |")
+                     f"{c['share']:.0%} | {verdict} | {per_seed} |")
     return "\n".join(lines) + "\n"
 
 
@@ -410,7 +437,8 @@ def main(argv=None) -> int:
         results = {seed: run_seed(seed, args, train_data, held_out) for seed in seeds}
     else:  # spawned workers, each with its share of the threads (2 threads each on 2 cores ran 10-20x slower)
         threads = max(1, (os.cpu_count() or 1) // jobs)
-        with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(jobs, mp_context=get_context("spawn"), initializer=_exit_with,
+                                 initargs=(os.getpid(),)) as pool:
             futures = {seed: pool.submit(run_seed, seed, args, train_data, held_out, threads=threads, quiet=True)
                        for seed in seeds}
             results = {seed: future.result() for seed, future in futures.items()}
@@ -453,10 +481,13 @@ def main(argv=None) -> int:
     command = "python -m bench.ablations " + " ".join(argv if argv is not None else sys.argv[1:])
     report = out / f"claims-{date.today().isoformat()}-{commit()}.md"
     report.write_text(claims_report(verdicts, command=command, note=note))
-    failed = [v for v in verdicts if not v["holds"]]
+    failed = [v for v in verdicts if v["holds"] is False]
     for v in verdicts:
-        print(f"{'holds' if v['holds'] else 'FAILS'}: {v['claim']['name']} ({v['group']} seeds: "
-              f"{len(v['held'])} of {len(v['diffs'])})")
+        if v["holds"] is None:
+            print(f"not run: {v['claim']['name']} ({v['claim']['not_run']})")
+        else:
+            print(f"{'holds' if v['holds'] else 'FAILS'}: {v['claim']['name']} ({v['group']} seeds: "
+                  f"{len(v['held'])} of {len(v['diffs'])})")
     print(f"claims report: {report}")
     return 1 if failed else 0
 

@@ -5,6 +5,10 @@ check, the reuse of a finished seed, and its refusals. The claims themselves are
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -87,7 +91,27 @@ def test_the_shipped_claims_file_loads_against_the_default_benchmark():
     assert claims and all(c["a"] != c["b"] for c in claims)
 
 
-@pytest.mark.parametrize("edit, what", [(dict(cell="nope"), "cell 'nope'"), (dict(step=7), "step 7"),
+def test_a_claim_this_run_leaves_out_is_reported_not_run_and_a_file_with_none_it_measures_is_refused(tmp_path):
+    args = SimpleNamespace(step_counts=[200], variant_list=["full", "vace_finetuned"], variants="full,vace_finetuned",
+                           steps="200")
+    runnable = _claim(name="table 2", cell="transfer_probe", step=200, a="full", b="vace_finetuned", margin=0.0)
+    path = tmp_path / "claims.yaml"
+    path.write_text(__import__("yaml").safe_dump({"claims": [_claim(), _claim(step=200), runnable]}))
+    loaded = A.load_claims(path, args)
+    assert [c["not_run"] for c in loaded] == [
+        "variant no_disentangle not among --variants; step 40 not among --steps",
+        "variant no_disentangle not among --variants", None]
+    results = {0: {"full@200": _cells(transfer_probe=0.5), "vace_finetuned@200": _cells(transfer_probe=0.4)}}
+    verdicts = A.check(results, loaded, {"tuning": [0], "held-out": []})
+    assert [v["holds"] for v in verdicts] == [None, None, True]  # not run is neither held nor failed
+    report = A.claims_report(verdicts, command="python -m bench.ablations --check", note="tiny")
+    assert "| not run (variant no_disentangle not among --variants) |" in report
+    path.write_text(__import__("yaml").safe_dump({"claims": [_claim(), _claim(step=200)]}))
+    with pytest.raises(ValueError, match="this run measures none of its claims"):
+        A.load_claims(path, args)
+
+
+@pytest.mark.parametrize("edit, what", [(dict(cell="nope"), "cell 'nope'"), (dict(step=0), "step 0"),
                                         (dict(a="nope"), "variant 'nope'"), (dict(share=0), "share 0"),
                                         (dict(extra=1), "needs exactly the keys")])
 def test_a_bad_claim_is_refused_naming_the_file_and_the_claim(tmp_path, capsys, edit, what):
@@ -146,3 +170,32 @@ def test_two_seeds_in_two_processes_then_a_rerun_reuses_them(tmp_path, capsys):
     A.main([*argv[:-2], "--sample-steps", "1", "--seeds", "1", "--held-out-seeds", "", "--jobs", "1"])  # retrained
     assert kept.stat().st_mtime_ns != stamp
     assert json.loads(kept.read_text())["cells"]["full@2"] != results["1"]["full@2"]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "State:\tZ" not in state  # a zombie waiting for init to reap it has ended
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads process states from /proc")
+def test_a_worker_ends_itself_when_the_benchmark_is_killed(tmp_path):
+    """`--jobs N` workers train on after their parent is killed unless they watch it: bench.ablations gives each
+    worker `_exit_with(parent)`, which ends it within a second or two of the parent's death."""
+    parent = subprocess.Popen([sys.executable, "-c", (
+        "import os, subprocess, sys, time\n"
+        "child = subprocess.Popen([sys.executable, '-c', 'import os, sys, time\\n"
+        "from bench.ablations import _exit_with\\n_exit_with(int(sys.argv[1]))\\n"
+        "print(os.getpid(), flush=True)\\ntime.sleep(120)', str(os.getpid())], stdout=subprocess.PIPE, text=True)\n"
+        "print(child.stdout.readline().strip(), flush=True)\ntime.sleep(120)\n")],
+        cwd=A.ROOT, stdout=subprocess.PIPE, text=True)
+    worker = int(parent.stdout.readline())  # printed once the worker watches its parent
+    assert _alive(worker)
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 20
+    while _alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _alive(worker)
