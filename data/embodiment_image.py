@@ -33,6 +33,8 @@ import cv2
 import numpy as np
 import yaml
 
+from model.image_input import letterbox  # noqa: F401 - the one letterbox; ingest imports it from here
+
 SOURCES = ("catalogue", "agent_crop", "first_frame")  # what data.ingest and data.trajectories count
 RENDERED = "rendered"  # data.synthetic
 KEPT = ("catalogue", RENDERED)  # sources data.trajectories does not replace with a crop
@@ -127,17 +129,6 @@ def catalogue_note(catalogue: Catalogue, entry: CatalogueImage) -> str:
 
 
 # --- crops ----------------------------------------------------------------------------------------
-
-
-def letterbox(image: np.ndarray, size: int) -> np.ndarray:
-    """The whole image, scaled to fit a size x size square, padded with black."""
-    h, w = image.shape[:2]
-    scale = size / max(h, w)
-    nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
-    out = np.zeros((size, size, 3), np.uint8)
-    top, left = (size - nh) // 2, (size - nw) // 2
-    out[top:top + nh, left:left + nw] = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
-    return out
 
 
 def square_crop(image: np.ndarray, region: np.ndarray, size: int, *, pad: float = 1.15) -> np.ndarray:

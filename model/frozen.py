@@ -4,7 +4,11 @@ Everything here runs under `torch.no_grad()` and follows the published recipes, 
 backbone sees inputs the way it was trained to see them:
 - prompts: UMT5 last hidden state, cut to each prompt's length and zero-padded to `max_text_len`
   (diffusers' `WanPipeline._get_t5_prompt_embeds`);
-- images: CLIP vision tower, penultimate hidden state (Wan I2V), after the CLIP image processor;
+- images: CLIP vision tower, penultimate hidden state (Wan I2V), after the CLIP image processor; every image is
+  first letterboxed (model/image_input.py: scaled to fit, padded black) to the processor's crop size, so no part of a
+  non-square robot photo is cropped away and training's images (letterboxed at ingest, data/embodiment_image.py)
+  and a raw photo at inference take the same path: bit for bit when the shards' image size is the crop size
+  (224, data.ingest's default, for the real CLIP), else with one more resampling;
 - video: `AutoencoderKLWan` posterior mode, normalised per channel with the VAE config's
   `latents_mean` / `latents_std` (diffusers' `WanVACEPipeline.prepare_video_latents`);
 - VACE context: inactive = video * (1 - m), reactive = video * m, each VAE-encoded and
@@ -28,6 +32,7 @@ from transformers import AutoTokenizer, CLIPVisionModel, UMT5EncoderModel
 
 from core.config_io import ConfigError
 from model import presets, sources
+from model.image_input import letterbox
 from model.presets import CLIPImageProcessor
 from model.sources import Sources
 
@@ -111,9 +116,13 @@ class FrozenModels:
 
     @torch.no_grad()
     def encode_image(self, images_bhwc: torch.Tensor) -> torch.Tensor:
-        """uint8 [B, h, w, 3] end-effector images -> CLIP patch features [B, N, D] (penultimate layer). The channels
-        are said to be last: the processor would guess channels-first for an image 3 or 4 pixels high."""
-        pixels = self.image_processor(images=list(images_bhwc.cpu().numpy()), return_tensors="pt",
+        """uint8 [B, h, w, 3] end-effector images -> CLIP patch features [B, N, D] (penultimate layer), each image
+        letterboxed to the processor's crop size first (the module docstring). The channels are said to be last:
+        the processor would guess channels-first for an image 3 or 4 pixels high."""
+        crop = self.image_processor.crop_size
+        side = int(crop["height"]) if isinstance(crop, dict) else int(crop.height)
+        images = [letterbox(image, side) for image in images_bhwc.cpu().numpy()]
+        pixels = self.image_processor(images=images, return_tensors="pt",
                                       input_data_format="channels_last").pixel_values
         pixels = pixels.to(self.image_encoder.device, self.image_encoder.dtype)
         return self.image_encoder(pixel_values=pixels, output_hidden_states=True).hidden_states[-2]

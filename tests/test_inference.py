@@ -13,6 +13,7 @@ import torch
 from diffusers import FlowMatchEulerDiscreteScheduler, UniPCMultistepScheduler, WanVACEPipeline
 
 import inference
+from inference.pipeline import read_image as inference_read_image
 from checkpoints.export import SAMPLER_DEFAULTS, WAN_NEGATIVE_PROMPT, load_exported, write_export
 from core.config import ClubConfig, ModelConfig
 from data import synthetic
@@ -108,6 +109,32 @@ def test_edit_one_clip_seeded_and_z_emb_equals_image(pipe):
         pipe.edit(**dict(kw, video=clip.video[:4], mask=clip.mask[:4]), embodiment_image=robot)
     with pytest.raises(ValueError, match="scheduler"):
         pipe.edit(**kw, embodiment_image=robot, scheduler="ddim")
+
+
+def test_a_non_square_robot_photo_gives_training_and_inference_the_same_z_emb(pipe, tmp_path):
+    """Training sees a catalogue photo as ingest stored it (letterboxed to the shards' image size, here the CLIP
+    crop size as data.ingest's default is for the real CLIP) and inference sees the raw file: one z_emb."""
+    import cv2
+    import yaml
+
+    from data.embodiment_image import load_catalogue
+
+    photo = np.random.default_rng(0).integers(0, 256, (24, 56, 3), dtype=np.uint8)  # wider than high
+    cv2.imwrite(str(tmp_path / "robot.png"), photo[..., ::-1])
+    (tmp_path / "catalogue.yaml").write_text(yaml.safe_dump(
+        {"embodiments": {"robot": [{"file": "robot.png", "provenance": "a test photo"}]}}))
+    catalogue = load_catalogue(str(tmp_path / "catalogue.yaml"))
+    side = pipe.frozen.image_processor.crop_size["height"]
+    stored = catalogue.image(catalogue.choose("robot", "clip-0"), side)  # the shard's embodiment.png
+    with torch.no_grad():
+        training = pipe.model.embodiment_encoder(pipe.frozen.encode_image(torch.from_numpy(stored)[None]).float())
+    inference = pipe.embodiment_embedding(inference_read_image(tmp_path / "robot.png"))
+    assert torch.equal(training, inference)
+    # What inference did before: the processor alone, which centre-crops away both ends of the photo.
+    cropped = pipe.frozen.image_processor(images=[photo], return_tensors="pt", input_data_format="channels_last")
+    with torch.no_grad():
+        hidden = pipe.frozen.image_encoder(pixel_values=cropped.pixel_values, output_hidden_states=True).hidden_states[-2]
+        assert not torch.allclose(pipe.model.embodiment_encoder(hidden.float()), inference, atol=1e-4)
 
 
 def test_not_an_image_is_refused(tmp_path):
