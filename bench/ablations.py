@@ -284,10 +284,18 @@ def margins(results: dict[int, dict], args) -> list[str]:
             (f"task <- z_task at step {last}, full minus w/o L_contrast", "full", "no_contrast", last,
              "task_from_z_task"),
             (f"transfer agent PSNR at step {last}, full minus FM only", "full", "vace_finetuned", last,
-             "transfer_agent_psnr")):
+             "transfer_agent_psnr"),
+            (f"transfer probe at step {last}, full minus FM only", "full", "vace_finetuned", last, "transfer_probe")):
         values = {s: diff(s, a, b, step, name) for s in sorted(results)}
         if all(v is not None for v in values.values()):
             rows.append(f"- {title}: " + ", ".join(f"seed {s} {v:+.2f}" for s, v in values.items()))
+    # The swap's locality: the change outside the agent mask as a share of the change inside (target: <= 1/5).
+    swaps = {s: results[s].get(f"full@{last}", {}) for s in sorted(results)}
+    ratios = {s: c["swap_out"] / c["swap_in"] for s, c in swaps.items() if c.get("swap_out") is not None
+              and c.get("swap_in")}
+    if ratios and len(ratios) == len(swaps):
+        rows.append(f"- swap out / swap in at step {last}, full objective ({sum(r <= 0.2 for r in ratios.values())} of "
+                    f"{len(ratios)} seeds at most 1/5): " + ", ".join(f"seed {s} {r:.2f}" for s, r in ratios.items()))
     return rows
 
 

@@ -45,6 +45,9 @@ def test_the_table_has_a_row_per_variant_and_step_and_the_margins_per_seed():
     assert margins[0] == "- emb <- z_task at step 40, w/o L_dis minus full: seed 0 +0.30, seed 2 +0.28"
     assert margins[1] == "- task <- z_task at step 200, full minus w/o L_dis: seed 0 -0.07, seed 2 -0.27"
     assert not any("L_contrast" in m for m in margins)  # that variant did not run
+    assert margins[-1] == "- swap out / swap in at step 200, full objective (0 of 2 seeds at most 1/5): seed 0 1.00, seed 2 1.00"
+    results[2]["full@200"]["swap_out"] = 0.05
+    assert "(1 of 2 seeds at most 1/5): seed 0 1.00, seed 2 0.10" in A.margins(results, _args())[-1]
 
 
 def test_the_cells_are_read_from_an_evaluation():
