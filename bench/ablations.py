@@ -192,13 +192,14 @@ SOURCES = ("core", "model", "data", "checkpoints", "inference", "evaluation", "t
 
 
 def _identity(args) -> str:
-    """What a seed's results depend on: every setting but the output folder, the seeds and the job count, and the
-    package's code and configs (a changed objective retrains)."""
+    """What a seed's results depend on: every setting but the output folder, the seeds, the job count and the
+    variants (each variant's cells are kept apart: adding one trains only it), and the package's code and configs
+    (a changed objective retrains)."""
     code = hashlib.sha256()
     for path in sorted(p for folder in SOURCES for p in (ROOT / folder).rglob("*") if p.suffix in (".py", ".yaml")):
         code.update(str(path.relative_to(ROOT)).encode() + b"\0" + path.read_bytes())
     settings = {k: v for k, v in vars(args).items()
-                if k not in ("out", "seeds", "held_out_seeds", "jobs", "seed", "check", "figure")}
+                if k not in ("out", "seeds", "held_out_seeds", "jobs", "seed", "check", "figure", "variants", "variant_list")}
     return config_hash(dict(settings, code=code.hexdigest(), backbone=args.backbone_identity))
 
 
@@ -215,26 +216,30 @@ def _exit_with(parent: int) -> None:
 
 def run_seed(seed: int, args, train_data: Path, held_out: Path, *, threads: int | None = None,
              quiet: bool = False) -> dict[str, dict[str, float | None]]:
-    """Every variant at every step count from training seed `seed`: {"<variant>@<steps>": cells}; reused from
-    OUT/seed-<seed>/cells.json when it was written with the same settings."""
+    """Every variant at every step count from training seed `seed`: {"<variant>@<steps>": cells}; each cell reused
+    from OUT/seed-<seed>/cells.json when it was written with the same settings (any variant list)."""
     if threads is not None:
         import torch
         torch.set_num_threads(threads)
     folder = Path(args.out) / f"seed-{seed}"
     kept, identity = folder / "cells.json", _identity(args)
+    cells = {}
     if kept.exists():
         record = json.loads(kept.read_text())
         if record.get("identity") == identity:
-            return record["cells"]
-    cells = {}
+            cells = record["cells"]  # the variants this seed finished with these settings, whichever run asked
+    wanted = [f"{slug}@{count}" for count in args.step_counts for slug in args.variant_list]
+    if all(key in cells for key in wanted):
+        return {key: cells[key] for key in wanted}
     for count in args.step_counts:
         for slug in args.variant_list:
-            cells[f"{slug}@{count}"] = evaluate_variant(
-                folder / slug, args.backbone_overrides + VARIANTS[slug][1] + args.overrides, count,
-                resume=count != args.step_counts[0],
-                train_data=train_data, held_out=held_out, seed=seed, args=args, quiet=quiet)
+            if f"{slug}@{count}" not in cells:
+                cells[f"{slug}@{count}"] = evaluate_variant(
+                    folder / slug, args.backbone_overrides + VARIANTS[slug][1] + args.overrides, count,
+                    resume=count != args.step_counts[0],
+                    train_data=train_data, held_out=held_out, seed=seed, args=args, quiet=quiet)
     kept.write_text(json.dumps(dict(identity=identity, seed=seed, cells=cells), indent=1))
-    return cells
+    return {key: cells[key] for key in wanted}
 
 
 def _fmt(value: float | None, digits: int) -> str:

@@ -144,9 +144,10 @@ def test_bad_arguments_are_refused_in_one_line(tmp_path, capsys, argv, what):
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_two_seeds_in_two_processes_then_a_rerun_reuses_them(tmp_path, capsys):
-    """A tiny benchmark (2 variants, 2 step counts, a tuning and a held-out seed, 2 jobs; about 80 s here): the
-    tables give each group, per_seed.md and results.json hold each seed, the check writes its dated report; a rerun
-    with the same settings trains nothing, and one with other settings retrains."""
+    """A tiny benchmark (2 variants, 2 step counts, a tuning and a held-out seed, 2 jobs; 207 s on the 2-core machine
+    while a benchmark ran beside it): the tables give each group, per_seed.md and results.json hold each seed, the
+    check writes its dated report; a rerun with the same settings trains nothing, one with a variant more trains
+    only that variant, and one with other settings retrains."""
     out = tmp_path / "ablations"
     claims = tmp_path / "claims.yaml"
     claims.write_text(__import__("yaml").safe_dump({"claims": [
@@ -170,6 +171,14 @@ def test_two_seeds_in_two_processes_then_a_rerun_reuses_them(tmp_path, capsys):
     stamp = kept.stat().st_mtime_ns
     A.main(argv[:-2] + ["--sample-steps", "2"])  # the same settings: reused
     assert capsys.readouterr().out == first and kept.stat().st_mtime_ns == stamp
+    evaluated = (out / "seed-1" / "full" / "eval-step-2" / "metrics.json").stat().st_mtime_ns
+    more = argv[:-2] + ["--sample-steps", "2"]
+    more[more.index("full,no_disentangle")] = "full,no_disentangle,no_contrast"
+    A.main(more)  # one more variant: only it trains
+    added = json.loads(kept.read_text())["cells"]
+    assert added["full@2"] == results["1"]["full@2"] and "no_contrast@2" in added
+    assert (out / "seed-1" / "full" / "eval-step-2" / "metrics.json").stat().st_mtime_ns == evaluated
+    stamp = kept.stat().st_mtime_ns
     A.main([*argv[:-2], "--sample-steps", "1", "--seeds", "1", "--held-out-seeds", "", "--jobs", "1"])  # retrained
     assert kept.stat().st_mtime_ns != stamp
     assert json.loads(kept.read_text())["cells"]["full@2"] != results["1"]["full@2"]
