@@ -155,7 +155,10 @@ def adapter_block_forward(
     control_hidden_states = (control_hidden_states.float() + ff_output.float() * c_gate_msa).type_as(
         control_hidden_states
     )
-    return block.proj_out(control_hidden_states), control_hidden_states
+    # proj_out of a [B, L, D] input is a view of its 2-D matmul; FSDP2 warns of a view returned by a unit (an
+    # in-place op on it would skip the all-gather), so the hint leaves the block as a tensor of its own. The copy
+    # is one [B, L, D] tensor per block; nothing here changes a hint in place.
+    return block.proj_out(control_hidden_states).clone(), control_hidden_states
 
 
 @dataclass
@@ -292,7 +295,10 @@ class ConditionedVACE(nn.Module):
         hidden_states = hidden_states.reshape(
             batch_size, num_frames // p_t, height // p_h, width // p_w, p_t, p_h, p_w, -1
         )
-        return hidden_states.permute(0, 7, 1, 4, 2, 5, 3, 6).flatten(6, 7).flatten(4, 5).flatten(2, 3)
+        # diffusers flattens three times, which leaves a view of the permuted copy; one reshape makes the same
+        # copy and returns it as a tensor of its own (FSDP2 warns of a view returned by the model).
+        return hidden_states.permute(0, 7, 1, 4, 2, 5, 3, 6).reshape(
+            batch_size, -1, num_frames // p_t * p_t, height // p_h * p_h, width // p_w * p_w)
 
     def forward(
         self,

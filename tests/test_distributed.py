@@ -257,10 +257,67 @@ def test_fsdp_and_single_process_agree_on_the_first_steps(tiny_shards, tmp_path)
             assert a[k] == pytest.approx(b[k], rel=1e-5, abs=1e-5), (k, a, b)
 
 
-def _checked(cmd: list[str]) -> None:
+GRAD_SCRIPT = """
+import sys, torch
+from core.config import Config
+from core.config_io import load_config
+from train.trainer import Trainer
+from core import distributed as du
+import json
+args, out = json.loads(sys.argv[1]), sys.argv[2]
+trainer = Trainer(load_config(Config, args))
+batch = torch.load(out + "/batches.pt", weights_only=False)[0]
+r, w = du.rank(), du.world_size()
+n = len(batch["key"]) // w
+local = {k: (v[r * n:(r + 1) * n] if hasattr(v, "__getitem__") else v) for k, v in batch.items()}
+grads = {}
+step = trainer.stepper.opt.step
+def recording_step(*a, **kw):  # the gradients the optimizer is about to apply, whole (FSDP2 shards them)
+    for name, p in trainer.model.trainable_named_parameters():
+        g = p.grad.full_tensor() if hasattr(p.grad, "full_tensor") else p.grad
+        grads[name.replace("_checkpoint_wrapped_module.", "")] = g.detach().clone()
+    return step(*a, **kw)
+trainer.stepper.opt.step = recording_step
+trainer.train_step(iter([local]))
+if r == 0:
+    torch.save(grads, out + f"/grads-{w}.pt")
+du.shutdown()
+"""
+
+
+@pytest.mark.slow
+def test_fsdp2_gradients_equal_one_process_gradients_and_it_warns_of_no_view(tiny_shards, tmp_path):
+    """One step's gradients of every trainable parameter, the same global batch of 4 clips split 2 + 2 over two
+    FSDP2 processes (with the L_disentangle step, the contrasts gathered over the ranks) and whole in one process:
+    equal to 1e-4 of each tensor's largest gradient (fp32 on CPU: FSDP2 reduces in another order). And FSDP2's
+    warning that a wrapped module returned a view tensor (an in-place op on it would skip the all-gather) is
+    not printed: the adapter blocks and the model return fresh tensors."""
+    from data.stream import ShardStream
+
+    stream = ShardStream(str(tiny_shards), batch_size=4, seed=0, num_frames=5, height=32, width=32)
+    torch.save([next(iter(stream))], tmp_path / "batches.pt")
+    script = tmp_path / "fsdp_grads.py"
+    script.write_text(GRAD_SCRIPT)
+    args = _args(tiny_shards, tmp_path / "run", "data.batch_size=2", "model.activation_checkpointing=full")
+    torchrun = str(Path(sys.executable).with_name("torchrun"))
+    two = _checked([torchrun, "--standalone", "--nproc_per_node", "2", str(script), json.dumps(args), str(tmp_path)],
+                   PYTHONWARNINGS="default")
+    assert "returned a view tensor" not in two.stderr, two.stderr[-3000:]
+    _checked([sys.executable, str(script), json.dumps(_args(tiny_shards, tmp_path / "run1", "data.batch_size=4",
+                                                            "train.device=cpu")), str(tmp_path)])
+    sharded, whole = torch.load(tmp_path / "grads-2.pt"), torch.load(tmp_path / "grads-1.pt")
+    assert sharded.keys() == whole.keys() and len(whole) > 10
+    for name, g in whole.items():
+        scale = float(g.abs().max())
+        assert float((sharded[name] - g).abs().max()) <= 1e-4 * max(scale, 1e-8), name
+    assert any(float(g.abs().max()) > 0 for name, g in whole.items() if "cond_tokens" in name or "encoder" in name)
+
+
+def _checked(cmd: list[str], **env: str) -> subprocess.CompletedProcess:
     result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300,
-                            env=dict(ENV, PYTHONPATH=str(ROOT)))
+                            env=dict(ENV, PYTHONPATH=str(ROOT), **env))
     assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-4000:])
+    return result
 
 
 def _script(tmp_path: Path) -> Path:
