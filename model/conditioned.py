@@ -108,6 +108,17 @@ class ConditionTokens(nn.Module):
         return self.norm(tokens)
 
 
+def rms_norm_at_input_dtype(norm: nn.RMSNorm, x: torch.Tensor) -> torch.Tensor:
+    """`nn.RMSNorm.forward` with its weight cast to the input's dtype, as autocast casts a Linear's weight and
+    FSDP2's MixedPrecisionPolicy casts every parameter. Installed on the adapter's trainable (float32) norms: a
+    bf16 activation beside a float32 weight leaves the fused kernel for the unfused composite (PyTorch warns
+    "Mismatch dtype between input and weight"), and a single process would compute what 8 FSDP2 ranks do not."""
+    weight = norm.weight
+    if weight is not None and weight.dtype != x.dtype:
+        weight = weight.to(x.dtype)
+    return torch.nn.functional.rms_norm(x, norm.normalized_shape, weight, norm.eps)
+
+
 def adapter_block_forward(
     block: WanVACETransformerBlock,
     hidden_states: torch.Tensor,
@@ -198,6 +209,9 @@ class ConditionedVACE(nn.Module):
                                        for block in self.vace_blocks).float()
         for block in self.vace_blocks:
             block.forward = types.MethodType(adapter_block_forward, block)
+        for module in (*self.vace_blocks.modules(), *self.cond_attn.modules()):
+            if isinstance(module, nn.RMSNorm):
+                module.forward = types.MethodType(rms_norm_at_input_dtype, module)
         self.cond_tokens = ConditionTokens(embed_dim=embed_dim, dim=dim, num_tokens=num_cond_tokens)
         self.task_encoder = TaskEncoder(text_dim=text_dim, width=embed_dim, num_heads=encoder_heads)
         self.embodiment_encoder = EmbodimentEncoder(image_dim=image_dim, width=embed_dim, num_heads=encoder_heads)

@@ -363,3 +363,31 @@ def test_attention_backend_applies_to_every_attention_and_keeps_the_output(tiny)
     torch.testing.assert_close(outputs[1], outputs[0], rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="attention backend 'nonesuch'"):
         model.set_attention_backend("nonesuch")
+
+
+def test_a_bf16_step_gives_every_rms_norm_its_input_dtype(tiny, monkeypatch):
+    """The backbone in bf16, the trainable adapter in float32, under autocast as train/step.py runs it: every
+    RMSNorm (the backbone's and the adapter's trainable ones) meets a weight of its input's dtype, so none falls
+    back from the fused kernel ("Mismatch dtype between input and weight"); the trainable weights stay float32
+    and get gradients through the cast."""
+    plain, frozen = tiny
+    model = _conditioned(copy.deepcopy(plain), frozen)
+    model.backbone.to(torch.bfloat16)
+    with torch.no_grad():
+        _open(model)
+    calls = []
+    rms_norm = torch.nn.functional.rms_norm
+
+    def recording(x, shape, weight=None, eps=None):
+        calls.append((x.dtype, None if weight is None else weight.dtype))
+        return rms_norm(x, shape, weight, eps)
+
+    monkeypatch.setattr(torch.nn.functional, "rms_norm", recording)
+    x = _model_inputs(plain, batch=1)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        pred = model.denoise(**x, cond_tokens=torch.randn(1, 8, 32))
+    pred.float().square().mean().backward()
+    assert len(calls) >= 2 * 2 * len(model.vace_blocks)  # norm_q and norm_k of attn1 and attn2 at least
+    assert all(w is None or w == x for x, w in calls), sorted(set(calls))
+    norm = model.vace_blocks[0].attn1.norm_q
+    assert norm.weight.dtype == torch.float32 and norm.weight.grad is not None and bool(norm.weight.grad.any())
