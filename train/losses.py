@@ -105,10 +105,10 @@ def supcon_loss(features: torch.Tensor, labels: torch.Tensor, *, temperature: fl
     positives = (labels[:, None] == labels[None, :]) & ~self_mask
     num_pos = positives.sum(dim=1)
     has_pos = num_pos > 0
-    if not has_pos.any():
-        return features.float().sum() * 0.0
-    mean_log_prob_pos = torch.where(positives, log_prob, 0.0).sum(dim=1)[has_pos] / num_pos[has_pos]
-    return -mean_log_prob_pos.mean()
+    # Masked sums instead of `if has_pos.any()` and `[has_pos]`: on a GPU each would make the host wait for the
+    # device (a value read back, a data-dependent shape) in the middle of the step.
+    mean_log_prob_pos = torch.where(positives, log_prob, 0.0).sum(dim=1) / num_pos.clamp(min=1)
+    return -(mean_log_prob_pos * has_pos).sum() / has_pos.sum().clamp(min=1)
 
 
 @torch.no_grad()
