@@ -17,8 +17,8 @@ with the dtypes the kernels get. It prints
   `masked_select`, `unique`, a copy to the CPU: data-dependent results), with their call sites.
 
 On CPU the step runs in bf16 as it would on a GPU (autocast, `--dtype bf16`, the default); the GPU check
-(bench/device_check.sh) prints the same table on the device. At the real preset (1.3B parameters) the audit needs
-about 16 GiB of memory and a few minutes on 2 cores at 5x64x64.
+(bench/device_check.sh) prints the same table on the device. At the real preset (1.3B parameters, 5x64x64, batch 2)
+the audit took 25 min and 19 GB of memory on one thread of the 2-core machine (bf16 matmuls are slow on a CPU).
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@
 #   DRY=1 bash bench/device_check.sh                  (`make rehearse-device` does it on the GPU image's versions)
 # Steps: offline install of .whl/ and the versions; the training step at 81x480x832 bf16 (full checkpointing
 # batch 1 and 2; DiffSynth-Studio's step side by side; the real data stream's wait; batch 5; selective
-# checkpointing; torch.compile); inference (skipped until the inference package exists). With $OUT set (the
+# checkpointing; torch.compile); the op-level audit of one step; inference (skipped until the inference package exists). With $OUT set (the
 # device tool) the whole log is also written to $OUT/device_check.log. Keep the tables as a dated report under
 # results/ (docs/benchmarks.md), with the card, date and commit printed at the top.
 set -uo pipefail
@@ -106,7 +106,11 @@ step "train compile b1" 150 $TRAIN --checkpointing full --batch 1 --steps 3 --wa
 if "$PY" -c "import flash_attn_interface" 2>/dev/null; then  # FlashAttention 3, when the image has it
     step "train fa3 b1" 60 $TRAIN --checkpointing full --batch 1 --steps 3 --warmup 2 --attention-backend _flash_3
 fi
-# 8. Inference: seconds per 81x480x832 video at 50 steps with guidance.
+# 8. The op-level audit of one step (bench.audit): the real preset at a small shape, as docs/benchmarks.md has
+#    it measured on the CPU: FLOPs by dtype, what is not bf16, upcasts, host syncs.
+if [ "$DRY" = 1 ]; then AUDIT="--preset tiny --frames 5 --height 32 --width 32"; else AUDIT="--preset wan2.1-vace-1.3b --frames 5 --height 64 --width 64"; fi
+step "audit b2" 60 "$PY" -m bench.audit $AUDIT --batch 2
+# 9. Inference: seconds per 81x480x832 video at 50 steps with guidance.
 if "$PY" -c "import importlib.util as u, sys; sys.exit(u.find_spec('bench.inference') is None)" 2>/dev/null; then
     step "inference" 120 "$PY" -m bench.inference $SHAPE --dtype $DTYPE --num-inference-steps 50 --guidance-scale 5.0
 else
