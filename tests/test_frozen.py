@@ -11,6 +11,7 @@ import torch
 from diffusers import FlowMatchEulerDiscreteScheduler, WanVACEPipeline
 
 from model.frozen import build_frozen, conditioning_video
+from model.image_input import letterbox
 
 
 @pytest.fixture(scope="module")
@@ -84,11 +85,17 @@ def test_image_features_are_penultimate_clip_layer(parts):
     feats = frozen.encode_image(images)
     size = frozen.image_encoder.config.image_size // frozen.image_encoder.config.patch_size
     assert feats.shape == (2, size * size + 1, frozen.image_encoder.config.hidden_size)
-    pixels = frozen.image_processor(images=list(images.numpy()), return_tensors="pt").pixel_values
+    # The processor after the one letterbox (model/image_input.py): a 48x40 image is padded, not centre-cropped.
+    crop = frozen.image_processor.crop_size["height"]
+    boxed = [letterbox(image, crop) for image in images.numpy()]
+    pixels = frozen.image_processor(images=boxed, return_tensors="pt").pixel_values
+    cropped = frozen.image_processor(images=list(images.numpy()), return_tensors="pt").pixel_values
     with torch.no_grad():
         hidden = frozen.image_encoder(pixel_values=pixels, output_hidden_states=True).hidden_states
+        unboxed = frozen.image_encoder(pixel_values=cropped, output_hidden_states=True).hidden_states
     torch.testing.assert_close(feats, hidden[-2])
     assert not torch.allclose(feats, hidden[-1])
+    assert not torch.allclose(feats, unboxed[-2])  # the processor alone would crop the image's ends away
 
 
 def test_pixels_converts_uint8_channels_last_on_the_device():

@@ -24,6 +24,7 @@ from core.config import Config, ModelConfig
 from core.config_io import ConfigError, load_config
 from model import build, hub, memory, presets, sources
 from model.conditioned import ConditionedVACE
+from model.image_input import letterbox
 from train import plan, setup
 from train.main import main
 from tests import layouts
@@ -101,7 +102,9 @@ def test_published_layouts_load_from_local_directories(published, encoder):
     torch.testing.assert_close(backbone.state_dict(), mem["transformer"].state_dict(), rtol=0, atol=0)
     images = torch.randint(0, 256, (2, 40, 48, 3), dtype=torch.uint8)
     with torch.no_grad():
-        pixels = mem["image_processor"](images=list(images.numpy()), return_tensors="pt").pixel_values
+        crop = mem["image_processor"].crop_size["height"]
+        boxed = [letterbox(image, crop) for image in images.numpy()]  # as encode_image does (model/image_input.py)
+        pixels = mem["image_processor"](images=boxed, return_tensors="pt").pixel_values
         expected = mem["image_encoder"](pixel_values=pixels, output_hidden_states=True).hidden_states[-2]
     torch.testing.assert_close(frozen.encode_image(images), expected)  # the processor came from image_processor/
 
