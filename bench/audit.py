@@ -13,8 +13,8 @@ with the dtypes the kernels get. It prints
 - every matmul, convolution or attention that does not run in bf16, with its FLOPs and where it is called from
   (the first frame in this package or diffusers);
 - the upcasts: casts from bf16 to float32, with their elements and call sites;
-- the calls that would make the host wait for the GPU on CUDA (`.item()`, `bool(tensor)`, `.tolist()`, `nonzero`,
-  `masked_select`, `unique`, a copy to the CPU: data-dependent results), with their call sites.
+- the calls that would make the host wait for the GPU on CUDA (`.item()`, `bool(tensor)`, boolean indexing,
+  `nonzero`, `masked_select`, `unique`, a copy to the CPU: data-dependent results), with their call sites.
 
 On CPU the step runs in bf16 as it would on a GPU (autocast, `--dtype bf16`, the default); the GPU check
 (bench/device_check.sh) prints the same table on the device. At the real preset (1.3B parameters, 5x64x64, batch 2)
@@ -41,19 +41,16 @@ aten = torch.ops.aten
 # aten ops below autograd on CPU that the flop counter's registry lacks, with the formula that counts them
 _SDPA_CPU = getattr(aten, "_scaled_dot_product_flash_attention_for_cpu", None)
 _SDPA_CPU_BACKWARD = getattr(aten, "_scaled_dot_product_flash_attention_for_cpu_backward", None)
-HEAVY = {"mm", "addmm", "bmm", "baddbmm", "_scaled_mm", "convolution", "_convolution", "convolution_backward",
-         "_slow_conv2d_forward", "cudnn_convolution", "convolution_overrideable"}
 # Calls whose result the host must read back on CUDA (a synchronisation inside the step).
 SYNCS = {"_local_scalar_dense": ".item() / bool() / float() of a tensor", "nonzero": "nonzero (data-dependent shape)",
          "masked_select": "masked_select (data-dependent shape)", "unique": "unique", "_unique2": "unique",
-         "unique_dim": "unique", "unique_consecutive": "unique", "equal": "torch.equal", "is_nonzero": "bool()",
-         "tolist": ".tolist()"}
+         "unique_dim": "unique", "unique_consecutive": "unique", "equal": "torch.equal", "is_nonzero": "bool()"}
 _OWN = ("core/", "model/", "data/", "train/", "checkpoints/", "inference/", "evaluation/", "diffusers/")
 
 
-def _call_site() -> str:
+def _call_site(stack: list | None = None) -> str:
     """The innermost frame of this package or diffusers that led to the op (file:line function)."""
-    for frame in reversed(traceback.extract_stack()[:-3]):
+    for frame in reversed(stack if stack is not None else traceback.extract_stack()):
         name = frame.filename.replace(os.sep, "/")
         if any(part in name for part in _OWN) and "bench/audit.py" not in name:
             short = name.split("site-packages/")[-1] if "site-packages/" in name else os.path.relpath(name)
@@ -61,10 +58,10 @@ def _call_site() -> str:
     return "?"
 
 
-def _in_optimizer() -> bool:
+def _in_optimizer(stack: list) -> bool:
     """Called from torch.optim: AdamW (neither fused nor capturable, as here) keeps its step counters on the host
     on CUDA too, so reading them makes no wait."""
-    return any("torch/optim/" in f.filename.replace(os.sep, "/") for f in traceback.extract_stack())
+    return any("torch/optim/" in f.filename.replace(os.sep, "/") for f in stack)
 
 
 def _dtype(args) -> str:
@@ -102,12 +99,12 @@ class Audit(TorchDispatchMode):
         kwargs = kwargs or {}
         out = func(*args, **kwargs)
         name = func.overloadpacket.__name__
-        tensors = list(args) + [v for v in kwargs.values() if isinstance(v, torch.Tensor)]
-        # attention by its query (its backward also takes the float32 log-sum-exp it saved), the rest by every input
-        query = {_SDPA_CPU: 0, _SDPA_CPU_BACKWARD: 1}.get(func.overloadpacket)
-        dtype = _dtype(tensors if query is None else [args[query]])
         flops = self._flops(func, args, kwargs, out)
         if flops:
+            # attention by its query (its backward also takes the float32 log-sum-exp it saved), the rest by every
+            # input
+            query = {_SDPA_CPU: 0, _SDPA_CPU_BACKWARD: 1}.get(func.overloadpacket)
+            dtype = _dtype([*args, *kwargs.values()] if query is None else [args[query]])
             self.flops[(name, dtype)] += flops
             self.calls[(name, dtype)] += 1
             if dtype != "bf16":
@@ -117,11 +114,11 @@ class Audit(TorchDispatchMode):
             self.upcasts[_call_site()] += args[0].numel()
         if name in SYNCS or (name == "index" and any(isinstance(i, torch.Tensor) and i.dtype == torch.bool
                                                      for i in (args[1] if len(args) > 1 else ()))):
-            what = SYNCS.get(name, "indexing by a boolean mask (data-dependent shape)")
-            if _in_optimizer():
+            what, stack = SYNCS.get(name, "indexing by a boolean mask (data-dependent shape)"), traceback.extract_stack()
+            if _in_optimizer(stack):
                 self.host_only[what] += 1
             else:
-                self.syncs[(what, _call_site())] += 1
+                self.syncs[(what, _call_site(stack))] += 1
         elif name in ("_to_copy", "copy_") and _device_to_host(func, args, kwargs, out):
             self.syncs[("copy to the CPU", _call_site())] += 1
         return out

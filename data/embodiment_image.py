@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 import yaml
 
-from model.image_input import letterbox  # noqa: F401 - the one letterbox; ingest imports it from here
+from model.image_input import letterbox  # the one letterbox (also the CLIP encoder's); ingest imports it from here
 
 SOURCES = ("catalogue", "agent_crop", "first_frame")  # what data.ingest and data.trajectories count
 RENDERED = "rendered"  # data.synthetic

@@ -119,8 +119,7 @@ class FrozenModels:
         """uint8 [B, h, w, 3] end-effector images -> CLIP patch features [B, N, D] (penultimate layer), each image
         letterboxed to the processor's crop size first (the module docstring). The channels are said to be last:
         the processor would guess channels-first for an image 3 or 4 pixels high."""
-        crop = self.image_processor.crop_size
-        side = int(crop["height"]) if isinstance(crop, dict) else int(crop.height)
+        side = int(self.image_processor.crop_size["height"])  # a dict, or transformers 5's SizeDict
         images = [letterbox(image, side) for image in images_bhwc.cpu().numpy()]
         pixels = self.image_processor(images=images, return_tensors="pt",
                                       input_data_format="channels_last").pixel_values
