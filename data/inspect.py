@@ -46,10 +46,11 @@ from core.atomic import write_text
 from core.cli import BAD_INPUT, Parser, fail
 from core.config import DataConfig
 from data.clips import frame_step
-from data.schema import MEMBERS, META, VIDEO, SampleError, decode_sample
+from data.provenance import Survey, facts_of
+from data.schema import EMBODIMENT, MEMBERS, META, VIDEO, SampleError, decode_sample
 from data.tarindex import index_shard, is_local, iter_raw_samples, read_sample
 
-REPORT_VERSION = 2  # 2: the verdict is training's (ok, verdict)
+REPORT_VERSION = 3  # 2: the verdict is training's (ok, verdict); 3: provenance
 MAX_BAD_FRACTION = DataConfig().max_bad_fraction  # training's default
 EXACT_HISTOGRAM_MAX = 20  # up to this many distinct clip lengths the histogram has one bin per length
 HISTOGRAM_BINS = 10
@@ -72,7 +73,8 @@ def _sample_record(raw: dict) -> dict:
         except (UnicodeDecodeError, json.JSONDecodeError):
             meta = None
         if isinstance(meta, dict):
-            record.update(task=_label(meta.get("task")), embodiment=_label(meta.get("embodiment")))
+            record.update(task=_label(meta.get("task")), embodiment=_label(meta.get("embodiment")),
+                          facts=facts_of(meta))
         return record
     try:
         sample = decode_sample(raw)
@@ -101,6 +103,9 @@ def _sample_record(raw: dict) -> dict:
         "objects": int(sample["objects"].shape[1]),
         "image_size": [int(sample["embodiment_image"].shape[0]), int(sample["embodiment_image"].shape[1])],
         "image_source": _label(meta.get("embodiment_image_source")) or "unrecorded",
+        # as stored: the decoded mask's coverage, the objects' count, the image's own bytes
+        "facts": facts_of(meta, image_png=raw.get(EMBODIMENT), mask=sample["mask"],
+                          objects=int(sample["objects"].shape[1])),
     }
 
 
@@ -235,7 +240,9 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
     {count, members, per_task, per_embodiment, samples [{shard, key, members}]}; duplicate_keys
     [{key, count}]; bad_samples [{shard, key, member, problem, reason}]; damaged_shards [{shard,
     error, samples}]; clip_check null, or {num_frames, fps, too_short [{shard, key, frames, fps,
-    step, needed}], unusable_fps [{shard, key, fps, reason}]}.
+    step, needed}], unusable_fps [{shard, key, fps, reason}]}; provenance (data/provenance.py Survey.to_dict: per
+    embodiment the stages, mask sources and coverage as decoded, objects, image sources and different images; the
+    departures training refuses).
     """
     from data.collate import label_id  # data.collate pulls in torch: only the main process needs it
 
@@ -281,10 +288,19 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
         "bad_samples": bad,
         "damaged_shards": damaged,
         "clip_check": None if num_frames is None else _clip_check(good, num_frames, fps),
+        "provenance": _survey(good + not_raw).to_dict(),
     }
     report["verdict"] = _verdict(report, max_bad_fraction=max_bad_fraction, strict=strict)
     report["ok"] = report["verdict"]["why"] is None
     return report
+
+
+def _survey(records: list[tuple[str, dict]]) -> Survey:
+    found = Survey(of=len(records))
+    for _, r in records:
+        if r.get("facts") is not None:
+            found.add(r["facts"])
+    return found
 
 
 def _verdict(r: dict, *, max_bad_fraction: float, strict: bool) -> dict:
@@ -352,6 +368,7 @@ def format_report(report: dict) -> str:
     lines += ["", "embodiment images per embodiment, by how they were obtained (first_frame: the scene, not the agent):"]
     sources = r["embodiment_image_sources"]
     lines += [f"  {e}: " + ", ".join(f"{k} {v}" for k, v in sources[e].items()) for e in sources] or ["  (none)"]
+    lines += ["", *Survey.lines_of(r["provenance"])]
     lines += ["", "hands per sample:", *_table(r["hands"])]
     lines += ["", "objects per sample:", *_table(r["objects"])]
     lines += ["", "members seen (samples holding each):", *_table(r["members"])]

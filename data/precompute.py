@@ -29,6 +29,7 @@ import torch
 
 from data.clips import cut_clip
 from data.collate import collate
+from data.provenance import stamp
 from data.schema import SampleError, decode_sample, encode_precomputed
 from data.shards import list_shards, shard_name, write_shard
 from data.tarindex import iter_raw_samples
@@ -79,7 +80,7 @@ def precompute_shard(url: str, out_path: Path, cfg: Config, frozen: FrozenModels
         if not pending:
             return
         for sample, feats in zip(pending, features_of(pending, frozen, device)):
-            meta = dict(sample["meta"], clip=clip, frozen=fz)
+            meta = stamp(dict(sample["meta"], clip=clip, frozen=fz), WRITER)
             writer.write(encode_precomputed(key=sample["key"], features=feats, meta=meta))
             written += 1
         pending.clear()

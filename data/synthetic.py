@@ -41,7 +41,8 @@ from core.cli import Parser, refusing
 from core.config_io import AT_LEAST_1, POSITIVE, SEED, config_hash
 from core.outputs import OutputError, claim
 from data.rotation import matrix_to_rotation_6d
-from data.schema import encode_counterparts, encode_sample
+from data.provenance import stamp
+from data.schema import encode_counterparts, encode_image, encode_sample
 from data.shards import ShardSetWriter, write_manifest
 
 TABLE_Y = 0.25  # table top, metres below the camera centre
@@ -484,7 +485,10 @@ def write_dataset(
             clip = render_clip(index=index, seed=seed, frames=frames, height=height, width=width, fps=fps,
                                image_size=image_size, prompts=prompts, embodiments=chosen, counterparts=others)
             sample = encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion,
-                                   objects=clip.objects, embodiment_image=clip.embodiment_image, meta=clip.meta)
+                                   objects=clip.objects, embodiment_image=clip.embodiment_image,
+                                   meta=stamp(clip.meta, "data.synthetic", mask_source="synthetic", mask=clip.mask,
+                                              objects_source="synthetic",
+                                              image_png=encode_image(clip.embodiment_image)))
             sample.update(encode_counterparts({name: (v, m) for name, (v, m, _) in clip.counterparts.items()},
                                               fps=fps))
             shards.write(sample)

@@ -97,9 +97,9 @@ def test_json_keys_are_stable(good, tmp_path, capsys):
         "version", "spec", "ok", "verdict", "num_shards", "num_samples", "num_good", "num_bad", "num_not_raw",
         "num_damaged_shards", "per_shard", "per_task", "per_embodiment", "per_pair", "per_source", "label_ids",
         "frames", "fps", "frame_sizes", "embodiment_image_sizes", "embodiment_image_sources", "hands", "objects", "members", "extra_members",
-        "not_raw", "duplicate_keys", "bad_samples", "damaged_shards", "clip_check",
+        "not_raw", "duplicate_keys", "bad_samples", "damaged_shards", "clip_check", "provenance",
     ]
-    assert report["version"] == 2 and report["spec"] == str(out)
+    assert report["version"] == 3 and report["spec"] == str(out)
     assert report["verdict"] == {"max_bad_fraction": 0.05, "strict": False, "bad_fraction": 0.0, "problems": False,
                                  "why": None}
     assert set(report["per_shard"][0]) == {"shard", "samples", "good", "bad", "not_raw", "error"}

@@ -10,7 +10,7 @@ import pytest
 import webdataset as wds
 
 from core.outputs import MARKER
-from data import synthetic
+from data import provenance, synthetic
 from data.rotation import rotation_6d_to_matrix
 from data.schema import _encode_mp4, decode_counterparts, decode_sample
 
@@ -126,7 +126,9 @@ def test_samples_match_render_clip(samples):
     """What is stored is what was rendered: arrays exact (video within mp4 loss) for the same (seed, index)."""
     for s in samples[:4]:
         clip = synthetic.render_clip(index=s["meta"]["clip_index"], seed=0, fps=15.0, **SIZE)
-        assert clip.key == s["key"] and clip.meta == s["meta"]
+        assert clip.key == s["key"] and clip.meta == {k: v for k, v in s["meta"].items() if k not in provenance.FIELDS}
+        assert s["meta"]["provenance"] == [{"stage": "data.synthetic"}] and s["meta"]["mask_source"] == "synthetic"
+        assert s["meta"]["mask_coverage"] == provenance.mask_coverage(clip.mask)
         np.testing.assert_array_equal(clip.motion, s["motion"])
         np.testing.assert_array_equal(clip.objects, s["objects"])
         np.testing.assert_array_equal(clip.embodiment_image, s["embodiment_image"])

@@ -18,7 +18,8 @@ import numpy as np
 
 from data.embodiment_image import SOURCES, Catalogue, catalogue_note, load_catalogue
 from data.embodiment_image import letterbox, square_crop  # noqa: F401 - the sources import them from here
-from data.schema import encode_sample
+from data.provenance import stamp
+from data.schema import encode_image, encode_sample
 
 SOURCE_FPS = 30.0  # both PH2D and EgoDex are captured at 30 Hz
 HANDS = ("left", "right")  # the fixed hand order of motion[:, h]
@@ -235,8 +236,11 @@ def clip_sample(*, opts: Options, episode: str, clip_index: int, frame_indices: 
         "embodiment_image_source": image_source,
         **meta_extra,
     }
+    mask = np.asarray(mask, bool)
+    meta = stamp(meta, "data.ingest", source=opts.source, mask_source="all_ones" if mask.all() else "joint_hull",
+                 mask=mask, objects_source="none", image_png=encode_image(embodiment_image))
     result.samples.append(encode_sample(
-        key=key, video=np.stack(video), mask=np.asarray(mask, bool), motion=motion.astype(np.float32),
+        key=key, video=np.stack(video), mask=mask, motion=motion.astype(np.float32),
         objects=np.zeros((len(frame_indices), 0, 9), np.float32), embodiment_image=embodiment_image, meta=meta))
     result.embodiment_images[image_source] += 1
     return True

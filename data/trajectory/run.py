@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from data.embodiment_image import KEPT, SOURCES, Catalogue, box_crop, catalogue_note
+from data.provenance import stamp
 from data.schema import (EMBODIMENT, KEY, MASK, META, OBJECTS, SampleError, decode_image, decode_sample, encode_array,
                          encode_image, encode_mask)
 from data.shards import shard_name, write_shard
@@ -178,8 +179,10 @@ def _embodiment_image(raw: dict, meta: dict, record: dict, catalogue: Catalogue 
             f"{frame} (where they are largest), letterboxed")
 
 
-def _merged_meta(raw_meta: bytes, record: dict, image: tuple[str, str | None]) -> bytes:
-    meta = json.loads(bytes(raw_meta).decode("utf-8"))
+def _merged_meta(raw_meta: bytes, record: dict, image: tuple[str, str | None], *, mask: np.ndarray,
+                 image_png: bytes) -> bytes:
+    meta = stamp(json.loads(bytes(raw_meta).decode("utf-8")), "data.trajectories", mask_source="tracked", mask=mask,
+                 objects_source="tracked", image_png=image_png)
     source, note = image
     meta["embodiment_image_source"] = source
     if note is not None:
@@ -238,7 +241,7 @@ def merge(cfg: TrajectoryConfig, shards: list[str], out: Path, *, catalogue: Cat
                 sample[MASK] = encode_mask(mask, fps=float(meta["fps"]))
                 sample[EMBODIMENT], source, note = _embodiment_image(raw, meta, record, catalogue)
                 images[source] = images.get(source, 0) + 1
-                sample[META] = _merged_meta(raw[META], record, (source, note))
+                sample[META] = _merged_meta(raw[META], record, (source, note), mask=mask, image_png=sample[EMBODIMENT])
                 writer.write(sample)
                 kept_here += 1
         counts["kept"] += kept_here
