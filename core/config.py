@@ -95,6 +95,11 @@ class DataConfig:
     mask: Literal["tracked", "box", "frame_box"] = doc(
         "tracked", "the agent mask the model redraws: tracked = as stored (its shape shows the agent); box = the box "
         "the agent sweeps over the clip; frame_box = each frame's box (data/masks.py)")
+    allow_departures: list[Literal["all_ones_mask", "no_objects", "one_embodiment_image"]] = doc(
+        factory=list, help="train on a shard set the method cannot learn from as the paper does, naming what it lacks "
+        "(refused otherwise, before a weight is read; data/provenance.py): all_ones_mask (clips whose agent mask is "
+        "all ones: PH2D before data.trajectories), no_objects (no object trajectories), one_embodiment_image (one "
+        "image for all clips of an embodiment)")
 
     def __post_init__(self):
         if not self.shards:

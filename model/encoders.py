@@ -65,8 +65,9 @@ class TrajectoryEncoder(nn.Module):
             raise ValueError(f"{s} hands/objects per frame; the encoder supports at most {MAX_SLOTS}")
         frame = sinusoidal(torch.arange(f, device=values_bfsd.device), self.width)  # [F, W]
         pos = frame[:, None, :] + self.slot.weight[:s][None, :, :]  # [F, S, W]
-        tokens = values_bfsd.reshape(b, f * s, -1)
-        return self.encoder(tokens, pos=pos.reshape(1, f * s, -1).to(tokens.dtype))
+        # Explicit widths: a clip without objects (s = 0: ingest output before data.trajectories) is [CLS] alone.
+        tokens = values_bfsd.reshape(b, f * s, values_bfsd.shape[-1])
+        return self.encoder(tokens, pos=pos.reshape(1, f * s, self.width).to(tokens.dtype))
 
 
 class TaskEncoder(nn.Module):

@@ -9,7 +9,9 @@ It checks what a run would meet before its first step, without reading a weight,
 2. the shard set lists, every shard is indexed (sample counts from the tar headers) and one sample is read
    and decoded as the stream would (raw: cut and resized; precomputed: its clip settings and widths);
 3. processes x data.batch_size x train.grad_accum fits data.global_batch_size and the shard set (at least
-   one global batch); no more processes on this node than visible GPUs when training on CUDA;
+   one global batch); no more processes on this node than visible GPUs when training on CUDA; the shard set is
+   one the method can learn from (data/provenance.py: tracked agent masks, object trajectories, several images
+   per embodiment) or data.allow_departures names what it lacks;
 4. the conditioned model is built on the meta device from the configs (the frozen encoders too, to count
    them), and the plan is printed: parameters, latent tokens per sample, FLOPs per step (model/flops.py),
    memory per GPU (model/memory.py), steps per epoch and time per epoch at `MFU` of the device's peak
@@ -275,6 +277,7 @@ def make_plan(cfg: Config, h: Host, *, deepspeed_launch: bool = False) -> Plan:
     stream = open_shards(cfg, h.world_size)
     samples = sum(stream.counts)
     steps_per_epoch = setup.check_samples(cfg, h.world_size, samples)
+    setup.check_shard_fitness(cfg, stream.urls, stream.indexes)
     sample = read_one_sample(stream, cfg, facts)
     model = meta_model(cfg, facts)
     groups = [(g["name"], sum(p.numel() for p in g["params"]), g["lr"], g["weight_decay"])

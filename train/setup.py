@@ -17,6 +17,7 @@ from core import distributed as dist_utils
 from core.config import Config
 from core.config_io import ConfigError, dump_yaml
 from core.lock import Busy, FolderLock
+from data import provenance
 from data.shards import list_shards
 from model import build, parallelize
 from model.conditioned import ConditionedVACE
@@ -97,6 +98,19 @@ def check_samples(cfg: Config, world: int, samples: int) -> float:
             f"(data.batch_size {cfg.data.batch_size} x {world} processes x train.grad_accum {cfg.train.grad_accum})")
     per_rank_batches = samples // (cfg.data.batch_size * world)
     return per_rank_batches / cfg.train.grad_accum
+
+
+def check_shard_fitness(cfg: Config, urls: list[str], indexes: dict) -> None:
+    """Refuse a shard set the method cannot learn from (data/provenance.py: all-ones agent masks, no object
+    trajectories, one image per embodiment) unless data.allow_departures names it; one line naming the fix."""
+    found = provenance.survey(urls, indexes=indexes).departures()
+    refused = [name for name in found if name not in cfg.data.allow_departures]
+    if refused:
+        name, also = refused[0], "".join(f"; also {n}: {found[n]}" for n in refused[1:])
+        what, fix = provenance.DEPARTURES[name]
+        raise ConfigError(f"data.shards: {cfg.data.shards}: {found[name]}: {what}{also}; {fix}, or set "
+                          f"data.allow_departures=[{','.join(sorted({*cfg.data.allow_departures, *refused}))}] to "
+                          f"train on it anyway")
 
 
 def run_dir_of(cfg: Config) -> Path:

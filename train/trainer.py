@@ -138,6 +138,7 @@ class Trainer:
             shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction, mask_kind=d.mask,
         )
         setup.check_samples(cfg, self.world, sum(self.stream.counts))
+        setup.check_shard_fitness(cfg, self.stream.urls, self.stream.indexes)
         created = not self.run_dir.exists()
         had_lock = (self.run_dir / "run.lock").exists()
         # One writer per run directory, taken before anything in it is touched; released by close().
