@@ -17,10 +17,18 @@ meta.embodiment_image_source names which one a sample holds; data.inspect counts
 A catalogue is a small YAML file; image paths are relative to it:
 
     required: false            # true: every embodiment met must have an entry (else exit 2)
+    min_images: 3              # each embodiment needs at least this many images (default 1)
     embodiments:
       h1_inspire:
         - file: images/h1_inspire.png
           provenance: "photo of the Unitree H1's Inspire hand, lab camera, 2024-05-02"
+        - file: images/h1_inspire_side.png
+          provenance: "the same hand from the side, open"
+
+Several images per embodiment serve the paper's L_emb_contrast, whose positives are different images of the same
+agent (with one, z_emb is constant per embodiment and the trainer refuses the set: data/provenance.py).
+`python -m data.catalogue --photos DIR --out FILE` writes a catalogue from a folder of photos, one subfolder per
+embodiment.
 """
 
 from __future__ import annotations
@@ -93,12 +101,15 @@ def load_catalogue(path: str) -> Catalogue:
         raise CatalogueError(f"{where}: not YAML ({' '.join(str(exc).split())})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("embodiments"), dict):
         raise CatalogueError(f"{where}: expected a mapping with 'embodiments: {{name: [{{file, provenance}}]}}'")
-    unknown = sorted(set(doc) - {"required", "embodiments"})
+    unknown = sorted(set(doc) - {"required", "min_images", "embodiments"})
     if unknown:
-        raise CatalogueError(f"{where}: unknown keys {unknown} (expected 'required' and 'embodiments')")
+        raise CatalogueError(f"{where}: unknown keys {unknown} (expected 'required', 'min_images' and 'embodiments')")
     required = doc.get("required", False)
     if not isinstance(required, bool):
         raise CatalogueError(f"{where}: 'required' must be true or false, got {required!r}")
+    min_images = doc.get("min_images", 1)
+    if isinstance(min_images, bool) or not isinstance(min_images, int) or min_images < 1:
+        raise CatalogueError(f"{where}: 'min_images' must be a whole number >= 1, got {min_images!r}")
     base = os.path.dirname(os.path.abspath(path))
     images = {}
     for name, entries in doc["embodiments"].items():
@@ -119,6 +130,9 @@ def load_catalogue(path: str) -> Catalogue:
             if read_rgb(file) is None:
                 raise CatalogueError(f"{where}: embodiment {name!r}: {entry['file']!r} is not an image")
             checked.append(CatalogueImage(file=file, provenance=provenance.strip()))
+        if len(checked) < min_images:
+            raise CatalogueError(f"{where}: embodiment {name!r} has {len(checked)} image{'s' * (len(checked) != 1)}, "
+                                 f"min_images is {min_images}")
         images[str(name)] = tuple(checked)
     return Catalogue(path=path, required=required, images=images)
 
