@@ -60,8 +60,10 @@ def ph2d_poses(n, seed):
 
 
 def write_ph2d(path, *, n, embodiment, description="pick up the cup", seed=0, bad_jpeg_at=None, states=None,
-               nan_at=None):
-    pos, rot, dist = ph2d_poses(n, seed)
+               nan_at=None, poses=ph2d_poses, frame=None):
+    """A PH2D episode in the published layout; `poses(n, seed)` and `frame(i)` replace the planted ones."""
+    frame = frame or frame_rgb
+    pos, rot, dist = poses(n, seed)
     vec = np.zeros((n, 128), np.float32)
     vec[:, 0:9] = 0.5  # head: must not leak into the motion
     for h, (wrist, keypoints) in enumerate(((slice(80, 89), slice(10, 28)), (slice(30, 39), slice(40, 58)))):
@@ -73,7 +75,7 @@ def write_ph2d(path, *, n, embodiment, description="pick up the cup", seed=0, ba
         vec[:, keypoints] = kp.reshape(n, 18)
     if nan_at is not None:
         vec[nan_at, 30] = np.nan
-    encoded = [cv2.imencode(".jpg", frame_rgb(i), [cv2.IMWRITE_JPEG_QUALITY, 50])[1].ravel() for i in range(n)]
+    encoded = [cv2.imencode(".jpg", frame(i), [cv2.IMWRITE_JPEG_QUALITY, 50])[1].ravel() for i in range(n)]
     if bad_jpeg_at is not None:
         encoded[bad_jpeg_at] = np.frombuffer(b"not a jpeg at all", np.uint8)
     max_len = max(len(e) for e in encoded)
@@ -357,7 +359,8 @@ def egodex_planted(n, seed):
     return cam, world_T_camera, dist
 
 
-def write_egodex(h5_path, *, n, attrs, n_video=None, seed=0, arkit=False, video=True, intrinsic=True):
+def write_egodex(h5_path, *, n, attrs, n_video=None, seed=0, arkit=False, video=True, intrinsic=True, frame=None):
+    frame = frame or frame_rgb
     cam, world_T_camera, dist = egodex_planted(n, seed)
     h5_path.parent.mkdir(parents=True, exist_ok=True)
     flip = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -376,7 +379,7 @@ def write_egodex(h5_path, *, n, attrs, n_video=None, seed=0, arkit=False, video=
                                  30.0, (W, H))
         assert writer.isOpened()
         for i in range(n if n_video is None else n_video):
-            writer.write(frame_rgb(i)[..., ::-1].copy())
+            writer.write(frame(i)[..., ::-1].copy())
         writer.release()
     if intrinsic:
         return cam, dist, K

@@ -159,49 +159,63 @@ def summary(manifest: dict, out: str) -> str:
     return "\n".join(lines)
 
 
+def add_episode_arguments(p: argparse.ArgumentParser, source: str) -> list[argparse.Action]:
+    """The options of how `source`'s episodes become clips (every ingest option but --input, --out and --catalogue);
+    returns their actions, so that data.prepare can pass them on."""
+    actions = [
+        p.add_argument("--frames", type=int, default=81, help="frames per clip (default 81)"),
+        p.add_argument("--stride", type=int, default=2, help="keep every stride-th 30 Hz frame (default 2: 15 fps)"),
+        p.add_argument("--height", type=int, default=None,
+                       help="downscale frames to this height, width by aspect, both even (default: "
+                            + ("native" if source == "ph2d" else f"{EGODEX_DEFAULT_HEIGHT}") + "; never upscales)"),
+        p.add_argument("--image-size", type=int, default=224, help="side of the square embodiment image (default 224)"),
+        p.add_argument("--shard-size-mb", type=float, default=1024.0, help="target shard size in MiB (default 1024)"),
+        p.add_argument("--grip-open-m", type=float, default=GRIP_OPEN_M,
+                       help=f"thumb-index distance read as fully open, grip 0 (default {GRIP_OPEN_M})"),
+        p.add_argument("--grip-closed-m", type=float, default=GRIP_CLOSED_M,
+                       help=f"thumb-index distance read as closed, grip 1 (default {GRIP_CLOSED_M})"),
+        p.add_argument("--pattern", default=None, help="glob under --input (default "
+                       + ("'**/processed_episode_*.hdf5'" if source == "ph2d" else "'**/*.hdf5'") + ")"),
+        p.add_argument("--limit", type=int, default=None, help="ingest only the first N episodes (sorted)"),
+        p.add_argument("--workers", type=int, default=1,
+                       help="episode-parallel processes (the output does not depend on it)"),
+    ]
+    if source == "ph2d":
+        actions += [
+            p.add_argument("--camera", choices=("left", "right"), default="left", help="which eye (default left)"),
+            p.add_argument("--vector", choices=("action", "observation.state"), default="action",
+                           help="128-d vector for the motion (default action: for human episodes the state is the "
+                                "action shifted by one frame, for robots it holds joint positions, not wrist poses)")]
+    else:
+        actions += [
+            p.add_argument("--mask", choices=("project", "ones"), default="project",
+                           help="agent mask: projected joint hull (default) or all ones"),
+            p.add_argument("--mask-margin-m", type=float, default=MASK_MARGIN_M,
+                           help=f"dilation of the joint hull in metres at the hand's depth (default {MASK_MARGIN_M})"),
+            p.add_argument("--mask-forearm", action="store_true", help="include the forearm joint in the hull"),
+            p.add_argument("--camera-convention", choices=("auto", "opencv", "arkit"), default="auto",
+                           help="axes of transforms/camera: auto (hands must be in front), opencv (z forward, "
+                                "y down) or arkit (z back, y up)"),
+            p.add_argument("--length-tolerance", type=int, default=0,
+                           help="allowed difference between video and transform frame counts (default 0)")]
+    return actions
+
+
+SOURCE_HELP = {"ph2d": "PH2D: <task-dir>/processed_episode_<n>.hdf5",
+               "egodex": "EgoDex: <task>/<k>.hdf5 next to <k>.mp4"}
+CATALOGUE_HELP = ("embodiment image catalogue (YAML: embodiment -> image files with provenance; "
+                  "data/embodiment_image.py): every clip of a catalogued embodiment stores its image")
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = Parser(prog="python -m data.ingest", description=data.ingest.__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="source", required=True)
-    for source, text in (("ph2d", "PH2D: <task-dir>/processed_episode_<n>.hdf5"),
-                         ("egodex", "EgoDex: <task>/<k>.hdf5 next to <k>.mp4")):
+    for source, text in SOURCE_HELP.items():
         p = sub.add_parser(source, help=text, description=text)
         p.add_argument("--input", required=True, help="directory to search for episodes")
         p.add_argument("--out", required=True, help="output directory for shard-%%06d.tar and manifest.json")
-        p.add_argument("--frames", type=int, default=81, help="frames per clip (default 81)")
-        p.add_argument("--stride", type=int, default=2, help="keep every stride-th 30 Hz frame (default 2: 15 fps)")
-        p.add_argument("--height", type=int, default=None,
-                       help="downscale frames to this height, width by aspect, both even (default: "
-                            + ("native" if source == "ph2d" else f"{EGODEX_DEFAULT_HEIGHT}") + "; never upscales)")
-        p.add_argument("--image-size", type=int, default=224, help="side of the square embodiment image (default 224)")
-        p.add_argument("--shard-size-mb", type=float, default=1024.0, help="target shard size in MiB (default 1024)")
-        p.add_argument("--grip-open-m", type=float, default=GRIP_OPEN_M,
-                       help=f"thumb-index distance read as fully open, grip 0 (default {GRIP_OPEN_M})")
-        p.add_argument("--grip-closed-m", type=float, default=GRIP_CLOSED_M,
-                       help=f"thumb-index distance read as closed, grip 1 (default {GRIP_CLOSED_M})")
-        p.add_argument("--pattern", default=None, help="glob under --input (default "
-                       + ("'**/processed_episode_*.hdf5'" if source == "ph2d" else "'**/*.hdf5'") + ")")
-        p.add_argument("--limit", type=int, default=None, help="ingest only the first N episodes (sorted)")
-        p.add_argument("--workers", type=int, default=1,
-                       help="episode-parallel processes (the output does not depend on it)")
-        p.add_argument("--catalogue", default=None, metavar="FILE",
-                       help="embodiment image catalogue (YAML: embodiment -> image files with provenance; "
-                            "data/embodiment_image.py): every clip of a catalogued embodiment stores its image")
-        if source == "ph2d":
-            p.add_argument("--camera", choices=("left", "right"), default="left", help="which eye (default left)")
-            p.add_argument("--vector", choices=("action", "observation.state"), default="action",
-                           help="128-d vector for the motion (default action: for human episodes the state is the "
-                                "action shifted by one frame, for robots it holds joint positions, not wrist poses)")
-        else:
-            p.add_argument("--mask", choices=("project", "ones"), default="project",
-                           help="agent mask: projected joint hull (default) or all ones")
-            p.add_argument("--mask-margin-m", type=float, default=MASK_MARGIN_M,
-                           help=f"dilation of the joint hull in metres at the hand's depth (default {MASK_MARGIN_M})")
-            p.add_argument("--mask-forearm", action="store_true", help="include the forearm joint in the hull")
-            p.add_argument("--camera-convention", choices=("auto", "opencv", "arkit"), default="auto",
-                           help="axes of transforms/camera: auto (hands must be in front), opencv (z forward, "
-                                "y down) or arkit (z back, y up)")
-            p.add_argument("--length-tolerance", type=int, default=0,
-                           help="allowed difference between video and transform frame counts (default 0)")
+        p.add_argument("--catalogue", default=None, metavar="FILE", help=CATALOGUE_HELP)
+        add_episode_arguments(p, source)
     return parser
 
 
