@@ -3,15 +3,23 @@
 # AdamW 1e-5, CLUB estimator AdamW 1e-4, L_dis reaches the main model every 10 steps; 81 frames at
 # 15 fps; global batch 40 on 8 GPUs (5 clips per GPU), two epochs.
 #
-#   accelerate launch --config_file launch/accelerate/fsdp.yaml train/main.py --config configs/ph2d.yaml \
-#       model.pretrained=/models/Wan2.1-VACE-1.3B-diffusers model.image_encoder=/models/clip-vit-h-14 \
-#       data.shards='/data/ph2d/shard-{000000..000511}.tar'
+# From the raw dataset, in order (docs/data.md, "From raw episodes to training shards"):
 #
-# The embodiment image (embodiment.png, what z_emb sees) should be an image of the end effector, not the
-# scene: ingest PH2D with `--catalogue` (configs/embodiments/ph2d.example.yaml says how to build one: the
-# embodiments that occur, e.g. human_zed and h1_inspire, one image each). Without it every clip stores its
-# first frame (PH2D has no agent mask) until data.trajectories re-derives a crop around the tracked agent.
-# `python -m data.inspect` reports per embodiment how its images were obtained.
+#   1. python -m data.catalogue --photos /data/ph2d-photos --out /data/ph2d-catalogue.yaml
+#        photos/<embodiment>/*.jpg -> a catalogue: several images of each end effector (human_zed, h1_inspire,
+#        ...), which is what embodiment.png (what z_emb sees) should show, not the scene
+#   2. torchrun --nproc-per-node 8 -m data.prepare ph2d --raw /data/PH2D --out /data/ph2d-prepared \
+#        --catalogue /data/ph2d-catalogue.yaml --height 480 'camera.intrinsics=[[...],[...],[...]]' \
+#        detection.model=... tracking.model=... depth.model=...
+#        -> ingest/ (15 fps clips, all-ones masks, no objects), trajectories/ (tracked agent masks, object
+#        trajectories, catalogue images: the training shards), prepare-report.json
+#   3. accelerate launch --config_file launch/accelerate/fsdp.yaml train/main.py --config configs/ph2d.yaml \
+#        model.pretrained=/models/Wan2.1-VACE-1.3B-diffusers model.image_encoder=/models/clip-vit-h-14 \
+#        data.shards=/data/ph2d-prepared/trajectories
+#
+# The trainer refuses data.ingest's output (all-ones masks, no objects) and one image per embodiment in one line
+# naming the fix; data.allow_departures names a departure to train on it anyway. `python -m data.inspect DIR`
+# reports the provenance of a shard set per embodiment.
 #
 # model.image_encoder: a CLIPVisionModel directory, e.g. the image_encoder/ of Wan2.1-I2V-14B-480P-Diffusers
 # (ViT-H/14, 1280 wide). train.max_steps is two epochs: 2 * clips / 40; set it for your shard set.

@@ -314,3 +314,18 @@ def test_sbatch_prepares_the_shards_of_one_process(slurm, world, prepared, tmp_p
     assert job["JobState"] == "COMPLETED", (_job(job_id), log[-4000:])
     assert "2 node(s)" not in log and "1 node(s) x 2 processes" in log
     assert tars(out / "trajectories") == tars(prepared / "trajectories")
+
+
+def test_the_example_catalogue_reads_once_its_images_exist(tmp_path):
+    example = ROOT / "configs" / "embodiments" / "ph2d.example.yaml"
+    copy = tmp_path / "ph2d.yaml"
+    copy.write_text(example.read_text())
+    with pytest.raises(CatalogueError, match="does not exist"):
+        load_catalogue(str(copy))  # the placeholders do not ship
+    for line in example.read_text().splitlines():
+        if line.strip().startswith("- file:"):
+            path = tmp_path / line.split("file:")[1].split("#")[0].strip()
+            path.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(path), np.full((8, 8, 3), 100, np.uint8))
+    catalogue = load_catalogue(str(copy))
+    assert catalogue.required and {k: len(v) for k, v in catalogue.images.items()} == {"human_zed": 3, "h1_inspire": 3}

@@ -1,27 +1,40 @@
-# Embodiment image catalogue for PH2D (data/embodiment_image.py), given to data.ingest and data.trajectories:
+# Embodiment image catalogue for PH2D (data/embodiment_image.py), given to data.prepare (or data.ingest and
+# data.trajectories) with --catalogue:
 #
-#   python -m data.ingest ph2d --input /data/PH2D --out /data/ph2d --catalogue configs/embodiments/ph2d.yaml
-#   python -m data.trajectories --input /data/ph2d --out /data/ph2d-traj --config configs/trajectories.yaml \
-#       --catalogue configs/embodiments/ph2d.yaml
+#   python -m data.prepare ph2d --raw /data/PH2D --out /data/ph2d-prepared --catalogue configs/embodiments/ph2d.yaml ...
 #
-# Every clip of a catalogued embodiment stores its image as embodiment.png (the paper's "static end-effector
-# image C"); with several images one is chosen per clip from its key (reproducible). Without an entry a clip
-# gets a crop around its agent (after data.trajectories: the tracked agent), the first frame only as a last
-# resort (counted and warned). Paths are relative to this file.
+# Every clip of a catalogued embodiment stores one of its images as embodiment.png (the paper's "static
+# end-effector image C"), chosen from the clip's key (reproducible). Several images per embodiment: the paper's
+# positives for L_emb_contrast are different images of the same agent; with one, z_emb is constant per embodiment
+# and the trainer refuses the set (data.allow_departures=[one_embodiment_image] to train anyway). Without an entry a
+# clip gets a crop around its tracked agent. Paths are relative to this file.
 #
-# To build it: copy this file to ph2d.yaml next to an images/ folder; list the embodiments that occur
-# (`python -m data.inspect /data/ph2d` after a first ingest prints them per embodiment, from each episode's
-# `embodiment` attribute: e.g. human_zed, h1_inspire); for each, save ONE image of the end effector alone
-# (the human hand, the robot's hand), on a plain background if possible, e.g. a crop of a frame where it is
-# unoccluded; say in `provenance` where it came from. Then set `required: true` so that an embodiment
-# without an image stops the run (exit 2) instead of falling back.
+# To build one: take a few photos of each end effector (the human hand, each robot's hand or gripper; open,
+# closed, from the side), on a plain background if possible, or crop unoccluded frames of the episodes; put them in
+# photos/<embodiment>/ (the names are the episodes' `embodiment` attributes: `python -m data.inspect` on a first
+# ingest lists them, e.g. human_zed, h1_inspire), then
+#
+#   python -m data.catalogue --photos photos --out configs/embodiments/ph2d.yaml --min-images 3 --required
+#
+# which checks that every photo decodes and each embodiment has at least 3, and writes this format. Edit each
+# provenance line to say where the photo came from. `required: true`: an embodiment without an entry stops the
+# run (exit 2) instead of falling back; `min_images`: each embodiment needs at least this many images.
 #
 # PLACEHOLDERS: the files below do not ship with the package; ingest refuses this catalogue until they exist.
-required: false
+required: true
+min_images: 3
 embodiments:
   human_zed:
-    - file: images/human_zed.png  # PLACEHOLDER
-      provenance: "PLACEHOLDER: e.g. crop of pick_cup/processed_episode_0.hdf5 left eye, frame 40"
+    - file: images/human_zed/open.png  # PLACEHOLDER
+      provenance: "PLACEHOLDER: e.g. crop of pick_cup/processed_episode_0.hdf5 left eye, frame 40, hand open"
+    - file: images/human_zed/closed.png  # PLACEHOLDER
+      provenance: "PLACEHOLDER: e.g. crop of pick_cup/processed_episode_0.hdf5 left eye, frame 80, grasping"
+    - file: images/human_zed/side.png  # PLACEHOLDER
+      provenance: "PLACEHOLDER: e.g. photo of a hand from the side, lab camera"
   h1_inspire:
-    - file: images/h1_inspire.png  # PLACEHOLDER
-      provenance: "PLACEHOLDER: e.g. crop of a H1 episode's left eye, frame 0, the Inspire hand open"
+    - file: images/h1_inspire/open.png  # PLACEHOLDER
+      provenance: "PLACEHOLDER: e.g. photo of the Unitree H1's Inspire hand, open, plain background"
+    - file: images/h1_inspire/closed.png  # PLACEHOLDER
+      provenance: "PLACEHOLDER: e.g. the same hand closed"
+    - file: images/h1_inspire/side.png  # PLACEHOLDER
+      provenance: "PLACEHOLDER: e.g. crop of a H1 episode's left eye, frame 0"
