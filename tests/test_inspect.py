@@ -105,6 +105,12 @@ def test_json_keys_are_stable(good, tmp_path, capsys):
     assert set(report["per_shard"][0]) == {"shard", "samples", "good", "bad", "not_raw", "error"}
     assert set(report["not_raw"]) == {"count", "members", "per_task", "per_embodiment", "samples"}
     assert report["clip_check"] == {"num_frames": 3, "fps": None, "too_short": [], "unusable_fps": []}
+    provenance = report["provenance"]
+    assert provenance["departures"] == {} and provenance["clips"] == report["num_good"]
+    for e in provenance["per_embodiment"].values():  # synthetic clips: rendered masks, objects and images
+        assert e["stages"] == {"data.synthetic": e["clips"]} and e["mask_sources"] == {"synthetic": e["clips"]}
+        assert e["objects"] == {"synthetic": e["clips"]} and e["images"] == e["clips"]
+        assert 0 < e["mask_coverage"]["min"] <= e["mask_coverage"]["max"] < 1
 
 
 def test_json_is_written_atomically_and_through_a_symlink(good, tmp_path, capsys):
