@@ -42,7 +42,7 @@ from core.atomic import write_text
 from core.cli import Parser, fail, refusing
 from core.config_io import config_hash
 from core.outputs import OutputError, check, claim, read_marker
-from data.ingest.run import CATALOGUE_HELP, SOURCE_HELP, add_episode_arguments
+from data.ingest.run import CATALOGUE_HELP, INGEST, SOURCE_HELP, add_episode_arguments
 from data.provenance import survey
 from data.shards import list_shards
 
@@ -200,6 +200,8 @@ def main(argv: list[str] | None = None) -> int:
         return fail(f"{usage}: unrecognised arguments {unknown} (settings of data.trajectories are key=value)")
     if not os.path.isdir(args.raw):
         return fail(f"{usage}: --raw {args.raw!r} is not a directory")
+    if not INGEST[args.source][0](args.raw, args.pattern):
+        return fail(f"{usage}: no episodes under --raw {args.raw!r} match {args.pattern or 'the default pattern'}")
     if not os.path.isfile(args.trajectories):
         return fail(f"{usage}: --trajectories {args.trajectories!r} does not exist")
     if args.precompute is not None and not os.path.isfile(args.precompute):

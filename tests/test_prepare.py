@@ -329,3 +329,23 @@ def test_the_example_catalogue_reads_once_its_images_exist(tmp_path):
             cv2.imwrite(str(path), np.full((8, 8, 3), 100, np.uint8))
     catalogue = load_catalogue(str(copy))
     assert catalogue.required and {k: len(v) for k, v in catalogue.images.items()} == {"human_zed": 3, "h1_inspire": 3}
+
+
+def test_bad_usage_is_one_line_and_exit_2_before_any_stage(tmp_path, capsys):
+    raw = tmp_path / "raw"
+    layouts.write_ph2d(tmp_path / "raw" / "cup" / "processed_episode_0.hdf5", n=12, embodiment="human_zed")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    (theirs / "notes.txt").write_text("mine")
+    for argv, words in ((["ph2d", "--raw", str(tmp_path / "none"), "--out", str(tmp_path / "o")], "is not a directory"),
+                        (["ph2d", "--raw", str(empty), "--out", str(tmp_path / "o")], "no episodes under --raw"),
+                        (["ph2d", "--raw", str(raw), "--out", str(tmp_path / "o"), "--precompute", "no.yaml"],
+                         "--precompute 'no.yaml' does not exist"),
+                        (["ph2d", "--raw", str(raw), "--out", str(tmp_path / "o"), "--bogus"], "unrecognised"),
+                        (["ph2d", "--raw", str(raw), "--out", str(theirs)], "not written by data.prepare")):
+        assert prepare_main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0], err
+    assert not (tmp_path / "o").exists() and sorted(p.name for p in theirs.iterdir()) == ["notes.txt"]
