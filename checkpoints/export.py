@@ -253,6 +253,24 @@ def export_hash(export_dir: str | Path) -> str:
     return "sha256:" + digest.hexdigest()
 
 
+def export_model_config(config: dict, *, pretrained: str | None = None, image_encoder: str | None = None,
+                        dtype: torch.dtype = torch.float32) -> ModelConfig:
+    """The model config an export's config.json names (its backbone and its settings). A path given here replaces
+    the recorded reference with its revision (and, for the image encoder, the recorded processor override); exports
+    older than the revision keys record none."""
+    bb, settings = config["backbone"], config["model"]
+    return ModelConfig(preset=bb["preset"], pretrained=pretrained or bb.get("pretrained"),
+                       pretrained_revision=None if pretrained else bb.get("pretrained_revision"),
+                       image_encoder=image_encoder or bb.get("image_encoder"),
+                       image_encoder_revision=None if image_encoder else bb.get("image_encoder_revision"),
+                       image_processor=None if image_encoder else bb.get("image_processor"),
+                       max_text_len=bb.get("max_text_len"),
+                       seed=bb.get("seed", 0), backbone_dtype=str(dtype).removeprefix("torch."),
+                       embed_dim=settings["embed_dim"], encoder_heads=settings["encoder_heads"],
+                       num_cond_tokens=settings["num_cond_tokens"], vace_scale=settings["vace_scale"],
+                       injection=settings["injection"])
+
+
 def load_exported(
     export_dir: str | Path,
     *,
@@ -270,18 +288,7 @@ def load_exported(
     config = read_export_config(export_dir)
     check_files(export_dir, config)  # before anything is built: a damaged copy is refused at once
     bb, settings = config["backbone"], config["model"]
-    # A path given here replaces the recorded reference with its revision (and, for the image encoder, the
-    # recorded processor override); exports older than the revision keys record none.
-    m = ModelConfig(preset=bb["preset"], pretrained=pretrained or bb.get("pretrained"),
-                    pretrained_revision=None if pretrained else bb.get("pretrained_revision"),
-                    image_encoder=image_encoder or bb.get("image_encoder"),
-                    image_encoder_revision=None if image_encoder else bb.get("image_encoder_revision"),
-                    image_processor=None if image_encoder else bb.get("image_processor"),
-                    max_text_len=bb.get("max_text_len"),
-                    seed=bb.get("seed", 0), backbone_dtype=str(dtype).removeprefix("torch."),
-                    embed_dim=settings["embed_dim"], encoder_heads=settings["encoder_heads"],
-                    num_cond_tokens=settings["num_cond_tokens"], vace_scale=settings["vace_scale"],
-                    injection=settings["injection"])
+    m = export_model_config(config, pretrained=pretrained, image_encoder=image_encoder, dtype=dtype)
     backbone, frozen = build.frozen_models(m, torch.device(device))
     expected, actual = bb["transformer_config"], _public_config(backbone.config)
     diff = sorted(k for k in expected.keys() | actual.keys() if expected.get(k) != actual.get(k))

@@ -44,6 +44,11 @@ and hash) and the shards it measured.
   Transfer FVD (`cross_embodiment.transfer_fvd`, needs --i3d): per target embodiment with --fvd-min-clips
   transfers and held-out clips of that embodiment or more, the FVD of the transfers against those clips, and
   the mean weighted by transfers.
+- The VACE baseline (`cross_embodiment.vace_baseline`, with --vace-baseline): the paper's baseline, the backbone
+  alone (its own VACE branch, no trained part) with the target clip's embodiment image as VACE's reference image
+  (`reference_images`, as WanVACEPipeline takes it), on the same swaps, seeds and counterparts as the transfers:
+  fidelity against the counterparts (over the frame and in the agent region, per target embodiment) and
+  background preservation, measured as the transfers are.
 - Transfer from a target embodiment image (--embodiment-image, the paper's C_tau): the first --swap-clips clips
   rendered with z_emb of that image; background preservation: PSNR and SSIM outside the agent mask dilated by
   --dilate pixels, against the source clip.
@@ -79,7 +84,7 @@ from evaluation.heldout import Embeddings, embed, held_out_batches, labels
 from evaluation.lpips import load_lpips, lpips_video
 from evaluation.probes import probe_accuracies
 from evaluation.transfers import NO_I3D, image_transfers, swap_transfers, transfer_fvd, transfer_probe
-from inference.pipeline import Pipeline, Settings, default_device, read_image
+from inference.pipeline import Pipeline, Settings, default_device, read_image, vace_only
 from inference.sampler import SCHEDULERS, clip_seed
 from model.conditioned import injection_ratios, recording_injection
 
@@ -245,6 +250,16 @@ def evaluate(args) -> dict:
         out = pipe.sample(r[key], seeds=[clip_seed(args.seed, r["key"])], z_emb=z_emb, settings=settings)
         return out["frames"][0]
 
+    baseline = None
+    if args.vace_baseline:
+        vace = vace_only(pipe)
+        blank = torch.zeros(1, model.cond_tokens.task.in_features)
+
+        def baseline(r, image):
+            """Clip `r` by the backbone alone with `image` as VACE's reference image, its noise from (--seed, its key)."""
+            prepared = vace.prepare(r["batch"], settings=settings, reference_images=[[image]])
+            return vace.sample(prepared, seeds=[clip_seed(args.seed, r["key"])], z_emb=blank, settings=settings)["frames"][0]
+
     unavailable = {}
     result = dict(clips=len(records), export=dict(path=str(args.export), hash=pipe.export_hash),
                   shards=str(args.shards), seed=args.seed, sampler=settings.to_dict())
@@ -257,7 +272,9 @@ def evaluate(args) -> dict:
                                   cond_ratio_per_block=[round(float(v), 6) for v in ratios])
     stage(f"embodiment swaps: up to {args.swap_clips} clips")
     result["cross_embodiment"], transfers = swap_transfers(args, records, render, generated, unavailable, out,
-                                                           lpips_model=lpips_model)
+                                                           lpips_model=lpips_model, baseline=baseline)
+    if baseline is None:
+        unavailable["vace_baseline"] = "no --vace-baseline (the backbone alone, the target image as its reference image)"
     stage("transfer probe and transfer FVD")
     for name, value in (("transfer_probe", transfer_probe(args, records, generated, transfers, model, frozen,
                                                           unavailable)),
@@ -306,6 +323,9 @@ def main(argv: list[str] | None = None) -> int:
                              "replaced by 'the agent' (neutral; docs/evaluation.md, Agent words in the prompt)")
     parser.add_argument("--embodiment-image", default=None,
                         help="a target robot's end-effector image: transfers to it, with background preservation")
+    parser.add_argument("--vace-baseline", action="store_true",
+                        help="also render each swap with the backbone alone, the target clip's embodiment image as "
+                             "VACE's reference image (the paper's VACE baseline), measured as the transfers are")
     parser.add_argument("--mask", choices=MASK_KINDS, default="tracked",
                         help="the agent mask the model redraws: as stored, or a coarse box that hides the agent's shape "
                              "(data/masks.py; train with the same data.mask)")

@@ -99,7 +99,7 @@ def agent_crop(video: torch.Tensor, mask: torch.Tensor, size: int) -> np.ndarray
 
 
 def swap_transfers(args, records, render, generated: list, unavailable: dict, out: Path,
-                   lpips_model=None) -> tuple[dict, list[dict]]:
+                   lpips_model=None, baseline=None) -> tuple[dict, list[dict]]:
     """The embodiment-swap effect: the first --swap-clips clips rendered again with the z_emb of a clip of another
     embodiment (same seed, same context); the mean absolute pixel change against the clip's own rendering inside
     its agent mask and outside it; background preservation against the source; and, where the clip has a
@@ -109,8 +109,12 @@ def swap_transfers(args, records, render, generated: list, unavailable: dict, ou
     (embodiments), "video" uint8 [F, H, W, 3]}.
 
     With --agent-words neutral the backbone reads the prompt without its agent words (data.prompts) in both
-    renderings, so the prompt cannot draw the source's agent whatever z_emb says."""
+    renderings, so the prompt cannot draw the source's agent whatever z_emb says.
+
+    `baseline(record, image)`, when given, renders each swap again by the VACE baseline (the target clip's
+    embodiment image as the reference image), measured as the transfers are (`vace_baseline` in the result)."""
     inside, outside, background, fidelity, rendered, transfers = [], [], [], [], [], 0
+    vace = {"background": [], "fidelity": []}
     references = {"own": [], "unchanged": []}  # the clip's own rendering and the source itself, against the same
     counterparts, why = cut_counterparts(args.shards, [r["batch"] for r in records[:args.swap_clips]],
                                          num_frames=args.num_frames, height=args.height, width=args.width)
@@ -133,6 +137,13 @@ def swap_transfers(args, records, render, generated: list, unavailable: dict, ou
             inside.append(swap["inside"])
             outside.append(swap["outside"])
         background.append(M.background_preservation(fake.float() / 255, source.float() / 255, mask, dilate=args.dilate))
+        if baseline is not None:
+            edited = baseline(r, np.ascontiguousarray(other["batch"]["embodiment_image"][0].numpy()))
+            vace["background"].append(M.background_preservation(edited.float() / 255, source.float() / 255, mask,
+                                                                 dilate=args.dilate))
+            if target is not None:
+                vace["fidelity"].append(dict(against_counterpart(edited, target, mask, lpips_model),
+                                             target=other["embodiment"]))
         panels = [source.numpy(), own.numpy(), fake.numpy()]
         if target is not None:
             fidelity.append(dict(swap["counterpart"], target=other["embodiment"]))
@@ -150,6 +161,8 @@ def swap_transfers(args, records, render, generated: list, unavailable: dict, ou
                   swap_change_inside_mask=sum(inside) / len(inside), swap_change_outside_mask=sum(outside) / len(outside),
                   background=dict(dilate_px=args.dilate, psnr=_mean(background, "psnr"),
                                   ssim=_mean(background, "ssim"), fraction=_mean(background, "background_fraction")))
+    if baseline is not None:
+        result["vace_baseline"] = _vace_baseline(vace, args.dilate)
     if fidelity:
         result["counterpart"] = dict(
             clips=len(fidelity),
@@ -170,6 +183,22 @@ def swap_transfers(args, records, render, generated: list, unavailable: dict, ou
         unavailable["transfer_vs_counterpart"] = why or (
             "no transferred clip has a counterpart of its target embodiment (data.synthetic --counterparts)")
     return result, rendered
+
+
+def _vace_baseline(rows: dict, dilate: int) -> dict:
+    fidelity = rows["fidelity"]
+    return dict(
+        about="the backbone alone (its own VACE branch, no trained part), the target clip's embodiment image as VACE's "
+              "reference image, on the same swaps, seeds and counterparts as the transfers",
+        clips=len(rows["background"]),
+        background=dict(dilate_px=dilate, psnr=_mean(rows["background"], "psnr"), ssim=_mean(rows["background"], "ssim")),
+        counterpart=None if not fidelity else dict(
+            clips=len(fidelity),
+            **{name: _mean(fidelity, name) for name in ("psnr", "ssim", "lpips", "agent_psnr", "agent_ssim", "agent_lpips")},
+            by_target={t: dict(clips=len(group), **{k: _mean(group, k) for k in ("psnr", "agent_psnr", "agent_ssim",
+                                                                                "agent_lpips")})
+                       for t in sorted({f["target"] for f in fidelity})
+                       for group in [[f for f in fidelity if f["target"] == t]]}))
 
 
 def _mean(rows: list[dict], name: str) -> float | None:

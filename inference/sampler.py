@@ -66,9 +66,11 @@ def sample_latents(
     negative_text_features: torch.Tensor | None = None,
     seed: int = 0,
     noise: torch.Tensor | None = None,
+    callback=None,
 ) -> torch.Tensor:
     """Latents [B, 16, T', H', W'] denoised in `steps` steps from `noise` (else from a generator on the
-    context's device seeded with `seed`)."""
+    context's device seeded with `seed`). `callback(i, timestep, latents)` after each step may return new
+    latents (None keeps them)."""
     b, _, t, h, w = vace_context.shape
     device = vace_context.device
     sched = make_scheduler(scheduler, shift=shift)
@@ -84,7 +86,7 @@ def sample_latents(
         raise ValueError("guidance > 1 needs negative_text_features (the negative prompt's)")
     if guidance > 1 and negative_text_features.shape[0] != b:
         negative_text_features = negative_text_features.expand(b, *negative_text_features.shape[1:])
-    for timestep in sched.timesteps:
+    for i, timestep in enumerate(sched.timesteps):
         ts = timestep.expand(b)
         pred = model.denoise(latents=latents, timestep=ts, text_features=text_features, vace_context=vace_context,
                              cond_tokens=tokens, vace_scale=vace_scale).float()
@@ -93,4 +95,7 @@ def sample_latents(
                                    vace_context=vace_context, cond_tokens=tokens, vace_scale=vace_scale).float()
             pred = uncond + guidance * (pred - uncond)
         latents = sched.step(pred, timestep, latents, return_dict=False)[0]
+        if callback is not None:
+            changed = callback(i, timestep, latents)
+            latents = latents if changed is None else changed
     return latents

@@ -176,11 +176,17 @@ class FrozenModels:
         return self.features(batch, device=device)
 
     @torch.no_grad()
-    def decode_video(self, latents: torch.Tensor) -> torch.Tensor:
-        """Normalised latents -> uint8 video [B, F, H, W, 3] (the inverse of `encode_video`)."""
+    def decode_pixels(self, latents: torch.Tensor) -> torch.Tensor:
+        """Normalised latents -> the VAE's video [B, 3, F, H, W] (float32, about [-1, 1]; the inverse of
+        `encode_video`)."""
         mean, inv_std = self._latent_norm(latents.device)
-        video = self.vae.decode((latents / inv_std + mean).to(self.vae.dtype)).sample  # [B, 3, F, H, W] in [-1, 1]
-        return ((video.float().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 2, 3, 4, 1)
+        return self.vae.decode((latents / inv_std + mean).to(self.vae.dtype)).sample.float()
+
+    @torch.no_grad()
+    def decode_video(self, latents: torch.Tensor) -> torch.Tensor:
+        """Normalised latents -> uint8 video [B, F, H, W, 3]."""
+        video = self.decode_pixels(latents)
+        return ((video.clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 2, 3, 4, 1)
 
     def mask_latents(self, mask_b1thw: torch.Tensor) -> torch.Tensor:
         """Binary mask [B, 1, T, H, W] -> [B, s*s, T', H/s, W/s]: 8x8 pixel-unshuffle, nearest-exact in time."""

@@ -134,6 +134,7 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert swap["swap_change_inside_mask"] > 0 and swap["swap_change_outside_mask"] >= 0
     assert 0 < swap["background"]["psnr"] < 100 and 0 < swap["background"]["fraction"] <= 1
     assert "data.synthetic --counterparts" in m["unavailable"]["transfer_vs_counterpart"]  # none in these shards
+    assert "--vace-baseline" in m["unavailable"]["vace_baseline"]
     probe = swap["transfer_probe"]  # 8 clips of 2 embodiments, every one transferred to the other
     assert probe["chance"] == 0.5 and probe["chance_rule"] == "1 / number of embodiments" and probe["transfers"] == 8
     for name in ("target_accuracy", "source_rate", "source_crop_accuracy", "reconstruction_accuracy"):
@@ -162,7 +163,7 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     code = evaluate_main(["--export", str(export), "--shards", str(counterpart_shards), "--out",
                           str(tmp_path / "eval-counterparts"), "--steps", "1", "--max-clips", "6", "--videos", "0",
                           "--num-frames", "5", "--height", "32", "--width", "32", "--i3d", i3d,
-                          "--fvd-min-clips", "2"])
+                          "--fvd-min-clips", "2", "--vace-baseline"])
     assert code == 0 and len(loads) == 1
     m = json.loads((tmp_path / "eval-counterparts" / "metrics.json").read_text())
     assert m["reconstruction"]["fvd"] >= 0 and "fvd" not in m["unavailable"]
@@ -175,6 +176,10 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert fvd["fvd"] == pytest.approx((2 * fvd["per_embodiment"]["human_hand"]["fvd"]
                                         + 4 * fvd["per_embodiment"]["gripper_grey"]["fvd"]) / 6)
     assert swap["transfer_probe"]["transfers"] == 6 and "transfer_fvd" not in m["unavailable"]
+    vace = swap["vace_baseline"]  # the backbone alone with the target image as reference, on the same swaps
+    assert vace["clips"] == 6 and vace["counterpart"]["clips"] == 6 and 0 < vace["counterpart"]["agent_psnr"] < 100
+    assert set(vace["counterpart"]["by_target"]) == {"human_hand", "gripper_grey"} and 0 < vace["background"]["psnr"] < 100
+    assert vace["counterpart"]["agent_psnr"] != swap["counterpart"]["agent_psnr"] and "vace_baseline" not in m["unavailable"]
     monkeypatch.undo()
     # Bad --i3d: a missing file and a file that is not TorchScript, refused before any sampling.
     (tmp_path / "not-i3d.pt").write_text("not a module")

@@ -217,3 +217,150 @@ def test_a_tiny_embodiment_image_is_read_channels_last(pipe, size):
     large[..., 0] = 255
     features = pipe.frozen.encode_image(torch.from_numpy(np.stack([red]))).float()
     assert torch.allclose(features, pipe.frozen.encode_image(torch.from_numpy(large[None])).float(), atol=1e-5)
+
+
+def _wan_vace(scheduler_shift=3.0):
+    parts = presets.tiny_components(seed=0)
+    ref = WanVACEPipeline(tokenizer=parts["tokenizer"], text_encoder=parts["text_encoder"], vae=parts["vae"],
+                          transformer=parts["transformer"],
+                          scheduler=UniPCMultistepScheduler(prediction_type="flow_prediction", use_flow_sigmas=True,
+                                                            flow_shift=scheduler_shift))
+    ref.set_progress_bar_config(disable=True)
+    return ref
+
+
+def _wan_inputs(clip):
+    video, mask = pixels(_batch(clip), device=torch.device("cpu"), dtype=torch.float32)
+    return dict(prompt=clip.meta["prompt"], negative_prompt=WAN_NEGATIVE_PROMPT,
+                video=conditioning_video(video, mask).permute(0, 2, 1, 3, 4),
+                mask=mask.expand(-1, 3, -1, -1, -1).permute(0, 2, 1, 3, 4), height=32, width=32, num_frames=5,
+                num_inference_steps=STEPS, max_sequence_length=16)
+
+
+def _call_inputs(clips):
+    return dict(video=[c.video for c in clips], mask=[c.mask for c in clips], motion=[c.motion for c in clips],
+                objects=[c.objects for c in clips], prompt=[c.meta["prompt"] for c in clips])
+
+
+def test_the_diffusers_style_call_equals_wan_vace_pipeline_per_clip_with_references_and_guidance(pipe):
+    """A batch of 2 clips, guidance 5 with Wan's negative prompt, a reference image (24x32, VACE's subject input) and
+    one generator per clip: each clip equals WanVACEPipeline called on it alone with its generator (which takes one
+    video a call): latents to 1e-5, frames ("np", in [0, 1]) to 1e-5."""
+    from PIL import Image
+
+    clips, robot = [_clip(0), _clip(1)], _clip(2).embodiment_image
+    reference = np.random.default_rng(0).integers(0, 255, (24, 32, 3), np.uint8)
+    kw = dict(_call_inputs(clips), embodiment_image=robot, reference_images=[reference], num_inference_steps=STEPS,
+              guidance_scale=5.0)
+    ours = pipe(**kw, generator=[torch.Generator().manual_seed(s) for s in (3, 4)], output_type="latent").frames
+    frames = pipe(**kw, generator=[torch.Generator().manual_seed(s) for s in (3, 4)]).frames
+    assert ours.shape == (2, 16, 1 + 2, 4, 4) and frames.shape == (2, 5, 32, 32, 3) and frames.dtype == np.float32
+    ref = _wan_vace()
+    for i, (clip, seed) in enumerate(zip(clips, (3, 4))):
+        args = dict(_wan_inputs(clip), guidance_scale=5.0, reference_images=[Image.fromarray(reference)])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            theirs = ref(**args, generator=torch.Generator().manual_seed(seed), output_type="latent").frames
+            video = ref(**args, generator=torch.Generator().manual_seed(seed), output_type="np").frames
+        assert (theirs[0] - ours[i]).abs().max().item() <= 1e-5
+        assert np.abs(video[0] - frames[i]).max() <= 1e-5
+
+
+def test_the_call_takes_generators_latents_callbacks_output_types_and_resizes(pipe):
+    clip, robot = _clip(0), _clip(1).embodiment_image
+    kw = dict(video=clip.video, mask=clip.mask, motion=clip.motion, objects=clip.objects, prompt=clip.meta["prompt"],
+              embodiment_image=robot, num_inference_steps=2, guidance_scale=1.0)
+    one = pipe(**kw, generator=torch.Generator().manual_seed(0), output_type="latent").frames
+    again = pipe(**kw, latents=torch.randn(one.shape, generator=torch.Generator().manual_seed(0)),
+                 output_type="latent").frames
+    assert torch.equal(one, again)  # a generator draws the latents diffusers' randn_tensor draws
+    seen = []
+
+    def on_step(p, i, t, tensors):
+        seen.append((i, float(t), tuple(tensors["latents"].shape)))
+        return {"latents": tensors["latents"] * 0} if i == 1 else {}
+
+    zeroed = pipe(**kw, generator=torch.Generator().manual_seed(0), output_type="latent", callback_on_step_end=on_step)
+    assert [s[0] for s in seen] == [0, 1] and zeroed.frames.abs().max() == 0
+    many = pipe(**kw, num_videos_per_prompt=2, generator=torch.Generator().manual_seed(0), output_type="pt").frames
+    assert many.shape == (2, 5, 3, 32, 32) and not torch.equal(many[0], many[1])
+    pil = pipe(**kw, generator=torch.Generator().manual_seed(0), output_type="pil", return_dict=False)[0]
+    assert len(pil) == 1 and len(pil[0]) == 5 and pil[0][0].size == (32, 32)
+    # Sizes the model cannot take are rounded down (4k+1 frames, multiples of 16) and the clip resized to them.
+    big = dict(kw, video=np.repeat(np.repeat(clip.video, 3, 1), 3, 2)[:, :70, :66], mask=np.ones((5, 70, 66), bool))
+    out = pipe(**big, num_frames=6, generator=torch.Generator().manual_seed(0)).frames
+    assert out.shape == (1, 5, 64, 64, 3)
+    assert inference.pipeline.valid_size(83, 481, 850) == (81, 480, 848)
+    for bad, words in ((dict(output_type="mp4"), "output_type"), (dict(num_videos_per_prompt=0), "num_videos_per_prompt"),
+                       (dict(callback_on_step_end_tensor_inputs=["prompt_embeds"]), "callback_on_step_end_tensor_inputs"),
+                       (dict(generator=[torch.Generator()] * 3), "3 generators for 1 videos")):
+        with pytest.raises(ValueError, match=words):
+            pipe(**kw, **bad)
+
+
+def test_each_clip_of_a_batch_takes_its_own_target_image(pipe):
+    clips = [_clip(0), _clip(1)]
+    images = [_clip(2).embodiment_image, _clip(3).embodiment_image]
+    kw = dict(_call_inputs(clips), num_inference_steps=2, guidance_scale=1.0, output_type="latent")
+    gens = lambda: [torch.Generator().manual_seed(s) for s in (0, 1)]  # noqa: E731
+    both = pipe(**kw, embodiment_image=images, generator=gens()).frames
+    for i, image in enumerate(images):
+        alone = pipe(**kw, embodiment_image=image, generator=gens()).frames
+        assert (both[i] - alone[i]).abs().max() <= 1e-5
+    with pytest.raises(ValueError, match="3 embodiment images for a batch of 2"):
+        pipe(**dict(kw, embodiment_image=images + images[:1]), generator=gens())
+
+
+def test_in_bf16_the_call_stays_within_bf16_noise_of_wan_vace_pipeline(export):
+    """bf16 on the CPU, both pipelines cast alike (Wan's float32 modules kept, the VAE float32): measured here the
+    latents differ by at most 0.065 (max |latent| 4.5) and the frames by 0.0027 in [0, 1], as far as either bf16
+    run is from the float32 one (0.05-0.07): bf16's own noise (diffusers combines the guidance in bf16, this
+    pipeline in float32). The bounds below are twice that and more."""
+    from PIL import Image
+
+    from diffusers import WanVACETransformer3DModel
+    from model.frozen import cast_frozen
+
+    pipe = inference.load(export, device="cpu", dtype=torch.bfloat16)
+    clip, robot = _clip(0), _clip(2).embodiment_image
+    reference = np.random.default_rng(0).integers(0, 255, (24, 32, 3), np.uint8)
+    kw = dict(_call_inputs([clip]), embodiment_image=robot, reference_images=[reference], num_inference_steps=STEPS,
+              guidance_scale=5.0)
+    ours = pipe(**kw, generator=torch.Generator().manual_seed(3), output_type="latent").frames
+    frames = pipe(**kw, generator=torch.Generator().manual_seed(3)).frames
+    ref = _wan_vace()
+    cast_frozen(ref.transformer, torch.bfloat16, keep=tuple(WanVACETransformer3DModel._keep_in_fp32_modules))
+    cast_frozen(ref.text_encoder, torch.bfloat16)
+    args = dict(_wan_inputs(clip), guidance_scale=5.0, reference_images=[Image.fromarray(reference)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        theirs = ref(**args, generator=torch.Generator().manual_seed(3), output_type="latent").frames
+        video = ref(**args, generator=torch.Generator().manual_seed(3), output_type="np").frames
+    assert (theirs.float() - ours).abs().max().item() <= 0.15
+    assert np.abs(video - frames).max() <= 0.01
+
+
+def test_vace_only_is_the_backbone_alone_whatever_the_adapter_learned(export):
+    """The paper's VACE baseline: from a pipeline whose adapter has changed (as training changes it), `vace_only`
+    samples as WanVACEPipeline on the same backbone with the target image as VACE's reference image."""
+    from PIL import Image
+
+    from inference.pipeline import vace_only
+
+    pipe = inference.load(export)
+    with torch.no_grad():
+        for p in pipe.model.vace_blocks.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        for attn in pipe.model.cond_attn:
+            attn.gate.fill_(1.0)
+    clip, robot = _clip(0), _clip(2).embodiment_image
+    kw = dict(_call_inputs([clip]), embodiment_image=robot, reference_images=[robot], num_inference_steps=STEPS,
+              guidance_scale=5.0, output_type="latent")
+    trained = pipe(**kw, generator=torch.Generator().manual_seed(3)).frames
+    baseline = vace_only(pipe)(**kw, generator=torch.Generator().manual_seed(3)).frames
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        theirs = _wan_vace()(**dict(_wan_inputs(clip), guidance_scale=5.0, reference_images=[Image.fromarray(robot)]),
+                             generator=torch.Generator().manual_seed(3), output_type="latent").frames
+    assert (theirs - baseline).abs().max().item() <= 1e-5 < (theirs - trained).abs().max().item()
+    assert vace_only(pipe).model.backbone is pipe.model.backbone  # shared, not copied
