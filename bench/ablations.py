@@ -32,6 +32,11 @@ leaves out is listed as not run); the exit status is 1 when a measured claim fai
 Tuning seeds (`--seeds`) are those any default or setting was chosen on; held-out seeds (`--held-out-seeds`) are
 fixed before a claim is measured and never used to choose anything: the table and the check give them apart.
 
+`--vace-baseline` adds the paper's VACE baseline as a row of its own: the backbone alone (its own VACE branch, no
+trained part) with each swap's target image as VACE's reference image, rendered and measured by the full objective's
+evaluation on the same swaps, seeds and counterparts (evaluation.evaluate --vace-baseline); the margins give the full
+objective and FM only minus it per seed.
+
 Two step counts, because on this balanced benchmark the task contrast alone also removes the
 embodiment from z_task given time; L_disentangle removes it sooner (results/ablations-cpu2-2026-12-16-7d850ef.md).
 """
@@ -87,6 +92,11 @@ COLUMNS = {**{name: (header, 2) for name, header in PROBES},
            "novel_agent_psnr": ("-> novel emb agent PSNR", 2), "novel_agent_ssim": ("-> novel emb agent SSIM", 3),
            "novel_agent_lpips": ("-> novel emb agent LPIPS", 3), "novel_probe": ("-> novel emb probe", 2)}
 COMMITTED_BACKBONE = ROOT / "bench" / "synthetic-backbone"
+# The paper's VACE baseline (--vace-baseline): the backbone alone with the target image as VACE's reference image,
+# rendered by the full objective's evaluation on the same swaps; its cells are kept as "vace:<cell>".
+VACE_ROW = "VACE + reference image (no training)"
+VACE_CELLS = ("background_psnr", "transfer_agent_psnr", "transfer_agent_ssim", "transfer_agent_lpips", "transfer_psnr",
+              "novel_agent_psnr", "novel_agent_ssim", "novel_agent_lpips")
 
 
 def write_benchmark(out: Path, *, clips: int, held_out: int, frames: int, size: int, prompts: str = "generic",
@@ -168,6 +178,13 @@ def cells_of(metrics: dict, novel: str | None = None) -> dict[str, float | None]
                  transfer_probe=swap.get("transfer_probe", {}).get("target_accuracy"),
                  **{f"novel_agent_{m}": novel_cells.get(f"agent_{m}") for m in ("psnr", "ssim", "lpips")},
                  novel_probe=swap.get("transfer_probe", {}).get("target_accuracy_by_target", {}).get(novel))
+    vace = swap.get("vace_baseline")
+    if vace is not None:
+        fidelity = vace.get("counterpart") or {}
+        novel_vace = fidelity.get("by_target", {}).get(novel, {})
+        cells.update({"vace:background_psnr": vace["background"]["psnr"], "vace:transfer_psnr": fidelity.get("psnr"),
+                      **{f"vace:transfer_agent_{m}": fidelity.get(f"agent_{m}") for m in ("psnr", "ssim", "lpips")},
+                      **{f"vace:novel_agent_{m}": novel_vace.get(f"agent_{m}") for m in ("psnr", "ssim", "lpips")}})
     return cells
 
 
@@ -182,7 +199,8 @@ def evaluate_variant(run: Path, overrides: list[str], steps: int, *, resume: boo
             "--steps", str(args.sample_steps), "--max-clips", str(args.held_out), "--videos", "2", "--seed", str(seed),
             "--num-frames", str(args.frames), "--height", str(args.size), "--width", str(args.size),
             "--swap-clips", str(args.swap_clips), "--agent-words", args.agent_words, "--mask", args.mask,
-            *(["--lpips-weights", args.lpips_weights] if args.lpips_weights else [])])
+            *(["--lpips-weights", args.lpips_weights] if args.lpips_weights else []),
+            *(["--vace-baseline"] if getattr(args, "vace_baseline", False) and run.name == "full" else [])])
     if status != 0:
         raise RuntimeError(f"evaluation of {run} at step {steps} failed (status {status})")
     return cells_of(json.loads((run / f"eval-step-{steps}" / "metrics.json").read_text()), args.novel_embodiment)
@@ -266,6 +284,11 @@ def table(results: dict[int, dict], args, *, per_seed: int | None = None) -> str
             for name, (_, digits) in COLUMNS.items():
                 row.append(summary([results[s][f"{slug}@{count}"].get(name) for s in seeds], digits))  # - if absent
             lines.append("| " + " | ".join(row) + " |")
+    last = f"full@{args.step_counts[-1]}"
+    if all(f"vace:{VACE_CELLS[0]}" in results[s].get(last, {}) for s in seeds):
+        row = [VACE_ROW, "0"] + [summary([results[s][last].get(f"vace:{name}") for s in seeds], digits)
+                                 if name in VACE_CELLS else "-" for name, (_, digits) in COLUMNS.items()]
+        lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 
@@ -293,6 +316,16 @@ def margins(results: dict[int, dict], args) -> list[str]:
             (f"transfer probe at step {last}, full minus FM only", "full", "vace_finetuned", last, "transfer_probe")):
         values = {s: diff(s, a, b, step, name) for s in sorted(results)}
         if all(v is not None for v in values.values()):
+            rows.append(f"- {title}: " + ", ".join(f"seed {s} {v:+.2f}" for s, v in values.items()))
+    for title, a, name in ((f"transfer agent PSNR at step {last}, full minus VACE + reference image", "full",
+                            "transfer_agent_psnr"),
+                           (f"transfer agent PSNR at step {last}, FM only minus VACE + reference image",
+                            "vace_finetuned", "transfer_agent_psnr")):
+        values = {}
+        for s in sorted(results):
+            x, y = results[s].get(f"{a}@{last}", {}).get(name), results[s].get(f"full@{last}", {}).get(f"vace:{name}")
+            values[s] = None if x is None or y is None else x - y
+        if values and all(v is not None for v in values.values()):
             rows.append(f"- {title}: " + ", ".join(f"seed {s} {v:+.2f}" for s, v in values.items()))
     # The swap's locality: the change outside the agent mask as a share of the change inside (target: <= 1/5).
     swaps = {s: results[s].get(f"full@{last}", {}) for s in sorted(results)}
@@ -413,6 +446,9 @@ def main(argv=None) -> int:
     parser.add_argument("--agent-words", choices=("keep", "neutral"), default="keep", help="passed to evaluation.evaluate")
     parser.add_argument("--sample-steps", type=count, default=10)
     parser.add_argument("--lpips-weights", default=None, help="passed to evaluation.evaluate")
+    parser.add_argument("--vace-baseline", action="store_true",
+                        help="also the paper's VACE baseline, a row of its own: the backbone alone with the target "
+                             "image as VACE's reference image, on the full objective's swaps (evaluate --vace-baseline)")
     args = parser.parse_args(argv)
     try:
         args.step_counts = [int(s) for s in args.steps.split(",")]

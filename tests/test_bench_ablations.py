@@ -63,6 +63,18 @@ def test_the_cells_are_read_from_an_evaluation():
     assert cells["task_from_z_task"] == 0.9 and cells["embodiment_from_z_task"] is None and cells["lpips"] is None
     assert (cells["transfer_agent_psnr"], cells["transfer_agent_ssim"], cells["swap_in"]) == (11.0, 0.2, 0.6)
     assert (cells["own_agent_psnr"], cells["transfer_probe"]) == (10.5, 0.75)
+    # With the VACE baseline in the evaluation (--vace-baseline): its cells apart, and a row of its own.
+    metrics["cross_embodiment"]["vace_baseline"] = dict(background=dict(psnr=20.0), counterpart=dict(
+        agent_psnr=9.0, agent_ssim=0.1, psnr=11.0, by_target={"gripper_black": dict(agent_psnr=8.0)}))
+    cells = A.cells_of(metrics, "gripper_black")
+    assert (cells["vace:transfer_agent_psnr"], cells["vace:novel_agent_psnr"], cells["vace:background_psnr"]) == (
+        9.0, 8.0, 20.0)
+    results = {0: {"full@40": cells, "full@200": cells, "vace_finetuned@200": dict(cells, transfer_agent_psnr=10.0)}}
+    args = SimpleNamespace(step_counts=[40, 200], variant_list=["full"])
+    row = A.table(results, args).splitlines()[-1]
+    assert row.startswith(f"| {A.VACE_ROW} | 0 |") and "| 9.00 |" in row and "| 20.00 |" in row
+    assert "- transfer agent PSNR at step 200, full minus VACE + reference image: seed 0 +2.00" in A.margins(results, args)
+    assert "- transfer agent PSNR at step 200, FM only minus VACE + reference image: seed 0 +1.00" in A.margins(results, args)
 
 
 def _claim(**kw):
