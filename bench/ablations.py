@@ -200,7 +200,7 @@ def evaluate_variant(run: Path, overrides: list[str], steps: int, *, resume: boo
             "--num-frames", str(args.frames), "--height", str(args.size), "--width", str(args.size),
             "--swap-clips", str(args.swap_clips), "--agent-words", args.agent_words, "--mask", args.mask,
             *(["--lpips-weights", args.lpips_weights] if args.lpips_weights else []),
-            *(["--vace-baseline"] if getattr(args, "vace_baseline", False) and run.name == "full" else [])])
+            *(["--vace-baseline"] if args.vace_baseline and run.name == "full" else [])])
     if status != 0:
         raise RuntimeError(f"evaluation of {run} at step {steps} failed (status {status})")
     return cells_of(json.loads((run / f"eval-step-{steps}" / "metrics.json").read_text()), args.novel_embodiment)
@@ -299,11 +299,13 @@ def margins(results: dict[int, dict], args) -> list[str]:
     first, last = args.step_counts[0], args.step_counts[-1]
     rows = []
 
-    def diff(seed, a, b, step, name):
-        x, y = results[seed].get(f"{a}@{step}", {}).get(name), results[seed].get(f"{b}@{step}", {}).get(name)
+    def diff(seed, a, b, step, name, b_name=None):
+        x = results[seed].get(f"{a}@{step}", {}).get(name)
+        y = results[seed].get(f"{b}@{step}", {}).get(b_name or name)
         return None if x is None or y is None else x - y
 
-    for title, a, b, step, name in (
+    vace = "vace:transfer_agent_psnr"  # the VACE baseline's cell, kept with the full objective's (--vace-baseline)
+    for title, a, b, step, *names in (
             (f"emb <- z_task at step {first}, w/o L_dis minus full", "no_disentangle", "full", first,
              "embodiment_from_z_task"),
             (f"task <- z_task at step {last}, full minus w/o L_dis", "full", "no_disentangle", last, "task_from_z_task"),
@@ -313,19 +315,13 @@ def margins(results: dict[int, dict], args) -> list[str]:
              "task_from_z_task"),
             (f"transfer agent PSNR at step {last}, full minus FM only", "full", "vace_finetuned", last,
              "transfer_agent_psnr"),
-            (f"transfer probe at step {last}, full minus FM only", "full", "vace_finetuned", last, "transfer_probe")):
-        values = {s: diff(s, a, b, step, name) for s in sorted(results)}
+            (f"transfer probe at step {last}, full minus FM only", "full", "vace_finetuned", last, "transfer_probe"),
+            (f"transfer agent PSNR at step {last}, full minus VACE + reference image", "full", "full", last,
+             "transfer_agent_psnr", vace),
+            (f"transfer agent PSNR at step {last}, FM only minus VACE + reference image", "vace_finetuned", "full",
+             last, "transfer_agent_psnr", vace)):
+        values = {s: diff(s, a, b, step, *names) for s in sorted(results)}
         if all(v is not None for v in values.values()):
-            rows.append(f"- {title}: " + ", ".join(f"seed {s} {v:+.2f}" for s, v in values.items()))
-    for title, a, name in ((f"transfer agent PSNR at step {last}, full minus VACE + reference image", "full",
-                            "transfer_agent_psnr"),
-                           (f"transfer agent PSNR at step {last}, FM only minus VACE + reference image",
-                            "vace_finetuned", "transfer_agent_psnr")):
-        values = {}
-        for s in sorted(results):
-            x, y = results[s].get(f"{a}@{last}", {}).get(name), results[s].get(f"full@{last}", {}).get(f"vace:{name}")
-            values[s] = None if x is None or y is None else x - y
-        if values and all(v is not None for v in values.values()):
             rows.append(f"- {title}: " + ", ".join(f"seed {s} {v:+.2f}" for s, v in values.items()))
     # The swap's locality: the change outside the agent mask as a share of the change inside (target: <= 1/5).
     swaps = {s: results[s].get(f"full@{last}", {}) for s in sorted(results)}

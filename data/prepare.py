@@ -37,13 +37,15 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import torch
+
 from core import distributed as dist_utils
 from core.atomic import write_text
 from core.cli import Parser, fail, refusing
 from core.config_io import config_hash
 from core.outputs import OutputError, check, claim, read_marker
 from data.ingest.run import CATALOGUE_HELP, INGEST, SOURCE_HELP, add_episode_arguments
-from data.provenance import survey
+from data.provenance import Survey, survey
 from data.shards import list_shards
 
 WRITER = "data.prepare"
@@ -89,10 +91,10 @@ def _argv_of(args: argparse.Namespace, actions: list[argparse.Action]) -> list[s
 
 
 class Stages:
-    """The stages' argument lists, what finished before (OUT/prepare-state.json) and the meeting of ranks."""
+    """What finished before, with which arguments (OUT/prepare-state.json)."""
 
     def __init__(self, out: Path, commands: dict[str, list[str]]):
-        self.out, self.commands = out, commands
+        self.out = out
         self.keys, previous = {}, ""
         for name in STAGES:  # a stage's key: its arguments and every earlier stage's
             if name in commands:
@@ -120,26 +122,22 @@ class Stages:
         write_text(self.out / STATE, json.dumps(self.state, indent=1) + "\n")
 
 
-def _meet() -> None:
-    dist_utils.barrier()
-
-
 def _run_stage(stages: Stages, name: str, run, *, rank0_only: bool) -> int:
     """Skip a finished stage (every rank decides alike: rank 0 writes the state only between meetings), else run
     it; returns its exit status (0 when skipped)."""
     rank = dist_utils.rank()
-    _meet()
+    dist_utils.barrier()
     done = stages.finished(name)
-    _meet()
+    dist_utils.barrier()
     if done:
         if rank == 0:
             print(f"{WRITER}: {name}: finished earlier with these settings, skipped", file=sys.stderr, flush=True)
         return 0
     if rank == 0:
         stages.starting(name)
-    _meet()
+    dist_utils.barrier()
     status = run() if rank == 0 or not rank0_only else 0
-    _meet()
+    dist_utils.barrier()
     if rank == 0 and status == 0:
         stages.ran(name)
     return status
@@ -164,13 +162,13 @@ def build_report(out: Path, shards_dir: Path) -> dict:
     stages["trajectories"] = {"clips_in": t["clips"], "clips_out": t["kept"], "failed": t["failed"], "bad": t["bad"],
                               "not_processed": t["not_processed"],
                               "reasons": _reasons([e["reason"] for e in trajectory["left_out"]])}
-    if (out / "precomputed").is_dir():
+    if shards_dir.name == "precomputed":  # this run's (a folder left by an earlier run with --precompute is not)
         ranks = [json.loads(p.read_text()) for p in sorted((out / "precomputed").glob("precompute-rank-*.json"))]
         stages["precomputed"] = {"clips_in": t["kept"], "clips_out": sum(r["samples"] for r in ranks),
                                  "bad": sum(r["bad"] for r in ranks),
                                  "reasons": _reasons([b["why"] for r in ranks for s in r["shards"] for b in s["bad"]])}
     found = survey(list_shards(str(shards_dir)), max_samples=sys.maxsize)
-    return {"stages": stages, "shards": str(shards_dir), "provenance": found.to_dict(), "lines": found.lines()}
+    return {"stages": stages, "shards": str(shards_dir), "provenance": found.to_dict()}
 
 
 def format_report(report: dict) -> str:
@@ -187,7 +185,7 @@ def format_report(report: dict) -> str:
     for name, stage in s.items():
         for reason, n in stage["reasons"].items():
             lines.append(f"    {name}: {n} x {reason}")
-    return "\n".join(lines + ["  " + line for line in report["lines"]])
+    return "\n".join(lines + ["  " + line for line in Survey.lines_of(report["provenance"])])
 
 
 @refusing()
@@ -227,23 +225,19 @@ def main(argv: list[str] | None = None) -> int:
         check(out, writer=WRITER, identity=args.source)
     except OutputError as exc:
         return fail(f"{usage}: --out {exc}")
-    _meet()
+    dist_utils.barrier()
     output = claim(out, writer=WRITER, identity=args.source, resume=True) if rank == 0 else None
-    _meet()
+    dist_utils.barrier()
     stages = Stages(out, commands)
     from data.ingest.run import main as ingest_main
+    from data.precompute import main as precompute_main
     from data.trajectories import main as trajectories_main
 
-    steps = [("ingest", lambda: ingest_main(commands["ingest"]), True),
-             ("trajectories", lambda: trajectories_main(commands["trajectories"]), False)]
-    if "precomputed" in commands:
-        from data.precompute import main as precompute_main
-
-        steps.append(("precomputed", lambda: precompute_main(commands["precomputed"]), False))
-    for name, run, rank0_only in steps:
-        status = _run_stage(stages, name, run, rank0_only=rank0_only)
+    mains = {"ingest": ingest_main, "trajectories": trajectories_main, "precomputed": precompute_main}
+    for name, argv in commands.items():
+        status = _run_stage(stages, name, lambda: mains[name](argv), rank0_only=name == "ingest")
         if dist_utils.is_distributed():  # every rank stops where one stage failed on any of them
-            status = status or int(not dist_utils.all_true(status == 0, _device()))
+            status = status or int(not dist_utils.all_true(status == 0, torch.device("cpu")))
         if status:
             if rank == 0:
                 print(f"{WRITER}: stage {name} ended with exit status {status}; its output is in {out / name}; fix "
@@ -258,12 +252,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{WRITER}: train with data.shards={shards_dir}", flush=True)
     dist_utils.shutdown()
     return 0
-
-
-def _device():
-    import torch
-
-    return torch.device("cpu")
 
 
 if __name__ == "__main__":

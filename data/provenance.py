@@ -119,13 +119,15 @@ def facts_of(meta: dict, *, image_png: bytes | None = None, mask: np.ndarray | N
 class Survey:
     """The facts of the clips surveyed, gathered per embodiment."""
 
-    clips: int = 0
     of: int = 0  # samples in the set (clips < of: an even spread was read)
     per_embodiment: dict[str, list[ClipFacts]] = field(default_factory=dict)
     unreadable: int = 0  # samples whose meta.json did not parse
 
+    @property
+    def clips(self) -> int:
+        return sum(len(group) for group in self.per_embodiment.values())
+
     def add(self, facts: ClipFacts) -> None:
-        self.clips += 1
         self.per_embodiment.setdefault(facts.embodiment, []).append(facts)
 
     def all(self) -> list[ClipFacts]:

@@ -256,8 +256,11 @@ def evaluate(args) -> dict:
         blank = torch.zeros(1, model.cond_tokens.task.in_features)
 
         def baseline(r, image):
-            """Clip `r` by the backbone alone with `image` as VACE's reference image, its noise from (--seed, its key)."""
-            prepared = vace.prepare(r["batch"], settings=settings, reference_images=[[image]])
+            """Clip `r` by the backbone alone with `image` as VACE's reference image, its noise from (--seed, its key):
+            the clip's prepared context (the same frozen models') with the image's frame put before it."""
+            if "prepared" not in r:
+                r["prepared"] = pipe.prepare(r["batch"], settings=settings)
+            prepared = vace.with_references(r["prepared"], [[image]])
             return vace.sample(prepared, seeds=[clip_seed(args.seed, r["key"])], z_emb=blank, settings=settings)["frames"][0]
 
     unavailable = {}

@@ -194,7 +194,7 @@ class Pipeline:
         backbone's text features (per `settings.agent_words`), z_task, the VACE context of the source with the agent
         masked out. `batch` is in data.collate's format (video uint8 [B, F, H, W, 3], mask bool [B, F, H, W],
         motion, objects, prompt). `reference_images`, per clip the same number of uint8 [h, w, 3] images, go before
-        the clip in the VACE context as WanVACEPipeline puts them (`reference_context`)."""
+        the clip in the VACE context as WanVACEPipeline puts them (`with_references`)."""
         s = settings or self.settings
         b, f, h, w, _ = batch["video"].shape
         self.check_size(f, h, w)
@@ -206,20 +206,23 @@ class Pipeline:
             text_features = self.frozen.encode_text([neutral_prompt(p) for p in batch["prompt"]])[0]
         video, mask = pixels(batch, device=device, dtype=self.frozen.vae.dtype)
         vace_context = self.frozen.vace_context(conditioning_video(video, mask), mask)
-        references = 0
-        if reference_images is not None and any(len(r) for r in reference_images):
-            references = len(reference_images[0])
-            vace_context = torch.cat([self.reference_context(reference_images, height=h, width=w), vace_context], 2)
-        return dict(text_features=text_features, z_task=z_task, vace_context=vace_context, clips=b,
-                    references=references)
+        prepared = dict(text_features=text_features, z_task=z_task, vace_context=vace_context, clips=b, references=0)
+        return prepared if reference_images is None else self.with_references(prepared, reference_images)
 
     @torch.no_grad()
-    def reference_context(self, images: list[list[np.ndarray]], *, height: int, width: int) -> torch.Tensor:
-        """VACE context frames [B, 96, R, H', W'] of R reference images per clip, as WanVACEPipeline makes them:
-        each image scaled (bilinear) to fit the clip's frame, centred on a white canvas, VAE-encoded as a one-frame
-        video; the reactive part and the mask zero."""
+    def with_references(self, prepared: dict, images: list[list[np.ndarray]]) -> dict:
+        """A prepared batch (without references) with R reference images per clip put before the clips in the VACE
+        context, as WanVACEPipeline puts them: each image scaled (bilinear) to fit the clip's frame, centred on a
+        white canvas, VAE-encoded as a one-frame video; the reactive part and the mask zero there. The clips' own
+        context is not computed again (the VACE baseline samples one prepared clip towards several images)."""
+        if prepared["references"]:
+            raise ValueError("the prepared batch holds reference images already")
         if len({len(r) for r in images}) > 1:
             raise ValueError(f"reference_images: every clip needs the same number, got {[len(r) for r in images]}")
+        if not images or not images[0]:
+            return prepared
+        context = prepared["vace_context"]
+        height, width = (side * self.frozen.latent_stride[1] for side in context.shape[-2:])
         device, dtype = self.device, self.frozen.vae.dtype
         clips = []
         for refs in images:
@@ -235,10 +238,10 @@ class Pipeline:
                 canvas[:, top:top + size[0], left:left + size[1]] = x
                 latent = self.frozen.encode_video(canvas[None, :, None].to(dtype))  # [1, 16, 1, H', W']
                 frames.append(torch.cat([latent, torch.zeros_like(latent)], 1))
-            context = torch.cat(frames[::-1], 2)  # each image goes before the ones already placed, as diffusers does
-            mask = context.new_zeros(1, self.frozen.latent_stride[1] ** 2, *context.shape[2:])
-            clips.append(torch.cat([context, mask], 1))
-        return torch.cat(clips)
+            refs_context = torch.cat(frames[::-1], 2)  # each image goes before those already placed, as diffusers does
+            mask = refs_context.new_zeros(1, self.frozen.latent_stride[1] ** 2, *refs_context.shape[2:])
+            clips.append(torch.cat([refs_context, mask], 1))
+        return dict(prepared, vace_context=torch.cat([torch.cat(clips), context], 2), references=len(images[0]))
 
     def latent_shape(self, prepared: dict) -> tuple[int, ...]:
         """[C, T', H', W'] of one clip's latents (reference frames included)."""
@@ -332,15 +335,12 @@ class Pipeline:
             raise ValueError(f"callback_on_step_end_tensor_inputs: {unknown}; the pipeline passes {list(CALLBACK_TENSOR_INPUTS)}")
         if num_videos_per_prompt < 1:
             raise ValueError(f"num_videos_per_prompt: {num_videos_per_prompt} (needs at least 1)")
-        videos = list(video) if isinstance(video, (list, tuple)) or np.asarray(video).ndim == 5 else [video]
+        videos = _clips_of(video, "video", batched_ndim=5)
         b = len(videos)
-        masks = list(mask) if isinstance(mask, (list, tuple)) or np.asarray(mask).ndim == 4 else [mask]
-        motions = list(motion) if isinstance(motion, (list, tuple)) or np.asarray(motion).ndim == 4 else [motion]
-        objects_ = list(objects) if isinstance(objects, (list, tuple)) or np.asarray(objects).ndim == 4 else [objects]
+        masks = _clips_of(mask, "mask", b, batched_ndim=4)
+        motions = _clips_of(motion, "motion", b, batched_ndim=4)
+        objects_ = _clips_of(objects, "objects", b, batched_ndim=4)
         prompts = _clips_of(prompt, "prompt", b)
-        for name, items in (("mask", masks), ("motion", motions), ("objects", objects_)):
-            if len(items) != b:
-                raise ValueError(f"{name}: {len(items)} for {b} clips")
         f0, h0, w0 = np.asarray(videos[0]).shape[:3]
         t, s = self.frozen.latent_stride
         size = valid_size(num_frames or f0, height or h0, width or w0, time_stride=t,
@@ -379,12 +379,11 @@ class Pipeline:
             noise = randn_tensor(shape, generator=generator, dtype=torch.float32)
 
         def callback(i, timestep, current):
-            if callback_on_step_end is None:
-                return None
             outputs = callback_on_step_end(self, i, timestep, {k: current for k in callback_on_step_end_tensor_inputs})
             return (outputs or {}).get("latents")
 
-        out = self.sample(prepared, noise=noise, z_emb=target, settings=settings, callback=callback,
+        out = self.sample(prepared, noise=noise, z_emb=target, settings=settings,
+                          callback=None if callback_on_step_end is None else callback,
                           decode=None if output_type == "latent" else "float")
         if output_type == "latent":
             frames = out["latents"]
@@ -434,9 +433,11 @@ def valid_size(frames: int, height: int, width: int, *, time_stride: int = 4, mu
     return ((frames - 1) // time_stride * time_stride + 1, height // multiple * multiple, width // multiple * multiple)
 
 
-def _clips_of(value, name: str, count: int | None = None) -> list:
-    """One per clip: a list (or tuple) is per clip, anything else one clip."""
-    items = list(value) if isinstance(value, (list, tuple)) else [value]
+def _clips_of(value, name: str, count: int | None = None, *, batched_ndim: int | None = None) -> list:
+    """One per clip: a list (or tuple) is per clip, and so is an array of `batched_ndim` dimensions (a batch);
+    anything else is one clip."""
+    listed = isinstance(value, (list, tuple))
+    items = list(value) if listed or (batched_ndim is not None and np.ndim(value) == batched_ndim) else [value]
     if count is not None and len(items) != count:
         raise ValueError(f"{name}: {len(items)} for {count} clips")
     return items

@@ -59,7 +59,8 @@ from data.clips import cut_clip
 from data.masks import MASK_KINDS, coarse_mask
 from data.collate import collate
 from data.prompts import AGENT_WORDS
-from data.schema import FEATURES, VIDEO, SampleError, decode_sample, encode_sample
+from data.provenance import stamp
+from data.schema import FEATURES, VIDEO, SampleError, decode_sample, encode_image, encode_sample
 from data.shards import list_shards, shard_name
 from data.tarindex import ShardIndex, index_shard, is_local, read_sample
 from inference.job import (Clip, InputError, Job, check_out, clips_of, gather_timings, job_identity, rank_batches,
@@ -157,6 +158,7 @@ class Translator:
         self.pipe, self.args, self.job, self.shards, self.indexes = pipe, args, job, job.shards, indexes
         self.settings, self.clip, self.image, self.export = settings, clip, image, job.identity["export"]
         self.z_emb = pipe.embodiment_embedding(image)  # once per run: the target is the same for every clip
+        self.image_png = encode_image(image)  # its id in every clip's meta (data/provenance.py), not the source's
         self.generated = 0
         self.generate_s = 0.0
 
@@ -175,7 +177,8 @@ class Translator:
         return sample
 
     def _sample(self, clip: Clip, source: dict, frames: np.ndarray, seed: int) -> dict:
-        meta = dict(source["meta"], embodiment=self.args.embodiment)
+        meta = stamp(dict(source["meta"], embodiment=self.args.embodiment), "inference.translate",
+                     image_png=self.image_png)
         meta["translation"] = dict(export=self.export, settings=self.settings.to_dict(), seed=seed, run_seed=self.args.seed,
                                    source_key=clip.key, source_shard=shard_name(self.shards[clip.shard]),
                                    source_embodiment=source["meta"].get("embodiment"), clip=self.clip,

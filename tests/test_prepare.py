@@ -274,9 +274,8 @@ def test_the_departure_names_are_the_configs():
     from core.config import DataConfig
     from data.provenance import DEPARTURES
 
-    field = DataConfig.__dataclass_fields__["allow_departures"]
-    assert set(typing.get_args(typing.get_args(field.type if not isinstance(field.type, str) else
-                                               typing.get_type_hints(DataConfig)["allow_departures"])[0])) == set(DEPARTURES)
+    (names,) = typing.get_args(typing.get_type_hints(DataConfig)["allow_departures"])  # list[Literal[...]]
+    assert set(typing.get_args(names)) == set(DEPARTURES)
 
 
 def test_the_catalogue_command_checks_each_photo_and_the_count(tmp_path, capsys):
