@@ -5,12 +5,12 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test install clean rehearse-device
+.PHONY: demo test install clean rehearse-device lerobot-env
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev,lerobot]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -23,6 +23,20 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q --durations=20
+
+# LeRobot's own environment (bench/lerobot_env.txt, installed exactly, --no-deps: lerobot 0.4.4 pins a torch older
+# than this package's): bench/lerobot_act.py loads an exported set with LeRobotDataset and trains ACT on it, and
+# tests/test_lerobot.py runs it there (.ci/run builds it; without it that one test skips, saying so). Its video
+# decoding (torchcodec) needs FFmpeg's shared libraries: Debian's libavcodec59 & co (.ci/run installs them).
+LEROBOTVENV := .venv-lerobot
+LEROBOTSTAMP := $(LEROBOTVENV)/.installed
+
+$(LEROBOTSTAMP): bench/lerobot_env.txt
+	test -x $(LEROBOTVENV)/bin/python || $(PYTHON) -m venv $(LEROBOTVENV)
+	$(LEROBOTVENV)/bin/python -m pip install --quiet --no-deps -r bench/lerobot_env.txt
+	touch $(LEROBOTSTAMP)
+
+lerobot-env: $(LEROBOTSTAMP)
 
 # The device check rehearsed on this CPU with the GPU hosts' versions (not part of `make test`): a Python 3.12 venv
 # with the image's pins (bench/gpu_image.txt: torch 2.11.0, transformers 5.17.0, accelerate 1.15.0, ...), the

@@ -40,3 +40,29 @@ def planted_samples() -> dict[str, dict]:
         "bad_npy": dict(encoded_clip(104), **{"objects.npy": b"\x93NUMPY garbage"}),
         "too_short": encoded_clip(105, frames=3),  # decodes, but too short for a 5-frame clip
     }
+
+
+def translation_inputs(root: Path) -> dict:
+    """A trained-like tiny export (every trainable weight moved off its initial value), a robot image and human
+    shards of 8 clips (3 + 3 + 2) under `root`: what inference.translate takes."""
+    import cv2
+    import torch
+
+    from checkpoints.export import write_export
+    from core.config import ClubConfig, ModelConfig
+    from model import build
+
+    m = ModelConfig(preset="tiny")
+    net, frozen = build.build(m, torch.device("cpu"))
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for _, p in net.trainable_named_parameters():
+            p.add_(torch.randn(p.shape, generator=g) * 0.01)
+    export = write_export(root / "export", model=net, club=build.club_estimator(m, ClubConfig()),
+                          backbone=build.backbone_record(m, frozen), training={})
+    robot = synthetic.render_clip(index=1, seed=0, frames=5, height=32, width=32, fps=15.0, image_size=32)
+    cv2.imwrite(str(root / "robot.png"), robot.embodiment_image[..., ::-1])
+    shards = root / "human"
+    synthetic.write_dataset(out=str(shards), num_clips=8, seed=0, frames=5, height=32, width=32, image_size=32,
+                            clips_per_shard=3)  # shards of 3, 3 and 2 clips
+    return dict(root=root, export=export, image=root / "robot.png", shards=shards)

@@ -23,7 +23,8 @@ def test_constraints_pin_cpu_torch_and_every_direct_dependency():
             pins[name.lower().replace("_", "-")] = version
     assert pins["torch"] == "2.13.0"
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    for spec in project["dependencies"] + project["optional-dependencies"]["dev"]:
+    extras = project["optional-dependencies"]
+    for spec in project["dependencies"] + extras["dev"] + extras["lerobot"]:
         assert _requirement_name(spec) in pins, f"{spec} is not pinned in constraints.txt"
     required = {_requirement_name(s) for s in project["dependencies"]}
     assert {"torch", "accelerate", "deepspeed", "webdataset", "wandb", "opencv-python-headless", "diffusers",

@@ -12,22 +12,19 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import torch
 
-from checkpoints.export import write_export
-from core.config import ClubConfig, ModelConfig
 from data import inspect as data_inspect
-from data import synthetic
 from data.schema import decode_sample, encode_precomputed
 from data.shards import list_shards
 from data.stream import ShardStream
 from data.tarindex import index_shard, read_sample
 from inference.translate import main as translate
-from model import build, presets
+from model import presets
 
+from tests.helpers import translation_inputs
 from tests.run_checks import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,22 +34,7 @@ STEPS = "3"
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    """A trained-like export (every trainable weight moved off its initial value), a robot image, human shards."""
-    root = tmp_path_factory.mktemp("translate")
-    m = ModelConfig(preset="tiny")
-    net, frozen = build.build(m, torch.device("cpu"))
-    g = torch.Generator().manual_seed(0)
-    with torch.no_grad():
-        for _, p in net.trainable_named_parameters():
-            p.add_(torch.randn(p.shape, generator=g) * 0.01)
-    export = write_export(root / "export", model=net, club=build.club_estimator(m, ClubConfig()),
-                          backbone=build.backbone_record(m, frozen), training={})
-    robot = synthetic.render_clip(index=1, seed=0, frames=5, height=32, width=32, fps=15.0, image_size=32)
-    cv2.imwrite(str(root / "robot.png"), robot.embodiment_image[..., ::-1])
-    shards = root / "human"
-    synthetic.write_dataset(out=str(shards), num_clips=8, seed=0, frames=5, height=32, width=32, image_size=32,
-                            clips_per_shard=3)  # shards of 3, 3 and 2 clips
-    return dict(root=root, export=export, image=root / "robot.png", shards=shards)
+    return translation_inputs(tmp_path_factory.mktemp("translate"))
 
 
 def _args(s, out, *extra) -> list[str]:
