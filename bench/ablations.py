@@ -64,6 +64,7 @@ from bench.provenance import commit, machine
 from core.cli import Parser
 from core.config import Config
 from core.config_io import AT_LEAST_1, SEED, config_hash, load_config
+from data.masks import MASK_KINDS
 from data.synthetic import write_dataset
 from evaluation.evaluate import main as evaluate_main
 from train.trainer import train
@@ -426,7 +427,7 @@ def main(argv=None) -> int:
     parser.add_argument("--backbone", default=None,
                         help="the frozen backbone: 'tiny' (random, built in code) or a bench.backbone folder (default: "
                              "the committed bench/synthetic-backbone when present, else tiny)")
-    parser.add_argument("--mask", choices=("tracked", "box", "frame_box"), default="tracked",
+    parser.add_argument("--mask", choices=MASK_KINDS, default="tracked",
                         help="the agent mask trained and evaluated with (data.mask; data/masks.py)")
     parser.add_argument("--figure", action="store_true",
                         help="also draw OUT/figure.png: a held-out human clip, its transfers and their counterparts")

@@ -92,9 +92,10 @@ class DataConfig:
     num_workers: int = doc(0, "loader worker processes per rank (0 = read in the training process)", domain=NON_NEGATIVE)
     chunk_size: int = doc(64, "samples per shuffled read chunk (the in-shard shuffle window)", domain=AT_LEAST_1)
     max_bad_fraction: float = doc(0.05, "stop when more than this fraction of samples is bad", domain=UNIT)
-    mask: Literal["tracked", "box", "frame_box"] = doc(
+    mask: Literal["tracked", "box", "frame_box", "fixed_box"] = doc(
         "tracked", "the agent mask the model redraws: tracked = as stored (its shape shows the agent); box = the box "
-        "the agent sweeps over the clip; frame_box = each frame's box (data/masks.py)")
+        "the agent sweeps over the clip; frame_box = each frame's box; fixed_box = a box of one size (half the "
+        "frame's sides) centred on each frame's agent (data/masks.py)")
     allow_departures: list[Literal["all_ones_mask", "no_objects", "one_embodiment_image"]] = doc(
         factory=list, help="train on a shard set the method cannot learn from as the paper does, naming what it lacks "
         "(refused otherwise, before a weight is read; data/provenance.py): all_ones_mask (clips whose agent mask is "

@@ -96,7 +96,14 @@ def test_coarse_masks_cover_the_agent_and_hide_its_shape():
     assert box.all(0).sum() == (10 - 2) * (14 - 3) and (box[0] == box[2]).all() and (box >= mask).all()
     frame_box = coarse_mask(mask, "frame_box")
     assert frame_box[0].sum() == 9 and not frame_box[1].any() and (frame_box >= mask).all()
-    assert (coarse_mask(mask, "tracked") == mask).all() and set(MASK_KINDS) == {"tracked", "box", "frame_box"}
+    fixed = coarse_mask(mask, "fixed_box")  # 8x8 (half of 16x16) on each frame's box centre, inside the frame
+    assert [int(f.sum()) for f in fixed] == [64, 0, 64] and (fixed >= mask).all()
+    assert fixed[0, :8, :8].all() and fixed[2, 5:13, 7:15].all()  # centred on (3, 4) pushed inside; on (9, 11)
+    other = np.zeros_like(mask)
+    other[:, 6:8, 6:8] = True  # a smaller agent: the same box size
+    assert coarse_mask(other, "fixed_box").sum(axis=(1, 2)).tolist() == [64, 64, 64]
+    assert (coarse_mask(mask, "tracked") == mask).all()
+    assert set(MASK_KINDS) == {"tracked", "box", "frame_box", "fixed_box"}
     with pytest.raises(ValueError, match="not one of"):
         coarse_mask(mask, "hull")
     r = random_box_mask((2, 20, 30), np.random.default_rng(0))
