@@ -5,6 +5,7 @@
                               [--clips 96] [--held-out 96] [--frames 9 --size 32 --batch-size 12]
                               [--variants full,no_disentangle] [--set KEY=VALUE ...] [--agent-words neutral]
                               [--lpips-weights PATH]
+    python -m bench.ablations --merge DIR [DIR ...] --out MERGED [--check]
 
 Writes training shards (data seed 0) and held-out shards (data seed 1, with counterparts: each clip also
 drawn with every other embodiment's look) with data.synthetic and generic prompts (the prompt does not
@@ -31,6 +32,10 @@ claim and per seed group, on how many seeds it holds and by how much (a claim wh
 leaves out is listed as not run); the exit status is 1 when a measured claim fails.
 Tuning seeds (`--seeds`) are those any default or setting was chosen on; held-out seeds (`--held-out-seeds`) are
 fixed before a claim is measured and never used to choose anything: the table and the check give them apart.
+
+`--variants paper_<name>` switches one departure from the paper back to its form (bench/departures.yaml; `paper_form`:
+all of them): beside `full` the report gives a departures table, paper's form minus default per seed group.
+`--merge` reports benchmark folders run separately (the same settings and code, other seeds or variants) as one.
 
 `--vace-baseline` adds the paper's VACE baseline as a row of its own: the backbone alone (its own VACE branch, no
 trained part) with each swap's target image as VACE's reference image, rendered and measured by the full objective's
@@ -76,6 +81,12 @@ VARIANTS = {  # run directory: (table row, overrides of configs/demo.yaml)
     "no_contrast": ("w/o L_contrast", ["loss.lambda_task=0", "loss.lambda_emb=0"]),
     "vace_finetuned": ("VACE-finetuned (FM only)", ["loss.lambda_dis=0", "loss.lambda_task=0", "loss.lambda_emb=0"]),
 }
+ABLATIONS = tuple(VARIANTS)  # the paper's rows: the default --variants
+# The departures from the paper (bench/departures.yaml): paper_<name> switches one back, paper_form all of them.
+DEPARTURES = yaml.safe_load((ROOT / "bench" / "departures.yaml").read_text(encoding="utf-8"))["departures"]
+VARIANTS.update({f"paper_{d['name']}": (f"paper's {d['name'].replace('_', ' ')}", list(d["set"])) for d in DEPARTURES})
+VARIANTS["paper_form"] = ("the paper's form throughout", [o for d in DEPARTURES for o in d["set"]])
+DEPARTURE_CELLS = ("task_from_z_task", "embodiment_from_z_task", "transfer_agent_psnr", "transfer_probe", "swap_in")
 PROBES = [("task_from_z_task", "task <- z_task"), ("embodiment_from_z_task", "emb <- z_task"),
           ("embodiment_from_z_emb", "emb <- z_emb"), ("task_from_z_emb", "task <- z_emb"),
           ("embodiment_from_mask", "emb <- mask")]
@@ -283,7 +294,7 @@ def table(results: dict[int, dict], args, *, per_seed: int | None = None) -> str
         for slug in args.variant_list:
             row = [VARIANTS[slug][0], str(count)]
             for name, (_, digits) in COLUMNS.items():
-                row.append(summary([results[s][f"{slug}@{count}"].get(name) for s in seeds], digits))  # - if absent
+                row.append(summary([results[s].get(f"{slug}@{count}", {}).get(name) for s in seeds], digits))  # - if absent
             lines.append("| " + " | ".join(row) + " |")
     last = f"full@{args.step_counts[-1]}"
     if all(f"vace:{VACE_CELLS[0]}" in results[s].get(last, {}) for s in seeds):
@@ -332,6 +343,78 @@ def margins(results: dict[int, dict], args) -> list[str]:
         rows.append(f"- swap out / swap in at step {last}, full objective ({sum(r <= 0.2 for r in ratios.values())} of "
                     f"{len(ratios)} seeds at most 1/5): " + ", ".join(f"seed {s} {r:.2f}" for s, r in ratios.items()))
     return rows
+
+
+def departures_table(results: dict[int, dict], args) -> str:
+    """Per departure that ran (paper_<name> beside full at the last step count): the paper's form, the default, the
+    --set that gives the paper's form, and per cell of DEPARTURE_CELLS the paper's form minus the default over the
+    seeds of `results`: mean, and on how many seeds it is higher."""
+    last = args.step_counts[-1]
+    slugs = [f"paper_{d['name']}" for d in DEPARTURES] + ["paper_form"]
+    header = ["departure", "the paper's form", "default", "--set for the paper's form"] + [
+        f"{COLUMNS[c][0]}: paper - default" for c in DEPARTURE_CELLS]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    described = {f"paper_{d['name']}": d for d in DEPARTURES}
+    for slug in slugs:
+        if slug not in args.variant_list or "full" not in args.variant_list:
+            continue
+        d = described.get(slug, dict(name="all of them", paper="the paper's form throughout", default="the defaults"))
+        row = [d["name"].replace("_", " "), d["paper"], d["default"], " ".join(f"`{o}`" for o in VARIANTS[slug][1])]
+        for cell in DEPARTURE_CELLS:
+            diffs = []
+            for seed in sorted(results):
+                a = results[seed].get(f"{slug}@{last}", {}).get(cell)
+                b = results[seed].get(f"full@{last}", {}).get(cell)
+                diffs.append(None if a is None or b is None else a - b)
+            known = [x for x in diffs if x is not None]
+            row.append("-" if len(known) < len(diffs) or not known else
+                       f"{statistics.fmean(known):+.2f} ({sum(x > 0 for x in known)} of {len(known)} higher)")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
+# What --merge may differ in: where and how the runs ran, which seeds and variants; everything else must agree.
+MERGE_FREE = {"out", "seeds", "held_out_seeds", "jobs", "seed", "check", "figure", "variants", "variant_list", "merge",
+              "steps", "step_counts", "vace_baseline"}
+
+
+def merge(folders: list[str]) -> tuple[dict[int, dict], dict[str, list[int]], dict]:
+    """(results per seed, seed groups, settings) of benchmark folders run separately (each OUT/results.json and
+    OUT/seed-*/cells.json): ValueError naming the folders when their settings or code differ, a seed is tuning in
+    one and held-out in another, or one cell has two values."""
+    results: dict[int, dict] = {}
+    groups: dict[str, list[int]] = {"tuning": [], "held-out": []}
+    first, identities = None, {}
+    for folder in folders:
+        path = Path(folder) / "results.json"
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise ValueError(f"--merge: {path} is not a benchmark's results ({type(e).__name__}: {e})") from None
+        settings = {k: v for k, v in record["settings"].items() if k not in MERGE_FREE}
+        if first is None:
+            first = (folder, settings)
+        elif settings != first[1]:
+            keys = sorted(k for k in set(settings) | set(first[1]) if settings.get(k) != first[1].get(k))
+            raise ValueError(f"--merge: {folder} and {first[0]} ran with other settings ({', '.join(keys)})")
+        for kept in sorted(Path(folder).glob("seed-*/cells.json")):
+            identities[json.loads(kept.read_text())["identity"]] = folder
+        if len(identities) > 1:
+            raise ValueError(f"--merge: {' and '.join(sorted(set(identities.values())))} ran other code or settings "
+                             "(their seeds' identities differ): rerun one with the other's code")
+        for group, seeds in record["groups"].items():
+            other = "held-out" if group == "tuning" else "tuning"
+            clash = sorted(set(seeds) & set(groups[other]))
+            if clash:
+                raise ValueError(f"--merge: seed {clash[0]} is a {group} seed in {folder} and a {other} seed before")
+            groups[group] += [s for s in seeds if s not in groups[group]]
+        for seed, cells in record["results"].items():
+            mine = results.setdefault(int(seed), {})
+            for key, values in cells.items():
+                if key in mine and mine[key] != values:
+                    raise ValueError(f"--merge: seed {seed} {key} differs between {folder} and an earlier folder")
+                mine[key] = values
+    return results, {g: sorted(s) for g, s in groups.items()}, record["settings"]
 
 
 CLAIM_KEYS = {"name", "cell", "step", "a", "b", "margin", "share"}
@@ -436,7 +519,12 @@ def main(argv=None) -> int:
                         help="frame height and width (default: the backbone's, 64; 32 with the tiny one)")
     parser.add_argument("--batch-size", type=count, default=12)
     parser.add_argument("--prompts", choices=("generic", "named", "agent"), default="generic")
-    parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
+    parser.add_argument("--variants", default=",".join(ABLATIONS),
+                        help=f"comma-separated, of {', '.join(VARIANTS)} (default: the paper's ablations; paper_<name> "
+                             "switches one departure of bench/departures.yaml back to the paper's form)")
+    parser.add_argument("--merge", nargs="+", default=None, metavar="DIR",
+                        help="no training: one report (OUT/table.md, the departures, --check) of benchmark folders run "
+                             "separately with the same settings and code (other seeds or variants)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="a config override for every variant (repeatable)")
     parser.add_argument("--swap-clips", type=AT_LEAST_1.arg(int), default=24, help="passed to evaluation.evaluate")
@@ -447,6 +535,27 @@ def main(argv=None) -> int:
                         help="also the paper's VACE baseline, a row of its own: the backbone alone with the target "
                              "image as VACE's reference image, on the full objective's swaps (evaluate --vace-baseline)")
     args = parser.parse_args(argv)
+    if args.merge:
+        try:
+            results, groups, settings = merge(args.merge)
+        except ValueError as e:
+            parser.error(str(e))
+        for key in ("clips", "held_out", "frames", "size", "batch_size", "prompts", "swap_clips", "agent_words",
+                    "sample_steps", "backbone", "novel_embodiment", "mask", "overrides"):
+            setattr(args, key, settings.get(key, getattr(args, key, None)))
+        keys = {k for cells in results.values() for k in cells}
+        args.step_counts = sorted({int(k.split("@")[1]) for k in keys})
+        args.variant_list = [v for v in VARIANTS if any(k.split("@")[0] == v for k in keys)]
+        args.steps, args.variants = ",".join(map(str, args.step_counts)), ",".join(args.variant_list)
+        claims = []
+        if args.check is not None:
+            try:
+                claims = load_claims(args.check, args)
+            except ValueError as e:
+                parser.error(str(e))
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        return report(results, groups, args, claims, argv, out=out, held_out=None)
     try:
         args.step_counts = [int(s) for s in args.steps.split(",")]
         tuning = [int(s) for s in args.seeds.split(",")] if args.seeds is not None else [args.seed]
@@ -489,6 +598,14 @@ def main(argv=None) -> int:
                        for seed in seeds}
             results = {seed: future.result() for seed, future in futures.items()}
     groups = {"tuning": tuning, "held-out": held_seeds}
+    return report(results, groups, args, claims, argv, out=out, held_out=held_out)
+
+
+def report(results: dict[int, dict], groups: dict[str, list[int]], args, claims: list[dict], argv, *, out: Path,
+           held_out: Path | None) -> int:
+    """The tables (OUT/table.md, per_seed.md, results.json), the figure, the claims report; the exit status."""
+    seeds = [s for g in groups.values() for s in g]
+    held_seeds = groups["held-out"]
     note = (f"{args.clips} training clips, steps of {args.batch_size}, "
             + "; ".join(f"{g} seeds {', '.join(map(str, s))}" for g, s in groups.items() if s)
             + f"{' (mean (min..max) over the seeds)' if len(seeds) > 1 else ''}, {args.frames}x{args.size}x{args.size}, "
@@ -506,6 +623,10 @@ def main(argv=None) -> int:
             lines = margins(part, args)
             if lines:
                 text += "Per seed:\n" + "\n".join(lines) + "\n\n"
+            departures = departures_table(part, args)
+            if departures:
+                text += (f"Departures from the paper ({group} seeds, step {args.step_counts[-1]}; bench/departures.yaml):"
+                         f"\n\n{departures}\n\n")
     text += note + "\n"
     (out / "table.md").write_text(text)
     (out / "per_seed.md").write_text("\n\n".join(f"Training seed {s}:\n\n{table(results, args, per_seed=s)}"
@@ -515,7 +636,7 @@ def main(argv=None) -> int:
                                                       results={str(s): r for s, r in results.items()}), indent=1))
     print(text, end="")
     export = out / f"seed-{seeds[0]}" / "full" / "export"
-    if args.figure and "full" in args.variant_list and export.is_dir():
+    if args.figure and held_out is not None and "full" in args.variant_list and export.is_dir():
         from bench.figure import transfer_figure
 
         figure = transfer_figure(export, held_out, out / "figure.png", frames=args.frames, size=args.size,

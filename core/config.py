@@ -116,7 +116,11 @@ class LossConfig:
     lambda_dis: float = doc(1.0, "weight of L_disentangle, the CLUB bound (paper: 1.0; 0 = ablation)", domain=NON_NEGATIVE)
     lambda_task: float = doc(0.5, "weight of L_task_contrast (paper: 0.5)", domain=NON_NEGATIVE)
     lambda_emb: float = doc(0.5, "weight of L_emb_contrast (paper: 0.5)", domain=NON_NEGATIVE)
-    temperature: float = doc(0.1, "SupCon temperature of both contrastive losses", domain=POSITIVE)
+    contrast: Literal["supcon", "infonce"] = doc(
+        "supcon", "the form of both contrastive losses: supcon = SupCon's L_out (every same-class sample a positive, "
+        "all others in the denominator); infonce = the paper's Eq. 2 (one positive against the other classes' "
+        "samples; with loss.temperature=1 its cosine similarity without temperature); train/losses.py")
+    temperature: float = doc(0.1, "temperature of both contrastive losses (the paper's Eq. 2 has none: 1)", domain=POSITIVE)
     sigma_shift: float = doc(5.0, "Wan's timestep shift of the sampled sigmas (5.0 at 480p)", domain=POSITIVE)
     sigma_density: Literal["uniform", "logit_normal"] = doc("uniform", "density of sigma before the shift")
     logit_mean: float = doc(0.0, "mean of the logit-normal density", domain=FINITE)
@@ -274,7 +278,7 @@ RESUMABLE_CHANGES = (
 # Keys added after runs were written, each with the value that behaves as those runs did: a checkpoint whose
 # config.yaml lacks the key resumes in a run that sets that value (checkpoints/resume.py). A new key that changes
 # what a run does gets an entry here.
-PREDATING = {"club.margin": 0.0}
+PREDATING = {"club.margin": 0.0, "loss.contrast": "supcon"}
 
 # Where a run sits and what it is called, not what it is: not compared either, so that a run directory can move
 # (scratch <-> project storage), be named by a relative or an absolute path, or continue another run's checkpoint

@@ -153,6 +153,67 @@ def test_bad_arguments_are_refused_in_one_line(tmp_path, capsys, argv, what):
     assert not (tmp_path / "out").exists()  # refused before anything is written
 
 
+def test_each_departure_switches_back_a_real_config_key_and_the_paper_form_all_of_them():
+    from core.config import Config
+    from core.config_io import load_config
+
+    def config(overrides):
+        return load_config(Config, ["--config", str(A.ROOT / "configs" / "demo.yaml"), *overrides])
+
+    base = config([])
+    for d in A.DEPARTURES:
+        assert config(A.VARIANTS[f"paper_{d['name']}"][1]) != base, d["name"]  # each `set` parses, changes something
+    everything = config(A.VARIANTS["paper_form"][1])
+    c = everything.club
+    assert (c.estimator_steps, c.standardize, c.hinge) == (1, False, False)
+    assert (everything.loss.contrast, everything.loss.temperature) == ("infonce", 1.0)
+    assert everything.optim.group_settings("gate") == (1.0, everything.optim.weight_decay)  # as every other group
+    assert A.ABLATIONS == ("full", "no_disentangle", "no_contrast", "vace_finetuned")
+
+
+def test_the_departures_table_gives_paper_minus_default_per_departure():
+    results = {s: {"full@200": _cells(task_from_z_task=0.8, transfer_probe=0.3),
+                   "paper_hinge@200": _cells(task_from_z_task=0.6 + s / 10, transfer_probe=0.3)} for s in (0, 1, 2)}
+    args = SimpleNamespace(step_counts=[200], variant_list=["full", "paper_hinge"])
+    lines = A.departures_table(results, args).splitlines()
+    assert len(lines) == 3 and lines[2].startswith("| hinge | the bound itself | club.hinge=true")
+    assert "`club.hinge=false`" in lines[2] and "| -0.10 (0 of 3 higher) |" in lines[2]
+    assert "| +0.00 (0 of 3 higher) |" in lines[2]
+    assert A.departures_table(results, SimpleNamespace(step_counts=[200], variant_list=["full"])) == ""
+
+
+def _folder(root: Path, name: str, *, groups: dict, cells: dict, identity="same", **settings) -> str:
+    folder = root / name
+    for seed in cells:
+        (folder / f"seed-{seed}").mkdir(parents=True)
+        (folder / f"seed-{seed}" / "cells.json").write_text(json.dumps(dict(identity=identity, seed=seed, cells={})))
+    record = dict(settings=dict(dict(clips=96, mask="tracked", out=str(folder), variants="x"), **settings),
+                  groups=groups, results={str(s): c for s, c in cells.items()})
+    (folder / "results.json").write_text(json.dumps(record))
+    return str(folder)
+
+
+def test_runs_made_apart_merge_into_one_report_and_unlike_runs_are_refused(tmp_path, capsys):
+    a = _folder(tmp_path, "a", groups={"tuning": [0], "held-out": [100]},
+                cells={0: {"full@200": _cells()}, 100: {"full@200": _cells()}})
+    b = _folder(tmp_path, "b", groups={"tuning": [], "held-out": [100, 101]},
+                cells={100: {"paper_hinge@200": _cells(task_from_z_task=0.2)},
+                       101: {"full@200": _cells(), "paper_hinge@200": _cells(task_from_z_task=0.4)}})
+    results, groups, _ = A.merge([a, b])
+    assert groups == {"tuning": [0], "held-out": [100, 101]}
+    assert set(results[100]) == {"full@200", "paper_hinge@200"} and results[101]["paper_hinge@200"]["task_from_z_task"] == 0.4
+    out = tmp_path / "merged"
+    assert A.main(["--merge", a, b, "--out", str(out)]) == 0
+    table = (out / "table.md").read_text()
+    assert "Departures from the paper (held-out seeds, step 200" in table and "| -0.20 (0 of 2 higher) |" in table
+    for other, what in ((_folder(tmp_path, "c", groups={"tuning": [1]}, cells={1: {}}, clips=48), "other settings (clips)"),
+                        (_folder(tmp_path, "d", groups={"tuning": [1]}, cells={1: {}}, identity="x"), "other code"),
+                        (_folder(tmp_path, "e", groups={"tuning": [100]}, cells={100: {}}), "seed 100 is a tuning seed")):
+        with pytest.raises(SystemExit):
+            A.main(["--merge", a, other, "--out", str(tmp_path / "no")])
+        assert what in capsys.readouterr().err
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_two_seeds_in_two_processes_then_a_rerun_reuses_them(tmp_path, capsys):

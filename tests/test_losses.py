@@ -134,3 +134,35 @@ def test_supcon_large_logits_are_stable():
     f = torch.randn(6, 4)
     loss = losses.supcon_loss(f, torch.tensor([0, 0, 1, 1, 2, 2]), temperature=1e-3)
     assert torch.isfinite(loss)
+
+
+def _reference_infonce(features, labels, temperature):
+    """The paper's Eq. 2 as written: for each anchor and each choice of its positive z+, -log(e^s+ / (e^s+ +
+    sum over the other classes' samples e^s-)), cosine similarity; averaged over the positives, then the anchors."""
+    z = torch.nn.functional.normalize(features.double(), dim=1)
+    n = len(labels)
+    total, count = 0.0, 0
+    for i in range(n):
+        positives = [p for p in range(n) if p != i and labels[p] == labels[i]]
+        if not positives:
+            continue
+        negatives = sum(math.exp(float(z[i] @ z[k]) / temperature) for k in range(n) if labels[k] != labels[i])
+        total += sum(-math.log(math.exp(float(z[i] @ z[p]) / temperature)
+                               / (math.exp(float(z[i] @ z[p]) / temperature) + negatives)) for p in positives) / len(positives)
+        count += 1
+    return total / count
+
+
+def test_infonce_is_the_papers_equation_and_not_supcon():
+    g = torch.Generator().manual_seed(1)
+    f = torch.randn(10, 5, generator=g, requires_grad=True)
+    labels = torch.tensor([0, 0, 0, 1, 1, 2, 2, 2, 2, 3])  # label 3 has no positive
+    for t in (1.0, 0.1):
+        got = losses.infonce_loss(f, labels, temperature=t)
+        assert got.item() == pytest.approx(_reference_infonce(f.detach(), labels.tolist(), t), rel=1e-5)
+        assert got.item() != pytest.approx(losses.supcon_loss(f, labels, temperature=t).item(), rel=1e-3)
+    losses.infonce_loss(f, labels).backward()
+    assert torch.isfinite(f.grad).all() and f.grad.abs().sum() > 0
+    # One class only: no negatives, nothing to push apart: 0 (as -log(e^s / e^s)).
+    assert losses.infonce_loss(f, torch.zeros(10, dtype=torch.long)).item() == pytest.approx(0.0, abs=1e-7)
+    assert set(losses.CONTRASTS) == {"supcon", "infonce"}

@@ -111,6 +111,34 @@ def supcon_loss(features: torch.Tensor, labels: torch.Tensor, *, temperature: fl
     return -(mean_log_prob_pos * has_pos).sum() / has_pos.sum().clamp(min=1)
 
 
+def infonce_loss(features: torch.Tensor, labels: torch.Tensor, *, temperature: float = 1.0) -> torch.Tensor:
+    """The paper's Eq. 2 on [N, D] features: InfoNCE with one positive and the other classes as negatives.
+
+    For anchor i, a positive p (labels[p] == labels[i], p != i) and negatives N(i) = {k : labels[k] != labels[i]}:
+        l_ip = -log( exp(s_ip / T) / (exp(s_ip / T) + sum_{k in N(i)} exp(s_ik / T)) )
+    with s the cosine similarity (the paper: T = 1, no temperature). Eq. 2 takes the expectation over the choice of
+    positive: here every positive in turn, averaged per anchor; the loss is the mean over anchors with a positive
+    (as `supcon_loss`). Unlike SupCon, the other positives are not in the denominator."""
+    labels = torch.as_tensor(labels, device=features.device).reshape(-1)
+    n = features.shape[0]
+    if labels.shape[0] != n:
+        raise ValueError(f"{n} features but {labels.shape[0]} labels")
+    with torch.autocast(device_type=features.device.type, enabled=False):
+        z = F.normalize(features.float(), dim=1)
+        logits = z @ z.T / temperature
+    same = labels[:, None] == labels[None, :]
+    positives = same & ~torch.eye(n, dtype=torch.bool, device=features.device)
+    negatives = torch.logsumexp(logits.masked_fill(same, float("-inf")), dim=1, keepdim=True)  # -inf: none
+    per_pair = F.softplus(negatives - logits)  # -log(e^s / (e^s + sum_k e^s_k)); 0 without negatives
+    num_pos = positives.sum(dim=1)
+    has_pos = num_pos > 0
+    per_anchor = torch.where(positives, per_pair, 0.0).sum(dim=1) / num_pos.clamp(min=1)
+    return (per_anchor * has_pos).sum() / has_pos.sum().clamp(min=1)
+
+
+CONTRASTS = {"supcon": supcon_loss, "infonce": infonce_loss}
+
+
 @torch.no_grad()
 def contrastive_top1(features: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """InfoNCE top-1 accuracy as (hits, anchors): an anchor counts when it has a positive in the batch (as in

@@ -80,8 +80,9 @@ class Objective:
         task_labels = dist_utils.gather(batch["task_label"].to(device))
         emb_labels = dist_utils.gather(batch["embodiment_label"].to(device))
         fm = losses.flow_matching_loss(out.pred, losses.flow_matching_target(latents, noise))
-        task_c = losses.supcon_loss(z_task, task_labels, temperature=lc.temperature)
-        emb_c = losses.supcon_loss(z_emb, emb_labels, temperature=lc.temperature)
+        contrast = losses.CONTRASTS[lc.contrast]
+        task_c = contrast(z_task, task_labels, temperature=lc.temperature)
+        emb_c = contrast(z_emb, emb_labels, temperature=lc.temperature)
         with torch.set_grad_enabled(apply_dis):
             dis = self.club.bound(z_task, z_emb)
         loss = fm + lc.lambda_task * task_c + lc.lambda_emb * emb_c
