@@ -143,6 +143,9 @@ class ClubConfig:
                              "(sd 0.10-0.18 at batch 12 on the synthetic benchmark where z_task holds no embodiment); "
                              "chasing it slowed the task on 2 training seeds of 5, 0 = the plain hinge (results/"
                              "ablations-cpu2-2026-12-16-7d850ef.md)", domain=NON_NEGATIVE)
+    null_margin: bool = doc(False, "with club.hinge, the margin follows the batch instead of club.margin: the bound's "
+                                   "95th percentile over 16 shufflings of the gathered batch's (z_task, z_emb) pairs, "
+                                   "its null (train/objective.py)")
     warmup_steps: int = doc(0, "linear warm-up of the estimator's learning rate", domain=NON_NEGATIVE)
 
 
@@ -278,7 +281,7 @@ RESUMABLE_CHANGES = (
 # Keys added after runs were written, each with the value that behaves as those runs did: a checkpoint whose
 # config.yaml lacks the key resumes in a run that sets that value (checkpoints/resume.py). A new key that changes
 # what a run does gets an entry here.
-PREDATING = {"club.margin": 0.0, "loss.contrast": "supcon"}
+PREDATING = {"club.margin": 0.0, "loss.contrast": "supcon", "club.null_margin": False}
 
 # Where a run sits and what it is called, not what it is: not compared either, so that a run directory can move
 # (scratch <-> project storage), be named by a relative or an absolute path, or continue another run's checkpoint

@@ -50,3 +50,22 @@ def test_a_bound_within_the_margin_adds_nothing_and_the_paper_form_adds_the_boun
     cfg, bound, added = _loss_parts(["club.hinge=false", "club.margin=1000"])  # the paper's form ignores the margin
     assert added == pytest.approx(cfg.loss.lambda_dis * bound, rel=1e-5)
     assert _loss_parts([], apply_dis=False)[2] == 0  # not a disentangle step
+
+
+def test_the_null_margin_is_the_bound_on_shuffled_pairs_and_a_real_dependence_passes_it():
+    cfg, bound, added = _loss_parts(["club.null_margin=true"])
+    torch.manual_seed(0)
+    objective = Objective(cfg, CLUBEstimator(x_dim=8, y_dim=6, hidden_dim=16), device=torch.device("cpu"))
+    g = torch.Generator().manual_seed(1)
+    z_task = torch.randn(12, 8, generator=g)
+    z_emb = z_task[:, :6] + 0.1 * torch.randn(12, 6, generator=g)
+    for _ in range(200):
+        objective.opt.zero_grad()
+        objective.club.learning_loss(z_task, z_emb).backward()
+        objective.opt.step()
+    null = objective.null_margin(z_task, z_emb, step=3, micro=0)
+    assert torch.equal(null, objective.null_margin(z_task, z_emb, step=3, micro=0))  # from (seed, step, micro)
+    assert not torch.equal(null, objective.null_margin(z_task, z_emb, step=4, micro=0))
+    true_bound = float(objective.club.bound(z_task, z_emb))
+    assert float(null) < 0.5 * true_bound  # shuffled pairs share nothing: far below the dependent batch's bound
+    assert bound > 0 and 0 < added < cfg.loss.lambda_dis * bound  # the hinge at the batch's own null, not at 0.2

@@ -34,6 +34,12 @@ from model.club import CLUBEstimator
 from train import losses
 from train.optim import lr_schedule
 
+# club.null_margin: the bound's null distribution from this many shufflings of the batch's pairs, and the quantile
+# of it a bound must pass to count (a one-sided permutation test at 5%).
+NULL_PERMUTATIONS = 16
+NULL_QUANTILE = 0.95
+NULL_STREAM = 17  # the permutations' own seed stream, apart from the noise's
+
 
 class Objective:
     """The losses of a micro-batch and the estimator's steps after an optimizer step."""
@@ -68,8 +74,20 @@ class Objective:
     def applies_disentangle(self, step: int) -> bool:
         return self.cfg.loss.lambda_dis > 0 and step % self.cfg.club.main_every == 0
 
+    def null_margin(self, z_task: torch.Tensor, z_emb: torch.Tensor, *, step: int, micro: int) -> torch.Tensor:
+        """club.null_margin: the bound's null at this gathered batch, its NULL_QUANTILE over NULL_PERMUTATIONS
+        shufflings of the (z_task, z_emb) pairs (a permutation test: pairs that share nothing but the batch), drawn
+        from (seed, step, micro-batch), the same on every rank. No gradient."""
+        words = np.random.SeedSequence([self.cfg.train.seed, step, micro, NULL_STREAM]).generate_state(2)
+        g = torch.Generator().manual_seed(int(words[0]) << 32 | int(words[1]))
+        n = z_emb.shape[0]
+        with torch.no_grad():
+            nulls = torch.stack([self.club.bound(z_task, z_emb[torch.randperm(n, generator=g).to(z_emb.device)])
+                                 for _ in range(NULL_PERMUTATIONS)])
+        return torch.quantile(nulls.float(), NULL_QUANTILE)
+
     def losses(self, out, *, latents: torch.Tensor, noise: torch.Tensor, batch: dict,
-               apply_dis: bool) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+               apply_dis: bool, step: int = 0, micro: int = 0) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """(detached losses and counts, the main loss) of one micro-batch from the model's output; keeps the
         gathered, detached embeddings for the estimator's steps."""
         lc, device = self.cfg.loss, self.device
@@ -91,7 +109,8 @@ class Objective:
             # its gradient would push z_task to anti-predict z_emb, not to forget it (club.hinge). A bound within
             # its batch noise (club.margin) is left alone too: stepping on noise slowed the task down.
             c = self.cfg.club
-            loss = loss + lc.lambda_dis * ((dis - c.margin).clamp(min=0) if c.hinge else dis)
+            margin = self.null_margin(z_task, z_emb, step=step, micro=micro) if c.null_margin else c.margin
+            loss = loss + lc.lambda_dis * ((dis - margin).clamp(min=0) if c.hinge else dis)
         parts = dict(loss=loss.detach(), loss_fm=fm.detach(), loss_task_contrast=task_c.detach(),
                      loss_emb_contrast=emb_c.detach(), loss_disentangle=dis.detach(), club_learning_loss=club_loss)
         for space, z, labels in (("task", z_task, task_labels), ("emb", z_emb, emb_labels)):

@@ -124,7 +124,8 @@ class TrainStep:
         model = self.engine if self.engine is not None else self.model
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16):
             out = model(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **inputs)
-        return self.objective.losses(out, latents=latents, noise=noise, batch=batch, apply_dis=apply_dis)
+        return self.objective.losses(out, latents=latents, noise=noise, batch=batch, apply_dis=apply_dis, step=step,
+                                     micro=micro)
 
     def flop_dims(self, latents: torch.Tensor, inputs: dict) -> flop_model.Dims:
         """The FLOP model's dimensions at this batch's shapes (video tokens included)."""
