@@ -17,7 +17,7 @@ from data.masks import MASK_KINDS, coarse_mask, random_box_mask
 from model import build
 
 TINY = ["--clips", "12", "--frames", "5", "--size", "32", "--crop", "16", "--vae-crop-steps", "2",
-        "--vae-frame-steps", "2", "--vae-clip-steps", "2",
+        "--vae-frame-steps", "2", "--vae-clip-steps", "2", "--vae-agent-steps", "2",
         "--dit-steps", "4", "--dit-batch", "4", "--report-clips", "3", "--report-steps", "2", "--save-every", "2",
         "--quiet", "--threads", "1"]
 COMMITTED = Path(B.__file__).resolve().parent / "synthetic-backbone"
@@ -153,3 +153,18 @@ def test_the_benchmark_runs_on_a_pretrained_backbone_and_draws_the_edit(pretrain
     exported = json.loads((out / "seed-0" / "full" / "export" / "config.json").read_text())
     assert exported["backbone"]["preset"] == "synthetic" and exported["sampler"]["guidance_scale"] == 1.0
     assert (out / "figure.png").stat().st_size > 0
+
+
+def test_the_agent_weighted_vae_loss_weighs_the_masked_pixels():
+    from diffusers import AutoencoderKLWan
+
+    torch.manual_seed(0)
+    vae = AutoencoderKLWan(base_dim=8, z_dim=4, dim_mult=[1, 1], num_res_blocks=1, temperal_downsample=[False])
+    x = torch.rand(1, 3, 1, 16, 16) * 2 - 1
+    plain = B.vae_loss(vae, x, 0.0)
+    assert B.vae_loss(vae, x, 0.0, torch.full((1, 1, 1, 16, 16), 3.0)).item() == pytest.approx(plain.item(), rel=1e-6)
+    mask = torch.zeros(1, 1, 1, 16, 16)
+    mask[..., :4, :4] = 1.0
+    err = (B.decode_for_training(vae, vae.encode(x).latent_dist.mode()) - x).square()
+    expected = ((1 + 4 * mask) * err).mean() / (1 + 4 * mask).mean()
+    assert B.vae_loss(vae, x, 0.0, 1 + 4 * mask).item() == pytest.approx(expected.item(), rel=1e-5)
