@@ -295,8 +295,9 @@ def measure(out: Path, *, clips: int, seed: int, frames: int, size: int, held_ou
         round_trip = frozen.decode_video(frozen.encode_video(_pixels(data.video[i:i + 1])))[0]
         edited = pipe.generate(batch, seeds=[i], z_emb=torch.zeros(1, model.cond_tokens.task.in_features))
         frames_out, mask = edited["frames"][0], torch.from_numpy(data.mask[i])[..., None]
-        row = by_emb.setdefault(data.embodiments[i], dict(vae=[], outside=[], inside=[]))
+        row = by_emb.setdefault(data.embodiments[i], dict(vae=[], vae_agent=[], outside=[], inside=[]))
         row["vae"].append(_psnr(round_trip, video[i]))
+        row["vae_agent"].append(_psnr(round_trip, video[i], mask[..., 0]))
         row["outside"].append(_psnr(frames_out, video[i], ~mask[..., 0]))
         row["inside"].append(_psnr(frames_out, video[i], mask[..., 0]))
     mean = lambda xs: round(float(np.mean(xs)), 2)  # noqa: E731
@@ -308,7 +309,7 @@ def measure(out: Path, *, clips: int, seed: int, frames: int, size: int, held_ou
 
     return dict(
         held_out_clips=clips, data_seed=seed, sampler=pipe.settings.to_dict(),
-        vae_psnr=over(list(per), "vae"), vae_psnr_seen=over(seen, "vae"),
+        vae_psnr=over(list(per), "vae"), vae_psnr_seen=over(seen, "vae"), vae_psnr_agent=over(list(per), "vae_agent"),
         masked_psnr_outside=over(list(per), "outside"), masked_psnr_inside=over(list(per), "inside"),
         masked_psnr_outside_seen=over(seen, "outside"),
         masked_psnr_outside_held_out=over([held_out_embodiment], "outside") if held_out_embodiment in per else None,
@@ -318,7 +319,8 @@ def measure(out: Path, *, clips: int, seed: int, frames: int, size: int, held_ou
 def readme(report: dict, command: str) -> str:
     r, s = report["figures"], report["settings"]
     rows = "\n".join(f"| {e}{' (held out of the transformer)' if e == r['held_out_embodiment'] else ''} | {v['clips']} | "
-                     f"{v['vae']:.2f} | {v['outside']:.2f} | {v['inside']:.2f} |" for e, v in r["per_embodiment"].items())
+                     f"{v['vae']:.2f} | {v['vae_agent']:.2f} | {v['outside']:.2f} | {v['inside']:.2f} |"
+                     for e, v in r["per_embodiment"].items())
     return f"""# The synthetic benchmark's backbone
 
 A small Wan2.1-VACE (preset `synthetic`: {presets.SYNTHETIC_TRANSFORMER['num_layers']} DiT blocks of width
@@ -339,8 +341,8 @@ steps, shift {r['sampler']['shift']}, no guidance): the VAE round trip **{r['vae
 reconstruction with the agent masked **{r['masked_psnr_outside']:.2f} dB** outside the dilated mask (the scene it
 is given) and {r['masked_psnr_inside']:.2f} dB inside it (the agent it draws from the prompt and the mask's shape).
 
-| embodiment | clips | VAE round trip PSNR | masked: PSNR outside the mask | masked: PSNR inside |
-|---|---|---|---|---|
+| embodiment | clips | VAE round trip PSNR | VAE round trip PSNR in the agent's mask | masked: PSNR outside the mask | masked: PSNR inside |
+|---|---|---|---|---|---|
 {rows}
 """
 
@@ -481,7 +483,8 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m bench.backbone " + " ".join(argv if argv is not None else sys.argv[1:])
     report = pretrain(Path(args.out), settings, progress=not args.quiet, command=command)
     f = report["figures"]
-    print(f"backbone: {args.out}\n  VAE round trip {f['vae_psnr']:.2f} dB PSNR; with the agent masked "
+    print(f"backbone: {args.out}\n  VAE round trip {f['vae_psnr']:.2f} dB PSNR ({f['vae_psnr_agent']:.2f} in the agent's "
+          f"mask); with the agent masked "
           f"{f['masked_psnr_outside']:.2f} dB outside the mask, {f['masked_psnr_inside']:.2f} dB inside "
           f"({f['held_out_clips']} held-out clips)\n  model.preset=synthetic model.pretrained={args.out} "
           f"model.image_encoder={os.path.join(args.out, 'image_encoder')}")
