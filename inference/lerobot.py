@@ -55,7 +55,7 @@ from core.cli import BAD_INPUT, Parser, fail, refusing
 from core.config_io import UNIT
 from core.outputs import OutputError, check, claim, read_marker
 from data.ingest.episode import HANDS
-from data.schema import SampleError, decode_sample
+from data.schema import FEATURES, VIDEO, SampleError, decode_sample
 from data.shards import list_shards, shard_name
 from data.tarindex import index_shard, is_local, read_sample
 
@@ -185,9 +185,9 @@ class Export:
         print(f"failed: {clip[0]}: {clip[1]}: {reason}", file=sys.stderr, flush=True)
 
     def export_clip(self, i: int, sample: dict, reference: dict) -> None:
-        """One clip -> its parts (the video last written is the record's json, so a part is whole or absent)."""
+        """One clip -> its parts: the video, the arrays, then its record (the json: a clip with a record is whole)."""
         video, motion, meta = sample["video"], sample["motion"], sample["meta"]
-        shape = dict(size=list(video.shape[1:3]), hands=int(motion.shape[1]), fps=float(meta["fps"]))
+        shape = shape_of(sample)
         wrong = [f"{k} {shape[k]} (the set's first clip: {reference[k]})" for k in shape if shape[k] != reference[k]]
         if wrong:
             raise ValueError("not like the rest of the set: " + ", ".join(wrong) + " (a LeRobot dataset has one "
@@ -210,6 +210,12 @@ class Export:
         self.part(i, ".failed.json").unlink(missing_ok=True)
 
 
+def shape_of(sample: dict) -> dict:
+    """What every clip of a LeRobot dataset shares: frame size, hands (the state's size), fps."""
+    return dict(size=list(sample["video"].shape[1:3]), hands=int(sample["motion"].shape[1]),
+                fps=float(sample["meta"]["fps"]))
+
+
 def _clips(shards: list[str]):
     """(indexes, [(shard index, position, shard url, key)]) in shard order; InputError for an unusable input."""
     indexes, clips = [], []
@@ -219,6 +225,9 @@ def _clips(shards: list[str]):
         index = index_shard(url)
         if index.error:
             raise InputError(f"--shards: {url}: {index.error}; repair or remove the shard")
+        if index.samples and (FEATURES in index.samples[0].members or VIDEO not in index.samples[0].members):
+            raise InputError(f"--shards: {url} holds {', '.join(sorted(index.samples[0].members))}, not raw clips "
+                             "(precomputed features have no video to export)")
         indexes.append(index)
         clips += [(s, p, url, e.key) for p, e in enumerate(index.samples)]
     if not clips:
@@ -233,8 +242,7 @@ def _first(indexes, clips) -> dict:
             sample = decode_sample(read_sample(indexes[s], p))
         except (SampleError, ValueError, OSError):
             continue
-        return dict(size=list(sample["video"].shape[1:3]), hands=int(sample["motion"].shape[1]),
-                    fps=float(sample["meta"]["fps"]))
+        return shape_of(sample)
     raise InputError(f"--shards: no clip decodes (first: {clips[0][2]}: {clips[0][3]})")
 
 

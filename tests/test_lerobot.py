@@ -185,6 +185,21 @@ def test_bad_input_is_one_line_and_writes_nothing(human, tmp_path, capsys, argv,
     assert len(lines) == 1 and lines[0].startswith("error: " + says) and not out.exists()
 
 
+def test_precomputed_shards_are_refused_naming_what_they_hold(tmp_path, capsys):
+    import torch
+
+    from data.schema import encode_precomputed
+
+    features = {n: torch.zeros(2) for n in ("latents", "vace_context", "text_features", "text_mask", "image_features",
+                                           "motion", "objects")}
+    (tmp_path / "pre").mkdir()
+    write_tar(tmp_path / "pre" / "shard-000000.tar", [encode_precomputed(key="ep/0", features=features, meta={"clip": {}})])
+    out = tmp_path / "robot"
+    assert export(["--shards", str(tmp_path / "pre"), "--out", str(out), "--no-progress"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "features.safetensors" in line and "precomputed features have no video" in line and not out.exists()
+
+
 def test_a_folder_holding_other_files_is_refused(human, tmp_path, capsys):
     out = tmp_path / "robot"
     out.mkdir()
