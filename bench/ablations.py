@@ -492,6 +492,14 @@ def claims_report(verdicts: list[dict], *, command: str, note: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _claims(parser, args) -> list[dict]:
+    """--check's claims for this run (none without --check); a bad claims file is a usage error."""
+    try:
+        return load_claims(args.check, args) if args.check is not None else []
+    except ValueError as e:
+        parser.error(str(e))
+
+
 def main(argv=None) -> int:
     parser = Parser(prog="python -m bench.ablations", description=__doc__.split("\n\n")[0])
     count = AT_LEAST_1.arg(int)
@@ -549,15 +557,9 @@ def main(argv=None) -> int:
         args.step_counts = sorted({int(k.split("@")[1]) for k in keys})
         args.variant_list = [v for v in VARIANTS if any(k.split("@")[0] == v for k in keys)]
         args.steps, args.variants = ",".join(map(str, args.step_counts)), ",".join(args.variant_list)
-        claims = []
-        if args.check is not None:
-            try:
-                claims = load_claims(args.check, args)
-            except ValueError as e:
-                parser.error(str(e))
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        return report(results, groups, args, claims, argv, out=out, held_out=None)
+        return report(results, groups, args, _claims(parser, args), argv, out=out, held_out=None)
     try:
         args.step_counts = [int(s) for s in args.steps.split(",")]
         tuning = [int(s) for s in args.seeds.split(",")] if args.seeds is not None else [args.seed]
@@ -578,12 +580,7 @@ def main(argv=None) -> int:
         resolve_backbone(args)
     except (OSError, ValueError, KeyError) as e:
         parser.error(f"--backbone {args.backbone}: {e}")
-    claims = []
-    if args.check is not None:
-        try:
-            claims = load_claims(args.check, args)
-        except ValueError as e:
-            parser.error(str(e))
+    claims = _claims(parser, args)
     out = Path(args.out)
     train_data, held_out = write_benchmark(out, clips=args.clips, held_out=args.held_out, frames=args.frames,
                                            size=args.size, prompts=args.prompts, counterparts=True)

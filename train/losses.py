@@ -81,6 +81,18 @@ def flow_matching_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor
     return F.mse_loss(pred.float(), target.float())
 
 
+def _cosine_logits(features: torch.Tensor, labels, temperature: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(labels [N], cosine similarities of the L2-normalised features over the temperature [N, N]) in float32."""
+    labels = torch.as_tensor(labels, device=features.device).reshape(-1)
+    n = features.shape[0]
+    if labels.shape[0] != n:
+        raise ValueError(f"{n} features but {labels.shape[0]} labels")
+    # Under bf16 autocast the matmul would round cosines by ~4e-3, i.e. ~4e-2 in logits at T = 0.1.
+    with torch.autocast(device_type=features.device.type, enabled=False):
+        z = F.normalize(features.float(), dim=1)
+        return labels, z @ z.T / temperature
+
+
 def supcon_loss(features: torch.Tensor, labels: torch.Tensor, *, temperature: float = 0.1) -> torch.Tensor:
     """Supervised contrastive loss, SupCon's L_out (Khosla et al. 2020), on [N, D] features.
 
@@ -92,14 +104,8 @@ def supcon_loss(features: torch.Tensor, labels: torch.Tensor, *, temperature: fl
     Features gathered from several ranks are just a bigger N. The log-sum-exp subtracts the row
     max internally, which is the reference's stabilisation.
     """
-    labels = torch.as_tensor(labels, device=features.device).reshape(-1)
-    n = features.shape[0]
-    if labels.shape[0] != n:
-        raise ValueError(f"{n} features but {labels.shape[0]} labels")
-    # Under bf16 autocast the matmul would round cosines by ~4e-3, i.e. ~4e-2 in logits at T = 0.1.
-    with torch.autocast(device_type=features.device.type, enabled=False):
-        z = F.normalize(features.float(), dim=1)
-        logits = z @ z.T / temperature
+    labels, logits = _cosine_logits(features, labels, temperature)
+    n = len(labels)
     self_mask = torch.eye(n, dtype=torch.bool, device=features.device)
     log_prob = logits - torch.logsumexp(logits.masked_fill(self_mask, float("-inf")), dim=1, keepdim=True)
     positives = (labels[:, None] == labels[None, :]) & ~self_mask
@@ -119,13 +125,8 @@ def infonce_loss(features: torch.Tensor, labels: torch.Tensor, *, temperature: f
     with s the cosine similarity (the paper: T = 1, no temperature). Eq. 2 takes the expectation over the choice of
     positive: here every positive in turn, averaged per anchor; the loss is the mean over anchors with a positive
     (as `supcon_loss`). Unlike SupCon, the other positives are not in the denominator."""
-    labels = torch.as_tensor(labels, device=features.device).reshape(-1)
-    n = features.shape[0]
-    if labels.shape[0] != n:
-        raise ValueError(f"{n} features but {labels.shape[0]} labels")
-    with torch.autocast(device_type=features.device.type, enabled=False):
-        z = F.normalize(features.float(), dim=1)
-        logits = z @ z.T / temperature
+    labels, logits = _cosine_logits(features, labels, temperature)
+    n = len(labels)
     same = labels[:, None] == labels[None, :]
     positives = same & ~torch.eye(n, dtype=torch.bool, device=features.device)
     negatives = torch.logsumexp(logits.masked_fill(same, float("-inf")), dim=1, keepdim=True)  # -inf: none
