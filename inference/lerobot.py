@@ -45,6 +45,7 @@ import os
 import re
 import shutil
 import sys
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -123,9 +124,7 @@ def encode_video(frames: np.ndarray, path: Path, *, fps: float, vcodec: str, crf
     return {"libx264": "h264", "libx265": "hevc", "libsvtav1": "av1", "libdav1d": "av1"}.get(name, name)
 
 
-def _rate(fps: float):
-    from fractions import Fraction
-
+def _rate(fps: float) -> Fraction:
     return Fraction(fps).limit_denominator(1001)
 
 
@@ -343,7 +342,7 @@ def pack(job: Export, clips: list, reference: dict) -> dict:
     features.update({c: dict(dtype="float32" if c == "timestamp" else "int64", shape=[1], names=None)
                      for c in INDEX_COLUMNS})
 
-    start, rows, per_episode, columns = 0, [], [], {}
+    start, rows, per_episode, sources = 0, [], [], []
     for e, (i, r) in enumerate(zip(done, records)):
         chunk, file = divmod(e, CHUNKS_SIZE)
         arrays = np.load(job.part(i, ".npz"))
@@ -360,7 +359,8 @@ def pack(job: Export, clips: list, reference: dict) -> dict:
             pq.write_table(data, tmp)
         video_path = out / "videos" / key / f"chunk-{chunk:03d}" / f"file-{file:03d}.mp4"
         video_path.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(job.part(i, ".mp4"), video_path) if job.part(i, ".mp4").is_file() else None
+        if job.part(i, ".mp4").is_file():  # else moved by an earlier pack that stopped before its end
+            os.replace(job.part(i, ".mp4"), video_path)
         stats = {key: r["image_stats"]} | {c: stats_of(np.asarray(v).reshape(n, -1)) for c, v in table.items()}
         per_episode.append(stats)
         row = {"episode_index": e, "tasks": [r["task"]], "length": n, "data/chunk_index": chunk,
@@ -370,8 +370,8 @@ def pack(job: Export, clips: list, reference: dict) -> dict:
         row.update({f"stats/{f}/{s}": v for f, fs in stats.items() for s, v in fs.items()})
         row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
         rows.append(row)
-        columns.setdefault("provenance", []).append(dict(episode_index=e, **r["provenance"], key=r["key"],
-                                                         shard=r["shard"], embodiment=r["embodiment"]))
+        sources.append(dict(episode_index=e, **r["provenance"], key=r["key"], shard=r["shard"],
+                            embodiment=r["embodiment"]))
         start += n
 
     meta = out / "meta"
@@ -392,7 +392,7 @@ def pack(job: Export, clips: list, reference: dict) -> dict:
     provenance = dict(writer=WRITER, identity=job.identity,
                       state=f"per hand ({', '.join(HANDS) if hands == len(HANDS) else hands}) position x y z, 6-D "
                             "rotation r0..r5, grip, in the camera frame (motion.npy)",
-                      action=ACTION_RULE, source_shards=job.shards, episodes=columns["provenance"], report=report)
+                      action=ACTION_RULE, source_shards=job.shards, episodes=sources, report=report)
     write_text(meta / "provenance.json", json.dumps(provenance, indent=1))
     shutil.rmtree(out / PARTS, ignore_errors=True)
     return report
