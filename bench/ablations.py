@@ -66,6 +66,7 @@ from pathlib import Path
 import yaml
 
 from bench.provenance import commit, machine
+from core import atomic
 from core.cli import Parser
 from core.config import Config
 from core.config_io import AT_LEAST_1, SEED, config_hash, load_config
@@ -270,7 +271,7 @@ def run_seed(seed: int, args, train_data: Path, held_out: Path, *, threads: int 
                     folder / slug, args.backbone_overrides + VARIANTS[slug][1] + args.overrides, count,
                     resume=count != args.step_counts[0],
                     train_data=train_data, held_out=held_out, seed=seed, args=args, quiet=quiet)
-    kept.write_text(json.dumps(dict(identity=identity, seed=seed, cells=cells), indent=1))
+                atomic.write_text(kept, json.dumps(dict(identity=identity, seed=seed, cells=cells), indent=1))  # kept per cell
     return {key: cells[key] for key in wanted}
 
 
