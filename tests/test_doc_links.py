@@ -1,0 +1,62 @@
+"""Every relative link of the README and docs/ points at a file that exists and, with a #fragment, at a heading
+of it (the anchor GitHub derives from the heading's text): the repository's documentation is all its users see."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
+HEADING = re.compile(r"^#{1,6}\s+(.*?)\s*#*\s*$")
+
+
+def anchor(heading: str) -> str:
+    """GitHub's anchor of a heading: lower case, markup and punctuation dropped, spaces as hyphens."""
+    text = re.sub(r"`|\*|_(?=\W)|(?<=\W)_", "", heading.strip().lower())
+    text = re.sub(r"\[([^\]]*)\]\([^)]*\)", r"\1", text)  # a link keeps its text
+    return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+
+
+def anchors(path: Path) -> set[str]:
+    found, fenced = set(), False
+    for line in path.read_text().splitlines():
+        if line.lstrip().startswith("```"):
+            fenced = not fenced
+        elif not fenced and (m := HEADING.match(line)):
+            found.add(anchor(m.group(1)))
+    return found
+
+
+def links(path: Path):
+    fenced = False
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if line.lstrip().startswith("```"):
+            fenced = not fenced
+            continue
+        if not fenced:
+            for target in LINK.findall(re.sub(r"`[^`]*`", "", line)):
+                if not re.match(r"[a-z]+:", target):  # http(s):, mailto:
+                    yield number, target
+
+
+def test_the_anchor_rule_on_headings_of_this_repository():
+    assert anchor("Departures from the paper") == "departures-from-the-paper"
+    assert anchor("LPIPS and FVD weights") == "lpips-and-fvd-weights"
+    assert anchor("The `evaluate` command") == "the-evaluate-command"
+    assert anchor("Errors and exit status") == "errors-and-exit-status"
+
+
+def test_every_relative_link_of_the_docs_resolves():
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    broken = []
+    for page in pages:
+        for number, target in links(page):
+            file, _, fragment = target.partition("#")
+            dest = (page.parent / file).resolve() if file else page
+            where = f"{page.relative_to(ROOT)}:{number}: {target}"
+            if not dest.exists():
+                broken.append(f"{where} (no such file)")
+            elif fragment and dest.suffix == ".md" and fragment not in anchors(dest):
+                broken.append(f"{where} (no heading #{fragment} in {dest.relative_to(ROOT)})")
+    assert not broken, "\n".join(broken)
