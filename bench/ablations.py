@@ -264,6 +264,7 @@ def run_seed(seed: int, args, train_data: Path, held_out: Path, *, threads: int 
     wanted = [f"{slug}@{count}" for count in args.step_counts for slug in args.variant_list]
     if all(key in cells for key in wanted):
         return {key: cells[key] for key in wanted}
+    folder.mkdir(parents=True, exist_ok=True)
     for count in args.step_counts:
         for slug in args.variant_list:
             if f"{slug}@{count}" not in cells:
@@ -271,7 +272,6 @@ def run_seed(seed: int, args, train_data: Path, held_out: Path, *, threads: int 
                     folder / slug, args.backbone_overrides + VARIANTS[slug][1] + args.overrides, count,
                     resume=count != args.step_counts[0],
                     train_data=train_data, held_out=held_out, seed=seed, args=args, quiet=quiet)
-                folder.mkdir(parents=True, exist_ok=True)
                 atomic.write_text(kept, json.dumps(dict(identity=identity, seed=seed, cells=cells), indent=1))  # kept per cell
     return {key: cells[key] for key in wanted}
 

@@ -259,22 +259,22 @@ def test_two_seeds_in_two_processes_then_a_rerun_reuses_them(tmp_path, capsys):
 
 def test_a_seed_stopped_after_a_cell_keeps_it_and_goes_on_from_it(tmp_path, monkeypatch):
     """run_seed keeps its cells after each one: a stop in the second variant loses that one alone."""
-    calls = []
+    calls, stop = [], [True]
 
     def evaluate(run, overrides, count, **kw):
         calls.append(f"{run.name}@{count}")
-        if len(calls) == 2 and kw["args"].stop:
+        if len(calls) == 2 and stop[0]:
             raise KeyboardInterrupt
         return {"psnr": float(len(calls))}
 
     monkeypatch.setattr(A, "evaluate_variant", evaluate)
     monkeypatch.setattr(A, "_identity", lambda args: "same")
     args = SimpleNamespace(out=str(tmp_path), step_counts=[200], variant_list=["full", "no_disentangle"],
-                           backbone_overrides=[], overrides=[], stop=True)
+                           backbone_overrides=[], overrides=[])
     with pytest.raises(KeyboardInterrupt):
         A.run_seed(3, args, tmp_path, tmp_path)
     assert json.loads((tmp_path / "seed-3" / "cells.json").read_text())["cells"] == {"full@200": {"psnr": 1.0}}
-    args.stop = False
+    stop[0] = False
     assert A.run_seed(3, args, tmp_path, tmp_path) == {"full@200": {"psnr": 1.0}, "no_disentangle@200": {"psnr": 3.0}}
     assert calls == ["full@200", "no_disentangle@200", "no_disentangle@200"]
 

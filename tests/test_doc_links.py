@@ -3,6 +3,7 @@ of it (the anchor GitHub derives from the heading's text): the repository's docu
 
 from __future__ import annotations
 
+import functools
 import re
 from pathlib import Path
 
@@ -18,26 +19,26 @@ def anchor(heading: str) -> str:
     return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
 
 
-def anchors(path: Path) -> set[str]:
-    found, fenced = set(), False
-    for line in path.read_text().splitlines():
-        if line.lstrip().startswith("```"):
-            fenced = not fenced
-        elif not fenced and (m := HEADING.match(line)):
-            found.add(anchor(m.group(1)))
-    return found
-
-
-def links(path: Path):
+def prose(path: Path):
+    """(line number, line) of a Markdown page outside its fenced code blocks."""
     fenced = False
     for number, line in enumerate(path.read_text().splitlines(), 1):
         if line.lstrip().startswith("```"):
             fenced = not fenced
-            continue
-        if not fenced:
-            for target in LINK.findall(re.sub(r"`[^`]*`", "", line)):
-                if not re.match(r"[a-z]+:", target):  # http(s):, mailto:
-                    yield number, target
+        elif not fenced:
+            yield number, line
+
+
+@functools.lru_cache(maxsize=None)
+def anchors(path: Path) -> frozenset[str]:
+    return frozenset(anchor(m.group(1)) for _, line in prose(path) if (m := HEADING.match(line)))
+
+
+def links(path: Path):
+    for number, line in prose(path):
+        for target in LINK.findall(re.sub(r"`[^`]*`", "", line)):
+            if not re.match(r"[a-z]+:", target):  # http(s):, mailto:
+                yield number, target
 
 
 def test_the_anchor_rule_on_headings_of_this_repository():
@@ -48,7 +49,7 @@ def test_the_anchor_rule_on_headings_of_this_repository():
 
 
 def test_every_relative_link_of_the_docs_resolves():
-    pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    pages = [ROOT / "README.md", ROOT / "results" / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
     broken = []
     for page in pages:
         for number, target in links(page):
@@ -60,3 +61,9 @@ def test_every_relative_link_of_the_docs_resolves():
             elif fragment and dest.suffix == ".md" and fragment not in anchors(dest):
                 broken.append(f"{where} (no heading #{fragment} in {dest.relative_to(ROOT)})")
     assert not broken, "\n".join(broken)
+
+
+def test_every_results_report_is_in_the_index():
+    listed = {target for _, target in links(ROOT / "results" / "README.md")}
+    reports = {p.name for p in (ROOT / "results").glob("*.md") if p.name != "README.md"}
+    assert reports <= listed, f"results/README.md lists none of {sorted(reports - listed)}"
