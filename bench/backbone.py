@@ -11,6 +11,8 @@ VACE are trained, at the `synthetic` preset's dimensions (model/presets.py):
    on clips with the agent's pixels weighted `1 + --vae-agent-weight` (the round trip loses most in the moving agent,
    13-19 dB inside its mask against 29-32 dB outside after `vae-clips`, and the agent is what the edit redraws): MSE
    of the reconstruction from the posterior's mode (what every encoder here uses) + `--kl-weight` x KL. Then
+   `vae-decoder`: the decoder alone on the same weighted clips, the encoder frozen (so the latents stay as
+   `vae-agent` left them: +0.7 dB on the round trip, where more steps of the whole VAE gained nothing). Then
    `latents_mean` / `latents_std` are measured on the training clips and written into its config, as diffusers'
    WanVACEPipeline normalises with them.
 2. `contexts`: the transformer's training inputs, encoded once by the trained VAE through the same
@@ -175,15 +177,18 @@ def decode_for_training(vae: AutoencoderKLWan, z: torch.Tensor) -> torch.Tensor:
     return torch.cat(out, 2)
 
 
-def vae_loss(vae: AutoencoderKLWan, x: torch.Tensor, kl_weight: float, weight: torch.Tensor | None = None) -> torch.Tensor:
+def vae_loss(vae: AutoencoderKLWan, x: torch.Tensor, kl_weight: float, weight: torch.Tensor | None = None, *,
+             encoder: bool = True) -> torch.Tensor:
     """MSE of the reconstruction from the posterior's mode + kl_weight x KL; `weight` [N, 1, F, H, W] weighs the
-    pixels (normalised to a mean of 1). (Measured on this world at 32x32, 256 clips, 3000 AdamW steps at 3e-4:
+    pixels (normalised to a mean of 1). With `encoder=False` the encoder is a fixed function (no gradient, no KL
+    term): the decoder alone learns. (Measured on this world at 32x32, 256 clips, 3000 AdamW steps at 3e-4:
     27.4 dB held-out at base_dim 12, 29.7 at 24; L1 + MSE at 1e-3 stalled at about 22 dB, the mean image.)"""
-    posterior = vae.encode(x).latent_dist
+    with torch.set_grad_enabled(encoder and torch.is_grad_enabled()):
+        posterior = vae.encode(x).latent_dist
     rec = decode_for_training(vae, posterior.mode())
     err = (rec - x).square()
     mse = err.mean() if weight is None else (weight * err).mean() / weight.mean()
-    return mse + kl_weight * posterior.kl().mean()
+    return mse + kl_weight * posterior.kl().mean() if encoder else mse
 
 
 @torch.no_grad()
@@ -395,18 +400,27 @@ def pretrain(out: Path, settings: dict, *, progress: bool = True, command: str =
         idx = torch.randint(len(data.video), (s["vae_batch_clips"],), generator=_generator(s["seed"], "vae-clips", step))
         return vae_loss(vae, _pixels(data.video[idx.numpy()]), s["kl_weight"])
 
-    def agent_loss(step):  # clips again, the agent's pixels weighted: where the round trip loses most, and the edit is
-        idx = torch.randint(len(data.video), (s["vae_batch_clips"],), generator=_generator(s["seed"], "vae-agent", step))
-        weight = 1.0 + s["vae_agent_weight"] * torch.from_numpy(data.mask[idx.numpy()]).float().unsqueeze(1)
-        return vae_loss(vae, _pixels(data.video[idx.numpy()]), s["kl_weight"], weight)
+    def weighted_loss(stage, *, encoder=True):  # clips, the agent's pixels weighted: where the round trip loses most,
+        def loss_of(step):                       # and what the edit redraws
+            idx = torch.randint(len(data.video), (s["vae_batch_clips"],), generator=_generator(s["seed"], stage, step))
+            weight = 1.0 + s["vae_agent_weight"] * torch.from_numpy(data.mask[idx.numpy()]).float().unsqueeze(1)
+            return vae_loss(vae, _pixels(data.video[idx.numpy()]), s["kl_weight"], weight, encoder=encoder)
+        return loss_of
 
     # Each stage starts from the previous one's weights (in `vae` by then), or from its own state when resumed.
     history = {}
     for name, loss_of, steps, lr in (("vae-crops", crop_loss, s["vae_crop_steps"], s["vae_lr"]),
                                      ("vae-frames", frame_loss, s["vae_frame_steps"], s["vae_lr"] / 3),
                                      ("vae-clips", clip_loss, s["vae_clip_steps"], s["vae_lr"] / 3),
-                                     ("vae-agent", agent_loss, s["vae_agent_steps"], s["vae_lr"] / 3)):
+                                     ("vae-agent", weighted_loss("vae-agent"), s["vae_agent_steps"], s["vae_lr"] / 3)):
         history[name] = Stage(name, vae, steps=steps, lr=lr, **common).run(loss_of, progress=progress)
+    # The decoder alone (its optimizer holds only the parameters that require a gradient): the latents, and so
+    # their statistics, the contexts and the transformer below, stay what the encoder made of them.
+    vae.requires_grad_(False)
+    vae.decoder.requires_grad_(True)
+    vae.post_quant_conv.requires_grad_(True)
+    history["vae-decoder"] = Stage("vae-decoder", vae, steps=s["vae_decoder_steps"], lr=s["vae_lr"] / 3, **common).run(
+        weighted_loss("vae-decoder", encoder=False), progress=progress)
     vae.requires_grad_(False)
     mean, std = latent_statistics(vae, _pixels(data.video[:256]))
     vae.register_to_config(latents_mean=mean, latents_std=std)
@@ -450,7 +464,7 @@ def pretrain(out: Path, settings: dict, *, progress: bool = True, command: str =
 
 DEFAULTS = dict(seed=0, clips=2048, frames=9, size=64, held_out_embodiment="gripper_black", crop=32,
                 vae_crop_steps=6000, vae_frame_steps=600, vae_clip_steps=600, vae_agent_steps=1500, vae_agent_weight=4.0,
-                vae_batch_crops=16, vae_batch_frames=8, vae_batch_clips=2, vae_lr=3e-4, kl_weight=1e-6, contexts=2,
+                vae_decoder_steps=1000, vae_batch_crops=16, vae_batch_frames=8, vae_batch_clips=2, vae_lr=3e-4, kl_weight=1e-6, contexts=2,
                 dit_steps=4000, dit_batch=16, dit_lr=5e-4, shift=3.0, drop_prompt=0.1, report_clips=48, report_steps=20,
                 save_every=200)
 
@@ -462,6 +476,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="the backbone's folder (published diffusers layout)")
     kinds = dict(seed=SEED.arg(int), kl_weight=NON_NEGATIVE.arg(float), vae_lr=POSITIVE.arg(float),
                  vae_agent_weight=NON_NEGATIVE.arg(float), vae_agent_steps=NON_NEGATIVE.arg(int),
+                 vae_decoder_steps=NON_NEGATIVE.arg(int),
                  dit_lr=POSITIVE.arg(float), shift=POSITIVE.arg(float), drop_prompt=UNIT.arg(float),
                  held_out_embodiment=str)
     for key, default in DEFAULTS.items():

@@ -17,7 +17,7 @@ from data.masks import MASK_KINDS, coarse_mask, random_box_mask
 from model import build
 
 TINY = ["--clips", "12", "--frames", "5", "--size", "32", "--crop", "16", "--vae-crop-steps", "2",
-        "--vae-frame-steps", "2", "--vae-clip-steps", "2", "--vae-agent-steps", "2",
+        "--vae-frame-steps", "2", "--vae-clip-steps", "2", "--vae-agent-steps", "2", "--vae-decoder-steps", "2",
         "--dit-steps", "4", "--dit-batch", "4", "--report-clips", "3", "--report-steps", "2", "--save-every", "2",
         "--quiet", "--threads", "1"]
 COMMITTED = Path(B.__file__).resolve().parent / "synthetic-backbone"
@@ -168,3 +168,20 @@ def test_the_agent_weighted_vae_loss_weighs_the_masked_pixels():
     err = (B.decode_for_training(vae, vae.encode(x).latent_dist.mode()) - x).square()
     expected = ((1 + 4 * mask) * err).mean() / (1 + 4 * mask).mean()
     assert B.vae_loss(vae, x, 0.0, 1 + 4 * mask).item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_the_decoder_stage_leaves_the_encoder_and_its_latents_alone():
+    """vae_loss(encoder=False): the decoder's parameters get a gradient, the encoder's none, and no KL term (it
+    would be a constant): so the latents the transformer learns from stay what the earlier stages made them."""
+    from diffusers import AutoencoderKLWan
+
+    torch.manual_seed(0)
+    vae = AutoencoderKLWan(base_dim=8, z_dim=4, dim_mult=[1, 1], num_res_blocks=1, temperal_downsample=[False])
+    x = torch.rand(1, 3, 1, 16, 16) * 2 - 1
+    weight = torch.ones(1, 1, 1, 16, 16)
+    weight[..., :4, :4] = 5.0
+    loss = B.vae_loss(vae, x, 1.0, weight, encoder=False)
+    loss.backward()
+    assert all(p.grad is None for p in [*vae.encoder.parameters(), *vae.quant_conv.parameters()])
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in vae.post_quant_conv.parameters())
+    assert loss.item() == pytest.approx(B.vae_loss(vae, x, 0.0, weight).item(), rel=1e-6)  # no KL, whatever its weight
