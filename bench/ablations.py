@@ -24,7 +24,9 @@ has every seed's table and OUT/results.json every value. `--set` adds config ove
 
 A seed's results are kept in OUT/seed-<seed>/cells.json with the identity of the settings and of the
 package's code: a rerun of the same code with the same settings reuses them (a stopped benchmark goes on
-from the seeds it finished); other settings or code retrain. `--jobs N` trains N seeds at once, each in its own process with its share of the CPU threads.
+from the seeds it finished; the variants, seeds, `--figure` and `--vace-baseline` are not settings of a cell, so a run
+with more or fewer of them reuses every cell it can, and `--vace-baseline` recomputes a kept full objective's cell
+only when it lacks the baseline's); other settings or code retrain. `--jobs N` trains N seeds at once, each in its own process with its share of the CPU threads.
 
 `--check` holds the results against the claims of bench/claims.yaml (each a difference of two objectives' cells at
 a step count, with its margin and the share of seeds it must hold on): OUT/claims-<date>-<commit>.md says, per
@@ -231,9 +233,19 @@ def _identity(args) -> str:
     code = hashlib.sha256()
     for path in sorted(p for folder in SOURCES for p in (ROOT / folder).rglob("*") if p.suffix in (".py", ".yaml")):
         code.update(str(path.relative_to(ROOT)).encode() + b"\0" + path.read_bytes())
-    settings = {k: v for k, v in vars(args).items()
-                if k not in ("out", "seeds", "held_out_seeds", "jobs", "seed", "check", "figure", "variants", "variant_list")}
+    settings = {k: v for k, v in vars(args).items() if k not in IDENTITY_FREE}
     return config_hash(dict(settings, code=code.hexdigest(), backbone=args.backbone_identity))
+
+
+# What a seed's cells do not depend on. `vace_baseline` adds the baseline's cells to the full objective's and
+# changes none of them: a kept full cell without them is recomputed when a run asks for them (`_serves`).
+IDENTITY_FREE = {"out", "seeds", "held_out_seeds", "jobs", "seed", "check", "figure", "variants", "variant_list",
+                 "vace_baseline"}
+
+
+def _serves(key: str, cells: dict, args) -> bool:
+    """A kept cell serves this run: it exists, and with --vace-baseline the full objective's carries the baseline's."""
+    return key in cells and not (args.vace_baseline and key.startswith("full@") and f"vace:{VACE_CELLS[0]}" not in cells[key])
 
 
 def _exit_with(parent: int) -> None:
@@ -262,12 +274,12 @@ def run_seed(seed: int, args, train_data: Path, held_out: Path, *, threads: int 
         if record.get("identity") == identity:
             cells = record["cells"]  # the variants this seed finished with these settings, whichever run asked
     wanted = [f"{slug}@{count}" for count in args.step_counts for slug in args.variant_list]
-    if all(key in cells for key in wanted):
+    if all(_serves(key, cells, args) for key in wanted):
         return {key: cells[key] for key in wanted}
     folder.mkdir(parents=True, exist_ok=True)
     for count in args.step_counts:
         for slug in args.variant_list:
-            if f"{slug}@{count}" not in cells:
+            if not _serves(f"{slug}@{count}", cells, args):
                 cells[f"{slug}@{count}"] = evaluate_variant(
                     folder / slug, args.backbone_overrides + VARIANTS[slug][1] + args.overrides, count,
                     resume=count != args.step_counts[0],
@@ -378,8 +390,7 @@ def departures_table(results: dict[int, dict], args) -> str:
 
 
 # What --merge may differ in: where and how the runs ran, which seeds and variants; everything else must agree.
-MERGE_FREE = {"out", "seeds", "held_out_seeds", "jobs", "seed", "check", "figure", "variants", "variant_list", "merge",
-              "steps", "step_counts", "vace_baseline"}
+MERGE_FREE = IDENTITY_FREE | {"merge", "steps", "step_counts"}
 
 
 def merge(folders: list[str]) -> tuple[dict[int, dict], dict[str, list[int]], dict]:

@@ -270,13 +270,35 @@ def test_a_seed_stopped_after_a_cell_keeps_it_and_goes_on_from_it(tmp_path, monk
     monkeypatch.setattr(A, "evaluate_variant", evaluate)
     monkeypatch.setattr(A, "_identity", lambda args: "same")
     args = SimpleNamespace(out=str(tmp_path), step_counts=[200], variant_list=["full", "no_disentangle"],
-                           backbone_overrides=[], overrides=[])
+                           backbone_overrides=[], overrides=[], vace_baseline=False)
     with pytest.raises(KeyboardInterrupt):
         A.run_seed(3, args, tmp_path, tmp_path)
     assert json.loads((tmp_path / "seed-3" / "cells.json").read_text())["cells"] == {"full@200": {"psnr": 1.0}}
     stop[0] = False
     assert A.run_seed(3, args, tmp_path, tmp_path) == {"full@200": {"psnr": 1.0}, "no_disentangle@200": {"psnr": 3.0}}
     assert calls == ["full@200", "no_disentangle@200", "no_disentangle@200"]
+
+
+def test_the_vace_baseline_adds_cells_and_retrains_nothing_else(tmp_path, monkeypatch):
+    """--vace-baseline is not part of a seed's identity (a run without it reuses every kept cell, as a run on the
+    same folder with it does); a kept full cell without the baseline's cells is recomputed when a run asks for them."""
+    calls = []
+
+    def evaluate(run, overrides, count, **kw):
+        calls.append(run.name)
+        return {"psnr": 1.0} | ({"vace:background_psnr": 2.0} if kw["args"].vace_baseline and run.name == "full" else {})
+
+    monkeypatch.setattr(A, "evaluate_variant", evaluate)
+    monkeypatch.setattr(A, "SOURCES", ())
+    args = SimpleNamespace(out=str(tmp_path), step_counts=[200], variant_list=["full", "no_disentangle"],
+                           backbone_overrides=[], overrides=[], vace_baseline=False, backbone_identity="b")
+    A.run_seed(3, args, tmp_path, tmp_path)
+    assert A._identity(args) == A._identity(SimpleNamespace(**vars(args) | dict(vace_baseline=True)))
+    args.vace_baseline = True
+    assert A.run_seed(3, args, tmp_path, tmp_path)["full@200"] == {"psnr": 1.0, "vace:background_psnr": 2.0}
+    args.vace_baseline = False
+    A.run_seed(3, args, tmp_path, tmp_path)
+    assert calls == ["full", "no_disentangle", "full"]  # the baseline's cells once, then every cell reused
 
 
 def _alive(pid: int) -> bool:
