@@ -217,13 +217,19 @@ def evaluate_variant(run: Path, overrides: list[str], steps: int, *, resume: boo
             "--num-frames", str(args.frames), "--height", str(args.size), "--width", str(args.size),
             "--swap-clips", str(args.swap_clips), "--agent-words", args.agent_words, "--mask", args.mask,
             *(["--lpips-weights", args.lpips_weights] if args.lpips_weights else []),
-            *(["--vace-baseline"] if args.vace_baseline and run.name == "full" else [])])
+            *(["--vace-baseline"] if _with_baseline(run.name, args) else [])])
     if status != 0:
         raise RuntimeError(f"evaluation of {run} at step {steps} failed (status {status})")
     return cells_of(json.loads((run / f"eval-step-{steps}" / "metrics.json").read_text()), args.novel_embodiment)
 
 
 SOURCES = ("core", "model", "data", "checkpoints", "inference", "evaluation", "train", "configs")
+
+
+# What a seed's cells do not depend on. `vace_baseline` adds the baseline's cells to the full objective's and
+# changes none of them: a kept full cell without them is recomputed when a run asks for them (`_serves`).
+IDENTITY_FREE = {"out", "seeds", "held_out_seeds", "jobs", "seed", "check", "figure", "variants", "variant_list",
+                 "vace_baseline"}
 
 
 def _identity(args) -> str:
@@ -237,15 +243,15 @@ def _identity(args) -> str:
     return config_hash(dict(settings, code=code.hexdigest(), backbone=args.backbone_identity))
 
 
-# What a seed's cells do not depend on. `vace_baseline` adds the baseline's cells to the full objective's and
-# changes none of them: a kept full cell without them is recomputed when a run asks for them (`_serves`).
-IDENTITY_FREE = {"out", "seeds", "held_out_seeds", "jobs", "seed", "check", "figure", "variants", "variant_list",
-                 "vace_baseline"}
+def _with_baseline(slug: str, args) -> bool:
+    """Whether the variant's evaluation also renders the VACE baseline (its cells kept with the full objective's)."""
+    return args.vace_baseline and slug == "full"
 
 
-def _serves(key: str, cells: dict, args) -> bool:
-    """A kept cell serves this run: it exists, and with --vace-baseline the full objective's carries the baseline's."""
-    return key in cells and not (args.vace_baseline and key.startswith("full@") and f"vace:{VACE_CELLS[0]}" not in cells[key])
+def _serves(slug: str, count: int, cells: dict, args) -> bool:
+    """A kept cell serves this run: it exists, and carries the baseline's cells where this run asks for them."""
+    key = f"{slug}@{count}"
+    return key in cells and (not _with_baseline(slug, args) or f"vace:{VACE_CELLS[0]}" in cells[key])
 
 
 def _exit_with(parent: int) -> None:
@@ -273,19 +279,16 @@ def run_seed(seed: int, args, train_data: Path, held_out: Path, *, threads: int 
         record = json.loads(kept.read_text())
         if record.get("identity") == identity:
             cells = record["cells"]  # the variants this seed finished with these settings, whichever run asked
-    wanted = [f"{slug}@{count}" for count in args.step_counts for slug in args.variant_list]
-    if all(_serves(key, cells, args) for key in wanted):
-        return {key: cells[key] for key in wanted}
     folder.mkdir(parents=True, exist_ok=True)
     for count in args.step_counts:
         for slug in args.variant_list:
-            if not _serves(f"{slug}@{count}", cells, args):
+            if not _serves(slug, count, cells, args):
                 cells[f"{slug}@{count}"] = evaluate_variant(
                     folder / slug, args.backbone_overrides + VARIANTS[slug][1] + args.overrides, count,
                     resume=count != args.step_counts[0],
                     train_data=train_data, held_out=held_out, seed=seed, args=args, quiet=quiet)
                 atomic.write_text(kept, json.dumps(dict(identity=identity, seed=seed, cells=cells), indent=1))  # kept per cell
-    return {key: cells[key] for key in wanted}
+    return {f"{slug}@{count}": cells[f"{slug}@{count}"] for count in args.step_counts for slug in args.variant_list}
 
 
 def _fmt(value: float | None, digits: int) -> str:
