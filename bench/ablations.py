@@ -85,8 +85,8 @@ VARIANTS = {  # run directory: (table row, overrides of configs/demo.yaml)
     "vace_finetuned": ("VACE-finetuned (FM only)", ["loss.lambda_dis=0", "loss.lambda_task=0", "loss.lambda_emb=0"]),
 }
 ABLATIONS = tuple(VARIANTS)  # the paper's rows: the default --variants
-# A candidate form of L_disentangle: the hinge's margin from the bound's null at each batch (club.null_margin).
-VARIANTS["null_margin"] = ("full, margin = the bound's null", ["club.null_margin=true"])
+# The form of L_disentangle the null margin replaced (results/null-margin-tuning-backbone-v3-cpu2-2026-12-18-4af2e1d.md).
+VARIANTS["constant_margin"] = ("full, constant margin 0.2", ["club.null_margin=false"])
 # The departures from the paper (bench/departures.yaml): paper_<name> switches one back, paper_form all of them.
 DEPARTURES = yaml.safe_load((ROOT / "bench" / "departures.yaml").read_text(encoding="utf-8"))["departures"]
 VARIANTS.update({f"paper_{d['name']}": (f"paper's {d['name'].replace('_', ' ')}", list(d["set"])) for d in DEPARTURES})

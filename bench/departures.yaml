@@ -14,7 +14,7 @@ departures:
     set: [club.standardize=false]
   - name: hinge
     paper: the bound itself
-    default: club.hinge=true with club.margin=0.2 (a bound within its batch noise left alone)
+    default: club.hinge=true past the bound's null at each batch (club.null_margin=true; a bound within it left alone)
     set: [club.hinge=false]
   - name: contrast
     paper: Eq. 2, InfoNCE over cosine similarity, one positive against the other classes

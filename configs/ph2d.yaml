@@ -53,9 +53,9 @@ loss:
 club:
   lr: 1.0e-4
   main_every: 10
-  # L_disentangle leaves a bound below club.margin (default 0.2) alone: the bound's noise over a batch of 12 on
-  # the synthetic benchmark (results/ablations-cpu2-2026-12-16-7d850ef.md). At a global batch of 40 the noise is smaller; measure
-  # loss_disentangle over a run with loss.lambda_dis=0 to set it. The paper's bound: hinge: false.
+  # L_disentangle leaves a bound within its null alone: the margin is the bound's 95th percentile over shufflings
+  # of the gathered batch's pairs (club.null_margin, the default), so it follows the global batch. The paper's
+  # bound: hinge: false; a constant margin instead: null_margin: false, margin: M.
 optim:
   lr: 1.0e-5
   weight_decay: 0.01

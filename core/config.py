@@ -137,15 +137,15 @@ class ClubConfig:
                                    "(the paper: 1; one is too few for the bound's gradient to remove anything, docs/architecture.md)", domain=AT_LEAST_1)
     standardize: bool = doc(True, "the estimator reads batch-standardised z_task and predicts L2-normalised z_emb, "
                                   "so the bound is scale-free; false = raw embeddings, as in the CLUB reference")
-    hinge: bool = doc(True, "the main model minimises max(bound - club.margin, 0): no gradient from a bound below "
+    hinge: bool = doc(True, "the main model minimises max(bound - margin, 0): no gradient from a bound within "
                             "the margin (docs/architecture.md, Departures from the paper); false = the bound itself, as in the paper")
-    margin: float = doc(0.2, "with club.hinge, the bound L_disentangle leaves alone: the bound's noise over a batch "
-                             "(sd 0.10-0.18 at batch 12 on the synthetic benchmark where z_task holds no embodiment); "
-                             "chasing it slowed the task on 2 training seeds of 5, 0 = the plain hinge (results/"
-                             "ablations-cpu2-2026-12-16-7d850ef.md)", domain=NON_NEGATIVE)
-    null_margin: bool = doc(False, "with club.hinge, the margin follows the batch instead of club.margin: the bound's "
-                                   "95th percentile over 16 shufflings of the gathered batch's (z_task, z_emb) pairs, "
-                                   "its null (train/objective.py)")
+    null_margin: bool = doc(True, "with club.hinge, the margin follows the batch: the bound's 95th percentile over 16 "
+                                  "shufflings of the gathered batch's (z_task, z_emb) pairs, its null (train/objective.py); "
+                                  "false = the constant club.margin (results/null-margin-tuning-backbone-v3-cpu2-2026-12-18-4af2e1d.md)")
+    margin: float = doc(0.2, "with club.hinge and club.null_margin=false, the bound L_disentangle leaves alone: the "
+                             "bound's noise over a batch of 12 on the synthetic benchmark (sd 0.10-0.18 where z_task "
+                             "holds no embodiment), 0 = the plain hinge (results/ablations-cpu2-2026-12-16-7d850ef.md)",
+                        domain=NON_NEGATIVE)
     warmup_steps: int = doc(0, "linear warm-up of the estimator's learning rate", domain=NON_NEGATIVE)
 
 

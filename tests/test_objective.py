@@ -1,4 +1,5 @@
-"""What L_disentangle adds to the main loss: the CLUB bound past club.margin (club.hinge), or the bound itself."""
+"""What L_disentangle adds to the main loss: the CLUB bound past its null (club.hinge, club.null_margin), past the
+constant club.margin, or the bound itself."""
 
 from __future__ import annotations
 
@@ -39,21 +40,22 @@ def _loss_parts(overrides, *, apply_dis=True):
 
 @pytest.mark.parametrize("margin", [0.0, 0.2])
 def test_the_bound_counts_past_the_margin(margin):
-    cfg, bound, added = _loss_parts([f"club.margin={margin}"])
+    cfg, bound, added = _loss_parts(["club.null_margin=false", f"club.margin={margin}"])
     assert bound > margin
     assert added == pytest.approx(cfg.loss.lambda_dis * (bound - margin), rel=1e-5)
 
 
 def test_a_bound_within_the_margin_adds_nothing_and_the_paper_form_adds_the_bound():
-    _, bound, added = _loss_parts(["club.margin=1000"])
+    _, bound, added = _loss_parts(["club.null_margin=false", "club.margin=1000"])
     assert bound < 1000 and added == 0
-    cfg, bound, added = _loss_parts(["club.hinge=false", "club.margin=1000"])  # the paper's form ignores the margin
+    cfg, bound, added = _loss_parts(["club.hinge=false", "club.null_margin=false", "club.margin=1000"])  # the paper's form: no margin
     assert added == pytest.approx(cfg.loss.lambda_dis * bound, rel=1e-5)
     assert _loss_parts([], apply_dis=False)[2] == 0  # not a disentangle step
 
 
 def test_the_null_margin_is_the_bound_on_shuffled_pairs_and_a_real_dependence_passes_it():
-    cfg, bound, added = _loss_parts(["club.null_margin=true"])
+    cfg, bound, added = _loss_parts([])  # the default: the null margin
+    assert cfg.club.null_margin
     torch.manual_seed(0)
     objective = Objective(cfg, CLUBEstimator(x_dim=8, y_dim=6, hidden_dim=16), device=torch.device("cpu"))
     g = torch.Generator().manual_seed(1)

@@ -2,8 +2,8 @@
 
     L = L_FM + lambda_task * L_task_contrast + lambda_emb * L_emb_contrast  [+ lambda_dis * L_disentangle]
 
-L_disentangle (the CLUB bound through the estimator as it stands at the start of the step, past club.margin with
-club.hinge) joins on steps 0, club.main_every, 2 * club.main_every, ...; the contrastive losses and the bound see the global batch
+L_disentangle (the CLUB bound through the estimator as it stands at the start of the step, past the bound's null
+with club.hinge and club.null_margin, or past club.margin) joins on steps 0, club.main_every, 2 * club.main_every, ...; the contrastive losses and the bound see the global batch
 (all ranks' embeddings, gathered with gradient). The estimator learns q(z_emb | z_task) from the step's
 detached embeddings (gathered from all ranks: the batches the bound is taken over, since its
 standardisation uses the batch's statistics) and takes club.estimator_steps AdamW steps on them after
@@ -107,10 +107,13 @@ class Objective:
         if apply_dis:
             # A negative bound means the estimator, frozen for this step, predicts worse than the marginal:
             # its gradient would push z_task to anti-predict z_emb, not to forget it (club.hinge). A bound within
-            # its batch noise (club.margin) is left alone too: stepping on noise slowed the task down.
+            # its null (club.null_margin; or club.margin) is left alone too: stepping on noise slowed the task down.
             c = self.cfg.club
-            margin = self.null_margin(z_task, z_emb, step=step, micro=micro) if c.null_margin else c.margin
-            loss = loss + lc.lambda_dis * ((dis - margin).clamp(min=0) if c.hinge else dis)
+            term = dis
+            if c.hinge:
+                margin = self.null_margin(z_task, z_emb, step=step, micro=micro) if c.null_margin else c.margin
+                term = (dis - margin).clamp(min=0)
+            loss = loss + lc.lambda_dis * term
         parts = dict(loss=loss.detach(), loss_fm=fm.detach(), loss_task_contrast=task_c.detach(),
                      loss_emb_contrast=emb_c.detach(), loss_disentangle=dis.detach(), club_learning_loss=club_loss)
         for space, z, labels in (("task", z_task, task_labels), ("emb", z_emb, emb_labels)):
