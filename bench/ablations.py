@@ -73,7 +73,7 @@ from core.cli import Parser
 from core.config import Config
 from core.config_io import AT_LEAST_1, SEED, config_hash, load_config
 from data.masks import MASK_KINDS
-from data.synthetic import write_dataset
+from data.synthetic.shards import write_dataset
 from evaluation.evaluate import main as evaluate_main
 from train.trainer import train
 
@@ -141,7 +141,9 @@ def resolve_backbone(args) -> None:
     folder = Path(args.backbone).resolve()
     args.size = args.size or report["settings"]["size"]
     args.novel_embodiment = report["figures"]["held_out_embodiment"]
-    args.backbone_identity = report["identity"]
+    from bench.backbone.__main__ import weights_digest
+
+    args.backbone_identity = weights_digest(folder)
     args.backbone_overrides = [
         "model.preset=synthetic", f"model.pretrained={folder}", f"model.image_encoder={folder / 'image_encoder'}",
         # the export's sampler: the backbone's scheduler and shift, no guidance (evaluation samples with it)

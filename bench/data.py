@@ -24,7 +24,7 @@ import torch
 from core.cli import Parser
 from core.clip_shape import latent_shape
 from core.config_io import AT_LEAST_1, NON_NEGATIVE
-from data import synthetic
+from data.synthetic import shards as synthetic_shards
 from data.schema import encode_precomputed
 from data.shards import write_shard
 from data.stream import ShardStream
@@ -36,7 +36,7 @@ SIZES = {
 
 
 def write_raw(out: Path, size: dict, clips: int) -> None:
-    synthetic.write_dataset(out=str(out), num_clips=clips, seed=0, frames=size["frames"], height=size["height"],
+    synthetic_shards.write_dataset(out=str(out), num_clips=clips, seed=0, frames=size["frames"], height=size["height"],
                             width=size["width"], image_size=224 if size["height"] > 64 else 64, clips_per_shard=clips)
 
 

@@ -13,7 +13,7 @@ from core.clip_shape import shape_problem
 from core.config_io import AT_LEAST_1, FINITE, NON_NEGATIVE, POSITIVE, SEED, UNIT, Domain, doc
 
 # The model presets (model/presets.py holds their dimensions): the real ones, a tiny twin built in code, and the
-# small backbone this package pretrains on the synthetic world for its benchmark (bench/backbone.py).
+# small backbone this package pretrains on the synthetic world for its benchmark (bench/backbone/).
 REAL_PRESET = "wan2.1-vace-1.3b"
 TINY_PRESET = "tiny"
 SYNTHETIC_PRESET = "synthetic"
@@ -30,7 +30,7 @@ GROUP_DEFAULTS = {"gate": dict(lr_scale=100.0, weight_decay=0.0)}
 class ModelConfig:
     preset: Literal["tiny", "wan2.1-vace-1.3b", "synthetic"] = doc(
         "tiny", "model dimensions: 'tiny' (built in code), the real 1.3B, or 'synthetic' (the benchmark's pretrained "
-        "small backbone, bench/backbone.py; weights from model.pretrained)")
+        "small backbone, bench/backbone/; weights from model.pretrained)")
     pretrained: str | None = doc(
         None, "diffusers Wan2.1-VACE directory (transformer/, vae/, text_encoder/, tokenizer/) or hub id "
         "(Wan-AI/Wan2.1-VACE-1.3B-diffusers, read from the hub cache; offline with HF_HUB_OFFLINE=1); none = tiny preset"

@@ -71,7 +71,7 @@ TINY_CLIP = dict(
 TINY_MAX_TEXT_LEN = 16
 REAL_MAX_TEXT_LEN = 512  # Wan's training length for UMT5 prompts
 
-# The synthetic benchmark's backbone (bench/backbone.py pretrains it; its weights are a directory in the published
+# The synthetic benchmark's backbone (bench/backbone/ pretrains it; its weights are a directory in the published
 # layout, loaded through model.pretrained): Wan2.1-VACE's structure at a width that learns the synthetic world on a
 # CPU. 64x64 clips give 8x8 latents, 4x4 tokens a frame: the agent (its dilated mask ~9% of the frame) spans
 # several tokens. The text and image encoders are the tiny preset's, frozen and random, as UMT5 and CLIP are frozen.

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from data.synthetic import write_dataset
+from data.synthetic.shards import write_dataset
 
 # Small enough for a 2-core CI machine, large enough for batches with repeated task and embodiment labels.
 TINY_DATA = dict(num_clips=12, seed=0, frames=5, height=32, width=32, image_size=32, clips_per_shard=6)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import webdataset as wds
 
-from data import synthetic
+from data.synthetic import shards as synthetic_shards, world as synthetic
 from data.schema import encode_sample
 
 
@@ -63,6 +63,6 @@ def translation_inputs(root: Path) -> dict:
     robot = synthetic.render_clip(index=1, seed=0, frames=5, height=32, width=32, fps=15.0, image_size=32)
     cv2.imwrite(str(root / "robot.png"), robot.embodiment_image[..., ::-1])
     shards = root / "human"
-    synthetic.write_dataset(out=str(shards), num_clips=8, seed=0, frames=5, height=32, width=32, image_size=32,
+    synthetic_shards.write_dataset(out=str(shards), num_clips=8, seed=0, frames=5, height=32, width=32, image_size=32,
                             clips_per_shard=3)  # shards of 3, 3 and 2 clips
     return dict(root=root, export=export, image=root / "robot.png", shards=shards)

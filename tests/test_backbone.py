@@ -12,7 +12,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from bench import backbone as B
+from bench.backbone import __main__ as B, clips, dit, report, stage
+from bench.backbone import vae as vae_stages
 from data.masks import MASK_KINDS, coarse_mask, random_box_mask
 from model import build
 
@@ -20,7 +21,7 @@ TINY = ["--clips", "12", "--frames", "5", "--size", "32", "--crop", "16", "--vae
         "--vae-frame-steps", "2", "--vae-clip-steps", "2", "--vae-agent-steps", "2", "--vae-decoder-steps", "2",
         "--dit-steps", "4", "--dit-batch", "4", "--report-clips", "3", "--report-steps", "2", "--save-every", "2",
         "--quiet", "--threads", "1"]
-COMMITTED = Path(B.__file__).resolve().parent / "synthetic-backbone"
+COMMITTED = Path(B.__file__).resolve().parents[1] / "synthetic-backbone"
 
 
 def _weights(out: Path) -> dict[str, torch.Tensor]:
@@ -45,10 +46,11 @@ def test_the_layout_is_the_published_one_and_loads_through_model_build(pretraine
     from diffusers import AutoencoderKLWan
 
     assert vae_config["latents_mean"] != list(AutoencoderKLWan().config.latents_mean)
-    model, frozen = build.build(B.model_config(pretrained), torch.device("cpu"))
+    model, frozen = build.build(report.model_config(pretrained), torch.device("cpu"))
     assert model.backbone.config.num_layers == 6 and frozen.vae.config.base_dim == 24
-    report = json.loads((pretrained / "report.json").read_text())
-    assert report["figures"]["held_out_embodiment"] == "gripper_black" and report["identity"]
+    written = json.loads((pretrained / "report.json").read_text())
+    assert written["figures"]["held_out_embodiment"] == "gripper_black" and set(written["keys"]) == {"vae", "dit", "report"}
+    assert written["weights"] == B.weights_digest(pretrained)
     assert "model.preset=synthetic model.pretrained=" in (pretrained / "README.md").read_text()
     assert not (pretrained / "work").exists()
 
@@ -58,12 +60,34 @@ def test_a_finished_backbone_is_reused_and_other_settings_retrain(pretrained, tm
     assert B.main(["--out", str(pretrained), *TINY]) == 0
     assert "holds this backbone already" in capsys.readouterr().out
     assert (pretrained / "report.json").stat().st_mtime_ns == before
-    assert B.identity_of(dict(B.DEFAULTS)) != B.identity_of(dict(B.DEFAULTS, dit_steps=1))
+    keys, fewer = B.part_keys(dict(B.DEFAULTS)), B.part_keys(dict(B.DEFAULTS, dit_steps=1))
+    assert keys["vae"] == fewer["vae"] and keys["dit"] != fewer["dit"] and keys["report"] != fewer["report"]
+    assert B.part_keys(dict(B.DEFAULTS, report_clips=3))["dit"] == keys["dit"]
+
+
+def test_a_changed_report_retrains_nothing_and_a_changed_transformer_keeps_the_vae(pretrained, tmp_path, capsys):
+    import shutil
+
+    out = tmp_path / "bb"
+    shutil.copytree(pretrained, out)
+    before = _weights(out)
+    assert B.main(["--out", str(out), *TINY, "--report-clips", "2"]) == 0
+    said = capsys.readouterr().out
+    assert "the VAE in" in said and "the transformer in" in said and "reused" in said
+    assert json.loads((out / "report.json").read_text())["figures"]["held_out_clips"] == 2
+    after = _weights(out)
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    assert B.main(["--out", str(out), *TINY, "--dit-steps", "2"]) == 0
+    said = capsys.readouterr().out
+    assert "the VAE in" in said and "the transformer in" not in said
+    retrained = _weights(out)
+    assert all(torch.equal(before[k], retrained[k]) for k in before if k.startswith("vae/"))
+    assert any(not torch.equal(before[k], retrained[k]) for k in before if k.startswith("transformer/"))
 
 
 def test_a_stopped_pretraining_resumes_to_the_same_weights(pretrained, tmp_path, monkeypatch):
     out = tmp_path / "bb"
-    real_run = B.Stage.run
+    real_run = stage.Stage.run
 
     def stop_in_the_transformer_stage(self, loss_of, **kw):
         if self.name == "dit":
@@ -73,18 +97,18 @@ def test_a_stopped_pretraining_resumes_to_the_same_weights(pretrained, tmp_path,
             raise KeyboardInterrupt
         return real_run(self, loss_of, **kw)
 
-    monkeypatch.setattr(B.Stage, "run", stop_in_the_transformer_stage)
+    monkeypatch.setattr(stage.Stage, "run", stop_in_the_transformer_stage)
     assert B.main(["--out", str(out), *TINY]) == 130  # Ctrl-C: one line, exit 130, the state kept
     assert (out / "work" / "dit.pt").is_file() and not (out / "report.json").exists()
-    monkeypatch.setattr(B.Stage, "run", real_run)
+    monkeypatch.setattr(stage.Stage, "run", real_run)
     assert B.main(["--out", str(out), *TINY]) == 0
     a, b = _weights(pretrained), _weights(out)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_the_held_out_embodiment_is_never_a_training_clip_of_the_transformer():
-    data, _ = B.render(12, seed=0, frames=5, size=32)
-    seen = B.transformer_clips(data, "gripper_black")
+    data = clips.render(12, seed=0, frames=5, size=32)
+    seen = dit.transformer_clips(data, "gripper_black")
     assert "gripper_black" in data.embodiments and "gripper_black" not in seen.embodiments
     assert len(seen.video) == sum(e != "gripper_black" for e in data.embodiments)
 
@@ -125,13 +149,13 @@ def test_bad_arguments_are_refused_in_one_line(tmp_path, capsys):
 def test_the_committed_backbone_draws_through_the_users_loading_path():
     """The committed weights (bench/synthetic-backbone) loaded with model.build as a run loads them: the VAE round
     trip and the masked reconstruction outside the mask on a few held-out clips of another data seed."""
-    report = json.loads((COMMITTED / "report.json").read_text())
-    s = report["settings"]
-    figures = B.measure(COMMITTED, clips=3, seed=s["seed"] + 1, frames=s["frames"], size=s["size"],
+    committed = json.loads((COMMITTED / "report.json").read_text())
+    s = committed["settings"]
+    figures = report.measure(COMMITTED, clips=3, seed=s["seed"] + 1, frames=s["frames"], size=s["size"],
                         held_out_embodiment=s["held_out_embodiment"], steps=10, shift=s["shift"])
     # The report's figures (its report clips, its sampling steps) within what 3 clips and 10 steps vary by, and far
     # above what a random backbone scores (a constant mean-colour video: 13.65 dB; the tiny preset's VAE: 11.84).
-    claimed = report["figures"]
+    claimed = committed["figures"]
     assert figures["vae_psnr"] >= max(20.0, claimed["vae_psnr"] - 2.5), (figures, claimed)
     assert figures["masked_psnr_outside"] >= max(18.0, claimed["masked_psnr_outside"] - 3.0), (figures, claimed)
     assert figures["masked_psnr_outside"] > figures["masked_psnr_inside"], figures
@@ -161,13 +185,13 @@ def test_the_agent_weighted_vae_loss_weighs_the_masked_pixels():
     torch.manual_seed(0)
     vae = AutoencoderKLWan(base_dim=8, z_dim=4, dim_mult=[1, 1], num_res_blocks=1, temperal_downsample=[False])
     x = torch.rand(1, 3, 1, 16, 16) * 2 - 1
-    plain = B.vae_loss(vae, x, 0.0)
-    assert B.vae_loss(vae, x, 0.0, torch.full((1, 1, 1, 16, 16), 3.0)).item() == pytest.approx(plain.item(), rel=1e-6)
+    plain = vae_stages.vae_loss(vae, x, 0.0)
+    assert vae_stages.vae_loss(vae, x, 0.0, torch.full((1, 1, 1, 16, 16), 3.0)).item() == pytest.approx(plain.item(), rel=1e-6)
     mask = torch.zeros(1, 1, 1, 16, 16)
     mask[..., :4, :4] = 1.0
-    err = (B.decode_for_training(vae, vae.encode(x).latent_dist.mode()) - x).square()
+    err = (vae_stages.decode_for_training(vae, vae.encode(x).latent_dist.mode()) - x).square()
     expected = ((1 + 4 * mask) * err).mean() / (1 + 4 * mask).mean()
-    assert B.vae_loss(vae, x, 0.0, 1 + 4 * mask).item() == pytest.approx(expected.item(), rel=1e-5)
+    assert vae_stages.vae_loss(vae, x, 0.0, 1 + 4 * mask).item() == pytest.approx(expected.item(), rel=1e-5)
 
 
 def test_the_decoder_stage_leaves_the_encoder_and_its_latents_alone():
@@ -180,8 +204,8 @@ def test_the_decoder_stage_leaves_the_encoder_and_its_latents_alone():
     x = torch.rand(1, 3, 1, 16, 16) * 2 - 1
     weight = torch.ones(1, 1, 1, 16, 16)
     weight[..., :4, :4] = 5.0
-    loss = B.vae_loss(vae, x, 1.0, weight, encoder=False)
+    loss = vae_stages.vae_loss(vae, x, 1.0, weight, encoder=False)
     loss.backward()
     assert all(p.grad is None for p in [*vae.encoder.parameters(), *vae.quant_conv.parameters()])
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in vae.post_quant_conv.parameters())
-    assert loss.item() == pytest.approx(B.vae_loss(vae, x, 0.0, weight).item(), rel=1e-6)  # no KL, whatever its weight
+    assert loss.item() == pytest.approx(vae_stages.vae_loss(vae, x, 0.0, weight).item(), rel=1e-6)  # no KL, whatever its weight

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from data import synthetic
+from data.synthetic import world as synthetic
 from data.embodiment_image import agent_box, box_crop, letterbox, load_catalogue
 from data.schema import encode_sample
 from data.shards import ShardSetWriter

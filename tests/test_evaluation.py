@@ -282,7 +282,7 @@ def test_transfers_are_measured_against_counterparts_in_the_agent_region_and_ove
     from types import SimpleNamespace
 
     from data.counterparts import counterparts_of, cut_like
-    from data.synthetic import write_dataset
+    from data.synthetic.shards import write_dataset
     from evaluation.transfers import swap_transfers
     from evaluation.heldout import held_out_batches, labels
 

@@ -16,7 +16,7 @@ import inference
 from inference.pipeline import read_image as inference_read_image
 from checkpoints.export import SAMPLER_DEFAULTS, WAN_NEGATIVE_PROMPT, load_exported, write_export
 from core.config import ClubConfig, ModelConfig
-from data import synthetic
+from data.synthetic import world as synthetic
 from model import build, presets
 from model.frozen import conditioning_video, pixels
 

@@ -18,7 +18,7 @@ from data.ingest.run import main as ingest_main
 from data.onepass import iter_batches
 from data.rotation import matrix_to_rotation_6d
 from data.schema import decode_sample
-from data.synthetic import rot_x, rot_y, rot_z
+from data.synthetic.world import rot_x, rot_y, rot_z
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 H, W = 48, 64

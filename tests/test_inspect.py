@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from data import inspect as data_inspect
-from data import synthetic
+from data.synthetic import shards as synthetic_shards
 from data.collate import label_id
 
 from tests.helpers import encoded_clip, planted_samples, write_tar
@@ -25,7 +25,7 @@ SMALL = dict(num_clips=8, seed=0, frames=5, height=32, width=32, image_size=32, 
 @pytest.fixture(scope="module")
 def good(tmp_path_factory):
     out = tmp_path_factory.mktemp("good")
-    manifest = synthetic.write_dataset(out=str(out), **SMALL)
+    manifest = synthetic_shards.write_dataset(out=str(out), **SMALL)
     return out, manifest
 
 

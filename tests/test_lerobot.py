@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from data import synthetic
+from data.synthetic import shards as synthetic_shards
 from data.schema import decode_sample
 from data.shards import list_shards
 from data.tarindex import index_shard, read_sample
@@ -43,7 +43,7 @@ def _clips(shards: Path) -> list[dict]:
 @pytest.fixture(scope="module")
 def human(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("lerobot") / "human"
-    synthetic.write_dataset(out=str(out), num_clips=5, seed=0, frames=5, height=32, width=32, image_size=32,
+    synthetic_shards.write_dataset(out=str(out), num_clips=5, seed=0, frames=5, height=32, width=32, image_size=32,
                             clips_per_shard=2, embodiments=("gripper_grey",))
     return out
 
@@ -145,7 +145,7 @@ def test_a_clip_unlike_the_set_is_reported_and_skipped(human, tmp_path, capsys):
     shards = tmp_path / "mixed"
     shutil.copytree(human, shards)
     other = tmp_path / "other"
-    synthetic.write_dataset(out=str(other), num_clips=1, seed=3, frames=5, height=48, width=32, image_size=32,
+    synthetic_shards.write_dataset(out=str(other), num_clips=1, seed=3, frames=5, height=48, width=32, image_size=32,
                             embodiments=("gripper_grey",))
     (odd,) = list_shards(str(other))
     raw = {k: v for k, v in read_sample(index_shard(odd), 0).items() if k != "__url__"}
@@ -160,7 +160,7 @@ def test_a_clip_unlike_the_set_is_reported_and_skipped(human, tmp_path, capsys):
 
 def test_a_set_of_several_embodiments_needs_a_robot_type_and_keeps_its_clips(tmp_path, capsys):
     shards = tmp_path / "human"
-    synthetic.write_dataset(out=str(shards), num_clips=8, seed=0, frames=5, height=32, width=32, image_size=32,
+    synthetic_shards.write_dataset(out=str(shards), num_clips=8, seed=0, frames=5, height=32, width=32, image_size=32,
                             embodiments=("human_hand", "gripper_grey"))  # 4 tasks of each
     out = tmp_path / "robot"
     assert export(["--shards", str(shards), "--out", str(out), "--no-progress"]) == 2

@@ -115,7 +115,7 @@ TASK_SEPARATION, TASK_GAIN, STEPS = 0.5, 0.2, 200
 
 
 def _clips(frozen, seed: int, n: int = 48):
-    from data.synthetic import TASKS, render_clip
+    from data.synthetic.world import TASKS, render_clip
 
     names = [t.name for t in TASKS]
     clips = [render_clip(index=i, seed=seed, frames=9, height=16, width=16, fps=15.0, image_size=32,

@@ -11,7 +11,8 @@ import pytest
 import torch
 import webdataset as wds
 
-from data import schema, synthetic
+from data import schema
+from data.synthetic import shards as synthetic_shards, world as synthetic
 from data.collate import collate, label_id
 from data.onepass import ReaderStats, iter_batches
 from data.shards import list_shards
@@ -25,7 +26,7 @@ FRAMES, HEIGHT, WIDTH, IMAGE = 5, 32, 48, 24
 def dataset(tmp_path_factory):
     """12 clips in 3 shards of 4 (clip i in shard i // 4, in index order)."""
     out = tmp_path_factory.mktemp("reader-data")
-    synthetic.write_dataset(out=str(out), num_clips=NUM_CLIPS, seed=0, frames=FRAMES, height=HEIGHT,
+    synthetic_shards.write_dataset(out=str(out), num_clips=NUM_CLIPS, seed=0, frames=FRAMES, height=HEIGHT,
                             width=WIDTH, image_size=IMAGE, clips_per_shard=PER_SHARD)
     return out
 

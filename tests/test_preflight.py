@@ -49,7 +49,7 @@ def real_layout(tmp_path_factory):
 def paper_shards(tmp_path_factory):
     """One 81-frame clip at 480x832 (the paper's shape), stored 40 times under different keys (a dry run reads
     one sample and counts the rest from the tar headers)."""
-    from data import synthetic
+    from data.synthetic import world as synthetic
     from data.schema import encode_sample
 
     clip = synthetic.render_clip(index=0, seed=0, frames=82, height=480, width=832, fps=15.0, image_size=224)

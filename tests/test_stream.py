@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from data import synthetic
+from data.synthetic import world as synthetic
 from data.clips import cut_clip
 from data.stream import DataError, ShardStream
 

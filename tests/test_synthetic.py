@@ -10,7 +10,8 @@ import pytest
 import webdataset as wds
 
 from core.outputs import MARKER
-from data import provenance, synthetic
+from data import provenance
+from data.synthetic import __main__ as synthetic_cli, shards as synthetic_shards, world as synthetic
 from data.rotation import rotation_6d_to_matrix
 from data.schema import _encode_mp4, decode_counterparts, decode_sample
 
@@ -209,15 +210,15 @@ def test_generic_prompts_name_no_task_and_change_nothing_else(tmp_path):
 
 def test_write_dataset_rejects_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="even"):
-        synthetic.write_dataset(out=str(tmp_path), num_clips=1, seed=0, frames=2, height=31, width=32)
+        synthetic_shards.write_dataset(out=str(tmp_path), num_clips=1, seed=0, frames=2, height=31, width=32)
     with pytest.raises(ValueError, match="positive"):
-        synthetic.write_dataset(out=str(tmp_path), num_clips=0, seed=0)
+        synthetic_shards.write_dataset(out=str(tmp_path), num_clips=0, seed=0)
     with pytest.raises(ValueError, match="positive"):
-        synthetic.write_dataset(out=str(tmp_path), num_clips=1, seed=0, clips_per_shard=0)
+        synthetic_shards.write_dataset(out=str(tmp_path), num_clips=1, seed=0, clips_per_shard=0)
 
 
 def test_write_dataset_single_partial_shard(tmp_path):
-    manifest = synthetic.write_dataset(out=str(tmp_path), num_clips=2, seed=0, clips_per_shard=16, **SIZE)
+    manifest = synthetic_shards.write_dataset(out=str(tmp_path), num_clips=2, seed=0, clips_per_shard=16, **SIZE)
     assert manifest["shards"] == ["shard-000000.tar"]
     assert json.loads((tmp_path / "manifest.json").read_text()) == manifest
     assert len(_samples(tmp_path)) == 2
@@ -256,15 +257,15 @@ def test_neutral_prompt(prompt, neutral):
 def test_a_rerun_replaces_its_own_output_and_a_foreign_folder_is_refused(tmp_path, capsys):
     """The issue's case: 8 clips, then 2 into the same folder: the folder then holds the 2, not both sets."""
     out = tmp_path / "data"
-    synthetic.write_dataset(out=str(out), num_clips=8, seed=0, clips_per_shard=1, **SIZE)
+    synthetic_shards.write_dataset(out=str(out), num_clips=8, seed=0, clips_per_shard=1, **SIZE)
     capsys.readouterr()
-    manifest = synthetic.write_dataset(out=str(out), num_clips=2, seed=0, clips_per_shard=1, **SIZE)
+    manifest = synthetic_shards.write_dataset(out=str(out), num_clips=2, seed=0, clips_per_shard=1, **SIZE)
     assert sorted(p.name for p in out.glob("*.tar")) == manifest["shards"] == ["shard-000000.tar", "shard-000001.tar"]
     assert f"data.synthetic: replacing 9 files it wrote earlier in {out} (it was " in capsys.readouterr().err
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "shard-000000.tar").write_bytes(b"someone else's")
     with pytest.raises(SystemExit) as exc:
-        synthetic.main(["--out", str(tmp_path / "mine"), "--num-clips", "2", "--seed", "0"])
+        synthetic_cli.main(["--out", str(tmp_path / "mine"), "--num-clips", "2", "--seed", "0"])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not empty and not written by data.synthetic (shard-000000.tar)" in err[0], err
@@ -285,7 +286,7 @@ def test_a_rerun_replaces_its_own_output_and_a_foreign_folder_is_refused(tmp_pat
 ])
 def test_bad_arguments_are_one_line_and_exit_2(args, words, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
-        synthetic.main(["--out", str(tmp_path / "out"), "--seed", "0", *args])
+        synthetic_cli.main(["--out", str(tmp_path / "out"), "--seed", "0", *args])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: python -m data.synthetic: "), err
@@ -320,7 +321,7 @@ def test_a_counterpart_with_the_clips_own_look_is_the_clip():
 
 def test_counterparts_are_stored_keyed_by_embodiment_and_training_still_reads_the_shards(tmp_path):
     out = tmp_path / "out"
-    manifest = synthetic.write_dataset(out=str(out), num_clips=3, seed=0, clips_per_shard=2, counterparts=True,
+    manifest = synthetic_shards.write_dataset(out=str(out), num_clips=3, seed=0, clips_per_shard=2, counterparts=True,
                                        embodiments=("human_hand", "gripper_grey"), **SIZE)
     assert manifest["counterparts"] is True and manifest["embodiments"] == ["human_hand", "gripper_grey"]
     urls = [str(out / s) for s in manifest["shards"]]
@@ -340,13 +341,13 @@ def test_counterparts_are_stored_keyed_by_embodiment_and_training_still_reads_th
     batches = list(iter_batches(urls, batch_size=3, seed=0))
     assert batches[0]["video"].shape[0] == 3
     with pytest.raises(ValueError, match="counterparts need at least two embodiments, got 1"):
-        synthetic.write_dataset(out=str(tmp_path / "o"), num_clips=1, seed=0, counterparts=True,
+        synthetic_shards.write_dataset(out=str(tmp_path / "o"), num_clips=1, seed=0, counterparts=True,
                                 embodiments=("human_hand",), **SIZE)
 
 
 def test_a_read_only_out_is_one_line_naming_it_and_exit_1(read_only_dir, capsys):
     """Issue 26: an OSError traceback before."""
-    assert synthetic.main(["--out", str(read_only_dir / "data"), "--num-clips", "2", "--seed", "0"]) == 1
+    assert synthetic_cli.main(["--out", str(read_only_dir / "data"), "--num-clips", "2", "--seed", "0"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {read_only_dir}: "), err
     assert list(read_only_dir.iterdir()) == []

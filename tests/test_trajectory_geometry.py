@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from data import synthetic
+from data.synthetic import world as synthetic
 from data.rotation import rotation_6d_to_matrix
 from data.trajectory.agent import agent_mask, coverage
 from data.trajectory.depth import hand_anchors, metric_scale, temporally_align
@@ -166,7 +166,7 @@ def test_object_phrase_from_prompts():
 
 def test_dilated_agent_mask_covers_the_synthetic_agent():
     """A tracked mask that misses the agent's silhouette by up to 2 px (eroded by 1 px, shifted by 1 px) and dilated
-    by 3 px covers 100% of the true agent pixels of data/synthetic.py's clips (at 192x192, where the thinnest jaw
+    by 3 px covers 100% of the true agent pixels of data/synthetic/world.py's clips (at 192x192, where the thinnest jaw
     is a few pixels wide; the default agent.dilate_px is 8 at the paper's 480x832)."""
     for index in range(6):  # every embodiment, several tasks
         clip = synthetic.render_clip(index=index * 5, seed=0, frames=5, height=192, width=192, fps=15.0, image_size=32)

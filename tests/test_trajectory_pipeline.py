@@ -17,7 +17,7 @@ import torch
 import webdataset as wds
 
 from data.schema import decode_sample
-from data.synthetic import write_dataset
+from data.synthetic.shards import write_dataset
 from data.trajectories import main
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.depth import DepthEstimator

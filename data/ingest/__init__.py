@@ -17,7 +17,7 @@ meta["derived"], and summed up in the manifest):
   agent mask (written as all ones, VACE's "no mask means all ones"), no objects.
 - EgoDex (`<task>/<k>.hdf5` + `<k>.mp4`): world-frame SE(3) transforms of the camera and the hand
   joints, intrinsics. Wrist poses are moved into the camera frame (OpenCV axes, as in
-  data/synthetic.py), the agent mask is derived by projecting the hand joints. No objects.
+  data/synthetic/world.py), the agent mask is derived by projecting the hand joints. No objects.
 - Grip, for both: derived from the thumb-index fingertip distance (`episode.grip_from_distance`).
 - Objects, for both: an empty [F, 0, 9] array until the trajectory pipeline exists.
 

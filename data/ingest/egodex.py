@@ -1,7 +1,7 @@
 """EgoDex episodes (`<task>/<k>.hdf5` + `<k>.mp4`) -> samples.
 
 A file holds world-frame SE(3) transforms of the camera and the hand joints, and intrinsics. Wrist
-poses are moved into the camera frame (OpenCV axes, as in data/synthetic.py), the agent mask is
+poses are moved into the camera frame (OpenCV axes, as in data/synthetic/world.py), the agent mask is
 derived by projecting the hand joints (or all ones with --mask ones). No objects.
 """
 

@@ -24,7 +24,7 @@ from data.schema import encode_image, encode_sample
 SOURCE_FPS = 30.0  # both PH2D and EgoDex are captured at 30 Hz
 HANDS = ("left", "right")  # the fixed hand order of motion[:, h]
 
-# Grip from the thumb-index fingertip distance d (metres), 1 = closed as in data/synthetic.py:
+# Grip from the thumb-index fingertip distance d (metres), 1 = closed as in data/synthetic/world.py:
 #   grip = clip((GRIP_OPEN_M - d) / (GRIP_OPEN_M - GRIP_CLOSED_M), 0, 1)
 # GRIP_CLOSED_M: the tip joints of a pinch sit about 1-2 cm apart (the joints are inside the
 # finger pads, so touching skin does not mean d = 0). GRIP_OPEN_M: a relaxed open hand spreads

@@ -31,19 +31,12 @@ origin is the grasp point between the fingertips / jaw tips, y points from the w
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from core.cli import Parser, refusing
-from core.config_io import AT_LEAST_1, POSITIVE, SEED, config_hash
-from core.outputs import OutputError, claim
 from data.rotation import matrix_to_rotation_6d
-from data.provenance import stamp
-from data.schema import encode_counterparts, encode_image, encode_sample
-from data.shards import ShardSetWriter, write_manifest
 
 TABLE_Y = 0.25  # table top, metres below the camera centre
 TABLE_BACK_Z = 1.6  # far edge of the table
@@ -453,108 +446,3 @@ def render_clip(*, index: int, seed: int, frames: int, height: int, width: int, 
         meta=meta,
         counterparts={name: (v, m, a) for name, (v, a, m) in others.items()},
     )
-
-
-def write_dataset(
-    *, out: str, num_clips: int, seed: int, frames: int = 17, height: int = 64, width: int = 64,
-    fps: float = 15.0, image_size: int = 64, clips_per_shard: int = 16, prompts: str = "named",
-    embodiments: tuple[str, ...] | None = None, counterparts: bool = False,
-) -> dict:
-    """Write the shards and manifest.json into `out` (claimed first, core/outputs.py: a folder holding other
-    files is refused, an earlier call's output is replaced); returns the manifest. `embodiments`: a subset of
-    EMBODIMENT_NAMES (None: all); `counterparts`: each clip also drawn with every other one's look."""
-    if num_clips < 1 or clips_per_shard < 1 or frames < 1:
-        raise ValueError("num_clips, clips_per_shard and frames must be positive")
-    if height % 2 or width % 2:
-        raise ValueError(f"mp4 needs even frame sizes, got {height}x{width}")
-    if prompts not in PROMPT_MODES:
-        raise ValueError(f"prompts must be one of {PROMPT_MODES}, got {prompts!r}")
-    chosen = embodiment_set(embodiments)
-    if counterparts and len(chosen) < 2:
-        raise ValueError(f"counterparts need at least two embodiments, got {len(chosen)} "
-                         f"({', '.join(e.name for e in chosen)})")
-    args = {"num_clips": num_clips, "seed": seed, "frames": frames, "height": height, "width": width,
-            "fps": fps, "image_size": image_size, "clips_per_shard": clips_per_shard, "prompts": prompts,
-            "embodiments": [e.name for e in chosen], "counterparts": bool(counterparts)}
-    output = claim(out, writer="data.synthetic", identity=config_hash(args))
-    counts = {"per_task": {}, "per_embodiment": {}, "per_pair": {}}
-    with ShardSetWriter(out, max_count=clips_per_shard) as shards:
-        for index in range(num_clips):
-            _, emb = clip_assignment(index, chosen)
-            others = tuple(e.name for e in chosen if e is not emb) if counterparts else ()
-            clip = render_clip(index=index, seed=seed, frames=frames, height=height, width=width, fps=fps,
-                               image_size=image_size, prompts=prompts, embodiments=chosen, counterparts=others)
-            sample = encode_sample(key=clip.key, video=clip.video, mask=clip.mask, motion=clip.motion,
-                                   objects=clip.objects, embodiment_image=clip.embodiment_image,
-                                   meta=stamp(clip.meta, "data.synthetic", mask_source="synthetic", mask=clip.mask,
-                                              objects_source="synthetic",
-                                              image_png=encode_image(clip.embodiment_image)))
-            sample.update(encode_counterparts({name: (v, m) for name, (v, m, _) in clip.counterparts.items()},
-                                              fps=fps))
-            shards.write(sample)
-            task, emb = clip.meta["task"], clip.meta["embodiment"]
-            for group, name in (("per_task", task), ("per_embodiment", emb), ("per_pair", f"{task}/{emb}")):
-                counts[group][name] = counts[group].get(name, 0) + 1
-    manifest = {
-        "source": "synthetic",
-        "tasks": [{"name": t.name, "prompt": t.prompt, "colour": list(t.colour), "shape": t.shape} for t in TASKS],
-        "prompts": {"named": "named", "generic": list(GENERIC_PROMPTS), "agent": list(AGENT_PROMPTS)}[prompts],
-        "embodiments": [e.name for e in chosen],
-        "counterparts": bool(counterparts),
-        "counts": {"clips": num_clips, "shards": len(shards.names), **counts},
-        "shards": shards.names,
-        "intrinsics": intrinsics(height=height, width=width).tolist(),
-        "args": args,
-    }
-    write_manifest(out, manifest)
-    output.done()
-    return manifest
-
-
-@refusing(interrupted_say="the clips written so far are removed by the next call into --out")
-def main(argv: list[str] | None = None) -> int:
-    parser = Parser(prog="python -m data.synthetic", description=__doc__.split("\n\n")[0])
-    count = AT_LEAST_1.arg(int)
-    parser.add_argument("--out", required=True)
-    parser.add_argument("--num-clips", type=count, required=True)
-    parser.add_argument("--seed", type=SEED.arg(int), required=True)
-    parser.add_argument("--frames", type=count, default=17)
-    parser.add_argument("--height", type=count, default=64)
-    parser.add_argument("--width", type=count, default=64)
-    parser.add_argument("--fps", type=POSITIVE.arg(float), default=15.0)
-    parser.add_argument("--image-size", type=count, default=64)
-    parser.add_argument("--clips-per-shard", type=count, default=16)
-    parser.add_argument("--prompts", choices=PROMPT_MODES, default="named",
-                        help="named: the prompt names the task; generic: a task-free phrasing (the task only in the trajectories); "
-                             "agent: that phrasing said of the clip's agent ('a human hand handles ...')")
-    parser.add_argument("--embodiments", default=None, metavar="A,B",
-                        help=f"a subset of the embodiments, comma-separated (default all: {','.join(EMBODIMENT_NAMES)})")
-    parser.add_argument("--counterparts", action="store_true",
-                        help="also store each clip drawn with every other embodiment's look (same trajectories, "
-                             "background, lighting): counterpart.<embodiment>.mp4 and .mask.mp4, the ground truth "
-                             "of a transfer")
-    args = parser.parse_args(argv)
-    if args.height % 2 or args.width % 2:
-        parser.error(f"--height and --width must be even (mp4), got {args.height}x{args.width}")
-    embodiments = None if args.embodiments is None else tuple(n.strip() for n in args.embodiments.split(",") if n.strip())
-    try:
-        chosen = embodiment_set(embodiments)
-    except ValueError as exc:
-        parser.error(f"--embodiments {args.embodiments!r}: {exc}")
-    if args.counterparts and len(chosen) < 2:
-        parser.error(f"--counterparts needs at least two embodiments, --embodiments gives {len(chosen)} "
-                     f"({', '.join(e.name for e in chosen)})")
-    try:
-        manifest = write_dataset(out=args.out, num_clips=args.num_clips, seed=args.seed, frames=args.frames,
-                                 height=args.height, width=args.width, fps=args.fps, image_size=args.image_size,
-                                 clips_per_shard=args.clips_per_shard, prompts=args.prompts, embodiments=embodiments,
-                                 counterparts=args.counterparts)
-    except OutputError as exc:
-        parser.error(f"--out {exc}")
-    print(f"wrote {manifest['counts']['clips']} clips in {manifest['counts']['shards']} shards to {args.out}",
-          file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
