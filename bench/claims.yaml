@@ -1,6 +1,6 @@
 # The method's claims as `python -m bench.ablations --check` measures them: thresholds are data, not code.
 #
-# Each claim compares one cell of two objectives (bench/ablations.py VARIANTS, COLUMNS) at one step count on every
+# Each claim compares one cell of two objectives (bench/variants.yaml, bench/report.py COLUMNS) at one step count on every
 # training seed: it holds on a seed when  cell(a) - cell(b) >= margin  (a negative margin bounds a cost). A claim
 # holds when it holds on at least `share` of the seeds of each group that ran both variants at that step; the
 # check exits 1 when any claim does not. Change a margin or a share only with the measurement that supports it,

@@ -61,12 +61,14 @@ and hash) and the shards it measured.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
 import time
 import warnings
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -118,7 +120,45 @@ def _load_i3d(path: str, device: torch.device) -> Callable[[torch.Tensor], torch
     return features
 
 
-def _records(args, model, frozen) -> list[dict]:
+@dataclass(frozen=True, kw_only=True)
+class EvalSettings:
+    """What an evaluation measures and how (`python -m evaluation.evaluate`'s arguments, which say what each is)."""
+
+    export: str
+    shards: str
+    out: str
+    i3d: str | None = None
+    fvd_min_clips: int = 16
+    lpips_weights: str | None = None
+    steps: int | None = None
+    guidance: float | None = None
+    scheduler: str | None = None
+    shift: float | None = None
+    max_clips: int = 64
+    videos: int = 4
+    swap_clips: int = 16
+    agent_words: str = "keep"
+    embodiment_image: str | None = None
+    vace_baseline: bool = False
+    mask: str = "tracked"
+    dilate: int = 8
+    device: str | None = None
+    num_frames: int = 17
+    height: int = 64
+    width: int = 64
+    fps: float = 15.0
+    seed: int = 0
+    probe_folds: int = 4
+
+    # Where an evaluation reads and writes, not what it measures.
+    LOCATION = ("export", "shards", "out", "device")
+
+    def measured(self) -> dict:
+        """The settings that decide the figures (every one but where it reads, writes and runs)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in self.LOCATION}
+
+
+def _records(args: EvalSettings, model, frozen, device: torch.device) -> list[dict]:
     """Each held-out clip's batch, frozen features and embeddings (raw shards only: videos to compare against)."""
     records = []
     for batch in held_out_batches(args.shards, num_frames=args.num_frames, height=args.height, width=args.width,
@@ -126,7 +166,7 @@ def _records(args, model, frozen) -> list[dict]:
                                   fps=args.fps, max_clips=args.max_clips, seed=args.seed):
         if "features" in batch:
             raise RuntimeError("evaluation needs raw shards (videos to compare against), not precomputed ones")
-        x = frozen.inputs(batch, args.device)
+        x = frozen.inputs(batch, device)
         z_task, z_emb = embed(model, x)
         (task,), (embodiment,) = labels(batch)
         records.append(dict(key=batch["key"][0], task=task, embodiment=embodiment, batch=batch, x=x, z_task=z_task,
@@ -214,20 +254,20 @@ class _Stages:
         print(f"evaluate: [{time.perf_counter() - self.t0:5.0f} s] {text}", file=sys.stderr, flush=True)
 
 
-def evaluate(args) -> dict:
-    """Writes --out (core/outputs.py: a folder holding other files is refused, an earlier evaluation there is
-    replaced, and the command says so). The folder is checked first and claimed only once every input is read,
-    so that a refusal leaves nothing behind."""
+def evaluate(args: EvalSettings) -> dict:
+    """The evaluation's metrics (what OUT/metrics.json holds). Writes --out (core/outputs.py: a folder holding other
+    files is refused, an earlier evaluation there is replaced, and the command says so). The folder is checked first
+    and claimed only once every input is read, so that a refusal leaves nothing behind."""
     out = Path(args.out)
-    identity = config_hash({k: v for k, v in vars(args).items() if k != "out"})
+    identity = config_hash({k: v for k, v in dataclasses.asdict(args).items() if k != "out"})
     check(out, writer=WRITER, identity=identity)  # the folder's refusals (and whether it can be written) first
     stage = _Stages()
     lpips_model = load_lpips(args.lpips_weights) if args.lpips_weights else None  # a bad path fails before sampling
     image = read_image(args.embodiment_image) if args.embodiment_image else None  # not an image: refused first
-    args.device = torch.device(args.device) if args.device else default_device()
-    i3d = _load_i3d(args.i3d, args.device) if args.i3d else None  # a bad path fails before sampling
-    stage(f"loading the export {args.export} on {args.device}")
-    model, club, frozen = load_exported(args.export, device=args.device)
+    device = torch.device(args.device) if args.device else default_device()
+    i3d = _load_i3d(args.i3d, device) if args.i3d else None  # a bad path fails before sampling
+    stage(f"loading the export {args.export} on {device}")
+    model, club, frozen = load_exported(args.export, device=device)
     model.eval()
     if not frozen.loaded:
         raise RuntimeError("the export's frozen encoders could not be loaded")
@@ -236,7 +276,7 @@ def evaluate(args) -> dict:
         steps=args.steps, guidance_scale=args.guidance, scheduler=args.scheduler, shift=args.shift)
     pipe = Pipeline(model, frozen, settings=settings, export_dir=args.export)
     stage(f"reading and embedding up to {args.max_clips} held-out clips of {args.shards}")
-    records = _records(args, model, frozen)
+    records = _records(args, model, frozen, device)
     output = claim(out, writer=WRITER, identity=identity)
     real_features = i3d(torch.stack([r["batch"]["video"][0] for r in records])) if i3d is not None else None
     neutral_words = settings.replace(agent_words="neutral")
@@ -346,7 +386,7 @@ def main(argv: list[str] | None = None) -> int:
     problem = shape_problem(args.num_frames, args.height, args.width, names=("--num-frames", "--height", "--width"))
     if problem:
         parser.error(problem)
-    result = evaluate(args)
+    result = evaluate(EvalSettings(**vars(args)))
     print(json.dumps({k: v for k, v in result.items() if k != "unavailable"}, indent=1))
     print(f"unavailable: {', '.join(result['unavailable']) or 'none'}; written to {args.out}")
     return 0

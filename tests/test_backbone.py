@@ -162,21 +162,41 @@ def test_the_committed_backbone_draws_through_the_users_loading_path():
 
 
 @pytest.mark.slow
-def test_the_benchmark_runs_on_a_pretrained_backbone_and_draws_the_edit(pretrained, tmp_path):
-    """bench.ablations --backbone DIR (about 40 s here): training from features precomputed with the backbone, the
-    transfers to the embodiment it never drew in their own cells, and the figure."""
+def test_the_benchmark_runs_on_a_pretrained_backbone_and_other_weights_retrain_it(pretrained, tmp_path, capsys):
+    """bench.ablations --backbone DIR (about 60 s here): training from features precomputed with the backbone, the
+    transfers to the embodiment it never drew in their own cells, and the figure; a rerun reuses the features and
+    every cell, and the same folder with other weights computes every cell and the features again."""
+    import shutil
+
     from bench import ablations as A
 
+    backbone = tmp_path / "bb"
+    shutil.copytree(pretrained, backbone)
     out = tmp_path / "ablations"
-    assert A.main(["--out", str(out), "--backbone", str(pretrained), "--clips", "12", "--held-out", "12", "--frames",
-                   "5", "--batch-size", "4", "--steps", "1", "--variants", "full", "--sample-steps", "2",
-                   "--swap-clips", "6", "--figure"]) == 0
+    argv = ["--out", str(out), "--backbone", str(backbone), "--clips", "12", "--held-out", "12", "--frames", "5",
+            "--batch-size", "4", "--steps", "1", "--variants", "full", "--sample-steps", "2", "--swap-clips", "6"]
+    assert A.main([*argv, "--figure"]) == 0
     assert any((out / "train-features").glob("*.tar"))  # the training features, precomputed once
-    cells = json.loads((out / "results.json").read_text())["results"]["0"]["full@1"]
+    cells = json.loads((out / "results.json").read_text())["results"]["0"]["full"]["1"]
     assert cells["novel_agent_psnr"] is not None and cells["embodiment_from_mask"] is not None
-    exported = json.loads((out / "seed-0" / "full" / "export" / "config.json").read_text())
+    exported = json.loads((out / "runs" / "seed-0" / "full" / "export" / "config.json").read_text())
     assert exported["backbone"]["preset"] == "synthetic" and exported["sampler"]["guidance_scale"] == 1.0
     assert (out / "figure.png").stat().st_size > 0
+    capsys.readouterr()
+    assert A.main(argv) == 0
+    said = capsys.readouterr().out
+    assert f"reused: {out / 'train-features'}" in said and "cells: 1 reused, 0 computed" in said
+    weights = backbone / "transformer" / "diffusion_pytorch_model.safetensors"
+    tensors = load_file(weights)
+    name = sorted(tensors)[0]
+    tensors[name] = tensors[name] + 0.01
+    from safetensors.torch import save_file
+
+    save_file(tensors, weights)
+    assert A.main(argv) == 0
+    said = capsys.readouterr().out
+    assert f"computed: {out / 'train-features'}" in said and "cells: 0 reused, 1 computed" in said
+    assert "training.backbone" in said
 
 
 def test_the_agent_weighted_vae_loss_weighs_the_masked_pixels():

@@ -71,3 +71,32 @@ def test_the_null_margin_is_the_bound_on_shuffled_pairs_and_a_real_dependence_pa
     true_bound = float(objective.club.bound(z_task, z_emb))
     assert float(null) < 0.5 * true_bound  # shuffled pairs share nothing: far below the dependent batch's bound
     assert bound > 0 and 0 < added < cfg.loss.lambda_dis * bound  # the hinge at the batch's own null, not at 0.2
+
+
+@pytest.mark.slow
+def test_the_settings_it_calls_inert_change_nothing(tiny_shards, tmp_path):
+    """What inert_settings names (the benchmark leaves them out of a cell's key) trains the same weights, the
+    estimator's and both optimizers' states included, when changed: the hinge's settings with loss.lambda_dis=0,
+    the contrasts' form with both contrastive weights 0 (about 20 s here)."""
+    from core.config_io import to_dict
+    from tests.run_checks import final_state
+    from train.objective import inert_settings
+    from train.trainer import train
+
+    root = Path(__file__).resolve().parents[1]
+    base = ["--config", str(root / "configs" / "demo.yaml"), f"data.shards={tiny_shards}", "data.num_frames=5",
+            "data.height=32", "data.width=32", "data.batch_size=6", "train.max_steps=3", "club.main_every=1",
+            "loss.lambda_dis=0", "loss.lambda_task=0", "loss.lambda_emb=0"]
+    cfg = load_config(Config, base)
+    assert set(inert_settings(cfg)) == {"club.hinge", "club.margin", "club.null_margin", "club.main_every",
+                                        "loss.contrast", "loss.temperature"}
+    changed = ["club.hinge=false", "club.margin=0.5", "club.null_margin=false", "club.main_every=2",
+               "loss.contrast=infonce", "loss.temperature=0.5"]
+    assert all(to_dict(load_config(Config, base + [c])) != to_dict(cfg) for c in changed)
+    runs = {}
+    for name, extra in (("default", []), ("changed", changed)):
+        train(load_config(Config, base + extra + [f"train.output_dir={tmp_path / name}"]))
+        runs[name] = final_state(tmp_path / name, 3)
+    a, b = runs["default"], runs["changed"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert inert_settings(load_config(Config, base[:-3])) == {}  # the full objective: every setting acts

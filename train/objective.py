@@ -41,6 +41,19 @@ NULL_QUANTILE = 0.95
 NULL_STREAM = 17  # the permutations' own seed stream, apart from the noise's
 
 
+def inert_settings(cfg: Config) -> dict[str, str]:
+    """The objective's settings that cannot change a run of `cfg`, each with why: with loss.lambda_dis = 0 the
+    main model never takes the bound's gradient, so what shapes that term does nothing (the estimator still trains
+    and its bound is logged); with both contrastive weights 0 the contrasts' form does nothing. tests/test_objective.py
+    trains with each of them changed and finds the same weights."""
+    inert = {}
+    if cfg.loss.lambda_dis == 0:
+        inert.update({f"club.{k}": "loss.lambda_dis is 0" for k in ("hinge", "margin", "null_margin", "main_every")})
+    if cfg.loss.lambda_task == 0 and cfg.loss.lambda_emb == 0:
+        inert.update({f"loss.{k}": "loss.lambda_task and loss.lambda_emb are 0" for k in ("contrast", "temperature")})
+    return inert
+
+
 class Objective:
     """The losses of a micro-batch and the estimator's steps after an optimizer step."""
 

@@ -11,7 +11,7 @@ task-free phrasings drawn at random ("generic": "manipulate the object on the ta
 phrasings said of the clip's agent, "a human hand handles the item on the table"). With
 named prompts the task is readable from the prompt features alone, so any task encoder separates
 the tasks and the task contrast has nothing to add; with generic prompts the task must be read from
-the motion and object trajectories, which is what the ablations measure (bench/ablations.py).
+the motion and object trajectories, which is what the ablations measure (python -m bench.ablations).
 
     python -m data.synthetic --out DIR --num-clips 48 --seed 0 [--prompts generic] [--counterparts]
 
