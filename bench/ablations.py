@@ -148,7 +148,8 @@ def merged(folders: list[str], *, out: Path, catalogue: V.Catalogue, check: str 
         settings = {k: v for k, v in ran.items() if k not in MERGE_FREE}
         if first is None:
             first, data = (folder, settings), digests
-        elif settings != first[1] or any(digests[k] != data[k] for k in ("train_digest", "held_out_digest")):
+        elif settings != first[1] or any(digests.get(k) != data.get(k)
+                                         for k in ("train_digest", "held_out_digest", "judge_digest")):
             differ = sorted(k for k in set(settings) | set(first[1]) if settings.get(k) != first[1].get(k))
             raise ValueError(f"--merge: {folder} and {first[0]} ran other settings or data "
                              f"({', '.join(differ) or 'the data digests'})")
@@ -178,7 +179,8 @@ def merged(folders: list[str], *, out: Path, catalogue: V.Catalogue, check: str 
                 batch_size=s["batch_size"], prompts=s["prompts"], mask=s["mask"], overrides=tuple(s["overrides"]),
                 sample_steps=s["sample_steps"], swap_clips=s["swap_clips"], agent_words=s["agent_words"],
                 lpips_weights=s["lpips_weights"], jobs=1, check=check, figure=False)
-    return spec, Data(Path(data["train"]), Path(data["held_out"]), data["train_digest"], data["held_out_digest"])
+    return spec, Data(Path(data["train"]), Path(data["held_out"]), data["train_digest"], data["held_out_digest"],
+                      Path(data["judge"]) if data.get("judge") else None, data.get("judge_digest"))
 
 
 def main(argv=None) -> int:
@@ -213,7 +215,8 @@ def finish(results: dict, spec: Spec, data: Data, claims: list, argv) -> int:
     text = R.write(results, spec, spec.out)
     record = json.loads((spec.out / "results.json").read_text())
     record.update(data=dict(train=str(data.train), held_out=str(data.held_out), train_digest=data.train_digest,
-                            held_out_digest=data.held_out_digest), cache=str(spec.cache.resolve()))
+                            held_out_digest=data.held_out_digest, judge=str(data.judge) if data.judge else None,
+                            judge_digest=data.judge_digest), cache=str(spec.cache.resolve()))
     (spec.out / "results.json").write_text(json.dumps(record, indent=1))
     print(text, end="")
     if spec.figure and "full" in spec.slugs:

@@ -10,11 +10,6 @@ from evaluation.evaluate import EvalSettings, evaluate
 
 PROBES = ("task_from_z_task", "embodiment_from_z_task", "embodiment_from_z_emb", "task_from_z_emb",
           "embodiment_from_mask")
-# What an untrained variant (the VACE baseline) is measured by: its transfers, rendered by the backbone alone.
-BASELINE_CELLS = ("background_psnr", "transfer_agent_psnr", "transfer_agent_ssim", "transfer_agent_lpips",
-                  "transfer_psnr", "novel_agent_psnr", "novel_agent_ssim", "novel_agent_lpips")
-
-
 def cells_of(metrics: dict, novel: str | None = None) -> dict[str, float | None]:
     """One table row's values from an evaluation's metrics (None where it has none); `novel`: the embodiment the
     backbone never drew, whose transfers get their own cells."""
@@ -34,8 +29,15 @@ def cells_of(metrics: dict, novel: str | None = None) -> dict[str, float | None]
                  own_agent_psnr=own.get("agent_psnr"), transfer_psnr=counterpart.get("psnr"),
                  transfer_probe=swap.get("transfer_probe", {}).get("target_accuracy"),
                  **{f"novel_agent_{m}": novel_cells.get(f"agent_{m}") for m in ("psnr", "ssim", "lpips")},
-                 novel_probe=swap.get("transfer_probe", {}).get("target_accuracy_by_target", {}).get(novel))
+                 novel_probe=swap.get("transfer_probe", {}).get("target_accuracy_by_target", {}).get(novel),
+                 **_judged(swap.get("judge"), novel))
     return cells
+
+
+def _judged(judge: dict | None, novel: str | None) -> dict:
+    judge = judge or {}
+    return dict(judge=judge.get("target_share"), novel_judge=judge.get("target_share_by_target", {}).get(novel),
+                judge_renders=judge.get("held_out_accuracy"))
 
 
 def baseline_cells_of(metrics: dict, novel: str | None = None) -> dict[str, float | None]:
@@ -46,7 +48,8 @@ def baseline_cells_of(metrics: dict, novel: str | None = None) -> dict[str, floa
     cells = dict.fromkeys(cells_of(metrics, novel))
     cells.update(background_psnr=vace["background"]["psnr"], transfer_psnr=fidelity.get("psnr"),
                  **{f"transfer_agent_{m}": fidelity.get(f"agent_{m}") for m in ("psnr", "ssim", "lpips")},
-                 **{f"novel_agent_{m}": by_target.get(f"agent_{m}") for m in ("psnr", "ssim", "lpips")})
+                 **{f"novel_agent_{m}": by_target.get(f"agent_{m}") for m in ("psnr", "ssim", "lpips")},
+                 **_judged(vace.get("judge"), novel))
     return cells
 
 

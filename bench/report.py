@@ -24,10 +24,14 @@ COLUMNS = {**{name: (header, 2) for name, header in PROBES},
            "transfer_agent_lpips": ("transfer agent LPIPS", 3),
            "own_agent_psnr": ("own agent PSNR", 2), "transfer_psnr": ("transfer PSNR", 2),
            "transfer_probe": ("transfer probe", 2),
+           # the judge (evaluation/judge.py): the share of transfers it reads as the target; its accuracy on renders
+           "judge": ("judge: target", 2), "judge_renders": ("judge on renders", 2),
            # transfers to the embodiment the backbone never drew (the backbone's held_out_embodiment)
            "novel_agent_psnr": ("-> novel emb agent PSNR", 2), "novel_agent_ssim": ("-> novel emb agent SSIM", 3),
-           "novel_agent_lpips": ("-> novel emb agent LPIPS", 3), "novel_probe": ("-> novel emb probe", 2)}
-DEPARTURE_CELLS = ("task_from_z_task", "embodiment_from_z_task", "transfer_agent_psnr", "transfer_probe", "swap_in")
+           "novel_agent_lpips": ("-> novel emb agent LPIPS", 3), "novel_probe": ("-> novel emb probe", 2),
+           "novel_judge": ("-> novel emb judge", 2)}
+DEPARTURE_CELLS = ("task_from_z_task", "embodiment_from_z_task", "transfer_agent_psnr", "transfer_probe", "judge",
+                   "swap_in")
 BASELINE = "vace_reference"  # the VACE baseline's variant (bench/variants.yaml)
 
 

@@ -40,13 +40,16 @@ class Data:
     held_out: Path
     train_digest: str
     held_out_digest: str
+    judge: Path | None = None  # the embodiment judge of the transfers (bench/judge.py), trained once per benchmark
+    judge_digest: str | None = None
 
 
-def _reusable(folder: Path, key: str) -> bool:
-    marker = read_marker(folder) if folder.is_dir() else None
-    stamp = folder.with_name(folder.name + ".key.json")
-    return bool(marker and marker.get("state") == "done" and stamp.is_file()
-                and json.loads(stamp.read_text()).get("key") == key)
+def _reusable(path: Path, key: str) -> bool:
+    """`path` (a finished output folder, or a file) was made under `key`."""
+    marker = read_marker(path) if path.is_dir() else None
+    made = path.is_file() or bool(marker and marker.get("state") == "done")
+    stamp = path.with_name(path.name + ".key.json")
+    return made and stamp.is_file() and json.loads(stamp.read_text()).get("key") == key
 
 
 def _made(folder: Path, key: str, parts: dict) -> None:
@@ -71,6 +74,7 @@ def _once(folder: Path, parts: dict, make, say) -> None:
 
 def prepare(spec, say=print) -> Data:
     """The training and held-out shards (and, on a pretrained backbone, the training features) of `spec`."""
+    from bench.judge import train_judge
     from data.synthetic.shards import write_dataset
 
     out = Path(spec.out)
@@ -99,19 +103,27 @@ def prepare(spec, say=print) -> Data:
         _once(train_data, dict(shards=_shards_digest(train_raw), backbone=spec.backbone.digest,
                                settings=[a for a in argv if "=" in a and not a.startswith("model.")],
                                code=keys.code_digest(["data.precompute"]), versions=keys.versions()), make, say)
-    return Data(train_data, held, _shards_digest(train_data), _shards_digest(held))
+    judge = out / "judge.pt"
+    _once(judge, dict(settings=dict(clips=spec.clips, frames=spec.frames, size=spec.size, mask=spec.mask),
+                      code=keys.code_digest(["bench.judge"]), versions=keys.versions()),
+          lambda: say(f"judge: {train_judge(judge, clips=spec.clips, frames=spec.frames, size=spec.size, mask=spec.mask)}"),
+          say)
+    return Data(train_data, held, _shards_digest(train_data), _shards_digest(held), judge,
+                keys.files_digest([judge]))
 
 
-def eval_settings(spec, *, export: Path, held_out: Path, out: Path, seed: int, baseline: bool) -> EvalSettings:
+def eval_settings(spec, *, export: Path, held_out: Path, out: Path, seed: int, baseline: bool,
+                  judge: Path | None) -> EvalSettings:
     return EvalSettings(export=str(export), shards=str(held_out), out=str(out), steps=spec.sample_steps,
                         max_clips=spec.held_out, videos=2, seed=seed, num_frames=spec.frames, height=spec.size,
                         width=spec.size, swap_clips=spec.swap_clips, agent_words=spec.agent_words, mask=spec.mask,
-                        lpips_weights=spec.lpips_weights, vace_baseline=baseline)
+                        lpips_weights=spec.lpips_weights, vace_baseline=baseline,
+                        judge=str(judge) if judge else None)
 
 
-def _measured(settings: EvalSettings) -> dict:
-    """The evaluation's settings as a key holds them: the LPIPS weights by their digest, not their path."""
-    measured = settings.measured()
+def _measured(settings: EvalSettings, data: Data) -> dict:
+    """The evaluation's settings as a key holds them: the LPIPS weights and the judge by their digests, not paths."""
+    measured = dict(settings.measured(), judge=data.judge_digest)
     if settings.lpips_weights:
         path = Path(settings.lpips_weights)
         measured["lpips_weights"] = keys.files_digest(sorted(path.glob("*")) if path.is_dir() else [path])
@@ -156,8 +168,8 @@ def plan(seed: int, spec, data: Data) -> list[Planned]:
             schedule = tuple(spec.steps[:i + 1]) if variant.trains else (0,)
             tk = _training(spec, data, run=run, overrides=overrides, seed=seed, trains=variant.trains, schedule=schedule)
             settings = eval_settings(spec, export=run / "export", held_out=data.held_out, out=run / f"eval-step-{count}",
-                                     seed=seed, baseline=not variant.trains)
-            ek = evaluation_key(settings=_measured(settings), held_out=data.held_out_digest)
+                                     seed=seed, baseline=not variant.trains, judge=data.judge)
+            ek = evaluation_key(settings=_measured(settings, data), held_out=data.held_out_digest)
             cells.append(Planned(Cell(seed, variant.slug, count), cell_key(tk, ek), dict(training=tk, evaluation=ek),
                                  run, settings, schedule, variant.trains, overrides))
     return cells

@@ -44,6 +44,9 @@ and hash) and the shards it measured.
   Transfer FVD (`cross_embodiment.transfer_fvd`, needs --i3d): per target embodiment with --fvd-min-clips
   transfers and held-out clips of that embodiment or more, the FVD of the transfers against those clips, and
   the mean weighted by transfers.
+- The judge (`cross_embodiment.judge`, with --judge: an embodiment classifier on agent crops of rendered clips,
+  evaluation/judge.py, the same for every model): the share of transfers it reads as their target embodiment
+  (per target) and as their source, and its accuracy on the held-out clips' own renders and counterparts.
 - The VACE baseline (`cross_embodiment.vace_baseline`, with --vace-baseline): the paper's baseline, the backbone
   alone (its own VACE branch, no trained part) with the target clip's embodiment image as VACE's reference image
   (`reference_images`, as WanVACEPipeline takes it), on the same swaps, seeds and counterparts as the transfers:
@@ -82,10 +85,12 @@ from data.masks import MASK_KINDS
 from data.prompts import AGENT_WORDS
 from evaluation import media
 from evaluation import metrics as M
+from evaluation import judge as J
 from evaluation.heldout import Embeddings, embed, held_out_batches, labels
 from evaluation.lpips import load_lpips, lpips_video
 from evaluation.probes import probe_accuracies
-from evaluation.transfers import NO_I3D, image_transfers, swap_transfers, transfer_fvd, transfer_probe
+from evaluation.transfers import (NO_I3D, cut_counterparts, image_transfers, swap_transfers, transfer_fvd,
+                                  transfer_probe)
 from inference.pipeline import Pipeline, Settings, default_device, read_image, vace_only
 from inference.sampler import SCHEDULERS, clip_seed
 from model.conditioned import injection_ratios, recording_injection
@@ -149,6 +154,7 @@ class EvalSettings:
     fps: float = 15.0
     seed: int = 0
     probe_folds: int = 4
+    judge: str | None = None
 
     # Where an evaluation reads and writes, not what it measures.
     LOCATION = ("export", "shards", "out", "device")
@@ -264,6 +270,7 @@ def evaluate(args: EvalSettings) -> dict:
     stage = _Stages()
     lpips_model = load_lpips(args.lpips_weights) if args.lpips_weights else None  # a bad path fails before sampling
     image = read_image(args.embodiment_image) if args.embodiment_image else None  # not an image: refused first
+    judge = J.load(args.judge) if args.judge else None  # not a judge: refused first
     device = torch.device(args.device) if args.device else default_device()
     i3d = _load_i3d(args.i3d, device) if args.i3d else None  # a bad path fails before sampling
     stage(f"loading the export {args.export} on {device}")
@@ -324,6 +331,17 @@ def evaluate(args: EvalSettings) -> dict:
                         ("transfer_fvd", transfer_fvd(args, records, transfers, i3d, real_features, unavailable))):
         if value is not None:
             result["cross_embodiment"][name] = value
+    if judge is not None:
+        stage(f"the judge {args.judge} on the transfers and the held-out renders")
+        counterparts, _ = cut_counterparts(args.shards, [r["batch"] for r in records], num_frames=args.num_frames,
+                                           height=args.height, width=args.width)
+        result["cross_embodiment"]["judge"] = J.judge_transfers(judge, records, transfers, counterparts)
+        if baseline is not None and "vace_baseline" in result["cross_embodiment"]:
+            result["cross_embodiment"]["vace_baseline"]["judge"] = J.judge_transfers(
+                judge, records, [dict(t, video=t["baseline_video"]) for t in transfers if "baseline_video" in t],
+                counterparts)
+    else:
+        unavailable["judge"] = "no --judge given (an embodiment classifier on rendered agent crops: evaluation/judge.py)"
     if image is not None:
         stage(f"transfers to --embodiment-image {args.embodiment_image}")
         result["image_transfer"] = image_transfers(args, records, render, model, frozen, image, out)
@@ -380,6 +398,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--width", type=size, default=64)
     parser.add_argument("--fps", type=POSITIVE.arg(float), default=15.0)
     parser.add_argument("--seed", type=SEED.arg(int), default=0)
+    parser.add_argument("--judge", default=None,
+                        help="an embodiment judge (evaluation/judge.py): the share of transfers it reads as the target")
     parser.add_argument("--probe-folds", type=Domain(lo=2).arg(int), default=4,
                         help="k-fold cross-validation of the linear probes over the held-out clips (each tested once)")
     args = parser.parse_args(argv)

@@ -112,7 +112,8 @@ def swap_transfers(args, records, render, generated: list, unavailable: dict, ou
     renderings, so the prompt cannot draw the source's agent whatever z_emb says.
 
     `baseline(record, image)`, when given, renders each swap again by the VACE baseline (the target clip's
-    embodiment image as the reference image), measured as the transfers are (`vace_baseline` in the result)."""
+    embodiment image as the reference image), measured as the transfers are (`vace_baseline` in the result; each
+    transfer's "baseline_video" is its rendering)."""
     inside, outside, background, fidelity, rendered, transfers = [], [], [], [], [], 0
     vace = {"background": [], "fidelity": []}
     references = {"own": [], "unchanged": []}  # the clip's own rendering and the source itself, against the same
@@ -139,6 +140,7 @@ def swap_transfers(args, records, render, generated: list, unavailable: dict, ou
         background.append(M.background_preservation(fake.float() / 255, source.float() / 255, mask, dilate=args.dilate))
         if baseline is not None:
             edited = baseline(r, np.ascontiguousarray(other["batch"]["embodiment_image"][0].numpy()))
+            rendered[-1]["baseline_video"] = edited
             vace["background"].append(M.background_preservation(edited.float() / 255, source.float() / 255, mask,
                                                                  dilate=args.dilate))
             if target is not None:

@@ -160,10 +160,14 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     i3d, loads = stand_in_i3d(tmp_path / "i3d.pt"), []
     load = torch.jit.load
     monkeypatch.setattr(torch.jit, "load", lambda *a, **k: loads.append(a) or load(*a, **k))
+    from bench.judge import crops_of_world
+    from evaluation import judge as J
+
+    J.save(J.train(*crops_of_world(2, seed=3, frames=5, size=32, mask="tracked"), steps=5), tmp_path / "judge.pt")
     code = evaluate_main(["--export", str(export), "--shards", str(counterpart_shards), "--out",
                           str(tmp_path / "eval-counterparts"), "--steps", "1", "--max-clips", "6", "--videos", "0",
                           "--num-frames", "5", "--height", "32", "--width", "32", "--i3d", i3d,
-                          "--fvd-min-clips", "2", "--vace-baseline"])
+                          "--fvd-min-clips", "2", "--vace-baseline", "--judge", str(tmp_path / "judge.pt")])
     assert code == 0 and len(loads) == 1
     m = json.loads((tmp_path / "eval-counterparts" / "metrics.json").read_text())
     assert m["reconstruction"]["fvd"] >= 0 and "fvd" not in m["unavailable"]
@@ -180,6 +184,11 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert vace["clips"] == 6 and vace["counterpart"]["clips"] == 6 and 0 < vace["counterpart"]["agent_psnr"] < 100
     assert set(vace["counterpart"]["by_target"]) == {"human_hand", "gripper_grey"} and 0 < vace["background"]["psnr"] < 100
     assert vace["counterpart"]["agent_psnr"] != swap["counterpart"]["agent_psnr"] and "vace_baseline" not in m["unavailable"]
+    # The judge: the same classifier reads the model's transfers and the baseline's, and the held-out renders (the 6
+    # clips and their 12 counterparts).
+    for judged in (swap["judge"], vace["judge"]):
+        assert judged["transfers"] == 6 and 0 <= judged["target_share"] <= 1 and judged["held_out_renders"] == 18
+        assert set(judged["target_share_by_target"]) == {"human_hand", "gripper_grey"}
     monkeypatch.undo()
     # Bad --i3d: a missing file and a file that is not TorchScript, refused before any sampling.
     (tmp_path / "not-i3d.pt").write_text("not a module")
