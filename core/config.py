@@ -96,11 +96,12 @@ class DataConfig:
         "tracked", "the agent mask the model redraws: tracked = as stored (its shape shows the agent); box = the box "
         "the agent sweeps over the clip; frame_box = each frame's box; fixed_box = a box of one size (half the "
         "frame's sides) centred on each frame's agent (data/masks.py)")
-    allow_departures: list[Literal["all_ones_mask", "no_objects", "one_embodiment_image"]] = doc(
+    allow_departures: list[Literal["all_ones_mask", "empty_mask", "no_objects", "one_embodiment_image"]] = doc(
         factory=list, help="train on a shard set the method cannot learn from as the paper does, naming what it lacks "
-        "(refused otherwise, before a weight is read; data/provenance.py): all_ones_mask (clips whose agent mask is "
-        "all ones: PH2D before data.trajectories), no_objects (no object trajectories), one_embodiment_image (one "
-        "image for all clips of an embodiment)")
+        "(refused otherwise, before a weight is read; data/fitness.py, the same names as the other commands' "
+        "--allow-departures): all_ones_mask (clips whose agent mask is all ones: PH2D before data.trajectories), "
+        "empty_mask (masks that cover no agent), no_objects (no object trajectories), one_embodiment_image (one image "
+        "for all clips of an embodiment)")
 
     def __post_init__(self):
         if not self.shards:

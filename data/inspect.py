@@ -1,6 +1,6 @@
 """Check a shard set before training on it: read and decode every sample once, report what is there.
 
-    python -m data.inspect DIR [--json OUT] [--num-frames N [--fps F]] [--workers W]
+    python -m data.inspect DIR [--json OUT] [--num-frames N [--fps F]] [--workers W] [--allow-departures NAME,...]
 
 DIR is anything `data.shards.list_shards` accepts (a directory of .tar files, a glob, a brace
 pattern). Every local shard is indexed from its tar headers (data/tarindex.py) and each sample is
@@ -24,8 +24,10 @@ the unread rest of a damaged shard, and stops when more than `data.max_bad_fract
 were bad (after its first `min_samples_for_bad_check`); it refuses a set with no sample at all. So the set is
 NOT OK when it holds no sample, or when its bad share over the whole set (bad samples, plus the samples the
 clip check finds too short or at an unusable fps when asked) exceeds `--max-bad-fraction` (default: the
-config's `data.max_bad_fraction`, 5%). With `--strict` any problem makes it NOT OK (for a set meant to be
-pristine, such as one a converter just wrote).
+config's `data.max_bad_fraction`, 5%). It is NOT OK too when it fails a fitness check training refuses
+(data/fitness.py: all-ones or empty agent masks, no object trajectories, one image per embodiment; the masks as
+decoded here), unless `--allow-departures` names it as `data.allow_departures` would. With `--strict` any problem
+makes it NOT OK (for a set meant to be pristine, such as one a converter just wrote).
 
 Exit status (core/cli.py): 0 when the verdict is OK (problems, if any, listed above it); 2 when it is not (the
 input is bad) and for usage errors (no shards match, ...), which print one line and no report.
@@ -46,11 +48,12 @@ from core.atomic import write_text
 from core.cli import BAD_INPUT, Parser, fail
 from core.config import DataConfig
 from data.clips import frame_step
+from data import fitness
 from data.provenance import Survey, facts_of
 from data.schema import EMBODIMENT, MEMBERS, META, VIDEO, SampleError, decode_sample
 from data.tarindex import index_shard, is_local, iter_raw_samples, read_sample
 
-REPORT_VERSION = 3  # 2: the verdict is training's (ok, verdict); 3: provenance
+REPORT_VERSION = 4  # 2: the verdict is training's (ok, verdict); 3: provenance; 4: the fitness checks in the verdict
 MAX_BAD_FRACTION = DataConfig().max_bad_fraction  # training's default
 EXACT_HISTOGRAM_MAX = 20  # up to this many distinct clip lengths the histogram has one bin per length
 HISTOGRAM_BINS = 10
@@ -225,11 +228,11 @@ def _not_raw_summary(not_raw: list[tuple[str, dict]]) -> dict:
 
 def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None = None,
                  fps: float | None = None, max_bad_fraction: float = MAX_BAD_FRACTION,
-                 strict: bool = False) -> dict:
+                 strict: bool = False, allowed: tuple[str, ...] = ()) -> dict:
     """The JSON-able report of `inspect_shard` results, in list order. Keys (stable):
 
     version, spec, ok (the verdict, see the module's doc), verdict {max_bad_fraction, strict, bad_fraction,
-    problems, why}, num_shards, num_samples (all samples read), num_good, num_bad, num_not_raw,
+    problems, why, allowed_departures}, num_shards, num_samples (all samples read), num_good, num_bad, num_not_raw,
     num_damaged_shards; per_shard [{shard, samples, good, bad, not_raw, error}]; per_task,
     per_embodiment, per_pair ("task/embodiment", as in synthetic's manifest.json) and per_source,
     over good samples; label_ids {task: {name: id}, embodiment: {name: id}} (data.collate.label_id);
@@ -240,9 +243,9 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
     {count, members, per_task, per_embodiment, samples [{shard, key, members}]}; duplicate_keys
     [{key, count}]; bad_samples [{shard, key, member, problem, reason}]; damaged_shards [{shard,
     error, samples}]; clip_check null, or {num_frames, fps, too_short [{shard, key, frames, fps,
-    step, needed}], unusable_fps [{shard, key, fps, reason}]}; provenance (data/provenance.py Survey.to_dict: per
-    embodiment the stages, mask sources and coverage as decoded, objects, image sources and different images; the
-    departures training refuses).
+    step, needed}], unusable_fps [{shard, key, fps, reason}]}; provenance (data/fitness.py `report`: per embodiment
+    the stages, mask sources, coverage as decoded and empty masks, objects, image sources and different images; the
+    departures: the fitness checks failed, which training refuses unless `allowed` names them).
     """
     from data.collate import label_id  # data.collate pulls in torch: only the main process needs it
 
@@ -288,9 +291,9 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
         "bad_samples": bad,
         "damaged_shards": damaged,
         "clip_check": None if num_frames is None else _clip_check(good, num_frames, fps),
-        "provenance": _survey(good + not_raw).to_dict(),
+        "provenance": fitness.report(_survey(good + not_raw)),
     }
-    report["verdict"] = _verdict(report, max_bad_fraction=max_bad_fraction, strict=strict)
+    report["verdict"] = _verdict(report, max_bad_fraction=max_bad_fraction, strict=strict, allowed=allowed)
     report["ok"] = report["verdict"]["why"] is None
     return report
 
@@ -303,9 +306,11 @@ def _survey(records: list[tuple[str, dict]]) -> Survey:
     return found
 
 
-def _verdict(r: dict, *, max_bad_fraction: float, strict: bool) -> dict:
+def _verdict(r: dict, *, max_bad_fraction: float, strict: bool, allowed: tuple[str, ...] = ()) -> dict:
     """Training's verdict on the set (the module's doc): why it is not OK (None when it is), the bad share it
     judged and whether any problem was found at all."""
+    findings = {n: fitness.Finding(text) for n, text in r["provenance"]["departures"].items()}
+    refused = fitness.judge(findings, "inspect", allowed).refusal("the set")
     check = r["clip_check"] or {"too_short": [], "unusable_fps": []}
     unusable = r["num_bad"] + len(check["too_short"]) + len(check["unusable_fps"])
     seen = r["num_bad"] + r["num_good"]
@@ -317,10 +322,12 @@ def _verdict(r: dict, *, max_bad_fraction: float, strict: bool) -> dict:
     elif share > max_bad_fraction:
         why = (f"{unusable} of {seen} samples cannot be trained on ({share:.1%} > max_bad_fraction "
                f"{max_bad_fraction:.1%}): training would stop")
+    elif refused:
+        why = f"{refused} (training refuses it)"
     elif strict and problems:
         why = "problems found (--strict)"
     return {"max_bad_fraction": max_bad_fraction, "strict": strict, "bad_fraction": share, "problems": problems,
-            "why": why}
+            "why": why, "allowed_departures": list(allowed)}
 
 
 # --- text -------------------------------------------------------------------------------------------
@@ -368,7 +375,7 @@ def format_report(report: dict) -> str:
     lines += ["", "embodiment images per embodiment, by how they were obtained (first_frame: the scene, not the agent):"]
     sources = r["embodiment_image_sources"]
     lines += [f"  {e}: " + ", ".join(f"{k} {v}" for k, v in sources[e].items()) for e in sources] or ["  (none)"]
-    lines += ["", *Survey.lines_of(r["provenance"])]
+    lines += ["", *fitness.report_lines(r["provenance"], "inspect")]
     lines += ["", "hands per sample:", *_table(r["hands"])]
     lines += ["", "objects per sample:", *_table(r["objects"])]
     lines += ["", "members seen (samples holding each):", *_table(r["members"])]
@@ -450,6 +457,7 @@ def _parser() -> argparse.ArgumentParser:
                         help="the share of unusable samples training accepts (default: data.max_bad_fraction's, "
                              f"{MAX_BAD_FRACTION:g})")
     parser.add_argument("--strict", action="store_true", help="NOT OK on any problem, however few")
+    fitness.allow_argument(parser, "inspect")
     return parser
 
 
@@ -472,6 +480,10 @@ def main(argv: list[str] | None = None) -> int:
         return fail(f"--workers must be positive, got {args.workers}")
     if args.json and not os.path.isdir(os.path.dirname(os.path.abspath(args.json))):
         return fail(f"--json {args.json}: its directory does not exist")
+    try:
+        allowed = fitness.parse_allowed(args.allow_departures, "inspect")
+    except ValueError as exc:
+        return fail(exc)
     from data.shards import list_shards
 
     try:
@@ -480,7 +492,7 @@ def main(argv: list[str] | None = None) -> int:
         return fail(str(exc))
     results = inspect_shards(shards, workers=args.workers, progress=sys.stderr.isatty())
     report = build_report(args.shards, results, num_frames=args.num_frames, fps=args.fps,
-                          max_bad_fraction=args.max_bad_fraction, strict=args.strict)
+                          max_bad_fraction=args.max_bad_fraction, strict=args.strict, allowed=allowed)
     print(format_report(report))
     if args.json:
         write_text(args.json, json.dumps(report, indent=2) + "\n")  # through a symlink such as /dev/stdout

@@ -45,7 +45,8 @@ from core.cli import Parser, fail, refusing
 from core.config_io import config_hash
 from core.outputs import OutputError, check, claim, read_marker
 from data.ingest.run import CATALOGUE_HELP, INGEST, SOURCE_HELP, add_episode_arguments
-from data.provenance import Survey, survey
+from data import fitness
+from data.provenance import survey
 from data.shards import list_shards
 
 WRITER = "data.prepare"
@@ -168,7 +169,7 @@ def build_report(out: Path, shards_dir: Path) -> dict:
                                  "bad": sum(r["bad"] for r in ranks),
                                  "reasons": _reasons([b["why"] for r in ranks for s in r["shards"] for b in s["bad"]])}
     found = survey(list_shards(str(shards_dir)), max_samples=sys.maxsize)
-    return {"stages": stages, "shards": str(shards_dir), "provenance": found.to_dict()}
+    return {"stages": stages, "shards": str(shards_dir), "provenance": fitness.report(found)}
 
 
 def format_report(report: dict) -> str:
@@ -185,7 +186,7 @@ def format_report(report: dict) -> str:
     for name, stage in s.items():
         for reason, n in stage["reasons"].items():
             lines.append(f"    {name}: {n} x {reason}")
-    return "\n".join(lines + ["  " + line for line in Survey.lines_of(report["provenance"])])
+    return "\n".join(lines + ["  " + line for line in fitness.report_lines(report["provenance"])])
 
 
 @refusing()

@@ -16,9 +16,8 @@ Shards written before these fields are read from what they recorded then (`missi
 all-ones mask and no objects) or as `unknown`.
 
 `survey` reads the meta.json of a shard set's samples (every one up to `max_samples`, else that many spread
-evenly over the set) and `Survey.departures` names what the method cannot learn from, the check the trainer runs
-before it reads a weight (train/setup.py `check_shard_fitness`); data.inspect and data.prepare print the same
-survey (`Survey.lines`).
+evenly over the set); data/fitness.py judges what it finds (all-ones or empty masks, no objects, one image per
+embodiment) for every command that reads clips, and data.inspect and data.prepare print it (`Survey.lines_of`).
 """
 
 from __future__ import annotations
@@ -38,19 +37,8 @@ FIELDS = ("provenance", "mask_source", "mask_coverage", "objects_source", "embod
 MASK_SOURCES = ("all_ones", "joint_hull", "tracked", "synthetic")
 OBJECT_SOURCES = ("none", "tracked", "synthetic")
 UNKNOWN = "unknown"
-# What the trainer refuses unless data.allow_departures names it (the name, what it is, the command that fixes it).
-DEPARTURES = {
-    "all_ones_mask": ("clips whose agent mask is all ones (the VACE context is all grey: the model would learn to "
-                      "generate the whole clip, not to redraw the agent in a kept scene)",
-                      "python -m data.prepare (or data.trajectories) tracks the agent masks"),
-    "no_objects": ("clips without object trajectories (objects.npy is [F, 0, 9]: the task encoder's object branch "
-                   "reads nothing)",
-                   "python -m data.prepare (or data.trajectories) fills them"),
-    "one_embodiment_image": ("embodiments with one embodiment image for all their clips (z_emb is constant per "
-                             "embodiment and L_emb_contrast has no positive but copies of itself)",
-                             "give python -m data.prepare a --catalogue with several images per embodiment, or let "
-                             "it crop the tracked agent"),
-}
+# A mask covering less than this share of a clip's pixels (over all its frames) shows no agent: empty.
+EMPTY_MASK_COVERAGE = 0.001
 DEFAULT_MAX_SAMPLES = 4096  # the trainer's survey: every sample up to this many, else an even spread
 
 
@@ -87,12 +75,22 @@ class ClipFacts:
     """What one clip's meta.json (and, where read, its members) says about it."""
 
     embodiment: str
+    task: str
     stages: tuple[str, ...]
     mask_source: str
     coverage: float | None
     objects_source: str
     image_source: str
     image: str | None  # embodiment_image_id
+
+    @property
+    def empty_mask(self) -> bool:
+        return self.coverage is not None and self.coverage < EMPTY_MASK_COVERAGE
+
+    @property
+    def translated(self) -> bool:
+        """Written by inference.translate: its video is an edit of the source's (whose mask it keeps)."""
+        return "inference.translate" in self.stages
 
 
 def facts_of(meta: dict, *, image_png: bytes | None = None, mask: np.ndarray | None = None,
@@ -109,7 +107,7 @@ def facts_of(meta: dict, *, image_png: bytes | None = None, mask: np.ndarray | N
     if coverage is not None and coverage >= 1.0:  # a tracked mask over every pixel keeps no scene either
         mask_source = "all_ones"
     stages = tuple(str(s.get("stage")) for s in meta.get("provenance", []) if isinstance(s, dict))
-    return ClipFacts(embodiment=str(meta.get("embodiment", UNKNOWN)), stages=stages, mask_source=mask_source,
+    return ClipFacts(embodiment=str(meta.get("embodiment", UNKNOWN)), task=str(meta.get("task", UNKNOWN)), stages=stages, mask_source=mask_source,
                      coverage=None if coverage is None else float(coverage), objects_source=objects_source,
                      image_source=str(meta.get("embodiment_image_source", "unrecorded")),
                      image=image_id(image_png) if image_png is not None else meta.get("embodiment_image_id"))
@@ -133,25 +131,9 @@ class Survey:
     def all(self) -> list[ClipFacts]:
         return [f for group in self.per_embodiment.values() for f in group]
 
-    def departures(self) -> dict[str, str]:
-        """{departure name: what was found}, for each departure (DEPARTURES) the surveyed clips show."""
-        found, clips = {}, self.all()
-        ones = sum(f.mask_source == "all_ones" for f in clips)
-        if ones:
-            found["all_ones_mask"] = f"{ones} of {len(clips)} clips surveyed have an all-ones agent mask"
-        empty = sum(f.objects_source == "none" for f in clips)
-        if empty:
-            found["no_objects"] = f"{empty} of {len(clips)} clips surveyed have no object trajectory"
-        single = sorted(e for e, group in self.per_embodiment.items()
-                        if len(group) > 1 and all(f.image is not None for f in group)
-                        and len({f.image for f in group}) == 1)
-        if single:
-            found["one_embodiment_image"] = (f"{', '.join(single)}: one embodiment image for all "
-                                             f"{', '.join(str(len(self.per_embodiment[e])) for e in single)} clips surveyed")
-        return found
-
     def to_dict(self) -> dict:
-        """Per embodiment: clips, stages, mask sources, coverage (min, mean, max), objects, image sources, images."""
+        """Per embodiment: clips, stages, mask sources, coverage (min, mean, max), empty masks, objects, image sources,
+        images."""
         out = {}
         for name, group in sorted(self.per_embodiment.items()):
             cover = [f.coverage for f in group if f.coverage is not None]
@@ -161,19 +143,17 @@ class Survey:
                 "mask_sources": _counts(f.mask_source for f in group),
                 "mask_coverage": None if not cover else {"min": min(cover), "mean": round(statistics.fmean(cover), 4),
                                                          "max": max(cover)},
+                "empty_masks": sum(f.empty_mask for f in group),
                 "objects": _counts(f.objects_source for f in group),
                 "image_sources": _counts(f.image_source for f in group),
                 "images": len({f.image for f in group if f.image is not None}),
             }
-        return {"clips": self.clips, "of": self.of, "unreadable": self.unreadable, "per_embodiment": out,
-                "departures": self.departures()}
-
-    def lines(self, indent: str = "  ") -> list[str]:
-        return self.lines_of(self.to_dict(), indent)
+        return {"clips": self.clips, "of": self.of, "unreadable": self.unreadable, "per_embodiment": out}
 
     @staticmethod
     def lines_of(d: dict, indent: str = "  ") -> list[str]:
-        """The text of a survey's `to_dict()` (data.inspect's report keeps the dict)."""
+        """The text of a survey's `to_dict()` (data.inspect's report keeps the dict; data/fitness.py adds what the
+        commands make of it)."""
         spread = "" if d["clips"] >= d["of"] else f" (an even spread of the {d['of']} in the set)"
         lines = [f"provenance of {d['clips']} clips{spread}, per embodiment:"]
         for name, e in d["per_embodiment"].items():
@@ -182,13 +162,10 @@ class Survey:
             lines += [f"{indent}{name}: {e['clips']} clips",
                       f"{indent}  stages          " + ", ".join(f"{k} ({v})" for k, v in e["stages"].items()),
                       f"{indent}  mask            " + ", ".join(f"{k} {v}" for k, v in e["mask_sources"].items())
-                      + f"; coverage min / mean / max {cover}",
+                      + f"; coverage min / mean / max {cover}; {e['empty_masks']} empty",
                       f"{indent}  objects         " + ", ".join(f"{k} {v}" for k, v in e["objects"].items()),
                       f"{indent}  image sources   " + ", ".join(f"{k} {v}" for k, v in e["image_sources"].items())
                       + f"; {e['images']} different images"]
-        for name, found in d["departures"].items():
-            lines.append(f"{indent}departure {name}: {found} (training refuses it unless data.allow_departures "
-                         f"names {name}; {DEPARTURES[name][1]})")
         return lines
 
 

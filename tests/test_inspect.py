@@ -99,9 +99,9 @@ def test_json_keys_are_stable(good, tmp_path, capsys):
         "frames", "fps", "frame_sizes", "embodiment_image_sizes", "embodiment_image_sources", "hands", "objects", "members", "extra_members",
         "not_raw", "duplicate_keys", "bad_samples", "damaged_shards", "clip_check", "provenance",
     ]
-    assert report["version"] == 3 and report["spec"] == str(out)
+    assert report["version"] == 4 and report["spec"] == str(out)
     assert report["verdict"] == {"max_bad_fraction": 0.05, "strict": False, "bad_fraction": 0.0, "problems": False,
-                                 "why": None}
+                                 "why": None, "allowed_departures": []}
     assert set(report["per_shard"][0]) == {"shard", "samples", "good", "bad", "not_raw", "error"}
     assert set(report["not_raw"]) == {"count", "members", "per_task", "per_embodiment", "samples"}
     assert report["clip_check"] == {"num_frames": 3, "fps": None, "too_short": [], "unusable_fps": []}
@@ -110,7 +110,7 @@ def test_json_keys_are_stable(good, tmp_path, capsys):
     for e in provenance["per_embodiment"].values():  # synthetic clips: rendered masks, objects and images
         assert e["stages"] == {"data.synthetic": e["clips"]} and e["mask_sources"] == {"synthetic": e["clips"]}
         assert e["objects"] == {"synthetic": e["clips"]} and e["images"] == e["clips"]
-        assert 0 < e["mask_coverage"]["min"] <= e["mask_coverage"]["max"] < 1
+        assert 0 < e["mask_coverage"]["min"] <= e["mask_coverage"]["max"] < 1 and e["empty_masks"] == 0
 
 
 def test_json_is_written_atomically_and_through_a_symlink(good, tmp_path, capsys):

@@ -19,6 +19,7 @@ from data.catalogue import main as catalogue_main
 from data.embodiment_image import CatalogueError, load_catalogue
 from data.ingest.run import main as ingest_main
 from data.prepare import REPORT, main as prepare_main
+from data import fitness
 from data.provenance import Survey, facts_of, stamp, survey
 from data.schema import decode_sample
 from data.shards import list_shards
@@ -259,11 +260,11 @@ def test_the_survey_reads_old_shards_and_names_each_departure():
     for image in (b"a", b"a", b"b"):
         found.add(facts_of(stamp({"embodiment": "h1"}, "x", mask_source="tracked", mask=np.eye(4, dtype=bool)[None],
                                  objects_source="tracked", image_png=image)))
-    assert found.departures() == {}
+    assert fitness.found(found) == {}
     found.add(facts_of(stamp({"embodiment": "g"}, "x", image_png=b"c")))
     found.add(facts_of(stamp({"embodiment": "g"}, "x", image_png=b"c")))
-    assert set(found.departures()) == {"one_embodiment_image"}
-    assert "departure one_embodiment_image" in "\n".join(found.lines())
+    assert set(fitness.found(found)) == {"one_embodiment_image"}
+    assert "departure one_embodiment_image" in "\n".join(fitness.report_lines(fitness.report(found)))
     with pytest.raises(ValueError, match="mask_source"):
         stamp({}, "x", mask_source="ones")
 
@@ -272,10 +273,9 @@ def test_the_departure_names_are_the_configs():
     import typing
 
     from core.config import DataConfig
-    from data.provenance import DEPARTURES
 
     (names,) = typing.get_args(typing.get_type_hints(DataConfig)["allow_departures"])  # list[Literal[...]]
-    assert set(typing.get_args(names)) == set(DEPARTURES)
+    assert list(typing.get_args(names)) == fitness.names_for("train")
 
 
 def test_the_catalogue_command_checks_each_photo_and_the_count(tmp_path, capsys):

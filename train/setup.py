@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import random
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ from core import distributed as dist_utils
 from core.config import Config
 from core.config_io import ConfigError, dump_yaml
 from core.lock import Busy, FolderLock
-from data import provenance
+from data import fitness, provenance
 from data.shards import list_shards
 from model import build, parallelize
 from model.conditioned import ConditionedVACE
@@ -101,16 +102,17 @@ def check_samples(cfg: Config, world: int, samples: int) -> float:
 
 
 def check_shard_fitness(cfg: Config, urls: list[str], indexes: dict) -> None:
-    """Refuse a shard set the method cannot learn from (data/provenance.py: all-ones agent masks, no object
-    trajectories, one image per embodiment) unless data.allow_departures names it; one line naming the fix."""
-    found = provenance.survey(urls, indexes=indexes).departures()
-    refused = [name for name in found if name not in cfg.data.allow_departures]
-    if refused:
-        name, also = refused[0], "".join(f"; also {n}: {found[n]}" for n in refused[1:])
-        what, fix = provenance.DEPARTURES[name]
-        raise ConfigError(f"data.shards: {cfg.data.shards}: {found[name]}: {what}{also}; {fix}, or set "
-                          f"data.allow_departures=[{','.join(sorted({*cfg.data.allow_departures, *refused}))}] to "
-                          f"train on it anyway")
+    """Refuse a shard set the method cannot learn from (data/fitness.py: all-ones or empty agent masks, no object
+    trajectories, one image per embodiment) unless data.allow_departures names it, in one line naming the fix;
+    what it names is said as a warning (rank 0)."""
+    verdict = fitness.judge(fitness.found(provenance.survey(urls, indexes=indexes)), "train",
+                            cfg.data.allow_departures)
+    subject = f"data.shards: {cfg.data.shards}"
+    if verdict.refused:
+        raise ConfigError(verdict.refusal(subject))
+    if dist_utils.rank() == 0:
+        for line in verdict.warnings(subject):
+            print(line, file=sys.stderr, flush=True)
 
 
 def run_dir_of(cfg: Config) -> Path:
