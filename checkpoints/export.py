@@ -9,7 +9,9 @@ An export is a directory:
     config.json         format version, the backbone (preset, hub id or path, its diffusers config and the
                         sha256 of its weights), the image encoder, every dimension and setting needed to
                         rebuild, the conditioning modules' version, the sampler defaults (those of diffusers'
-                        WanVACEPipeline), training summary, and `files`: the size and sha256 of each weights
+                        WanVACEPipeline), training summary, `trained_clip` (the clip size, frame count and fps
+                        the model was trained at: inference.translate and evaluation.evaluate warn on another,
+                        with its cost, data/fitness.py), and `files`: the size and sha256 of each weights
                         file, checked whenever the export is loaded (a copy cut short or a flipped byte is
                         refused in one line naming the file).
 Written into a temporary sibling directory and renamed when complete, so a reader never sees half; the folder
@@ -89,6 +91,11 @@ def _public_config(config) -> dict:
     return json.loads(json.dumps({k: v for k, v in dict(config).items() if not k.startswith("_")}, default=list))
 
 
+def trained_clip(data) -> dict:
+    """What an export records of the clips it was trained on (`trained_clip`), from a run's DataConfig."""
+    return dict(num_frames=data.num_frames, height=data.height, width=data.width, fps=data.fps)
+
+
 def write_export(
     out_dir: str | Path,
     *,
@@ -98,13 +105,15 @@ def write_export(
     training: dict,
     weights: dict[str, torch.Tensor] | None = None,
     sampler: dict | None = None,
+    clip: dict | None = None,
 ) -> Path:
     """Write an export; `backbone` holds preset, pretrained, image_encoder, seed, max_text_len (and the
     revisions and image processor of model.build.backbone_record).
 
     `weights` are the trainable weights when the model's own are sharded (from
     checkpoints.state.full_trainable_weights); by default they are read from the model. `sampler` overrides
-    entries of SAMPLER_DEFAULTS.
+    entries of SAMPLER_DEFAULTS. `clip` is the clip the model was trained at (`trained_clip`); an export written
+    without one (a model not trained here) records none and its users cannot compare sizes.
     """
     out_dir = Path(out_dir)
     if weights is None:
@@ -122,6 +131,7 @@ def write_export(
         club=dict(x_dim=club.mu[0].in_features, y_dim=club.mu[-1].out_features, hidden_dim=club.mu[0].out_features,
                   standardize=club.standardize),
         training=training,
+        trained_clip=clip,
     )
     with claim_whole(out_dir, writer=WRITER, identity=config_hash(config), adopt=_unmarked_export) as tmp:
         save_file(weights, tmp / "model.safetensors", metadata={"format": FORMAT})
@@ -188,7 +198,8 @@ vision encoder `{bb.get('image_encoder')}`.
 - `club.safetensors`: the CLUB estimator q(z_emb | z_task), for diagnostics.
 - `config.json`: the backbone's config and weights hash (`{bb['weights_hash']}`) and every setting needed
   to rebuild: embed_dim {m['embed_dim']}, {m['num_cond_tokens']} condition tokens per embedding, VACE scale
-  {m['vace_scale']}; conditioning modules version {config['conditioning']['version']}; the sampler defaults
+  {m['vace_scale']}; conditioning modules version {config['conditioning']['version']}; trained on clips of
+  {_clip_text(config.get('trained_clip'))}; the sampler defaults
   (diffusers' WanVACEPipeline: {config['sampler']['scheduler']}, {config['sampler']['steps']} steps, guidance
   {config['sampler']['guidance_scale']}, shift {config['sampler']['shift']}, Wan's negative prompt).
 
@@ -196,6 +207,12 @@ Load with `inference.load(dir, device="cuda")` (or `checkpoints.export.load_expo
 image_encoder=...)`).
 Training: {json.dumps({k: v for k, v in t.items() if k != 'final_metrics'}, default=str)}
 """
+
+
+def _clip_text(clip: dict | None) -> str:
+    if not clip:
+        return "an unrecorded size"
+    return f"{clip['num_frames']} frames at {clip['height']}x{clip['width']}, {clip['fps']:g} fps"
 
 
 # What a config must hold that version 1 lacked (section.key).
@@ -355,7 +372,7 @@ def _main(argv: list[str] | None) -> int:
         args.out, model=model, club=club, backbone=build.backbone_record(cfg.model, frozen),
         training=dict(num_steps=meta["step"], checkpoint=str(path),
                       samples_seen=meta["records"]["train_state"].get("samples_seen")),
-        sampler=dataclasses.asdict(cfg.sampler),
+        sampler=dataclasses.asdict(cfg.sampler), clip=trained_clip(cfg.data),
     )
     print(f"exported weights: {out}")
     return 0

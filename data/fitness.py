@@ -98,7 +98,8 @@ def found(survey: Survey, command: str | None = None) -> dict[str, Finding]:
     if none:
         out["no_objects"] = Finding(f"{none} of {len(clips)} clips surveyed have no object trajectory")
     single = sorted(e for e, group in survey.per_embodiment.items()
-                    if len(group) > 1 and all(f.image is not None for f in group) and len({f.image for f in group}) == 1)
+                    if len(group) > 1 and all(f.image is not None for f in group)
+                    and len({f.image for f in group}) == 1)
     if single:
         counts = ", ".join(str(len(survey.per_embodiment[e])) for e in single)
         out["one_embodiment_image"] = Finding(f"{', '.join(single)}: one embodiment image for all {counts} clips "
@@ -123,14 +124,14 @@ def clip_size(trained: dict | None, frames: int, height: int, width: int) -> dic
         return {}
     n, n0 = tokens(frames, height, width), tokens(*want)
     ratio = n / n0
-    cost = (f"{ratio:.0f}x the tokens, so at least {ratio:.0f}x the time a clip takes at the trained size "
-            "(attention grows with their square)" if ratio >= 1.5 else
-            f"{ratio:.2g}x the tokens of the trained size")
+    times = f"{ratio:.0f}x" if ratio >= 10 else f"{ratio:.2g}x"
+    cost = (f"{times} the tokens, so at least {times} the time a clip takes at the trained size (attention grows "
+            "with their square)" if ratio > 1 else f"{times} the tokens of the trained size")
+    severe = ratio > CLIP_SIZE_FACTOR
+    refused = f"; more than {CLIP_SIZE_FACTOR:g}x the trained tokens is refused" if severe else ""
     return {"clip_size": Finding(
         f"clips of {frames} frames at {height}x{width} ({n:,} tokens), the export was trained at {want[0]} frames at "
-        f"{want[1]}x{want[2]} ({n0:,} tokens): {cost}" + (f"; more than {CLIP_SIZE_FACTOR:g}x is refused"
-                                                           if ratio > CLIP_SIZE_FACTOR else ""),
-        severe=ratio > CLIP_SIZE_FACTOR)}
+        f"{want[1]}x{want[2]} ({n0:,} tokens): {cost}{refused}", severe=severe)}
 
 
 def override(command: str, names) -> str:

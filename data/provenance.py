@@ -107,7 +107,8 @@ def facts_of(meta: dict, *, image_png: bytes | None = None, mask: np.ndarray | N
     if coverage is not None and coverage >= 1.0:  # a tracked mask over every pixel keeps no scene either
         mask_source = "all_ones"
     stages = tuple(str(s.get("stage")) for s in meta.get("provenance", []) if isinstance(s, dict))
-    return ClipFacts(embodiment=str(meta.get("embodiment", UNKNOWN)), task=str(meta.get("task", UNKNOWN)), stages=stages, mask_source=mask_source,
+    return ClipFacts(embodiment=str(meta.get("embodiment", UNKNOWN)), task=str(meta.get("task", UNKNOWN)),
+                     stages=stages, mask_source=mask_source,
                      coverage=None if coverage is None else float(coverage), objects_source=objects_source,
                      image_source=str(meta.get("embodiment_image_source", "unrecorded")),
                      image=image_id(image_png) if image_png is not None else meta.get("embodiment_image_id"))

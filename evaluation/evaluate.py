@@ -2,8 +2,15 @@
 
     python -m evaluation.evaluate --export DIR --shards DIR --out DIR [--i3d PATH] [--lpips-weights PATH]
                              [--steps N] [--guidance G] [--scheduler unipc|euler] [--shift S] [--max-clips 64]
-                             [--num-frames 17 --height 64 --width 64]
+                             [--num-frames F --height H --width W] [--allow-departures NAME,...]
                              [--swap-clips 16] [--fvd-min-clips 16]
+
+Clips are cut to --num-frames x --height x --width at --fps, by default the clip the export was trained at (its
+`trained_clip`; 17 x 64 x 64 at 15 fps for an export that records none). Before the export loads, the held-out set
+and that size are judged by data/fitness.py (the table in docs/data.md): all-ones or empty agent masks are
+refused, no object trajectories, one image per embodiment and another clip size than the trained one are warned
+about (a size of more than 4x the trained tokens is refused), each with its expected cost or fix;
+--allow-departures NAME,... goes on anyway.
 
 Writes OUT/metrics.json, OUT/videos/*.mp4 (source | masked context | generated | target, and the
 cross-embodiment renderings) and OUT/plots/*.png (t-SNE of z_task and z_emb coloured by task and by
@@ -76,6 +83,9 @@ from core.cli import Parser, refusing
 from core.clip_shape import shape_problem
 from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, SEED, Domain, config_hash
 from core.outputs import check, claim
+from data import fitness
+from data.provenance import survey
+from data.shards import list_shards
 from data.masks import MASK_KINDS
 from data.prompts import AGENT_WORDS
 from evaluation import media
@@ -214,6 +224,32 @@ class _Stages:
         print(f"evaluate: [{time.perf_counter() - self.t0:5.0f} s] {text}", file=sys.stderr, flush=True)
 
 
+def clip_defaults(args, config: dict) -> None:
+    """--num-frames, --height, --width and --fps not given: the export's `trained_clip`, else 17 x 64 x 64 at 15
+    fps (the demo's); ValueError for a shape the backbone does not take."""
+    trained = config.get("trained_clip") or {}
+    for name, default in (("num_frames", 17), ("height", 64), ("width", 64), ("fps", 15.0)):
+        if getattr(args, name) is None:
+            setattr(args, name, trained.get(name, default))
+    problem = shape_problem(args.num_frames, args.height, args.width, names=("--num-frames", "--height", "--width"))
+    if problem:
+        raise ValueError(problem)
+
+
+def check_fitness(args, config: dict) -> None:
+    """The held-out set and the clip size judged by data/fitness.py before the export loads: a refusal is a
+    ValueError (one line), a warning one line on stderr."""
+    allowed = fitness.parse_allowed(args.allow_departures, "evaluate")
+    found = fitness.found(survey(list_shards(args.shards)), "evaluate")
+    found.update(fitness.clip_size(config.get("trained_clip"), args.num_frames, args.height, args.width))
+    verdict = fitness.judge(found, "evaluate", allowed)
+    subject = f"--shards {args.shards}"
+    if verdict.refused:
+        raise ValueError(verdict.refusal(subject))
+    for line in verdict.warnings(subject):
+        print(line, file=sys.stderr, flush=True)
+
+
 def evaluate(args) -> dict:
     """Writes --out (core/outputs.py: a folder holding other files is refused, an earlier evaluation there is
     replaced, and the command says so). The folder is checked first and claimed only once every input is read,
@@ -221,6 +257,7 @@ def evaluate(args) -> dict:
     out = Path(args.out)
     identity = config_hash({k: v for k, v in vars(args).items() if k != "out"})
     check(out, writer=WRITER, identity=identity)  # the folder's refusals (and whether it can be written) first
+    check_fitness(args, read_export_config(args.export))
     stage = _Stages()
     lpips_model = load_lpips(args.lpips_weights) if args.lpips_weights else None  # a bad path fails before sampling
     image = read_image(args.embodiment_image) if args.embodiment_image else None  # not an image: refused first
@@ -335,17 +372,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dilate", type=NON_NEGATIVE.arg(int), default=8,
                         help="pixels the agent mask is dilated by for background metrics")
     parser.add_argument("--device", default=None, help="default: cuda when present, else cpu")
-    parser.add_argument("--num-frames", type=count, default=17)
-    parser.add_argument("--height", type=size, default=64)
-    parser.add_argument("--width", type=size, default=64)
-    parser.add_argument("--fps", type=POSITIVE.arg(float), default=15.0)
+    parser.add_argument("--num-frames", type=count, default=None,
+                        help="frames per clip (default: the export's trained_clip, else 17)")
+    parser.add_argument("--height", type=size, default=None, help="default: the export's trained_clip, else 64")
+    parser.add_argument("--width", type=size, default=None, help="default: the export's trained_clip, else 64")
+    parser.add_argument("--fps", type=POSITIVE.arg(float), default=None, help="default: the export's, else 15")
     parser.add_argument("--seed", type=SEED.arg(int), default=0)
     parser.add_argument("--probe-folds", type=Domain(lo=2).arg(int), default=4,
                         help="k-fold cross-validation of the linear probes over the held-out clips (each tested once)")
+    fitness.allow_argument(parser, "evaluate")
     args = parser.parse_args(argv)
-    problem = shape_problem(args.num_frames, args.height, args.width, names=("--num-frames", "--height", "--width"))
+    given = (args.num_frames or 1, args.height or 16, args.width or 16)  # a size not given is the export's: valid
+    problem = shape_problem(*given, names=("--num-frames", "--height", "--width"))
     if problem:
         parser.error(problem)
+    clip_defaults(args, read_export_config(args.export))
     result = evaluate(args)
     print(json.dumps({k: v for k, v in result.items() if k != "unavailable"}, indent=1))
     print(f"unavailable: {', '.join(result['unavailable']) or 'none'}; written to {args.out}")

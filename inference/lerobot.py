@@ -29,8 +29,12 @@ done, numbers the finished clips as episodes in shard order, moves their videos 
 and removes ROOT/parts. The output does not depend on the number of ranks. The folder follows core.outputs: one
 holding anything else is refused.
 
-A clip that cannot be exported (undecodable, or another frame size, hand count or fps than the set's first clip)
-is reported and skipped; exit status 2 when any is, unless --max-failed-fraction accepts the share. Exit 2 also for
+Before a clip is exported the whole set is checked from its members' headers (`check_set`, no video decoded): the
+fitness checks of data/fitness.py (all-ones or empty agent masks of translated clips refused, no objects warned;
+--allow-departures NAME,... goes on), one embodiment unless --robot-type names the dataset's, and one frame size,
+hand count and fps (the most common): the clips unlike it are refused in one line, nothing written, unless
+--max-failed-fraction accepts their share. A clip that cannot be exported then (undecodable, or unlike the set) is
+reported and skipped; exit status 2 when any is, unless --max-failed-fraction accepts the share. Exit 2 also for
 bad input with nothing written; 1 for the environment (a disk full); Ctrl-C: one line, 130, finished clips kept.
 The downstream check, `python bench/lerobot_act.py ROOT` in an environment with `lerobot` (docs/inference.md),
 loads ROOT with LeRobotDataset and trains a few steps of LeRobot's ACT on it.
@@ -40,11 +44,14 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import io
 import json
+import math
 import os
 import re
 import shutil
 import sys
+from collections import Counter
 from fractions import Fraction
 from pathlib import Path
 
@@ -55,8 +62,10 @@ from core.atomic import atomic_file, write_text
 from core.cli import BAD_INPUT, Parser, fail, refusing
 from core.config_io import UNIT
 from core.outputs import OutputError, check, claim, read_marker
+from data import fitness
 from data.ingest.episode import HANDS
-from data.schema import FEATURES, VIDEO, SampleError, decode_sample
+from data.provenance import Survey, facts_of
+from data.schema import FEATURES, META, MOTION, VIDEO, SampleError, decode_sample
 from data.shards import list_shards, shard_name
 from data.tarindex import index_shard, is_local, read_sample
 
@@ -91,6 +100,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-failed-fraction", type=UNIT.arg(float), default=0.0,
                    help="the share of clips that may fail with exit status 0 (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    fitness.allow_argument(p, "lerobot")
     return p
 
 
@@ -187,7 +197,7 @@ class Export:
         """One clip -> its parts: the video, the arrays, then its record (the json: a clip with a record is whole)."""
         video, motion, meta = sample["video"], sample["motion"], sample["meta"]
         shape = shape_of(sample)
-        wrong = [f"{k} {shape[k]} (the set's first clip: {reference[k]})" for k in shape if shape[k] != reference[k]]
+        wrong = [f"{k} {shape[k]} (the set's: {reference[k]})" for k in shape if shape[k] != reference[k]]
         if wrong:
             raise ValueError("not like the rest of the set: " + ", ".join(wrong) + " (a LeRobot dataset has one "
                              "frame size, state size and fps)")
@@ -234,15 +244,65 @@ def _clips(shards: list[str]):
     return indexes, clips
 
 
-def _first(indexes, clips) -> dict:
-    """The shape of the set's first clip that decodes (frame size, hands, fps): every clip must match it."""
+def _headers(raw: dict) -> dict | None:
+    """A clip's shape (frame size, hands, fps: `shape_of`) read from its members without decoding the video (the
+    mp4's stream header, motion.npy's shape, meta.json's fps); None when one of them does not read."""
+    import av
+
+    try:
+        with av.open(io.BytesIO(bytes(raw[VIDEO]))) as container:
+            stream = container.streams.video[0]
+            size = [stream.codec_context.height, stream.codec_context.width]
+        hands = int(np.load(io.BytesIO(bytes(raw[MOTION])), allow_pickle=False).shape[1])
+        fps = float(json.loads(bytes(raw[META]))["fps"])
+    except Exception:  # noqa: BLE001 - a clip that does not read is the export's to report, as a bad sample
+        return None
+    return dict(size=size, hands=hands, fps=fps)
+
+
+def check_set(args, indexes, clips) -> dict:
+    """What the whole set must pass before a clip is exported, read from every clip's members without decoding a
+    video: the fitness checks (data/fitness.py; masks judged on the clips translate wrote), one embodiment unless
+    --robot-type names the dataset's, and one frame size, hand count and fps -- the most common; the clips unlike
+    it are refused up front unless --max-failed-fraction accepts their share (they are skipped and reported then).
+    Returns that shape. InputError (one line) for a refusal; warnings on stderr (rank 0)."""
+    found, shapes, embodiments, where = Survey(of=len(clips)), {}, set(), {}
     for s, p, url, key in clips:
+        raw = read_sample(indexes[s], p)
         try:
-            sample = decode_sample(read_sample(indexes[s], p))
-        except (SampleError, ValueError, OSError):
-            continue
-        return shape_of(sample)
-    raise InputError(f"--shards: no clip decodes (first: {clips[0][2]}: {clips[0][3]})")
+            meta = json.loads(bytes(raw[META]))
+        except (KeyError, ValueError, TypeError):
+            continue  # a bad sample: reported by the export
+        found.add(facts_of(meta))
+        embodiments.add(str(meta.get("embodiment")))
+        shape = _headers(raw)
+        if shape is not None:
+            shapes[(url, key)] = shape
+    verdict = fitness.judge(fitness.found(found, "lerobot"), "lerobot",
+                            fitness.parse_allowed(args.allow_departures, "lerobot"))
+    subject = f"--shards {args.shards}"
+    if verdict.refused:
+        raise InputError(verdict.refusal(subject))
+    if args.robot_type is None and len(embodiments) > 1:
+        raise InputError(f"--robot-type: the clips are of {len(embodiments)} embodiments "
+                         f"({', '.join(sorted(embodiments))}); name the dataset's robot type")
+    if not shapes:
+        raise InputError(f"--shards: no clip reads (first: {clips[0][2]}: {clips[0][3]})")
+    counts = Counter(json.dumps(v) for v in shapes.values())  # keys in shape_of's order
+    reference = json.loads(counts.most_common(1)[0][0])
+    unlike = [(w, v) for w, v in shapes.items() if v != reference]
+    share = len(unlike) / len(clips)
+    if unlike and share > args.max_failed_fraction:
+        (url, key), first = unlike[0]
+        wrong = ", ".join(f"{k} {first[k]}" for k in first if first[k] != reference[k])
+        raise InputError(f"--shards: {len(unlike)} of {len(clips)} clips are unlike the rest (first: {url}: {key}: "
+                         f"{wrong}; the set's: {', '.join(f'{k} {v}' for k, v in reference.items())}): a LeRobot "
+                         "dataset has one frame size, state size and fps; export them apart, or "
+                         f"--max-failed-fraction {math.ceil(share * 100) / 100:g} skips them")
+    if int(os.environ.get("RANK", "0")) == 0:
+        for line in verdict.warnings(subject):
+            print(line, file=sys.stderr, flush=True)
+    return reference
 
 
 def _check_args(args) -> None:
@@ -275,7 +335,7 @@ def run(args) -> dict:
         print(f"{WRITER}: {out} is complete already ({report['episodes']} episodes)", file=sys.stderr)
         return report
     indexes, clips = _clips(shards)
-    reference = _first(indexes, clips)
+    reference = check_set(args, indexes, clips)
 
     from accelerate import PartialState
 
@@ -323,10 +383,7 @@ def pack(job: Export, clips: list, reference: dict) -> dict:
         raise InputError(f"--shards: no clip could be exported ({failed[0]['shard']}: {failed[0]['key']}: "
                          f"{failed[0]['reason']})")
     records = [json.loads(job.part(i, ".json").read_text()) for i in done]
-    robot_types = sorted({str(r["embodiment"]) for r in records})
-    if args.robot_type is None and len(robot_types) > 1:
-        raise InputError(f"--robot-type: the clips are of {len(robot_types)} embodiments ({', '.join(robot_types)}); "
-                         f"name the dataset's robot type (the finished clips in {out / PARTS} are kept)")
+    robot_types = sorted({str(r["embodiment"]) for r in records})  # one, unless --robot-type names it (check_set)
     tasks = list(dict.fromkeys(r["task"] for r in records))
     task_index = {t: k for k, t in enumerate(tasks)}
     fps, hands, (height, width) = reference["fps"], reference["hands"], reference["size"]

@@ -24,6 +24,12 @@ drawn from (--seed, key), as data.precompute does), else taken whole.
   another command's output, foreign files) is refused; an earlier translation there that translated no clip
   (every one failed) is replaced, so that a corrected command can use the same folder.
 
+- Fitness: before the model loads, the set and the clip size are judged by data/fitness.py (the table in
+  docs/data.md): clips with all-ones or empty agent masks are refused (the edit would redraw the whole clip, or
+  nothing), clips without object trajectories and clips of another size than the export's `trained_clip` are
+  warned about, the latter with the expected cost (refused past 4x the trained tokens); whole clips are judged at
+  the first clip's size. `--allow-departures NAME,...` goes on anyway.
+
 This module reads, edits and writes the clips (`Translator`) and is the command; the job's bookkeeping (its
 identity, the out folder, the per-clip records a rerun resumes from, the split, packing and report) is
 inference/job.py.
@@ -59,7 +65,8 @@ from data.clips import cut_clip
 from data.masks import MASK_KINDS, coarse_mask
 from data.collate import collate
 from data.prompts import AGENT_WORDS
-from data.provenance import stamp
+from data import fitness
+from data.provenance import stamp, survey
 from data.schema import FEATURES, VIDEO, SampleError, decode_sample, encode_image, encode_sample
 from data.shards import list_shards, shard_name
 from data.tarindex import ShardIndex, index_shard, is_local, read_sample
@@ -103,6 +110,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--pretrained", default=None, help="the backbone in place of the one the export records")
     p.add_argument("--image-encoder", default=None, help="the CLIP image encoder in place of the recorded one")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    fitness.allow_argument(p, "translate")
     return p
 
 
@@ -221,8 +229,37 @@ class Translator:
                 self.generated += 1
 
 
+def _first_shape(indexes: list[ShardIndex]) -> tuple[int, int, int] | None:
+    """(frames, height, width) of the set's first clip that decodes: the size whole clips are translated at."""
+    for index in indexes:
+        for i in range(len(index)):
+            try:
+                f, h, w = decode_sample(read_sample(index, i))["video"].shape[:3]
+            except (SampleError, ValueError, OSError):
+                continue
+            return f, h, w
+    return None
+
+
+def check_fitness(args, config: dict, shards: list[str], indexes: list[ShardIndex], clip: dict | None) -> None:
+    """The set and the clip size judged by data/fitness.py before the model loads: a refusal is an InputError (one
+    line), a warning one line on stderr (rank 0). Whole clips are judged at the first clip's size."""
+    found = fitness.found(survey(shards, indexes=dict(zip(shards, indexes))), "translate")
+    shape = (clip["num_frames"], clip["height"], clip["width"]) if clip is not None else _first_shape(indexes)
+    if shape is not None:
+        found.update(fitness.clip_size(config.get("trained_clip"), *shape))
+    verdict = fitness.judge(found, "translate", fitness.parse_allowed(args.allow_departures, "translate"))
+    subject = f"--shards {args.shards}"
+    if verdict.refused:
+        raise InputError(verdict.refusal(subject))
+    if int(os.environ.get("RANK", "0")) == 0:
+        for line in verdict.warnings(subject):
+            print(line, file=sys.stderr, flush=True)
+
+
 def prepare(args) -> dict:
     """Every check that needs no model and writes nothing; InputError / FileNotFoundError / ValueError otherwise."""
+    fitness.parse_allowed(args.allow_departures, "translate")  # a name it does not know: refused first
     if args.batch_size < 1:
         raise InputError(f"--batch-size: {args.batch_size} (needs >= 1)")
     if not args.embodiment.strip():
@@ -245,6 +282,8 @@ def prepare(args) -> dict:
                                              image=image, shards=shards))
     status = check_out(Path(args.out), job.identity_hash)
     indexes, damaged = _index(shards) if status != "complete" else ([], [])
+    if status != "complete":
+        check_fitness(args, config, shards, indexes, clip)
     return dict(image=image, indexes=indexes, damaged=damaged, clip=clip, settings=settings, job=job, status=status)
 
 

@@ -42,9 +42,10 @@ def planted_samples() -> dict[str, dict]:
     }
 
 
-def translation_inputs(root: Path) -> dict:
-    """A trained-like tiny export (every trainable weight moved off its initial value), a robot image and human
-    shards of 8 clips (3 + 3 + 2) under `root`: what inference.translate takes."""
+def translation_inputs(root: Path, *, clip: dict | None = None, sampler: dict | None = None) -> dict:
+    """A trained-like tiny export (every trainable weight moved off its initial value; trained at `clip`, with the
+    `sampler` defaults, when given), a robot image and human shards of 8 clips (3 + 3 + 2) under `root`: what
+    inference.translate takes."""
     import cv2
     import torch
 
@@ -59,7 +60,7 @@ def translation_inputs(root: Path) -> dict:
         for _, p in net.trainable_named_parameters():
             p.add_(torch.randn(p.shape, generator=g) * 0.01)
     export = write_export(root / "export", model=net, club=build.club_estimator(m, ClubConfig()),
-                          backbone=build.backbone_record(m, frozen), training={})
+                          backbone=build.backbone_record(m, frozen), training={}, clip=clip, sampler=sampler)
     robot = synthetic.render_clip(index=1, seed=0, frames=5, height=32, width=32, fps=15.0, image_size=32)
     cv2.imwrite(str(root / "robot.png"), robot.embodiment_image[..., ::-1])
     shards = root / "human"

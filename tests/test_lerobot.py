@@ -151,22 +151,29 @@ def test_a_clip_unlike_the_set_is_reported_and_skipped(human, tmp_path, capsys):
     raw = {k: v for k, v in read_sample(index_shard(odd), 0).items() if k != "__url__"}
     write_tar(shards / "zz-odd.tar", [dict(raw, __key__="odd-clip")])
     out = tmp_path / "robot"
+    # Found from the members' headers before any clip is exported: refused, nothing written.
     assert export(["--shards", str(shards), "--out", str(out), "--no-progress"]) == 2
-    err = capsys.readouterr().err
-    assert "odd-clip" in err and "size [48, 32] (the set's first clip: [32, 32])" in err
-    assert json.loads((out / "meta" / "info.json").read_text())["total_episodes"] == 5
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("error: --shards: 1 of 6 clips are unlike the rest (first: ") and "odd-clip: size [48, 32]" \
+        in line and "the set's: size [32, 32], hands 1, fps 15.0" in line and "--max-failed-fraction 0.17" in line
+    assert not out.exists()
+    # Accepted, the odd clip is skipped and reported, the rest exported.
     assert export(["--shards", str(shards), "--out", str(out), "--no-progress", "--max-failed-fraction", "0.2"]) == 0
+    err = capsys.readouterr().err
+    assert "odd-clip" in err and "size [48, 32] (the set's: [32, 32])" in err
+    assert json.loads((out / "meta" / "info.json").read_text())["total_episodes"] == 5
 
 
-def test_a_set_of_several_embodiments_needs_a_robot_type_and_keeps_its_clips(tmp_path, capsys):
+def test_a_set_of_several_embodiments_needs_a_robot_type_before_a_clip_is_exported(tmp_path, capsys):
     shards = tmp_path / "human"
     synthetic.write_dataset(out=str(shards), num_clips=8, seed=0, frames=5, height=32, width=32, image_size=32,
                             embodiments=("human_hand", "gripper_grey"))  # 4 tasks of each
     out = tmp_path / "robot"
     assert export(["--shards", str(shards), "--out", str(out), "--no-progress"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()[-1]
-    assert err.startswith("error: --robot-type: the clips are of 2 embodiments (gripper_grey, human_hand)")
-    assert "are kept" in err and len(list((out / "parts").glob("*.json"))) == 8
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert err == ("error: --robot-type: the clips are of 2 embodiments (gripper_grey, human_hand); name the "
+                   "dataset's robot type")
+    assert not out.exists()
     assert export(["--shards", str(shards), "--out", str(out), "--no-progress", "--robot-type", "mixed"]) == 0
     assert json.loads((out / "meta" / "info.json").read_text())["robot_type"] == "mixed"
 

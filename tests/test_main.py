@@ -155,6 +155,8 @@ def test_tiny_run_writes_config_metrics_and_loadable_export(tiny_shards, tmp_pat
     assert records[0]["disentangle_applied"] == 1 and records[1]["disentangle_applied"] == 0
     exported = json.loads((result.export_dir / "config.json").read_text())
     assert exported["training"]["num_steps"] == 3
+    # The clip it was trained at, which translate and evaluate compare theirs with (data/fitness.py).
+    assert exported["trained_clip"] == dict(num_frames=5, height=32, width=32, fps=15.0)
     # The run's sampler settings are the export's defaults, which inference.load and evaluation.evaluate use.
     assert exported["sampler"]["steps"] == 7 and exported["sampler"]["guidance_scale"] == 1.0
     assert exported["sampler"]["scheduler"] == "unipc" and exported["sampler"]["shift"] == 3.0

@@ -30,7 +30,7 @@ from accelerate import Accelerator
 from accelerate.utils import DistributedType
 
 from checkpoints import state as ckpt
-from checkpoints.export import write_export
+from checkpoints.export import trained_clip, write_export
 from checkpoints.resume import resume_point
 from core import distributed as dist_utils
 from core.config import Config
@@ -272,6 +272,7 @@ class Trainer:
             write_export(
                 out_dir, model=s.model, club=s.objective.club, weights=weights,
                 backbone=build.backbone_record(self.cfg.model, s.frozen), sampler=asdict(self.cfg.sampler),
+                clip=trained_clip(self.cfg.data),
                 training=dict(num_steps=self.step, skipped_steps=self.num_skipped, run_dir=os.fspath(self.run_dir),
                               world_size=self.world, seeded_from=self.seeded_from),
             )
