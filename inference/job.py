@@ -40,6 +40,7 @@ from inference.pipeline import Settings, image_hash
 
 WRITER = "inference.translate"
 PARTS = "parts"
+JOB_RECORD = "job.json"  # under PARTS while the job runs: its identity, for a rerun that differs to name what
 REPORT = "report.json"
 MANIFEST_FORMAT = "xembody-translation"
 
@@ -83,11 +84,66 @@ def _holds_no_clips(out: Path) -> bool:
     return not any(out.glob("*.tar")) and not any((out / PARTS).rglob("*.tar"))
 
 
-def check_out(out: Path, identity: str) -> str:
+# How each part of a job's identity is set on the command line, for a refusal that names what differs.
+_OPTIONS = dict(export="--export", seed="--seed", batch_size="--batch-size", embodiment="--embodiment",
+                embodiment_image="--embodiment-image", mask="--mask", shards="--shards",
+                **{f"settings.{k}": f"--{k.replace('_', '-')}" for k in ("steps", "guidance_scale", "negative_prompt",
+                                                                          "scheduler", "shift", "vace_scale",
+                                                                          "agent_words")},
+                **{f"clip.{k}": f"--{k.replace('_', '-')}" for k in ("num_frames", "height", "width", "fps")})
+
+
+def _flat(identity: dict) -> dict:
+    """An identity with its settings and clip cut flattened to `settings.steps`, `clip.height`, ..."""
+    flat = {}
+    for key, value in identity.items():
+        if key in ("settings", "clip") and isinstance(value, dict):
+            flat.update({f"{key}.{k}": v for k, v in value.items()})
+        elif key == "clip" and value is None:
+            flat.update({f"clip.{k}": "whole clips" for k in ("num_frames", "height", "width", "fps")})
+        else:
+            flat[key] = value
+    return flat
+
+
+def _shown(value) -> str:
+    text = value if isinstance(value, str) else json.dumps(value)
+    return text if len(text) <= 40 else text[:19] + "..."
+
+
+def identity_changes(old: dict, new: dict) -> list[str]:
+    """What differs between two jobs' identities, as the options that set it: `--steps 3 (now 5)`."""
+    a, b = _flat(old), _flat(new)
+    changes = []
+    for key in dict.fromkeys([*b, *a]):  # in this job's order
+        if a.get(key) != b.get(key):
+            name = _OPTIONS.get(key, key)
+            if key == "shards":
+                changes.append(f"{name}: other input shards")
+            elif key in ("export", "embodiment_image"):
+                changes.append(f"{name}: another {'export' if key == 'export' else 'image'} ({_shown(a.get(key))}, "
+                               f"now {_shown(b.get(key))})")
+            else:
+                changes.append(f"{name} {_shown(a.get(key))} (now {_shown(b.get(key))})")
+    return changes
+
+
+def _recorded_identity(out: Path) -> dict | None:
+    """The identity of the job whose results `out` holds: its job record, or its manifest once complete."""
+    for path, key in ((out / PARTS / JOB_RECORD, "identity"), (out / "manifest.json", "run")):
+        try:
+            return json.loads(path.read_text())[key]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    return None
+
+
+def check_out(out: Path, identity: str, settings: dict | None = None) -> str:
     """'new', 'resume', 'complete' or 'replace' for an out folder this translation may use; InputError otherwise
     (nothing written). The folder policy is core.outputs' (foreign files, another writer's output); a translation
     of another identity is refused rather than replaced, since its clips may have cost hours -- unless it
-    translated none ('replace': a corrected rerun after a job whose every clip failed)."""
+    translated none ('replace': a corrected rerun after a job whose every clip failed). The refusal names the
+    settings that differ from `settings` (this job's identity), as the options that set them."""
     try:
         owned = check(out, writer=WRITER, identity=identity)
     except OutputError as exc:
@@ -98,8 +154,12 @@ def check_out(out: Path, identity: str) -> str:
     if marker.get("identity") != identity:
         if _holds_no_clips(out):
             return "replace"
-        raise InputError(f"--out {out}: holds another translation's results ({marker.get('identity')}, this one is "
-                         f"{identity}: another export, settings, image or inputs); choose another folder or remove it")
+        recorded = _recorded_identity(out)
+        changes = identity_changes(recorded, settings) if recorded is not None and settings is not None else []
+        what = ", ".join(changes) if changes else (f"{marker.get('identity')}, this one is {identity}: another "
+                                                   "export, settings, image or inputs")
+        raise InputError(f"--out {out}: holds another translation's results, made with other settings ({what}); "
+                         "rerun with those to resume it, or choose another folder or remove it")
     # The manifest is written once every output shard is: complete, even if the cleanup after it was cut short.
     manifest = out / "manifest.json"
     if manifest.is_file() and json.loads(manifest.read_text()).get("identity") == identity:
@@ -186,6 +246,8 @@ class Job:
             error = box[0]
         if error:
             raise InputError(f"--out {error}")
+        if rank == 0:
+            write_text(self.out / PARTS / JOB_RECORD, json.dumps(dict(identity=self.identity), sort_keys=True))
         return held
 
     def complete(self) -> dict:

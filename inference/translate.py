@@ -20,8 +20,8 @@ drawn from (--seed, key), as data.precompute does), else taken whole.
   translated sample carries the source's mask, motion, objects and meta, the generated video, the target
   image as embodiment.png, meta.embodiment = --embodiment, and meta.translation: the export hash, the
   settings, the clip's seed, its source key and shard. The set passes `python -m data.inspect` and trains.
-- The out folder follows core.outputs: one that holds anything else (another translation's results,
-  another command's output, foreign files) is refused; an earlier translation there that translated no clip
+- The out folder follows core.outputs: one that holds anything else (another translation's results: the
+  refusal names the options that differ; another command's output, foreign files) is refused; an earlier translation there that translated no clip
   (every one failed) is replaced, so that a corrected command can use the same folder.
 
 - Fitness: before the model loads, the set and the clip size are judged by data/fitness.py (the table in
@@ -280,7 +280,7 @@ def prepare(args) -> dict:
     settings = _settings(args, config)
     job = Job(args.out, shards, job_identity(export=export_hash(args.export), settings=settings, args=args, clip=clip,
                                              image=image, shards=shards))
-    status = check_out(Path(args.out), job.identity_hash)
+    status = check_out(Path(args.out), job.identity_hash, job.identity)
     indexes, damaged = _index(shards) if status != "complete" else ([], [])
     if status != "complete":
         check_fitness(args, config, shards, indexes, clip)

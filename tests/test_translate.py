@@ -167,8 +167,9 @@ def test_bad_input_is_one_line_exit_2_and_nothing_written(setup, capsys, tmp_pat
     done = tmp_path / "done"
     assert translate(_args(setup, done, "--steps", "1")) == 0
     before = sorted(p.name for p in done.iterdir())
-    _refused(capsys, _args(setup, done, "--steps", "1", "--seed", "1"), names="another translation's results",
-             out=done, before=before)
+    err = _refused(capsys, _args(setup, done, "--steps", "2", "--seed", "1"), names="another translation's results",
+                   out=done, before=before)
+    assert "made with other settings (--steps 1 (now 2), --seed 0 (now 1)); rerun with those to resume it" in err
     assert translate(_args(setup, done, "--steps", "1")) == 0  # the same run again: complete, nothing to do
     assert "complete already (8 of 8 clips)" in capsys.readouterr().err
     other = tmp_path / "other"
@@ -267,6 +268,11 @@ def test_failed_generations_exit_1_keep_the_finished_clips_and_a_rerun_generates
                               f"{out / 'parts'} are kept); report: {out / 'report.json'}")
     assert json.loads((out / "report.json").read_text())["complete"] is False
     assert len(list((out / "parts").rglob("*.tar"))) == 6 and not (out / "manifest.json").exists() and not _tars(out)
+    # A rerun with another setting is refused, naming it, and leaves the finished clips as they were.
+    code, errors, err = _outcome(capsys, _args(setup, out, "--steps", "1", "--guidance-scale", "2"))
+    assert code == 2 and errors == [err.strip().splitlines()[-1]]
+    assert "made with other settings (--guidance-scale 5.0 (now 2.0)); rerun with those to resume it" in errors[0]
+    assert len(list((out / "parts").rglob("*.tar"))) == 6
     monkeypatch.setattr(Pipeline, "generate", generate)
     code, errors, err = _outcome(capsys, _args(setup, out, "--steps", "1"))
     assert code == 0 and not errors, err
