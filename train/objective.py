@@ -41,6 +41,20 @@ NULL_QUANTILE = 0.95
 NULL_STREAM = 17  # the permutations' own seed stream, apart from the noise's
 
 
+# What a batch can leave a loss without: the share of the step's micro-batches that met it, logged under these names;
+# train/step.py reads which ones happened with the step's one host sync and the trainer says each the first time.
+UNPAIRED = ("batches_of_one_clip", "batches_without_positive_task", "batches_without_negative_task",
+            "batches_without_positive_emb", "batches_without_negative_emb")
+
+
+def unpaired(labels: torch.Tensor, space: str) -> dict[str, torch.Tensor]:
+    """1.0 where the gathered batch's labels give its contrastive loss no positive pair (every label once: the loss
+    is 0) or no negative (one label: it is constant), else 0.0; on the device, no host sync."""
+    same = labels[:, None] == labels[None, :]
+    return {f"batches_without_positive_{space}": (same.sum() == labels.numel()).float(),
+            f"batches_without_negative_{space}": same.all().float()}
+
+
 class Objective:
     """The losses of a micro-batch and the estimator's steps after an optimizer step."""
 
@@ -119,6 +133,8 @@ class Objective:
         for space, z, labels in (("task", z_task, task_labels), ("emb", z_emb, emb_labels)):
             # Counts (always finite): summed over micro-batches like the losses (then / accum), ratio unchanged.
             parts[f"top1_{space}_hits"], parts[f"top1_{space}_anchors"] = losses.contrastive_top1(z.detach(), labels)
+            parts.update(unpaired(labels, space))
+        parts["batches_of_one_clip"] = torch.full((), float(task_labels.numel() < 2), device=device)
         return parts, loss
 
     # ------------------------------------------------------------------ the estimator's steps

@@ -277,7 +277,8 @@ def make_plan(cfg: Config, h: Host, *, deepspeed_launch: bool = False) -> Plan:
     stream = open_shards(cfg, h.world_size)
     samples = sum(stream.counts)
     steps_per_epoch = setup.check_samples(cfg, h.world_size, samples)
-    setup.check_shard_fitness(cfg, stream.urls, stream.indexes)
+    found = setup.check_shard_fitness(cfg, stream.urls, stream.indexes)
+    notes += [f"warning: {line}" for line in setup.unpaired_losses(cfg, h.world_size, found).values()]
     sample = read_one_sample(stream, cfg, facts)
     model = meta_model(cfg, facts)
     groups = [(g["name"], sum(p.numel() for p in g["params"]), g["lr"], g["weight_decay"])

@@ -101,18 +101,49 @@ def check_samples(cfg: Config, world: int, samples: int) -> float:
     return per_rank_batches / cfg.train.grad_accum
 
 
-def check_shard_fitness(cfg: Config, urls: list[str], indexes: dict) -> None:
+def check_shard_fitness(cfg: Config, urls: list[str], indexes: dict) -> provenance.Survey:
     """Refuse a shard set the method cannot learn from (data/fitness.py: all-ones or empty agent masks, no object
     trajectories, one image per embodiment) unless data.allow_departures names it, in one line naming the fix;
-    what it names is said as a warning (rank 0)."""
-    verdict = fitness.judge(fitness.found(provenance.survey(urls, indexes=indexes)), "train",
-                            cfg.data.allow_departures)
+    what it names is said as a warning (rank 0). Returns the survey it judged."""
+    found = provenance.survey(urls, indexes=indexes)
+    verdict = fitness.judge(fitness.found(found), "train", cfg.data.allow_departures)
     subject = f"data.shards: {cfg.data.shards}"
     if verdict.refused:
         raise ConfigError(verdict.refusal(subject))
     if dist_utils.rank() == 0:
         for line in verdict.warnings(subject):
             print(line, file=sys.stderr, flush=True)
+    return found
+
+
+# The losses that need pairs in a batch (the contrastive ones gathered over the ranks, the bound over its pairs), the
+# weight that turns each on, and the label its pairs share.
+PAIRED_LOSSES = (("L_task_contrast", "lambda_task", "task"), ("L_emb_contrast", "lambda_emb", "emb"),
+                 ("L_disentangle", "lambda_dis", None))
+
+
+def unpaired_losses(cfg: Config, world: int, found: provenance.Survey) -> dict[str, str]:
+    """Before the first step, what every batch of the run will leave without pairs, {train.objective.UNPAIRED
+    name: one line}: a micro-batch of one clip over all ranks (every loss that needs pairs is 0), or a set of one
+    task or one embodiment (its contrastive loss has no negative in any batch). Only the losses that are on."""
+    on = [name for name, weight, _ in PAIRED_LOSSES if getattr(cfg.loss, weight) > 0]
+    batch = cfg.data.batch_size * world
+    if not on:
+        return {}
+    if batch == 1:
+        return {"batches_of_one_clip": (
+            f"data.batch_size {cfg.data.batch_size} x {world} process{'es' * (world > 1)}: every batch is 1 clip, so "
+            f"{', '.join(on)} have no pairs and are 0 at every step (the model learns from flow matching alone); "
+            "raise data.batch_size to at least 2")}
+    out = {}
+    labels = {"task": {f.task for f in found.all()}, "emb": set(found.per_embodiment)}
+    for name, _, space in PAIRED_LOSSES:
+        if space is not None and name in on and len(labels[space]) == 1:
+            what = "task" if space == "task" else "embodiment"
+            out[f"batches_without_negative_{space}"] = (
+                f"data.shards: every clip surveyed is of one {what} ({next(iter(labels[space]))}): {name} has no "
+                "negative in any batch and gives no gradient")
+    return out
 
 
 def run_dir_of(cfg: Config) -> Path:

@@ -27,7 +27,7 @@ from model import flops as flop_model
 from model.conditioned import ConditionedVACE
 from model.frozen import FrozenModels
 from train import losses
-from train.objective import Objective
+from train.objective import UNPAIRED, Objective
 
 
 @dataclass
@@ -43,7 +43,8 @@ class StepStats:
 @dataclass
 class TrainStep:
     """Everything one optimizer step touches. `__call__(batches, step)` runs it and returns its metrics
-    (device tensors and floats; `applied` says whether the optimizers stepped)."""
+    (device tensors and floats; `applied` says whether the optimizers stepped; `unpaired`, the names of
+    train.objective.UNPAIRED that some micro-batch of the step met, is not a metric)."""
 
     cfg: Config
     model: ConditionedVACE
@@ -75,13 +76,17 @@ class TrainStep:
         clip = self.cfg.optim.grad_clip if self.cfg.optim.grad_clip > 0 else float("inf")
         grad_norm = torch.nn.utils.clip_grad_norm_(self.params, clip)
         grad_norm = grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm
-        # The step's one host sync: were the losses and the gradient norm finite on every rank?
+        # The step's one host sync: were the losses and the gradient norm finite on every rank? The same word carries
+        # which losses the batches left without pairs (the same on every rank: the labels are gathered).
         finite = torch.stack([torch.isfinite(v).all() for v in totals.values()] + [torch.isfinite(grad_norm)]).all()
-        applied = dist_utils.all_true(bool(finite), self.device)
+        bits = torch.stack([finite] + [totals[k] > 0 for k in UNPAIRED]).long()
+        word = int((bits << torch.arange(len(bits), device=bits.device)).sum())
+        applied = dist_utils.all_true(bool(word & 1), self.device)
         if applied:
             self.opt.step()
         self._after(applied)
-        return dict(totals, grad_norm=grad_norm.detach(), disentangle_applied=float(apply_dis), applied=float(applied))
+        return dict(totals, grad_norm=grad_norm.detach(), disentangle_applied=float(apply_dis), applied=float(applied),
+                    unpaired=tuple(k for i, k in enumerate(UNPAIRED) if word >> (i + 1) & 1))
 
     def _deepspeed_step(self, batches, step: int) -> dict:
         apply_dis = self.objective.applies_disentangle(step)
@@ -95,7 +100,8 @@ class TrainStep:
             grad_norm = float(self.engine.get_global_grad_norm() or 0.0)
             applied = bool(getattr(self.engine, "was_step_applied", lambda: True)())
         self._after(applied)
-        return dict(parts, grad_norm=grad_norm, disentangle_applied=float(apply_dis), applied=float(applied))
+        return dict(parts, grad_norm=grad_norm, disentangle_applied=float(apply_dis), applied=float(applied),
+                    unpaired=tuple(k for k in UNPAIRED if float(parts[k]) > 0))
 
     def _after(self, applied: bool) -> None:
         if applied:

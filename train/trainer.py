@@ -21,6 +21,7 @@ import contextlib
 import json
 import os
 import shutil
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -138,7 +139,12 @@ class Trainer:
             shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction, mask_kind=d.mask,
         )
         setup.check_samples(cfg, self.world, sum(self.stream.counts))
-        setup.check_shard_fitness(cfg, self.stream.urls, self.stream.indexes)
+        found = setup.check_shard_fitness(cfg, self.stream.urls, self.stream.indexes)
+        # What every batch leaves a loss without is said now; what some batch does, the first time it happens.
+        self._unpaired_said = setup.unpaired_losses(cfg, self.world, found)
+        self._say = lambda line: print(line, file=sys.stderr, flush=True)
+        for line in self._unpaired_said.values():
+            self._warn(line)
         created = not self.run_dir.exists()
         had_lock = (self.run_dir / "run.lock").exists()
         # One writer per run directory, taken before anything in it is touched; released by close().
@@ -280,9 +286,37 @@ class Trainer:
         return out_dir
 
     # ------------------------------------------------------------------ the step
+    def _warn(self, line: str) -> None:
+        if self.rank == 0:
+            self._say(f"warning: {line}")
+
+    def _unpaired(self, names: tuple[str, ...]) -> None:
+        """Say, the first time, which loss this step's batches left without pairs (train.objective.UNPAIRED)."""
+        lc, batch = self.cfg.loss, self.cfg.data.batch_size * self.world
+        losses = {"task": ("L_task_contrast", lc.lambda_task, "a task"),
+                  "emb": ("L_emb_contrast", lc.lambda_emb, "an embodiment")}
+        for name in names:
+            if name in self._unpaired_said:
+                continue
+            if name == "batches_of_one_clip":
+                on = [n for n, w in (("L_task_contrast", lc.lambda_task), ("L_emb_contrast", lc.lambda_emb),
+                                     ("L_disentangle", lc.lambda_dis)) if w > 0]
+                line = f"a batch of 1 clip: {', '.join(on)} have no pairs and are 0" if on else None
+            else:
+                loss, weight, what = losses[name.rsplit("_", 1)[1]]
+                line = None if not weight else (
+                    f"no two clips of a batch ({batch} over all ranks) share {what}: {loss} has no positive pair and "
+                    "is 0" if "positive" in name else
+                    f"every clip of a batch ({batch} over all ranks) is of one {what.split()[1]}: {loss} has no "
+                    "negative and gives no gradient")
+            self._unpaired_said[name] = line
+            if line is not None:
+                self._warn(f"step {self.step}: {line} (said once; the share of such batches is logged as {name})")
+
     def train_step(self, batches) -> dict:
         """One optimizer step of both optimizers (train/step.py) and its stop policy; returns its metrics."""
         metrics = self.stepper(batches, self.step)
+        self._unpaired(metrics.pop("unpaired", ()))
         if metrics["applied"]:
             self.state.nonfinite_in_a_row = 0
             return metrics
@@ -315,6 +349,7 @@ class Trainer:
             flag = preemption if preemption is not None else stack.enter_context(PreemptionFlag())
             progress = Progress(total=self.cfg.train.max_steps, initial=self.step,
                                 enabled=self.rank == 0 and self.cfg.logging.progress)
+            self._say = progress.write  # above the progress bar
             log = MetricsLog(self.run_dir, self.cfg, enabled=self.rank == 0, resume_id=self.state.wandb_id,
                              echo=progress.write)
             self.state.wandb_id = self.state.wandb_id or log.run_id
