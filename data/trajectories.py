@@ -59,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.merge:
             model_dirs(cfg)  # every model entry resolves (hub ids offline too) before any clip is read
         catalogue = None if args.catalogue is None else load_catalogue(args.catalogue)
+        for line in catalogue.conversions() if catalogue is not None else []:
+            print(line, file=sys.stderr)
         if catalogue is not None and catalogue.required:
             _check_required(catalogue, shards)
     except (ConfigError, FileNotFoundError, CatalogueError) as exc:

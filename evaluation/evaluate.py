@@ -84,6 +84,7 @@ from core.clip_shape import shape_problem
 from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, SEED, Domain, config_hash
 from core.outputs import check, claim
 from data import fitness
+from data.embodiment_image import BACKGROUND_HELP, DEFAULT_BACKGROUND
 from data.provenance import survey
 from data.shards import list_shards
 from data.masks import MASK_KINDS
@@ -260,7 +261,7 @@ def evaluate(args) -> dict:
     check_fitness(args, read_export_config(args.export))
     stage = _Stages()
     lpips_model = load_lpips(args.lpips_weights) if args.lpips_weights else None  # a bad path fails before sampling
-    image = read_image(args.embodiment_image) if args.embodiment_image else None  # not an image: refused first
+    image = read_image(args.embodiment_image, background=args.image_background) if args.embodiment_image else None
     args.device = torch.device(args.device) if args.device else default_device()
     i3d = _load_i3d(args.i3d, args.device) if args.i3d else None  # a bad path fails before sampling
     stage(f"loading the export {args.export} on {args.device}")
@@ -363,6 +364,7 @@ def main(argv: list[str] | None = None) -> int:
                              "replaced by 'the agent' (neutral; docs/evaluation.md, Agent words in the prompt)")
     parser.add_argument("--embodiment-image", default=None,
                         help="a target robot's end-effector image: transfers to it, with background preservation")
+    parser.add_argument("--image-background", default=DEFAULT_BACKGROUND, help="--embodiment-image: " + BACKGROUND_HELP)
     parser.add_argument("--vace-baseline", action="store_true",
                         help="also render each swap with the backbone alone, the target clip's embodiment image as "
                              "VACE's reference image (the paper's VACE baseline), measured as the transfers are")

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +32,7 @@ from diffusers import WanVACETransformer3DModel
 from checkpoints.export import (SAMPLER_DEFAULTS, export_hash, export_model_config, load_exported, read_export_config,
                                 sampler_defaults)
 from core.clip_shape import shape_problem
+from data.embodiment_image import DEFAULT_BACKGROUND, conversion_line, load_image, to_rgb8
 from data.prompts import AGENT_WORDS, neutral_prompt
 from inference.sampler import SCHEDULERS, clip_noise, sample_latents
 from model import build
@@ -129,17 +131,14 @@ def vace_only(pipe: "Pipeline") -> "Pipeline":
                     export_dir=pipe.export_dir, sources=pipe.sources)
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """An image file -> uint8 [h, w, 3] RGB; ValueError naming the file when it is not an image."""
-    import cv2
-
-    data = np.fromfile(str(path), dtype=np.uint8) if Path(path).is_file() else None
-    if data is None:
-        raise FileNotFoundError(f"{path}: no such image file")
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    if image is None:
-        raise ValueError(f"{path}: not an image (OpenCV cannot decode it)")
-    return np.ascontiguousarray(image[..., ::-1])
+def read_image(path: str | Path, *, background=DEFAULT_BACKGROUND) -> np.ndarray:
+    """An image file -> uint8 [h, w, 3] RGB, as the catalogues read theirs (data.embodiment_image.load_image): a
+    16-bit image scaled to 8 bits, an alpha channel composited on `background` (white; "none" refuses
+    transparency), each said in one line on stderr. FileNotFoundError, or ValueError naming the file."""
+    image, note = load_image(path, background=background)
+    if note is not None:
+        print(conversion_line(str(path), note), file=sys.stderr, flush=True)
+    return image
 
 
 class Pipeline:
@@ -460,9 +459,18 @@ def _resized(video: np.ndarray, mask: np.ndarray, size: tuple[int, int, int]) ->
 
 
 def _rgb_array(image, what: str) -> np.ndarray:
-    """A uint8 [h, w, 3] RGB array from an array or a PIL image; ValueError naming `what` otherwise."""
+    """A uint8 [h, w, 3] RGB array from an array or a PIL image (one with alpha composited on white, a 16-bit one
+    scaled to 8 bits, as `read_image` does, said on stderr); ValueError naming `what` otherwise."""
     if hasattr(image, "convert") and hasattr(image, "size"):  # a PIL image
-        image = np.asarray(image.convert("RGB"))
+        if image.mode.startswith("I;16"):
+            pixels = np.asarray(image).astype(np.uint16)
+        elif image.mode in ("RGBA", "LA", "PA") or "transparency" in image.info:
+            pixels = np.asarray(image.convert("RGBA"))
+        else:
+            pixels = np.asarray(image.convert("RGB"))
+        image, note = to_rgb8(pixels, what=what)
+        if note is not None:
+            print(conversion_line(f"({what})", note), file=sys.stderr, flush=True)
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
         raise ValueError(f"{what}: expected uint8 [h, w, 3] RGB (or a PIL image), got {image.dtype} {list(image.shape)}")

@@ -66,6 +66,7 @@ from data.masks import MASK_KINDS, coarse_mask
 from data.collate import collate
 from data.prompts import AGENT_WORDS
 from data import fitness
+from data.embodiment_image import BACKGROUND_HELP, DEFAULT_BACKGROUND
 from data.provenance import stamp, survey
 from data.schema import FEATURES, VIDEO, SampleError, decode_sample, encode_image, encode_sample
 from data.shards import list_shards, shard_name
@@ -81,6 +82,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--export", required=True, help="an export directory (python -m checkpoints.export)")
     p.add_argument("--shards", required=True, help="raw human shards: a directory of .tar files, a glob or a brace pattern")
     p.add_argument("--embodiment-image", required=True, help="the target robot's end-effector image (PNG, JPEG)")
+    p.add_argument("--image-background", default=DEFAULT_BACKGROUND, help="--embodiment-image: " + BACKGROUND_HELP)
     p.add_argument("--embodiment", required=True, help="the target embodiment's label (meta.embodiment of the output)")
     p.add_argument("--out", required=True, help="output folder (created; a rerun with the same settings resumes)")
     p.add_argument("--batch-size", type=AT_LEAST_1.arg(int), default=1, help="clips per model call")
@@ -265,7 +267,7 @@ def prepare(args) -> dict:
     if not args.embodiment.strip():
         raise InputError("--embodiment: an empty label")
     try:
-        image = read_image(args.embodiment_image)
+        image = read_image(args.embodiment_image, background=args.image_background)
     except (FileNotFoundError, ValueError) as exc:
         raise InputError(f"--embodiment-image {exc}") from None
     try:

@@ -124,3 +124,77 @@ def test_trajectories_end_to_end_crops_inside_the_dilated_mask(models, first_fra
     for sample in samples_of(out):
         frame, box = sample["meta"]["embodiment_image_box"]
         assert _inside(box, _bbox(sample["mask"][frame]))
+
+
+# --- issue 43: transparent and 16-bit images are converted explicitly and said, or refused ---------------------
+
+
+def _rgba16(path, alpha: int = 32768):
+    """A 16-bit RGBA PNG: a red square (value 65535) on a transparent field, the square half opaque."""
+    bgra = np.zeros((16, 16, 4), np.uint16)
+    bgra[4:12, 4:12] = (0, 0, 65535, alpha)
+    cv2.imwrite(str(path), bgra)
+    return path
+
+
+def test_alpha_is_composited_on_a_stated_background_and_16_bits_scaled_or_refused():
+    from data.embodiment_image import to_rgb8
+
+    rgba = np.zeros((2, 2, 4), np.uint8)
+    rgba[0, 0] = (255, 0, 0, 128)
+    rgba[1, 1] = (0, 0, 255, 255)
+    rgb, note = to_rgb8(rgba)
+    assert note == "alpha composited on white (255, 255, 255)"
+    assert rgb[0, 0].tolist() == [255, 127, 127] and rgb[1, 1].tolist() == [0, 0, 255] and rgb[0, 1].tolist() == [255] * 3
+    assert to_rgb8(rgba, background="0,0,0")[0][0, 1].tolist() == [0, 0, 0]
+    assert to_rgb8(np.full((2, 2, 3), 65535, np.uint16))[0].tolist() == np.full((2, 2, 3), 255).tolist()
+    assert to_rgb8(np.full((2, 2, 4), 255, np.uint8))[1] is None  # opaque everywhere: nothing to say
+    with pytest.raises(ValueError, match="has transparent pixels"):
+        to_rgb8(rgba, background="none", what="robot.png")
+    with pytest.raises(ValueError, match="robot.png: fully transparent"):
+        to_rgb8(np.zeros((2, 2, 4), np.uint8), what="robot.png")
+
+
+def test_the_catalogue_command_says_each_conversion_in_one_line_and_records_the_background(tmp_path, capsys):
+    from data.catalogue import main as catalogue_main
+
+    photos = tmp_path / "photos" / "robot"
+    photos.mkdir(parents=True)
+    _rgba16(photos / "a.png")
+    cv2.imwrite(str(photos / "b.png"), np.full((8, 8, 3), 90, np.uint8))
+    out = tmp_path / "c.yaml"
+    assert catalogue_main(["--photos", str(tmp_path / "photos"), "--out", str(out), "--min-images", "2"]) == 0
+    lines = [x for x in capsys.readouterr().err.splitlines() if x.startswith("embodiment image")]
+    assert lines == [f"embodiment image {photos.resolve() / 'a.png'}: 16-bit, converted to 8 bits (value / 257), "
+                     "alpha composited on white (255, 255, 255)"]
+    catalogue = load_catalogue(str(out))
+    assert catalogue.background == "white"
+    image = catalogue.image(catalogue.images["robot"][0], 16)
+    assert image[8, 8].tolist() == [255, 127, 127] and image[0, 0].tolist() == [255, 255, 255]  # alpha 128 of 255
+    assert catalogue_main(["--photos", str(tmp_path / "photos"), "--out", str(tmp_path / "d.yaml"), "--min-images",
+                           "2", "--background", "none"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "a.png: has transparent pixels" in line and not (tmp_path / "d.yaml").exists()
+
+
+def test_translate_says_the_conversion_of_its_target_image_or_refuses_it(tmp_path, capsys):
+    from inference.translate import main as translate_main
+    from tests.helpers import translation_inputs
+
+    s = translation_inputs(tmp_path, sampler=dict(steps=1, guidance_scale=1.0))
+    robot = _rgba16(tmp_path / "robot16.png")
+    args = ["--export", str(s["export"]), "--shards", str(s["shards"]), "--embodiment-image", str(robot),
+            "--embodiment", "robot_x", "--no-progress"]
+    assert translate_main([*args, "--out", str(tmp_path / "refused"), "--image-background", "none"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"error: --embodiment-image {robot}: has transparent pixels")
+    assert not (tmp_path / "refused").exists()
+    assert translate_main([*args, "--out", str(tmp_path / "out"), "--image-background", "black"]) == 0
+    said = [x for x in capsys.readouterr().err.splitlines() if x.startswith("embodiment image")]
+    assert said == [f"embodiment image {robot}: 16-bit, converted to 8 bits (value / 257), alpha composited on black "
+                    "(0, 0, 0)"]
+    from data.schema import decode_sample
+    from data.tarindex import index_shard, read_sample
+
+    first = decode_sample(read_sample(index_shard(str(sorted((tmp_path / "out").glob("*.tar"))[0])), 0))
+    assert first["embodiment_image"][8, 8].tolist() == [128, 0, 0] and first["embodiment_image"][0, 0].tolist() == [0] * 3

@@ -245,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
             catalogue = load_catalogue(args.catalogue)
         except CatalogueError as exc:
             return usage(str(exc))
+        for line in catalogue.conversions():
+            print(line, file=sys.stderr)
         if catalogue.required:
             files = find(args.input, args.pattern)[:args.limit]
             lacking = {}
