@@ -227,7 +227,9 @@ def load_catalogue(path: str) -> Catalogue:
                 raise CatalogueError(f"{where}: embodiment {name!r}: image {entry['file']!r} does not exist ({file})")
             try:
                 note = load_image(file, background=background)[1]
-            except ValueError as exc:
+            except NotAnImage:
+                raise CatalogueError(f"{where}: embodiment {name!r}: {entry['file']!r} is not an image") from None
+            except ValueError as exc:  # decodes, but cannot be used (fully transparent, ...)
                 raise CatalogueError(f"{where}: embodiment {name!r}: {exc}") from None
             if note is not None:
                 notes[file] = note

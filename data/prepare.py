@@ -11,18 +11,28 @@ The stages, each the package's own command, each in its own folder under --out:
     OUT/trajectories/   data.trajectories: agent masks tracked by SAM2, object trajectories by ICP, the embodiment
                         image from --catalogue or a crop of the tracked agent (clips split across ranks; the
                         settings: --trajectories FILE, default configs/trajectories.yaml, and key=value overrides;
-                        PH2D stores no intrinsics: set camera.intrinsics)
+                        PH2D stores no intrinsics: set camera.intrinsics, the K of the clips as stored, i.e. for
+                        the frame size after --height)
     OUT/precomputed/    data.precompute (with --precompute CONFIG, the training config): the frozen VAE, UMT5
                         and CLIP once per clip (shards split across ranks)
-    OUT/prepare-report.json   clips in and out of every stage with the reasons, and the provenance of the
-                        training shards per embodiment: mask source and coverage, objects, image sources and
-                        how many different images (data/provenance.py); printed at the end
+    OUT/prepare-report.json   clips in and out of every stage with the reasons, the outcome (exit status and the
+                        stage that stopped), and the provenance of the training shards per embodiment: mask source
+                        and coverage, empty masks, objects, image sources and how many different images
+                        (data/provenance.py); written whenever a stage ran, whatever its outcome; printed at the end
+
+Before any stage, in seconds (`preflight`, nothing read but the first episode's first frame): the trajectories'
+settings and models, the catalogue, the precompute config, and the intrinsics (PH2D: camera.intrinsics given, 3x3
+and plausible for the clip size after --height; EgoDex: the first episode's). A stage that cannot work on any
+clip stops at the first ones with the likely cause (data.ingest: EgoDex hands projected off the frame;
+data.trajectories: run.give_up_after, e.g. wrists off the frame: the intrinsics).
 
 Train on OUT/trajectories (or OUT/precomputed). A rerun skips every stage that finished with the same settings
 (OUT/prepare-state.json) and resumes the one that was stopped (data.trajectories keeps its finished clips); a
 stage that runs again with other settings removes what the stages after it wrote. Under a launcher the ranks
-meet between stages (a gloo process group). Exit status: 0 with training shards written; 1 when a stage kept no
-clip; 2 bad usage (one line, before any stage runs).
+meet between stages (a gloo process group). Exit status: 0 with training shards written; 2 bad input, in one line
+with nothing written when refused before any stage (an unknown or mistyped setting, missing or implausible
+intrinsics, a model, catalogue or config that does not load), or a stage that gave up on its first clips; 1 when
+a stage kept no clip or the environment failed; 130 Ctrl-C.
 """
 
 from __future__ import annotations
@@ -41,10 +51,16 @@ import torch
 
 from core import distributed as dist_utils
 from core.atomic import write_text
-from core.cli import Parser, fail, refusing
-from core.config_io import config_hash
+from core.cli import INTERRUPTED, Parser, fail, one_line, refusing, status_of
+from core.config import Config
+from core.config_io import ConfigError, config_hash, load_config
 from core.outputs import OutputError, check, claim, read_marker
+from data.embodiment_image import CatalogueError, load_catalogue
+from data.ingest.egodex import egodex_camera
+from data.ingest.episode import EpisodeError
+from data.ingest.ph2d import ph2d_clip_size
 from data.ingest.run import CATALOGUE_HELP, INGEST, SOURCE_HELP, add_episode_arguments
+from data.trajectory.config import TrajectoryConfig, intrinsics_problem, model_dirs
 from data import fitness
 from data.provenance import survey
 from data.shards import list_shards
@@ -149,44 +165,106 @@ def _reasons(items: list[str], top: int = 8) -> dict[str, int]:
     return dict(Counter(re.sub(r"-?\d+(\.\d+)?(e[+-]?\d+)?", "#", item) for item in items).most_common(top))
 
 
-def build_report(out: Path, shards_dir: Path) -> dict:
-    """Clips in and out of every stage (from the stages' own reports) and the training shards' provenance."""
+def _clip_results(clips: Path) -> list[dict]:
+    """data.trajectories' per-clip results so far (OUT/trajectories/clips/*.json): what a stage that stopped did."""
+    return [json.loads(p.read_text()) for p in sorted(clips.glob("*.json")) if not p.name.startswith("rank-")]
+
+
+def build_report(out: Path, shards_dir: Path, outcome: dict | None = None) -> dict:
+    """Clips in and out of every stage that ran (from the stages' own reports; a trajectories stage that stopped
+    from its clip results), the training shards' provenance when they exist, and the outcome: {status, stage,
+    message} of the command (status 0: the shards are written)."""
+    from data.trajectory.run import CLIPS  # the pipeline's libraries once a stage ran, not for a refusal
+
     stages = {}
-    manifest = json.loads((out / "ingest" / "manifest.json").read_text())
-    c = manifest["counts"]
-    stages["ingest"] = {"episodes_in": c["episodes"], "episodes_bad": c["episodes_bad"], "clips_out": c["clips"],
-                        "clips_skipped": c["skipped_clips"],
-                        "reasons": _reasons([b["problem"] for b in manifest["bad_episodes"]]
-                                            + [s.split(": ", 1)[-1] for s in manifest["skipped_clips"]])}
-    trajectory = json.loads((out / "trajectories" / "trajectory-report.json").read_text())
-    t = trajectory["counts"]
-    stages["trajectories"] = {"clips_in": t["clips"], "clips_out": t["kept"], "failed": t["failed"], "bad": t["bad"],
-                              "not_processed": t["not_processed"],
-                              "reasons": _reasons([e["reason"] for e in trajectory["left_out"]])}
-    if shards_dir.name == "precomputed":  # this run's (a folder left by an earlier run with --precompute is not)
+    if (out / "ingest" / "manifest.json").is_file():
+        manifest = json.loads((out / "ingest" / "manifest.json").read_text())
+        c = manifest["counts"]
+        stages["ingest"] = {"episodes_in": c["episodes"], "episodes_bad": c["episodes_bad"], "clips_out": c["clips"],
+                            "clips_skipped": c["skipped_clips"], "empty_masks": c.get("empty_masks", 0),
+                            "reasons": _reasons([b["problem"] for b in manifest["bad_episodes"]]
+                                                + [s.split(": ", 1)[-1] for s in manifest["skipped_clips"]])}
+    t = None
+    if (out / "trajectories" / "trajectory-report.json").is_file():
+        trajectory = json.loads((out / "trajectories" / "trajectory-report.json").read_text())
+        t = trajectory["counts"]
+        stages["trajectories"] = {"clips_in": t["clips"], "clips_out": t["kept"], "failed": t["failed"],
+                                  "bad": t["bad"], "not_processed": t["not_processed"],
+                                  "reasons": _reasons([e["reason"] for e in trajectory["left_out"]])}
+    elif (out / "trajectories" / CLIPS).is_dir():  # stopped before its merge
+        done = _clip_results(out / "trajectories" / CLIPS)
+        stages["trajectories"] = {"clips_processed": len(done), "ok": sum(r["status"] == "ok" for r in done),
+                                  "failed": sum(r["status"] != "ok" for r in done), "merged": False,
+                                  "reasons": _reasons([r["reasons"][0] for r in done if r["status"] != "ok"])}
+    if shards_dir.name == "precomputed" and t is not None and (out / "precomputed").is_dir():
         ranks = [json.loads(p.read_text()) for p in sorted((out / "precomputed").glob("precompute-rank-*.json"))]
         stages["precomputed"] = {"clips_in": t["kept"], "clips_out": sum(r["samples"] for r in ranks),
                                  "bad": sum(r["bad"] for r in ranks),
                                  "reasons": _reasons([b["why"] for r in ranks for s in r["shards"] for b in s["bad"]])}
-    found = survey(list_shards(str(shards_dir)), max_samples=sys.maxsize)
-    return {"stages": stages, "shards": str(shards_dir), "provenance": fitness.report(found)}
+    report = {"stages": stages, "shards": str(shards_dir), "provenance": None,
+              "outcome": outcome or {"status": 0, "stage": None, "message": "training shards written"}}
+    if report["outcome"]["status"] == 0:
+        report["provenance"] = fitness.report(survey(list_shards(str(shards_dir)), max_samples=sys.maxsize))
+    return report
 
 
 def format_report(report: dict) -> str:
-    s = report["stages"]
-    i, t = s["ingest"], s["trajectories"]
-    lines = [f"prepare: {report['shards']}",
-             f"  ingest        {i['episodes_in']} episodes ({i['episodes_bad']} bad) -> {i['clips_out']} clips "
-             f"({i['clips_skipped']} clips skipped)",
-             f"  trajectories  {t['clips_in']} clips -> {t['clips_out']} kept ({t['failed']} failed, {t['bad']} bad, "
-             f"{t['not_processed']} not processed)"]
+    s, o = report["stages"], report["outcome"]
+    lines = [f"prepare: {report['shards']}" + ("" if not o["status"] else
+                                                f" (not written: {o['stage']} ended with exit status {o['status']})")]
+    if "ingest" in s:
+        i = s["ingest"]
+        lines.append(f"  ingest        {i['episodes_in']} episodes ({i['episodes_bad']} bad) -> {i['clips_out']} clips "
+                     f"({i['clips_skipped']} clips skipped, {i['empty_masks']} with an empty mask)")
+    if "trajectories" in s:
+        t = s["trajectories"]
+        lines.append(f"  trajectories  {t['clips_in']} clips -> {t['clips_out']} kept ({t['failed']} failed, {t['bad']} "
+                     f"bad, {t['not_processed']} not processed)" if "clips_in" in t else
+                     f"  trajectories  stopped after {t['clips_processed']} clips ({t['ok']} ok, {t['failed']} failed), "
+                     "not merged")
     if "precomputed" in s:
         p = s["precomputed"]
         lines.append(f"  precompute    {p['clips_in']} clips -> {p['clips_out']} ({p['bad']} bad)")
     for name, stage in s.items():
         for reason, n in stage["reasons"].items():
             lines.append(f"    {name}: {n} x {reason}")
-    return "\n".join(lines + ["  " + line for line in fitness.report_lines(report["provenance"])])
+    if report["provenance"] is not None:
+        lines += ["  " + line for line in fitness.report_lines(report["provenance"])]
+    return "\n".join(lines)
+
+
+def preflight(args, rest: list[str]) -> None:
+    """Every setting and input of every stage, checked before ingest in seconds (nothing read but the first
+    episode's first frame): the trajectories' settings (unknown keys, types, domains) and its three models, the
+    catalogue, the precompute config, and the intrinsics -- PH2D stores none, so camera.intrinsics must be given,
+    3x3 and plausible for the clip size after --height; EgoDex's first episode's own. ConfigError, CatalogueError
+    or EpisodeError naming what is wrong (one line, exit 2)."""
+    cfg = load_config(TrajectoryConfig, ["--config", args.trajectories, *rest])
+    model_dirs(cfg)
+    if args.catalogue is not None:
+        load_catalogue(args.catalogue)
+    if args.precompute is not None:
+        load_config(Config, ["--config", args.precompute, *args.precompute_set])
+    first = os.path.join(args.raw, INGEST[args.source][0](args.raw, args.pattern)[0])
+    try:
+        if args.source == "ph2d":
+            height, width = ph2d_clip_size(first, camera=args.camera, height=args.height)
+            K = cfg.camera.intrinsics
+            if K is None:
+                raise ConfigError(f"camera.intrinsics: not set, and PH2D stores no intrinsics: set the 3x3 K of its "
+                                  f"clips as stored, {width}x{height} (after --height {args.height or 'native'}; "
+                                  f"{first}), e.g. 'camera.intrinsics=[[fx,0,cx],[0,fy,cy],[0,0,1]]'")
+            problem = intrinsics_problem(K, height, width)
+        else:
+            (height, width), K, where = egodex_camera(first)
+            problem = intrinsics_problem(K, height, width, name=f"{first}: {where}", frames="video")
+            if cfg.camera.intrinsics is not None:
+                print(f"warning: {WRITER}: camera.intrinsics is not used: EgoDex's episodes store their own",
+                      file=sys.stderr)
+    except EpisodeError as exc:
+        raise EpisodeError(f"{first}: {exc}") from None
+    if problem:
+        raise ConfigError(problem)
 
 
 @refusing()
@@ -224,8 +302,11 @@ def main(argv: list[str] | None = None) -> int:
     rank = dist_utils.rank()
     try:
         check(out, writer=WRITER, identity=args.source)
+        preflight(args, rest)
     except OutputError as exc:
         return fail(f"{usage}: --out {exc}")
+    except (ConfigError, CatalogueError, EpisodeError) as exc:
+        return fail(f"{usage}: {exc}")
     dist_utils.barrier()
     output = claim(out, writer=WRITER, identity=args.source, resume=True) if rank == 0 else None
     dist_utils.barrier()
@@ -235,24 +316,39 @@ def main(argv: list[str] | None = None) -> int:
     from data.trajectories import main as trajectories_main
 
     mains = {"ingest": ingest_main, "trajectories": trajectories_main, "precomputed": precompute_main}
-    for name, argv in commands.items():
-        status = _run_stage(stages, name, lambda: mains[name](argv), rank0_only=name == "ingest")
-        if dist_utils.is_distributed():  # every rank stops where one stage failed on any of them
-            status = status or int(not dist_utils.all_true(status == 0, torch.device("cpu")))
-        if status:
-            if rank == 0:
-                print(f"{WRITER}: stage {name} ended with exit status {status}; its output is in {out / name}; fix "
-                      "what it said and rerun the same command (the finished stages are skipped)", file=sys.stderr)
-            return status
+    shards_dir = out / ("precomputed" if "precomputed" in commands else "trajectories")
+    name = None
+    try:
+        for name, argv in commands.items():
+            status = _run_stage(stages, name, lambda: mains[name](argv), rank0_only=name == "ingest")
+            if dist_utils.is_distributed():  # every rank stops where one stage failed on any of them
+                status = status or int(not dist_utils.all_true(status == 0, torch.device("cpu")))
+            if status:
+                if rank == 0:
+                    _report(out, shards_dir, dict(status=status, stage=name, message="see the stage's error above"))
+                    where = f"its output is in {out / name}; " if (out / name).exists() else ""
+                    print(f"{WRITER}: stage {name} ended with exit status {status}; {where}fix what it said and rerun "
+                          f"the same command (the finished stages are skipped); report: {out / REPORT}",
+                          file=sys.stderr)
+                return status
+    except BaseException as exc:  # the report says where it stopped, whatever stopped it
+        if rank == 0:
+            status = INTERRUPTED if isinstance(exc, KeyboardInterrupt) else status_of(exc)
+            _report(out, shards_dir, dict(status=status, stage=name, message=one_line(exc)))
+        raise
     if rank == 0:
-        shards_dir = out / ("precomputed" if "precomputed" in commands else "trajectories")
-        report = build_report(out, shards_dir)
-        write_text(out / REPORT, json.dumps(report, indent=1) + "\n")
+        report = _report(out, shards_dir, None)
         print(format_report(report), file=sys.stderr, flush=True)
         output.done()
         print(f"{WRITER}: train with data.shards={shards_dir}", flush=True)
     dist_utils.shutdown()
     return 0
+
+
+def _report(out: Path, shards_dir: Path, outcome: dict | None) -> dict:
+    report = build_report(out, shards_dir, outcome)
+    write_text(out / REPORT, json.dumps(report, indent=1) + "\n")
+    return report
 
 
 if __name__ == "__main__":

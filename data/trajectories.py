@@ -9,7 +9,11 @@ Each clip goes through detection (Grounding DINO), mask tracking (SAM2), depth (
 consistent over time and metric from the hand poses), lifting and trimmed ICP; its result lands in
 DIR/clips/, so a rerun skips finished clips. Rank 0 then writes DIR/<shard> with objects.npy and
 mask.mp4 replaced, and DIR/trajectory-report.json with every clip's statistics and the clips left out.
-Exit status: 0 when clips were kept, 1 when none were, 2 for bad usage (unknown key, missing input).
+A rank whose first `run.give_up_after` clips (default 8) all fail stops there, naming the most common reason and
+its likely cause (wrists off the frame: the intrinsics); before any clip, `camera.intrinsics` is checked against
+the first clip's size when clips need it.
+Exit status: 0 when clips were kept, 1 when none were, 2 for bad usage (unknown key, missing input, implausible
+intrinsics) and for a rank that gave up.
 """
 
 from __future__ import annotations
@@ -26,8 +30,9 @@ from data.schema import META
 from data.shards import list_shards, shard_name
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.pipeline import model_dirs
-from data.trajectory.run import REPORT, iter_samples, merge, process, wait_for_ranks, world
-from core.cli import ENVIRONMENT, Parser, fail, refusing
+from data.trajectory.run import (CLIPS, REPORT, GaveUp, check_intrinsics, gave_up, iter_samples, merge, process,
+                                 wait_for_ranks, world)
+from core.cli import BAD_INPUT, ENVIRONMENT, Parser, fail, refusing
 from core.config_io import ConfigError, config_hash, field_help, load_config, to_dict
 from core.outputs import OutputError, check, claim, read_marker, wait_for_claim
 
@@ -58,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         shards = list_shards(args.input)
         if not args.merge:
             model_dirs(cfg)  # every model entry resolves (hub ids offline too) before any clip is read
+            check_intrinsics(cfg, shards)
         catalogue = None if args.catalogue is None else load_catalogue(args.catalogue)
         for line in catalogue.conversions() if catalogue is not None else []:
             print(line, file=sys.stderr)
@@ -76,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     # The folder is claimed (core/outputs.py) for these settings and inputs: a rerun with the same ones resumes
     # (finished clips kept), other ones replace what this command wrote there; other files are refused.
     identity = config_hash(dict(config=to_dict(cfg), inputs=names), exclude=("config.run.device",
-                                                                             "config.run.merge_timeout_s"))
+                                                                             "config.run.merge_timeout_s",
+                                                                             "config.run.give_up_after"))
     try:
         marker = read_marker(out) if out.is_dir() else None
         check(out, writer=WRITER, identity=identity)
@@ -90,7 +97,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         wait_for_claim(out, identity=identity, timeout_s=cfg.run.merge_timeout_s)
     if not args.merge:
-        summary = process(cfg, shards, out, rank=rank, world_size=world_size, retry_failed=args.retry_failed)
+        try:
+            summary = process(cfg, shards, out, rank=rank, world_size=world_size, retry_failed=args.retry_failed)
+        except GaveUp as exc:
+            return fail(f"{WRITER}: {exc}; the clips' results are in {out / CLIPS}", BAD_INPUT)
         print(f"rank {rank}/{world_size}: {summary['done']} clips processed ({summary['ok']} ok, {summary['failed']} "
               f"failed), {summary['skipped']} already finished, {summary['seconds']:.1f} s", file=sys.stderr)
         if args.no_merge or rank != 0:
@@ -99,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
         if missing:
             return fail(f"ranks {missing} did not finish within run.merge_timeout_s; rerun them, then --merge",
                         ENVIRONMENT)
+        for said in gave_up(out, world_size):  # another rank stopped: its clips are left out, as not processed
+            print(f"warning: {WRITER}: {said}", file=sys.stderr)
     report = merge(cfg, shards, out, catalogue=catalogue)
     if output is not None:
         output.done()

@@ -348,3 +348,109 @@ def test_bad_usage_is_one_line_and_exit_2_before_any_stage(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and words in err[0], err
     assert not (tmp_path / "o").exists() and sorted(p.name for p in theirs.iterdir()) == ["notes.txt"]
+
+
+# --- issue 43: every mistake caught before the hours ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def real_size_raw(tmp_path_factory):
+    """A PH2D folder of real size: 2000 episodes of 900 frames (30 s at 30 Hz) at PH2D's 320x240 per eye, JPEG
+    quality 50 -- one episode written, hard-linked 2000 times."""
+    root = tmp_path_factory.mktemp("ph2d-real-size")
+    rng = np.random.default_rng(0)
+    texture = rng.integers(0, 256, (240 + 900, 320, 3), np.uint8)
+    one = root / "one.hdf5"
+    layouts.write_ph2d(one, n=900, embodiment="human_zed", frame=lambda i: texture[i:i + 240])
+    for i in range(2000):
+        task = root / "raw" / f"task_{i % 20:02d}"
+        task.mkdir(parents=True, exist_ok=True)
+        os.link(one, task / f"processed_episode_{i}.hdf5")
+    return root / "raw"
+
+
+@pytest.mark.parametrize("extra, says", [
+    ([], "camera.intrinsics: not set, and PH2D stores no intrinsics: set the 3x3 K of its clips as stored, 320x240 "
+         "(after --height native;"),
+    (["--height", "120", "camera.intrinsics=[[260,0,160],[0,260,120],[0,0,1]]"],
+     "camera.intrinsics: principal point (160, 120) is not near the centre of the 160x120 clips (the stored size, "
+     "after --height): K must be for that size, where the wrists are projected; it looks written for 320x240 frames: "
+     "scale its first two rows by 0.5"),
+    (["camera.intrinsics=[[2600,0,160],[0,2600,120],[0,0,1]]"], "camera.intrinsics: fx 2600 gives the 320x240 clips"),
+    (["camera.intrinsic=[[260,0,160],[0,260,120],[0,0,1]]"], "camera.intrinsic"),
+    (["camera.intrinsics=[[260,0],[0,260]]"], "camera.intrinsics: expected a 3x3 matrix"),
+    (["camera.intrinsics=[[260,0,160],[0,260,120],[0,0,1]]", "detection.model=/models/nowhere"], "detection.model"),
+    (["camera.intrinsics=[[260,0,160],[0,260,120],[0,0,1]]", "--precompute", str(ROOT / "configs" / "demo.yaml"),
+      "--precompute-set", "data.batch_size=0"], "data.batch_size"),
+])
+def test_prepare_refuses_a_mistake_before_ingest_in_seconds_on_a_real_size_raw_folder(real_size_raw, world, tmp_path,
+                                                                                      capsys, extra, says):
+    _, models = world
+    out = tmp_path / "out"
+    t0 = time.perf_counter()
+    assert prepare_main(["ph2d", "--raw", str(real_size_raw), "--out", str(out), *models, *extra]) == 2
+    elapsed = time.perf_counter() - t0
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("error: python -m data.prepare ph2d: ") and says in line, line
+    assert elapsed < 5, f"{elapsed:.1f} s"
+    assert not out.exists()  # no ingest, nothing written
+
+
+def _off_frame(n, seed):
+    """Wrists 5 m to the side at 0.5 m depth: off any plausible frame."""
+    _, rot, dist = layouts.ph2d_poses(n, seed)
+    return np.tile([5.0, 0.0, 0.5], (n, 2, 1)), rot, dist
+
+
+def test_a_stage_that_fails_every_clip_stops_at_the_first_ones_with_the_cause_and_writes_the_report(world, tmp_path,
+                                                                                                    capsys):
+    root, models = world
+    raw = tmp_path / "raw"
+    for i in range(3):
+        layouts.write_ph2d(raw / "cup" / f"processed_episode_{i}.hdf5", n=23, seed=i, embodiment="human_zed",
+                           description="pick up the cup", poses=_off_frame, frame=textured)
+    out = tmp_path / "out"
+    permissive = [p for p in PERMISSIVE if not p.startswith("camera.min_anchors")]
+    assert prepare_main(["ph2d", "--raw", str(raw), "--out", str(out), "--frames", str(FRAMES), "--image-size", "32",
+                         *models, *permissive, K_PH2D, "run.give_up_after=2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    (first,) = [x for x in err if x.startswith("error: ")]
+    assert first.startswith("error: data.trajectories: the first 2 clips of rank 0 all failed: depth: 0 hand anchors "
+                            "in view, need 3 for the metric scale; likely cause: the wrists project outside the frame")
+    assert "the intrinsics are likely wrong (K must be for the clips as stored, 64x48" in first
+    assert err[-1].startswith("data.prepare: stage trajectories ended with exit status 2;")
+    report = json.loads((out / REPORT).read_text())
+    assert report["outcome"]["status"] == 2 and report["outcome"]["stage"] == "trajectories"
+    assert report["stages"]["ingest"]["clips_out"] == 6 and report["provenance"] is None
+    t = report["stages"]["trajectories"]
+    assert (t["clips_processed"], t["ok"], t["merged"]) == (2, 0, False)
+    assert list(t["reasons"]) == ["depth: # hand anchors in view, need # for the metric scale"]
+
+
+def test_egodex_ingest_counts_empty_masks_and_stops_when_the_first_clips_are_all_empty(world, tmp_path, capsys):
+    import h5py
+
+    raw = tmp_path / "egodex"
+    for i in range(2):
+        h5 = raw / "part1" / "fold_towel" / f"{i}.hdf5"
+        layouts.write_egodex(h5, n=23, seed=i, attrs={"description": "fold the towel in half"})
+        with h5py.File(h5, "r+") as f:  # a focal length that throws the hands off the 64x48 frame
+            f["camera/intrinsic"][...] = np.array([[4000, 0, 32], [0, 4000, 24], [0, 0, 1]], np.float32)
+    args = ["egodex", "--input", str(raw), "--frames", str(FRAMES), "--image-size", "32"]
+    assert ingest_main([*args, "--out", str(tmp_path / "stopped"), "--give-up-after", "2"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("error: python -m data.ingest egodex: the first 2 clips all have an empty agent mask (the "
+                           "projected hand joints fall outside the frame): the episodes' intrinsics")
+    assert not (tmp_path / "stopped" / "manifest.json").exists()
+    assert ingest_main([*args, "--out", str(tmp_path / "all"), "--give-up-after", "0"]) == 0
+    assert "warning: 4 of 4 clips have an empty agent mask" in capsys.readouterr().err
+    manifest = json.loads((tmp_path / "all" / "manifest.json").read_text())
+    assert manifest["counts"]["empty_masks"] == 4
+    per = survey(list_shards(str(tmp_path / "all"))).to_dict()["per_embodiment"]["human"]
+    assert per["empty_masks"] == 4 and per["mask_coverage"]["max"] == 0.0
+    # prepare refuses that camera before ingest: its field of view, not its masks.
+    out = tmp_path / "prepared"
+    assert prepare_main(["egodex", "--raw", str(raw), "--out", str(out), "--frames", str(FRAMES), *world[1]]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "0.hdf5: camera/intrinsic: fx 4000 gives the 64x48 video a horizontal field of view of 1 degrees" in line
+    assert not out.exists()

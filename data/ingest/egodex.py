@@ -122,6 +122,24 @@ def _read_video(path: str, *, stride: int, size_for) -> tuple[list[np.ndarray], 
     return frames, count, native
 
 
+def egodex_camera(path: str) -> tuple[tuple[int, int], np.ndarray, str]:
+    """An episode's video size (height, width, from the mp4's header), the 3x3 K it stores for that size (else
+    EgoDex's default scaled to it) and where K came from."""
+    video = os.path.splitext(path)[0] + ".mp4"
+    capture = cv2.VideoCapture(video, cv2.CAP_FFMPEG)
+    try:
+        native = int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)), int(capture.get(cv2.CAP_PROP_FRAME_WIDTH))
+    finally:
+        capture.release()
+    if not all(native):
+        raise EpisodeError(f"cannot open video {os.path.basename(video)}")
+    with open_hdf5(path) as f:
+        K = np.asarray(f["camera/intrinsic"][()], np.float64) if "camera/intrinsic" in f else None
+    if K is None:
+        return native, _intrinsics(None, native, native, {}), "EgoDex's default intrinsics"
+    return native, K, "camera/intrinsic"
+
+
 def ingest_egodex_episode(root: str, rel: str, opts: Options) -> EpisodeResult:
     """One EgoDex HDF5 + mp4 -> samples. Raises EpisodeError for a bad episode."""
     path = os.path.join(root, rel)

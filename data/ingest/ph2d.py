@@ -50,6 +50,18 @@ def ph2d_embodiment(root: str, rel: str) -> str | None:
         return None  # a bad episode: skipped and counted by the run
 
 
+def ph2d_clip_size(path: str, *, camera: str, height: int | None) -> tuple[int, int]:
+    """(height, width) of the clips an episode gives: its first frame's size after --height (one JPEG decoded)."""
+    key = f"observation.image.{camera}"
+    with open_hdf5(path) as f:
+        if key not in f or not len(f[key]):
+            raise EpisodeError(f"missing dataset {key!r} (has {sorted(f.keys())})")
+        frame = cv2.imdecode(np.asarray(f[key][0]), cv2.IMREAD_COLOR)
+    if frame is None:
+        raise EpisodeError(f"undecodable JPEG at frame 0 of {key}")
+    return output_size(*frame.shape[:2], height)
+
+
 def ingest_ph2d_episode(root: str, rel: str, opts: Options) -> EpisodeResult:
     """One PH2D HDF5 -> samples. Raises EpisodeError for a bad episode."""
     path = os.path.join(root, rel)

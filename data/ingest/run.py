@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import json
 import multiprocessing
 import os
 import sys
@@ -26,9 +27,12 @@ from data.ingest.episode import (GRIP_CLOSED_M, GRIP_OPEN_M, HANDS, MASK_MARGIN_
                                  Options)
 from data.embodiment_image import SOURCES, CatalogueError, load_catalogue
 from data.ingest.ph2d import find_ph2d, ingest_ph2d_episode, ph2d_embodiment
+from data.provenance import EMPTY_MASK_COVERAGE
+from data.schema import META
 from data.shards import ShardSetWriter, write_manifest
 
 MIB = 1024 * 1024
+GIVE_UP_AFTER = 8  # EgoDex: clips with empty masks in a row, from the first, before ingest stops
 INGEST = {"ph2d": (find_ph2d, ingest_ph2d_episode), "egodex": (find_egodex, ingest_egodex_episode)}
 EMBODIMENT_OF = {"ph2d": ph2d_embodiment, "egodex": lambda root, rel: "human"}  # before reading the episode
 
@@ -69,6 +73,7 @@ class _Tally:
                            source_frames=0, dropped_frames=0, dropped_source_frames=0)
         self.bad, self.skipped, self.missing, self.derived = [], [], {}, {}
         self.embodiment_images = dict.fromkeys(SOURCES, 0)
+        self.empty_masks = 0  # clips whose agent mask shows no agent (data/fitness.py empty_mask)
 
     def add(self, result: EpisodeResult) -> None:
         totals = self.totals
@@ -98,12 +103,20 @@ class _Tally:
             self.derived[name] = self.derived.get(name, 0) + num
         for kind, num_kind in result.embodiment_images.items():
             self.embodiment_images[kind] += num_kind
+        self.empty_masks += sum(json.loads(sample[META]).get("mask_coverage", 1.0) < EMPTY_MASK_COVERAGE
+                                for sample in result.samples)
+
+
+class GaveUp(Exception):
+    """The first clips all came out unusable (give_up_after): the message names the likely cause."""
 
 
 def ingest(*, opts: Options, input_dir: str, out: str, shard_size_mb: float = 1024.0, pattern: str | None = None,
-           limit: int | None = None, workers: int = 1, log=None) -> dict:
+           limit: int | None = None, workers: int = 1, log=None, give_up_after: int = 0) -> dict:
     """Ingest every episode under input_dir into shards in out (claimed first, core/outputs.py: a folder holding
-    other files is refused, an earlier ingest's output there is replaced); returns (and writes) the manifest."""
+    other files is refused, an earlier ingest's output there is replaced); returns (and writes) the manifest.
+    GaveUp when the first `give_up_after` clips (> 0) all have an empty agent mask: the hands project outside
+    the frame, so every clip would."""
     files = INGEST[opts.source][0](input_dir, pattern)
     if limit is not None:
         files = files[:limit]
@@ -117,9 +130,16 @@ def ingest(*, opts: Options, input_dir: str, out: str, shard_size_mb: float = 10
             tally.add(result)
             for sample in result.samples:
                 shards.write(sample)
+            clips = tally.totals["clips"]
+            if give_up_after and clips >= give_up_after and tally.empty_masks == clips:
+                raise GaveUp(f"the first {clips} clips all have an empty agent mask (the projected hand joints fall "
+                             "outside the frame): the episodes' intrinsics (camera/intrinsic, else EgoDex's default) or "
+                             f"--camera-convention are likely wrong; stopped (--give-up-after {give_up_after}; 0 "
+                             "ingests every episode)")
     manifest = {
         "source": opts.source,
-        "counts": {**tally.totals, "shards": len(shards.names), "skipped_clips": len(tally.skipped), **tally.counts},
+        "counts": {**tally.totals, "shards": len(shards.names), "skipped_clips": len(tally.skipped),
+                   "empty_masks": tally.empty_masks, **tally.counts},
         "shards": shards.names,
         "fps": opts.fps,
         "frames_per_clip": opts.frames,
@@ -151,6 +171,10 @@ def summary(manifest: dict, out: str) -> str:
     if manifest["derived"]:
         lines.append("  derived: " + ", ".join(f"{name} ({num} clips)" for name, num in sorted(
             manifest["derived"].items())) + "; see meta.json 'derived' for how")
+    if c.get("empty_masks"):
+        lines.append(f"  warning: {c['empty_masks']} of {c['clips']} clips have an empty agent mask (coverage < "
+                     f"{EMPTY_MASK_COVERAGE:.1%}: the hands project outside the frame); training refuses them "
+                     "(data/fitness.py empty_mask): check the intrinsics and --camera-convention")
     images = manifest["embodiment_images"]
     if images["first_frame"]:
         lines.append(f"  warning: embodiment image: the clip's first frame (the scene, not the agent) in "
@@ -197,7 +221,10 @@ def add_episode_arguments(p: argparse.ArgumentParser, source: str) -> list[argpa
                            help="axes of transforms/camera: auto (hands must be in front), opencv (z forward, "
                                 "y down) or arkit (z back, y up)"),
             p.add_argument("--length-tolerance", type=int, default=0,
-                           help="allowed difference between video and transform frame counts (default 0)")]
+                           help="allowed difference between video and transform frame counts (default 0)"),
+            p.add_argument("--give-up-after", type=int, default=GIVE_UP_AFTER,
+                           help=f"stop when the first this many clips all have an empty agent mask (the hands "
+                                f"project outside the frame: the intrinsics; default {GIVE_UP_AFTER}, 0 = never)")]
     return actions
 
 
@@ -237,6 +264,8 @@ def main(argv: list[str] | None = None) -> int:
         return usage("need --grip-open-m > --grip-closed-m >= 0")
     if args.workers < 1:
         return usage("--workers must be at least 1")
+    if getattr(args, "give_up_after", 0) < 0:
+        return usage("--give-up-after must be 0 (never) or more")
     find = INGEST[args.source][0]
     if not find(args.input, args.pattern):
         return usage(f"no episodes under {args.input!r} match {args.pattern or 'the default pattern'}")
@@ -267,7 +296,11 @@ def main(argv: list[str] | None = None) -> int:
     opts = Options(source=args.source, frames=args.frames, stride=args.stride, height=args.height,
                    image_size=args.image_size, grip_open_m=args.grip_open_m, grip_closed_m=args.grip_closed_m,
                    catalogue=None if args.catalogue is None else os.path.abspath(args.catalogue), **extra)
-    manifest = ingest(opts=opts, input_dir=args.input, out=args.out, shard_size_mb=args.shard_size_mb,
-                      pattern=args.pattern, limit=args.limit, workers=args.workers)
+    try:
+        manifest = ingest(opts=opts, input_dir=args.input, out=args.out, shard_size_mb=args.shard_size_mb,
+                          pattern=args.pattern, limit=args.limit, workers=args.workers,
+                          give_up_after=getattr(args, "give_up_after", 0))
+    except GaveUp as exc:
+        return usage(str(exc))
     print(summary(manifest, args.out), file=sys.stderr)
     return 0 if manifest["counts"]["clips"] else 1

@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numpy as np
+
 from core.config_io import AT_LEAST_1, NON_NEGATIVE, UNIT, Domain, doc
 
 
@@ -42,11 +44,41 @@ class DepthConfig:
     min_static_fraction: float = doc(0.05, "least fraction of static pixels for a frame alignment (else kept as is)")
 
 
+# A plausible camera: the principal point within this share of the frame's side from its centre, and a horizontal
+# field of view in this range (degrees): a K written for another frame size (the source's, before --height) is not.
+CENTRE_SHARE = 0.25
+FOV_DEGREES = (15.0, 160.0)
+
+
+def intrinsics_problem(K, height: int, width: int, *, name: str = "camera.intrinsics",
+                       frames: str = "clips (the stored size, after --height)") -> str | None:
+    """None for a 3x3 K plausible for `frames` of height x width; else one line naming what is not, and, for a K
+    that looks written for another frame size, the scale that makes it this one's."""
+    K = np.asarray(K, np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        return f"{name}: expected a finite 3x3 matrix, got shape {list(K.shape)}"
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0 or fx <= 0 or fy <= 0:
+        return f"{name}: {K.tolist()} is not a camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0"
+    size = f"the {width}x{height} {frames}"
+    if abs(cx - width / 2) > CENTRE_SHARE * width or abs(cy - height / 2) > CENTRE_SHARE * height:
+        scale = (width / 2) / cx if cx > 0 else None
+        hint = (f"; it looks written for {2 * cx:.0f}x{2 * cy:.0f} frames: scale its first two rows by "
+                f"{scale:.4g}" if scale and cy > 0 and abs((height / 2) / cy - scale) < 0.1 * scale else "")
+        return (f"{name}: principal point ({cx:g}, {cy:g}) is not near the centre of {size}: K must be for that size, "
+                f"where the wrists are projected{hint}")
+    fov = float(np.degrees(2 * np.arctan(width / (2 * fx))))
+    if not FOV_DEGREES[0] <= fov <= FOV_DEGREES[1]:
+        return (f"{name}: fx {fx:g} gives {size} a horizontal field of view of {fov:.0f} degrees (a head camera's is "
+                f"{FOV_DEGREES[0]:g} to {FOV_DEGREES[1]:g}): K must be for that size")
+    return None
+
+
 @dataclass(kw_only=True)
 class CameraConfig:
     intrinsics: list[list[float]] | None = doc(
-        None, "3x3 K at the stored frame size for clips whose meta.intrinsics is null (PH2D, whose head-frame wrist "
-              "poses are then taken as camera-frame); none = such clips fail")
+        None, "3x3 K of the clips as stored (the size after data.ingest's --height) for clips whose meta.intrinsics "
+              "is null (PH2D, whose head-frame wrist poses are then taken as camera-frame); none = such clips fail")
     anchor_offset_m: float = doc(
         0.01, "depth of the wrist joint behind the hand's visible surface (subtracted from the anchor depth)")
     anchor_window_px: int = doc(2, "half side of the window whose median depth is read at a projected wrist")
@@ -98,6 +130,9 @@ class RunConfig:
     dtype: Literal["float32", "bfloat16", "float16"] = doc("float32", "dtype of the three models")
     seed: int = doc(0, "seed of the point subsampling")
     merge_timeout_s: float = doc(86400.0, "rank 0 waits this long for the other ranks before merging")
+    give_up_after: int = doc(8, "stop a rank whose first this many clips all fail (none kept before), naming the "
+                                "likely cause (e.g. wrists off the frame: the intrinsics); 0 = process every clip",
+                             domain=NON_NEGATIVE)
 
 
 @dataclass(kw_only=True)
@@ -116,3 +151,13 @@ class TrajectoryConfig:
         for name in ("detection", "tracking", "depth"):
             if not getattr(self, name).model:
                 raise ValueError(f"{name}.model: required (a model directory or hub id)")
+
+
+def model_dirs(cfg: TrajectoryConfig) -> dict[str, str]:
+    """The three model entries (directories or hub ids, ID@REV for a revision) resolved to local directories
+    through the hub cache, as the training models are (model/hub.py); ConfigError naming the entry if one is not.
+    Here, beside the settings, so that a command checks them without loading the models' libraries."""
+    from model import hub
+
+    return {name: str(hub.resolve(getattr(cfg, name).model, what=f"{name}.model", ignore_patterns=hub.OTHER_FRAMEWORKS))
+            for name in ("detection", "tracking", "depth")}

@@ -16,13 +16,12 @@ import torch
 
 from data.embodiment_image import agent_box
 from data.trajectory.agent import agent_mask
-from data.trajectory.config import TrajectoryConfig
+from data.trajectory.config import TrajectoryConfig, model_dirs
 from data.trajectory.depth import DepthError, DepthEstimator, hand_anchors, metric_scale, temporally_align
 from data.trajectory.detect import Detection, Detector, iou, object_phrase
 from data.trajectory.icp import IcpOptions, Trajectory, register_sequence
 from data.trajectory.lift import backproject
 from data.trajectory.track import Tracker
-from model import hub
 
 
 @dataclass
@@ -30,13 +29,6 @@ class Models:
     detector: Detector
     tracker: Tracker
     depth: DepthEstimator
-
-
-def model_dirs(cfg: TrajectoryConfig) -> dict[str, str]:
-    """The three model entries (directories or hub ids, ID@REV for a revision) resolved to local directories
-    through the hub cache, as the training models are (model/hub.py); ConfigError naming the entry if one is not."""
-    return {name: str(hub.resolve(getattr(cfg, name).model, what=f"{name}.model", ignore_patterns=hub.OTHER_FRAMEWORKS))
-            for name in ("detection", "tracking", "depth")}
 
 
 def load_models(cfg: TrajectoryConfig, device: torch.device) -> Models:

@@ -28,6 +28,7 @@ import os
 import sys
 import time
 import traceback
+from collections import Counter
 from pathlib import Path
 from urllib.parse import quote
 
@@ -40,10 +41,10 @@ from data.schema import (EMBODIMENT, KEY, MASK, META, OBJECTS, SampleError, deco
                          encode_image, encode_mask)
 from data.shards import shard_name, write_shard
 from data.tarindex import index_shard, is_local, iter_raw_samples, read_sample
-from data.trajectory.config import TrajectoryConfig
+from data.trajectory.config import TrajectoryConfig, intrinsics_problem
 from data.trajectory.pipeline import ClipResult, load_models, process_clip
 from core.atomic import write_bytes
-from core.config_io import to_dict
+from core.config_io import ConfigError, to_dict
 
 CLIPS = "clips"
 REPORT = "trajectory-report.json"
@@ -105,19 +106,51 @@ def load_arrays(out: Path, key: str) -> tuple[np.ndarray, np.ndarray]:
         return data["objects"], mask
 
 
+class GaveUp(Exception):
+    """A rank's first clips all failed (run.give_up_after): the message names the likely cause."""
+
+
+# The likely cause of a stage that fails every clip, by what its most common reason says (pipeline.process_clip's
+# reasons), most specific first.
+CAUSES = (
+    ("hand anchors in view", "the wrists project outside the frame or behind the camera: the intrinsics are likely "
+                             "wrong (K must be for the clips as stored, {size}: camera.intrinsics for PH2D, else the "
+                             "clips' meta.intrinsics), or the motion is not in the camera frame"),
+    ("camera:", "no intrinsics: set camera.intrinsics, the 3x3 K of the clips as stored ({size})"),
+    ("detection: no box", "the detector finds no object: check detection.model, detection.box_threshold, or set "
+                          "detection.object_text"),
+    ("detection: no agent", "the detector finds no agent: check detection.agent_text and detection.box_threshold"),
+    ("registration:", "the object fits fail the quality bar: check depth.model and the quality.* thresholds"),
+    ("depth:", "the depth does not fit the wrists: check depth.model, camera.fit_shift and the intrinsics"),
+    ("bad sample", "the input shards are bad: python -m data.inspect names what"),
+    ("error:", "a stage raised an error (its traceback is above)"),
+)
+
+
+def likely_cause(reasons: list[str], size: str) -> str:
+    """What a rank's failed clips' first reasons most often say, and what that likely means."""
+    top = Counter(reasons).most_common(1)[0][0]
+    cause = next((text for said, text in CAUSES if said in top), "see the reasons in the clip results")
+    return f"{top}; likely cause: {cause.format(size=size)}"
+
+
 def process(cfg: TrajectoryConfig, shards: list[str], out: Path, *, rank: int = 0, world_size: int = 1,
             retry_failed: bool = False, log=None) -> dict:
-    """This rank's clips; the models load only when a clip needs them (a finished rerun loads nothing)."""
+    """This rank's clips; the models load only when a clip needs them (a finished rerun loads nothing). GaveUp when
+    the first run.give_up_after clips processed all fail and none was kept before (the rank's marker says so)."""
     log = log if log is not None else sys.stderr
     (out / CLIPS).mkdir(parents=True, exist_ok=True)
     counts = {"done": 0, "ok": 0, "failed": 0, "skipped": 0}
     models, device = None, device_of(cfg, world()[2])
     t0 = time.perf_counter()
+    kept_before, first_reasons, size = False, [], "unknown size"
     for _, shard, raw in iter_samples(shards, positions=lambda i: i % world_size == rank):
         key = str(raw.get(KEY))
         json_path, _ = result_paths(out, key)
         if json_path.exists():
-            if not retry_failed or json.loads(json_path.read_text())["status"] == "ok":
+            ok = json.loads(json_path.read_text())["status"] == "ok"
+            kept_before = kept_before or ok
+            if not retry_failed or ok:
                 counts["skipped"] += 1
                 continue
         start = time.perf_counter()
@@ -126,6 +159,7 @@ def process(cfg: TrajectoryConfig, shards: list[str], out: Path, *, rank: int = 
         except SampleError as exc:
             result = ClipResult(key=key, ok=False, reasons=[f"bad sample: {exc.problem} ({exc.member})"])
         else:
+            size = "{2}x{1}".format(*sample["video"].shape)  # as stored: what the intrinsics must be for
             if models is None:
                 models = load_models(cfg, device)
             try:
@@ -137,9 +171,51 @@ def process(cfg: TrajectoryConfig, shards: list[str], out: Path, *, rank: int = 
         counts["done"] += 1
         counts["ok" if result.ok else "failed"] += 1
         print(f"rank {rank}: {key}: {'ok' if result.ok else 'failed: ' + result.reasons[0]}", file=log, flush=True)
+        if not result.ok and not counts["ok"] and not kept_before:
+            first_reasons.append(result.reasons[0])
+            if cfg.run.give_up_after and len(first_reasons) >= cfg.run.give_up_after:
+                gave_up = (f"the first {len(first_reasons)} clips of rank {rank} all failed: "
+                           f"{likely_cause(first_reasons, size)}; stopped (run.give_up_after="
+                           f"{cfg.run.give_up_after}; 0 processes every clip)")
+                _write_marker(out, dict(rank=rank, world_size=world_size,
+                                        seconds=round(time.perf_counter() - t0, 3), **counts, gave_up=gave_up))
+                raise GaveUp(gave_up)
     summary = dict(rank=rank, world_size=world_size, seconds=round(time.perf_counter() - t0, 3), **counts)
-    write_bytes(out / CLIPS / f"rank-{rank:03d}-of-{world_size:03d}.json", json.dumps(summary).encode("utf-8"))
+    _write_marker(out, summary)
     return summary
+
+
+def _write_marker(out: Path, summary: dict) -> None:
+    """The rank's marker (rank 0 merges once every rank has one): its counts, and why it gave up if it did."""
+    name = f"rank-{summary['rank']:03d}-of-{summary['world_size']:03d}.json"
+    write_bytes(out / CLIPS / name, json.dumps(summary).encode("utf-8"))
+
+
+def check_intrinsics(cfg: TrajectoryConfig, shards: list[str]) -> None:
+    """Before any clip: when the first clip that decodes stores no intrinsics (PH2D), camera.intrinsics must be set
+    and plausible for its size (config.intrinsics_problem); ConfigError naming what is wrong."""
+    for _, url, raw in iter_samples(shards):
+        try:
+            sample = decode_sample(raw)
+        except SampleError:
+            continue
+        if sample["meta"].get("intrinsics") is not None:
+            return
+        _, h, w = sample["video"].shape[:3]
+        if cfg.camera.intrinsics is None:
+            raise ConfigError(f"camera.intrinsics: not set, and the clips store none ({url}: {sample['key']}: "
+                              f"meta.intrinsics is null, as PH2D's); set the 3x3 K of the {w}x{h} clips as stored")
+        problem = intrinsics_problem(cfg.camera.intrinsics, h, w)
+        if problem:
+            raise ConfigError(problem)
+        return
+
+
+def gave_up(out: Path, world_size: int) -> list[str]:
+    """What the ranks that gave up said (their markers)."""
+    paths = [out / CLIPS / f"rank-{r:03d}-of-{world_size:03d}.json" for r in range(world_size)]
+    markers = [json.loads(p.read_text()) for p in paths if p.is_file()]
+    return [m["gave_up"] for m in markers if "gave_up" in m]
 
 
 def wait_for_ranks(out: Path, world_size: int, timeout_s: float, *, since: float, poll_s: float = 5.0) -> list[int]:
