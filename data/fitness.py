@@ -19,6 +19,7 @@ trained at (checkpoints/export.py `trained_clip`): a warning with the expected c
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 
 from core.clip_shape import PATCH, latent_shape
@@ -161,6 +162,13 @@ class Verdict:
         how, verb = ("set", "train on") if self.command == "train" else ("pass", "use")
         return (f"{subject}: {first.text}: {check.why}{also}; {check.fix}, or {how} "
                 f"{override(self.command, {*self.allowed, *self.refused})} to {verb} it anyway")
+
+    def enforce(self, subject: str, *, error: type[Exception] = ValueError, say: bool = True) -> None:
+        """Raise `error` with the refusal's one line, else print each warning on stderr (when `say`: rank 0)."""
+        if self.refused:
+            raise error(self.refusal(subject))
+        for line in self.warnings(subject) if say else []:
+            print(line, file=sys.stderr, flush=True)
 
     def warnings(self, subject: str) -> list[str]:
         """One line per warning."""

@@ -21,13 +21,11 @@ from __future__ import annotations
 import json
 import sys
 import time
-import zlib
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from data.clips import cut_clip
+from data.clips import clip_rng, cut_clip
 from data.collate import collate
 from data.provenance import stamp
 from data.schema import SampleError, decode_sample, encode_precomputed
@@ -43,11 +41,6 @@ from model.frozen import FrozenModels
 
 
 WRITER = "data.precompute"
-
-
-def clip_rng(key: str, seed: int) -> np.random.Generator:
-    """The start-frame generator of a sample's precomputed clip."""
-    return np.random.default_rng([seed, zlib.crc32(key.encode("utf-8"))])
 
 
 def clip_settings(cfg: Config) -> dict:

@@ -243,12 +243,7 @@ def check_fitness(args, config: dict) -> None:
     allowed = fitness.parse_allowed(args.allow_departures, "evaluate")
     found = fitness.found(survey(list_shards(args.shards)), "evaluate")
     found.update(fitness.clip_size(config.get("trained_clip"), args.num_frames, args.height, args.width))
-    verdict = fitness.judge(found, "evaluate", allowed)
-    subject = f"--shards {args.shards}"
-    if verdict.refused:
-        raise ValueError(verdict.refusal(subject))
-    for line in verdict.warnings(subject):
-        print(line, file=sys.stderr, flush=True)
+    fitness.judge(found, "evaluate", allowed).enforce(f"--shards {args.shards}")
 
 
 def evaluate(args) -> dict:

@@ -2,7 +2,8 @@
 
     import inference
     pipe = inference.load("export/")
-    frames = pipe.edit(video=..., mask=..., motion=..., objects=..., prompt=..., embodiment_image=robot)
+    for clip in inference.read_clips("shards/"):                   # a shard set's clips, as edit takes them
+        frames = pipe.edit(**clip.inputs, embodiment_image=robot)   # video, mask, motion, objects, prompt
 
     python -m inference.translate --export E --shards HUMAN --embodiment-image robot.png --embodiment NAME --out OUT
 
@@ -10,6 +11,7 @@ Imports nothing from the trainer (train/, bench/) nor from evaluation/: the mode
 the export format from checkpoints/, the sample schema from data/.
 """
 
+from data.clips import ShardClip, read_clips
 from inference.pipeline import Pipeline, Settings, load, read_image
 
-__all__ = ["Pipeline", "Settings", "load", "read_image"]
+__all__ = ["Pipeline", "Settings", "ShardClip", "load", "read_clips", "read_image"]

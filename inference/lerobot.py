@@ -280,9 +280,7 @@ def check_set(args, indexes, clips) -> dict:
             shapes[(url, key)] = shape
     verdict = fitness.judge(fitness.found(found, "lerobot"), "lerobot",
                             fitness.parse_allowed(args.allow_departures, "lerobot"))
-    subject = f"--shards {args.shards}"
-    if verdict.refused:
-        raise InputError(verdict.refusal(subject))
+    verdict.enforce(f"--shards {args.shards}", error=InputError, say=False)  # warnings once the set passes
     if args.robot_type is None and len(embodiments) > 1:
         raise InputError(f"--robot-type: the clips are of {len(embodiments)} embodiments "
                          f"({', '.join(sorted(embodiments))}); name the dataset's robot type")
@@ -299,9 +297,7 @@ def check_set(args, indexes, clips) -> dict:
                          f"{wrong}; the set's: {', '.join(f'{k} {v}' for k, v in reference.items())}): a LeRobot "
                          "dataset has one frame size, state size and fps; export them apart, or "
                          f"--max-failed-fraction {math.ceil(share * 100) / 100:g} skips them")
-    if int(os.environ.get("RANK", "0")) == 0:
-        for line in verdict.warnings(subject):
-            print(line, file=sys.stderr, flush=True)
+    verdict.enforce(f"--shards {args.shards}", say=int(os.environ.get("RANK", "0")) == 0)
     return reference
 
 

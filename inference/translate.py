@@ -52,7 +52,6 @@ import argparse
 import os
 import sys
 import time
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -61,8 +60,8 @@ import torch
 from checkpoints.export import export_hash, read_export_config, sampler_defaults
 from core.cli import Parser, fail, refusing
 from core.config_io import AT_LEAST_1, POSITIVE, SEED, UNIT
-from data.clips import cut_clip
-from data.masks import MASK_KINDS, coarse_mask
+from data.clips import clip_from
+from data.masks import MASK_KINDS
 from data.collate import collate
 from data.prompts import AGENT_WORDS
 from data import fitness
@@ -173,15 +172,8 @@ class Translator:
         self.generate_s = 0.0
 
     def _read(self, clip: Clip) -> dict:
-        raw = read_sample(self.indexes[clip.shard], clip.position)
-        sample = decode_sample(raw)
-        if self.clip is not None:
-            c = self.clip
-            rng = np.random.default_rng([self.args.seed, zlib.crc32(clip.key.encode("utf-8"))])
-            sample = cut_clip(sample, num_frames=c["num_frames"], fps=c["fps"] or float(sample["meta"]["fps"]),
-                              height=c["height"], width=c["width"], rng=rng)
-        if self.args.mask != "tracked":  # the region redrawn: a coarse box hides the human hand's shape
-            sample = dict(sample, mask=coarse_mask(sample["mask"], self.args.mask))
+        sample = clip_from(decode_sample(read_sample(self.indexes[clip.shard], clip.position)), clip=self.clip,
+                           seed=self.args.seed, mask_kind=self.args.mask)
         f, h, w = sample["video"].shape[:3]
         self.pipe.check_size(f, h, w)
         return sample
@@ -250,13 +242,8 @@ def check_fitness(args, config: dict, shards: list[str], indexes: list[ShardInde
     shape = (clip["num_frames"], clip["height"], clip["width"]) if clip is not None else _first_shape(indexes)
     if shape is not None:
         found.update(fitness.clip_size(config.get("trained_clip"), *shape))
-    verdict = fitness.judge(found, "translate", fitness.parse_allowed(args.allow_departures, "translate"))
-    subject = f"--shards {args.shards}"
-    if verdict.refused:
-        raise InputError(verdict.refusal(subject))
-    if int(os.environ.get("RANK", "0")) == 0:
-        for line in verdict.warnings(subject):
-            print(line, file=sys.stderr, flush=True)
+    fitness.judge(found, "translate", fitness.parse_allowed(args.allow_departures, "translate")).enforce(
+        f"--shards {args.shards}", error=InputError, say=int(os.environ.get("RANK", "0")) == 0)
 
 
 def prepare(args) -> dict:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import random
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -106,13 +105,8 @@ def check_shard_fitness(cfg: Config, urls: list[str], indexes: dict) -> provenan
     trajectories, one image per embodiment) unless data.allow_departures names it, in one line naming the fix;
     what it names is said as a warning (rank 0). Returns the survey it judged."""
     found = provenance.survey(urls, indexes=indexes)
-    verdict = fitness.judge(fitness.found(found), "train", cfg.data.allow_departures)
-    subject = f"data.shards: {cfg.data.shards}"
-    if verdict.refused:
-        raise ConfigError(verdict.refusal(subject))
-    if dist_utils.rank() == 0:
-        for line in verdict.warnings(subject):
-            print(line, file=sys.stderr, flush=True)
+    fitness.judge(fitness.found(found), "train", cfg.data.allow_departures).enforce(
+        f"data.shards: {cfg.data.shards}", error=ConfigError, say=dist_utils.rank() == 0)
     return found
 
 
