@@ -32,8 +32,9 @@ def test_the_flags_say_what_a_batch_lacks():
 
 def test_a_batch_of_one_clip_is_said_before_the_first_step(tiny_shards, tmp_path, capsys):
     records = _run(tiny_shards, tmp_path / "run", "data.batch_size=1")
-    err = capsys.readouterr().err
-    (line,) = [x for x in err.splitlines() if x.startswith("warning:")]
+    captured = capsys.readouterr()
+    assert not [x for x in captured.out.splitlines() if x.startswith("warning:")]  # said once, before the step
+    (line,) = [x for x in captured.err.splitlines() if x.startswith("warning:")]
     assert line == ("warning: data.batch_size 1 x 1 process: every batch is 1 clip, so L_task_contrast, "
                     "L_emb_contrast, L_disentangle have no pairs and are 0 at every step (the model learns from flow "
                     "matching alone); raise data.batch_size to at least 2")

@@ -293,18 +293,18 @@ class Trainer:
     def _unpaired(self, names: tuple[str, ...]) -> None:
         """Say, the first time, which loss this step's batches left without pairs (train.objective.UNPAIRED)."""
         lc, batch = self.cfg.loss, self.cfg.data.batch_size * self.world
-        losses = {"task": ("L_task_contrast", lc.lambda_task, "a task"),
-                  "emb": ("L_emb_contrast", lc.lambda_emb, "an embodiment")}
+        on = {space: loss for loss, weight, space in setup.PAIRED_LOSSES if getattr(lc, weight) > 0}
+        if "batches_of_one_clip" in names:  # one clip has neither a positive nor a negative: said as one
+            names = ("batches_of_one_clip",)
         for name in names:
             if name in self._unpaired_said:
                 continue
             if name == "batches_of_one_clip":
-                on = [n for n, w in (("L_task_contrast", lc.lambda_task), ("L_emb_contrast", lc.lambda_emb),
-                                     ("L_disentangle", lc.lambda_dis)) if w > 0]
-                line = f"a batch of 1 clip: {', '.join(on)} have no pairs and are 0" if on else None
+                line = f"a batch of 1 clip: {', '.join(on.values())} have no pairs and are 0" if on else None
             else:
-                loss, weight, what = losses[name.rsplit("_", 1)[1]]
-                line = None if not weight else (
+                space = name.rsplit("_", 1)[1]
+                loss, what = on.get(space), "a task" if space == "task" else "an embodiment"
+                line = None if loss is None else (
                     f"no two clips of a batch ({batch} over all ranks) share {what}: {loss} has no positive pair and "
                     "is 0" if "positive" in name else
                     f"every clip of a batch ({batch} over all ranks) is of one {what.split()[1]}: {loss} has no "
