@@ -22,8 +22,8 @@ import yaml
 
 from core.atomic import write_text
 from core.cli import Parser, fail, refusing
-from data.embodiment_image import (BACKGROUND_HELP, DEFAULT_BACKGROUND, CatalogueError, NotAnImage, load_catalogue,
-                                   load_image, parse_background)
+from data.embodiment_image import (BACKGROUND_HELP, DEFAULT_BACKGROUND, CatalogueError, load_catalogue, parse_background,
+                                   photo_note)
 
 PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
 
@@ -44,12 +44,7 @@ def build_catalogue(photos: Path, out: Path, *, min_images: int = 3, required: b
     for folder in sorted(p for p in photos.iterdir() if p.is_dir()):
         files = sorted(p for p in folder.iterdir() if p.suffix.lower() in PHOTO_SUFFIXES and p.is_file())
         for file in files:
-            try:
-                load_image(file, background=background)
-            except NotAnImage:
-                raise CatalogueError(f"--photos {photos}: {file} does not decode as an image") from None
-            except ValueError as exc:  # decodes, but cannot be used (fully transparent, ...)
-                raise CatalogueError(f"--photos {photos}: {exc}") from None
+            photo_note(file, background, where=f"--photos {photos}", unreadable=f"{file} does not decode as an image")
         if len(files) < min_images:
             raise CatalogueError(f"--photos {photos}: embodiment {folder.name!r} has {len(files)} photos in {folder}, "
                                  f"--min-images is {min_images}")

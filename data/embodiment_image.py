@@ -133,6 +133,18 @@ def load_image(path: str | Path, *, background=DEFAULT_BACKGROUND) -> tuple[np.n
     return to_rgb8(image, background=background, what=str(path))
 
 
+def photo_note(file: str | Path, background, *, where: str, unreadable: str) -> str | None:
+    """What reading a catalogue photo converts (`load_image`'s note); CatalogueError `where: unreadable` for a
+    file that does not decode, `where: why` for one that cannot be used (fully transparent, or transparent with
+    background none)."""
+    try:
+        return load_image(file, background=background)[1]
+    except NotAnImage:
+        raise CatalogueError(f"{where}: {unreadable}") from None
+    except ValueError as exc:
+        raise CatalogueError(f"{where}: {exc}") from None
+
+
 def conversion_line(what: str, note: str | None) -> str | None:
     """The one line a command prints for an image it converted (None when it converted nothing)."""
     return None if note is None else f"embodiment image {what}: {note}"
@@ -225,12 +237,8 @@ def load_catalogue(path: str) -> Catalogue:
             file = os.path.join(base, os.path.expanduser(entry["file"]))
             if not os.path.isfile(file):
                 raise CatalogueError(f"{where}: embodiment {name!r}: image {entry['file']!r} does not exist ({file})")
-            try:
-                note = load_image(file, background=background)[1]
-            except NotAnImage:
-                raise CatalogueError(f"{where}: embodiment {name!r}: {entry['file']!r} is not an image") from None
-            except ValueError as exc:  # decodes, but cannot be used (fully transparent, ...)
-                raise CatalogueError(f"{where}: embodiment {name!r}: {exc}") from None
+            note = photo_note(file, background, where=f"{where}: embodiment {name!r}",
+                              unreadable=f"{entry['file']!r} is not an image")
             if note is not None:
                 notes[file] = note
             checked.append(CatalogueImage(file=file, provenance=provenance.strip()))
