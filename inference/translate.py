@@ -19,7 +19,8 @@ drawn from (--seed, key), as data.precompute does), else taken whole.
   of that input shard, in order), writes OUT/manifest.json and OUT/report.json, and removes OUT/parts. A
   translated sample carries the source's mask, motion, objects and meta, the generated video, the target
   image as embodiment.png, meta.embodiment = --embodiment, and meta.translation: the export hash, the
-  settings, the clip's seed, its source key and shard. The set passes `python -m data.inspect` and trains.
+  settings, the clip's seed, its source key and shard. The set reads as a raw training set; every clip holds the
+  one target image, so data.inspect and training take it with one_embodiment_image allowed (data/fitness.py).
 - The out folder follows core.outputs: one that holds anything else (another translation's results: the
   refusal names the options that differ; another command's output, foreign files) is refused; an earlier translation there that translated no clip
   (every one failed) is replaced, so that a corrected command can use the same folder.

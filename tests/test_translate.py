@@ -93,7 +93,7 @@ def test_killed_midway_and_rerun_gives_every_clip_once_and_the_same_bytes(setup,
     written = sorted(p.name for p in (out / "parts").rglob("*.tar"))
     assert 3 <= len(written) < 8 and not (out / "manifest.json").exists() and not list(out.glob("*.tar"))
     result = _run(1, _args(setup, out))
-    assert f"{len(written)} files from the earlier call kept" in result.stderr
+    assert f"{len(written) + 1} files from the earlier call kept" in result.stderr  # and the job's record, job.json
     report = json.loads((out / "report.json").read_text())
     assert report["generated_this_call"] <= 8 - len(written) + 1  # a half-written batch is run again whole
     assert _tars(out) == _tars(reference)
@@ -104,7 +104,11 @@ def test_killed_midway_and_rerun_gives_every_clip_once_and_the_same_bytes(setup,
 
 @pytest.mark.slow
 def test_output_passes_inspect_and_trains(setup, reference, capsys):
-    assert data_inspect.main([str(reference)]) == 0
+    # Every clip holds the one target image: training's verdict names it, and takes the set with it allowed.
+    assert data_inspect.main([str(reference)]) == 2
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith(
+        "NOT OK: the set: robot_x: one embodiment image for all 8 clips surveyed")
+    assert data_inspect.main([str(reference), "--allow-departures", "one_embodiment_image"]) == 0
     assert "8 samples (8 good, 0 bad" in capsys.readouterr().out
     stream = ShardStream(str(reference), batch_size=2, seed=0, num_frames=5, height=32, width=32, fps=15.0)
     batch = next(iter(stream))
