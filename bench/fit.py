@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from checkpoints.export import write_export
+from checkpoints.export import trained_clip, write_export
 from core.config import Config
 from core.config_io import load_config
 from model import build
@@ -42,4 +42,4 @@ def fit(cfg: Config, *, trains: bool, quiet: bool = False) -> Path:
         club = build.club_estimator(cfg.model, cfg.club)
         return write_export(run / "export", model=model, club=club, backbone=build.backbone_record(cfg.model, frozen),
                             training=dict(num_steps=0, untrained="the backbone with a freshly built adapter"),
-                            sampler=dataclasses.asdict(cfg.sampler))
+                            sampler=dataclasses.asdict(cfg.sampler), clip=trained_clip(cfg.data))

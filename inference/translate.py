@@ -19,10 +19,17 @@ drawn from (--seed, key), as data.precompute does), else taken whole.
   of that input shard, in order), writes OUT/manifest.json and OUT/report.json, and removes OUT/parts. A
   translated sample carries the source's mask, motion, objects and meta, the generated video, the target
   image as embodiment.png, meta.embodiment = --embodiment, and meta.translation: the export hash, the
-  settings, the clip's seed, its source key and shard. The set passes `python -m data.inspect` and trains.
-- The out folder follows core.outputs: one that holds anything else (another translation's results,
-  another command's output, foreign files) is refused; an earlier translation there that translated no clip
+  settings, the clip's seed, its source key and shard. The set reads as a raw training set; every clip holds the
+  one target image, so data.inspect and training take it with one_embodiment_image allowed (data/fitness.py).
+- The out folder follows core.outputs: one that holds anything else (another translation's results: the
+  refusal names the options that differ; another command's output, foreign files) is refused; an earlier translation there that translated no clip
   (every one failed) is replaced, so that a corrected command can use the same folder.
+
+- Fitness: before the model loads, the set and the clip size are judged by data/fitness.py (the table in
+  docs/data.md): clips with all-ones or empty agent masks are refused (the edit would redraw the whole clip, or
+  nothing), clips without object trajectories and clips of another size than the export's `trained_clip` are
+  warned about, the latter with the expected cost (refused past 4x the trained tokens); whole clips are judged at
+  the first clip's size. `--allow-departures NAME,...` goes on anyway.
 
 This module reads, edits and writes the clips (`Translator`) and is the command; the job's bookkeeping (its
 identity, the out folder, the per-clip records a rerun resumes from, the split, packing and report) is
@@ -46,7 +53,6 @@ import argparse
 import os
 import sys
 import time
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -55,11 +61,13 @@ import torch
 from checkpoints.export import export_hash, read_export_config, sampler_defaults
 from core.cli import Parser, fail, refusing
 from core.config_io import AT_LEAST_1, POSITIVE, SEED, UNIT
-from data.clips import cut_clip
-from data.masks import MASK_KINDS, coarse_mask
+from data.clips import clip_from
+from data.masks import MASK_KINDS
 from data.collate import collate
 from data.prompts import AGENT_WORDS
-from data.provenance import stamp
+from data import fitness
+from data.embodiment_image import BACKGROUND_HELP, DEFAULT_BACKGROUND
+from data.provenance import stamp, survey
 from data.schema import FEATURES, VIDEO, SampleError, decode_sample, encode_image, encode_sample
 from data.shards import list_shards, shard_name
 from data.tarindex import ShardIndex, index_shard, is_local, read_sample
@@ -74,6 +82,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--export", required=True, help="an export directory (python -m checkpoints.export)")
     p.add_argument("--shards", required=True, help="raw human shards: a directory of .tar files, a glob or a brace pattern")
     p.add_argument("--embodiment-image", required=True, help="the target robot's end-effector image (PNG, JPEG)")
+    p.add_argument("--image-background", default=DEFAULT_BACKGROUND, help="--embodiment-image: " + BACKGROUND_HELP)
     p.add_argument("--embodiment", required=True, help="the target embodiment's label (meta.embodiment of the output)")
     p.add_argument("--out", required=True, help="output folder (created; a rerun with the same settings resumes)")
     p.add_argument("--batch-size", type=AT_LEAST_1.arg(int), default=1, help="clips per model call")
@@ -103,6 +112,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--pretrained", default=None, help="the backbone in place of the one the export records")
     p.add_argument("--image-encoder", default=None, help="the CLIP image encoder in place of the recorded one")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    fitness.allow_argument(p, "translate")
     return p
 
 
@@ -163,15 +173,8 @@ class Translator:
         self.generate_s = 0.0
 
     def _read(self, clip: Clip) -> dict:
-        raw = read_sample(self.indexes[clip.shard], clip.position)
-        sample = decode_sample(raw)
-        if self.clip is not None:
-            c = self.clip
-            rng = np.random.default_rng([self.args.seed, zlib.crc32(clip.key.encode("utf-8"))])
-            sample = cut_clip(sample, num_frames=c["num_frames"], fps=c["fps"] or float(sample["meta"]["fps"]),
-                              height=c["height"], width=c["width"], rng=rng)
-        if self.args.mask != "tracked":  # the region redrawn: a coarse box hides the human hand's shape
-            sample = dict(sample, mask=coarse_mask(sample["mask"], self.args.mask))
+        sample = clip_from(decode_sample(read_sample(self.indexes[clip.shard], clip.position)), clip=self.clip,
+                           seed=self.args.seed, mask_kind=self.args.mask)
         f, h, w = sample["video"].shape[:3]
         self.pipe.check_size(f, h, w)
         return sample
@@ -221,14 +224,38 @@ class Translator:
                 self.generated += 1
 
 
+def _first_shape(indexes: list[ShardIndex]) -> tuple[int, int, int] | None:
+    """(frames, height, width) of the set's first clip that decodes: the size whole clips are translated at."""
+    for index in indexes:
+        for i in range(len(index)):
+            try:
+                f, h, w = decode_sample(read_sample(index, i))["video"].shape[:3]
+            except (SampleError, ValueError, OSError):
+                continue
+            return f, h, w
+    return None
+
+
+def check_fitness(args, config: dict, shards: list[str], indexes: list[ShardIndex], clip: dict | None) -> None:
+    """The set and the clip size judged by data/fitness.py before the model loads: a refusal is an InputError (one
+    line), a warning one line on stderr (rank 0). Whole clips are judged at the first clip's size."""
+    found = fitness.found(survey(shards, indexes=dict(zip(shards, indexes))), "translate")
+    shape = (clip["num_frames"], clip["height"], clip["width"]) if clip is not None else _first_shape(indexes)
+    if shape is not None:
+        found.update(fitness.clip_size(config.get("trained_clip"), *shape))
+    fitness.judge(found, "translate", fitness.parse_allowed(args.allow_departures, "translate")).enforce(
+        f"--shards {args.shards}", error=InputError, say=int(os.environ.get("RANK", "0")) == 0)
+
+
 def prepare(args) -> dict:
     """Every check that needs no model and writes nothing; InputError / FileNotFoundError / ValueError otherwise."""
+    fitness.parse_allowed(args.allow_departures, "translate")  # a name it does not know: refused first
     if args.batch_size < 1:
         raise InputError(f"--batch-size: {args.batch_size} (needs >= 1)")
     if not args.embodiment.strip():
         raise InputError("--embodiment: an empty label")
     try:
-        image = read_image(args.embodiment_image)
+        image = read_image(args.embodiment_image, background=args.image_background)
     except (FileNotFoundError, ValueError) as exc:
         raise InputError(f"--embodiment-image {exc}") from None
     try:
@@ -243,8 +270,10 @@ def prepare(args) -> dict:
     settings = _settings(args, config)
     job = Job(args.out, shards, job_identity(export=export_hash(args.export), settings=settings, args=args, clip=clip,
                                              image=image, shards=shards))
-    status = check_out(Path(args.out), job.identity_hash)
+    status = check_out(Path(args.out), job.identity_hash, job.identity)
     indexes, damaged = _index(shards) if status != "complete" else ([], [])
+    if status != "complete":
+        check_fitness(args, config, shards, indexes, clip)
     return dict(image=image, indexes=indexes, damaged=damaged, clip=clip, settings=settings, job=job, status=status)
 
 

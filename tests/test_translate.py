@@ -93,7 +93,7 @@ def test_killed_midway_and_rerun_gives_every_clip_once_and_the_same_bytes(setup,
     written = sorted(p.name for p in (out / "parts").rglob("*.tar"))
     assert 3 <= len(written) < 8 and not (out / "manifest.json").exists() and not list(out.glob("*.tar"))
     result = _run(1, _args(setup, out))
-    assert f"{len(written)} files from the earlier call kept" in result.stderr
+    assert f"{len(written) + 1} files from the earlier call kept" in result.stderr  # and the job's record, job.json
     report = json.loads((out / "report.json").read_text())
     assert report["generated_this_call"] <= 8 - len(written) + 1  # a half-written batch is run again whole
     assert _tars(out) == _tars(reference)
@@ -104,7 +104,11 @@ def test_killed_midway_and_rerun_gives_every_clip_once_and_the_same_bytes(setup,
 
 @pytest.mark.slow
 def test_output_passes_inspect_and_trains(setup, reference, capsys):
-    assert data_inspect.main([str(reference)]) == 0
+    # Every clip holds the one target image: training's verdict names it, and takes the set with it allowed.
+    assert data_inspect.main([str(reference)]) == 2
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith(
+        "NOT OK: the set: robot_x: one embodiment image for all 8 clips surveyed")
+    assert data_inspect.main([str(reference), "--allow-departures", "one_embodiment_image"]) == 0
     assert "8 samples (8 good, 0 bad" in capsys.readouterr().out
     stream = ShardStream(str(reference), batch_size=2, seed=0, num_frames=5, height=32, width=32, fps=15.0)
     batch = next(iter(stream))
@@ -167,8 +171,9 @@ def test_bad_input_is_one_line_exit_2_and_nothing_written(setup, capsys, tmp_pat
     done = tmp_path / "done"
     assert translate(_args(setup, done, "--steps", "1")) == 0
     before = sorted(p.name for p in done.iterdir())
-    _refused(capsys, _args(setup, done, "--steps", "1", "--seed", "1"), names="another translation's results",
-             out=done, before=before)
+    err = _refused(capsys, _args(setup, done, "--steps", "2", "--seed", "1"), names="another translation's results",
+                   out=done, before=before)
+    assert "made with other settings (--steps 1 (now 2), --seed 0 (now 1)); rerun with those to resume it" in err
     assert translate(_args(setup, done, "--steps", "1")) == 0  # the same run again: complete, nothing to do
     assert "complete already (8 of 8 clips)" in capsys.readouterr().err
     other = tmp_path / "other"
@@ -267,6 +272,11 @@ def test_failed_generations_exit_1_keep_the_finished_clips_and_a_rerun_generates
                               f"{out / 'parts'} are kept); report: {out / 'report.json'}")
     assert json.loads((out / "report.json").read_text())["complete"] is False
     assert len(list((out / "parts").rglob("*.tar"))) == 6 and not (out / "manifest.json").exists() and not _tars(out)
+    # A rerun with another setting is refused, naming it, and leaves the finished clips as they were.
+    code, errors, err = _outcome(capsys, _args(setup, out, "--steps", "1", "--guidance-scale", "2"))
+    assert code == 2 and errors == [err.strip().splitlines()[-1]]
+    assert "made with other settings (--guidance-scale 5.0 (now 2.0)); rerun with those to resume it" in errors[0]
+    assert len(list((out / "parts").rglob("*.tar"))) == 6
     monkeypatch.setattr(Pipeline, "generate", generate)
     code, errors, err = _outcome(capsys, _args(setup, out, "--steps", "1"))
     assert code == 0 and not errors, err

@@ -21,6 +21,7 @@ import contextlib
 import json
 import os
 import shutil
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -30,7 +31,7 @@ from accelerate import Accelerator
 from accelerate.utils import DistributedType
 
 from checkpoints import state as ckpt
-from checkpoints.export import write_export
+from checkpoints.export import trained_clip, write_export
 from checkpoints.resume import resume_point
 from core import distributed as dist_utils
 from core.config import Config
@@ -138,7 +139,12 @@ class Trainer:
             shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction, mask_kind=d.mask,
         )
         setup.check_samples(cfg, self.world, sum(self.stream.counts))
-        setup.check_shard_fitness(cfg, self.stream.urls, self.stream.indexes)
+        found = setup.check_shard_fitness(cfg, self.stream.urls, self.stream.indexes)
+        # What every batch leaves a loss without is said now; what some batch does, the first time it happens.
+        self._unpaired_said = setup.unpaired_losses(cfg, self.world, found)
+        self._say = lambda line: print(line, file=sys.stderr, flush=True)
+        for line in self._unpaired_said.values():
+            self._warn(line)
         created = not self.run_dir.exists()
         had_lock = (self.run_dir / "run.lock").exists()
         # One writer per run directory, taken before anything in it is touched; released by close().
@@ -272,6 +278,7 @@ class Trainer:
             write_export(
                 out_dir, model=s.model, club=s.objective.club, weights=weights,
                 backbone=build.backbone_record(self.cfg.model, s.frozen), sampler=asdict(self.cfg.sampler),
+                clip=trained_clip(self.cfg.data),
                 training=dict(num_steps=self.step, skipped_steps=self.num_skipped, run_dir=os.fspath(self.run_dir),
                               world_size=self.world, seeded_from=self.seeded_from),
             )
@@ -279,9 +286,37 @@ class Trainer:
         return out_dir
 
     # ------------------------------------------------------------------ the step
+    def _warn(self, line: str) -> None:
+        if self.rank == 0:
+            self._say(f"warning: {line}")
+
+    def _unpaired(self, names: tuple[str, ...]) -> None:
+        """Say, the first time, which loss this step's batches left without pairs (train.objective.UNPAIRED)."""
+        lc, batch = self.cfg.loss, self.cfg.data.batch_size * self.world
+        on = {space: loss for loss, weight, space in setup.PAIRED_LOSSES if getattr(lc, weight) > 0}
+        if "batches_of_one_clip" in names:  # one clip has neither a positive nor a negative: said as one
+            names = ("batches_of_one_clip",)
+        for name in names:
+            if name in self._unpaired_said:
+                continue
+            if name == "batches_of_one_clip":
+                line = f"a batch of 1 clip: {', '.join(on.values())} have no pairs and are 0" if on else None
+            else:
+                space = name.rsplit("_", 1)[1]
+                loss, what = on.get(space), "a task" if space == "task" else "an embodiment"
+                line = None if loss is None else (
+                    f"no two clips of a batch ({batch} over all ranks) share {what}: {loss} has no positive pair and "
+                    "is 0" if "positive" in name else
+                    f"every clip of a batch ({batch} over all ranks) is of one {what.split()[1]}: {loss} has no "
+                    "negative and gives no gradient")
+            self._unpaired_said[name] = line
+            if line is not None:
+                self._warn(f"step {self.step}: {line} (said once; the share of such batches is logged as {name})")
+
     def train_step(self, batches) -> dict:
         """One optimizer step of both optimizers (train/step.py) and its stop policy; returns its metrics."""
         metrics = self.stepper(batches, self.step)
+        self._unpaired(metrics.pop("unpaired", ()))
         if metrics["applied"]:
             self.state.nonfinite_in_a_row = 0
             return metrics
@@ -314,6 +349,7 @@ class Trainer:
             flag = preemption if preemption is not None else stack.enter_context(PreemptionFlag())
             progress = Progress(total=self.cfg.train.max_steps, initial=self.step,
                                 enabled=self.rank == 0 and self.cfg.logging.progress)
+            self._say = progress.write  # above the progress bar
             log = MetricsLog(self.run_dir, self.cfg, enabled=self.rank == 0, resume_id=self.state.wandb_id,
                              echo=progress.write)
             self.state.wandb_id = self.state.wandb_id or log.run_id
