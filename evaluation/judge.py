@@ -14,6 +14,7 @@ A clip's verdict is the class of the largest mean probability over the frames wh
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -99,7 +100,7 @@ def load(path: str | Path) -> Judge:
         saved = torch.load(path, weights_only=True)
         judge = Judge(saved["classes"])
         judge.load_state_dict(saved["state"])
-    except (OSError, RuntimeError, KeyError, TypeError) as exc:
+    except (OSError, RuntimeError, KeyError, TypeError, EOFError, pickle.UnpicklingError) as exc:
         raise ValueError(f"--judge {path}: not a judge written by evaluation.judge ({type(exc).__name__})") from None
     return judge.eval()
 

@@ -55,9 +55,10 @@ def _tiny_args(shards: Path, out: Path, *extra: str) -> list[str]:
         (["model.pretrained=/no/such/wan", "model.image_encoder=/no/such/clip"], ["model.pretrained", "/no/such/wan"]),
     ],
 )
-def test_bad_input_is_one_line_and_exit_2(args, words, capsys, tiny_shards):
-    # Valid shards unless the case is about them, so that each case fails on its own input (a clean clone has no runs/).
-    base = ["--config", str(CONFIGS / "demo.yaml"), f"data.shards={tiny_shards}"]
+def test_bad_input_is_one_line_and_exit_2(args, words, capsys, tiny_shards, tmp_path):
+    # Valid shards unless the case is about them, so that each case fails on its own input; a run directory of the
+    # test's own (runs/demo of a checkout that ran `make demo` holds a finished run).
+    base = ["--config", str(CONFIGS / "demo.yaml"), f"data.shards={tiny_shards}", f"train.output_dir={tmp_path / 'run'}"]
     with pytest.raises(SystemExit) as exc:
         main([*base, *args] if args[0] != "--config" else args)
     assert exc.value.code == 2
