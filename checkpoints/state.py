@@ -52,6 +52,7 @@ from torch.distributed.checkpoint.state_dict import (
 
 from core import atomic
 from core import distributed as dist_utils
+from core import watchdog
 from core.cli import EnvironmentFailure, one_line
 
 FORMAT = "xembody-checkpoint"
@@ -258,10 +259,12 @@ def save(run_dir: str | Path, step: int, parts: Parts, *, meta: dict, keep: int,
 
 def _save(run_dir, step: int, parts: Parts, *, meta: dict, keep: int, config_yaml: str, async_group, final: Path,
           tmp: Path):
+    watchdog.mark("checkpoint: making its directory")
     if dist_utils.rank() == 0:
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
     dist_utils.barrier()
+    watchdog.mark("checkpoint: writing this rank's files")
     r = dist_utils.rank()
     torch.save(rng_state(), tmp / f"rng-rank-{r:05d}.pt")
     if r == 0:
@@ -278,6 +281,7 @@ def _save(run_dir, step: int, parts: Parts, *, meta: dict, keep: int, config_yam
     if async_group is not None and dist_utils.is_distributed():
         future = dcp.async_save(state, checkpoint_id=str(tmp / "dcp"), process_group=async_group)
         return _Pending(future, tmp, final, meta, keep, run_dir)
+    watchdog.mark("checkpoint: writing the tensors (torch.distributed.checkpoint)")
     with _single_process_quiet():
         dcp.save(state, checkpoint_id=str(tmp / "dcp"), no_dist=not dist_utils.is_distributed())
     _complete(tmp, final, meta, keep, run_dir)
@@ -308,6 +312,7 @@ def finish(pending) -> Path | None:
 
 
 def _complete(tmp: Path, final: Path, meta: dict, keep: int, run_dir) -> None:
+    watchdog.mark("checkpoint: written, waiting for the other ranks")
     dist_utils.barrier()
     if dist_utils.rank() == 0:
         (tmp / "meta.json").write_text(json.dumps(meta, indent=1, default=str))

@@ -216,6 +216,20 @@ class CheckpointConfig:
 
 
 @dataclass(kw_only=True)
+class CommConfig:
+    """How long a rank may wait for the others (core/watchdog.py; docs/training.md, "When a rank fails"): a phase or a
+    collective that lasts longer ends the whole job with one line naming the rank at fault. torchtitan's
+    comm.init_timeout_seconds / comm.train_timeout_seconds."""
+
+    init_timeout_s: float = doc(300.0, "seconds for start-up, the first step, each checkpoint write or load, "
+                                       "validation and the export (raise it where checkpoints are slow to write)",
+                                domain=POSITIVE)
+    train_timeout_s: float = doc(100.0, "seconds for each phase of every later step (reading a batch, forward and "
+                                        "backward, the step's agreement), a wait for the other ranks included",
+                                 domain=POSITIVE)
+
+
+@dataclass(kw_only=True)
 class SamplerConfig:
     """The sampler an export records as its default (inference.Pipeline and evaluation.evaluate use it); the defaults
     are diffusers' WanVACEPipeline's with its published UniPC scheduler at 480p."""
@@ -264,6 +278,7 @@ class Config:
     optim: OptimConfig = doc(factory=OptimConfig, help="main optimizer")
     train: TrainRunConfig = doc(factory=TrainRunConfig, help="the run")
     checkpoint: CheckpointConfig = doc(factory=CheckpointConfig, help="checkpoints and resume")
+    comm: CommConfig = doc(factory=CommConfig, help="collective timeouts: how long a rank waits for the others")
     eval: EvalConfig = doc(factory=EvalConfig, help="periodic validation")
     sampler: SamplerConfig = doc(factory=SamplerConfig, help="the sampler the export records for inference")
     logging: LoggingConfig = doc(factory=LoggingConfig, help="metrics, console and wandb")
@@ -275,7 +290,7 @@ RESUMABLE_CHANGES = (
     "train.max_nonfinite", "train.record_keys", "train.peak_tflops", "data.num_workers", "data.shards", "model.pretrained", "model.image_encoder",
     # Where the frozen weights are read from.
     "model.pretrained_revision", "model.image_encoder_revision", "model.image_processor",
-    "checkpoint", "eval", "logging", "sampler",
+    "checkpoint", "comm", "eval", "logging", "sampler",
 )
 
 # Keys added after runs were written, each with the value that behaves as those runs did: a checkpoint whose

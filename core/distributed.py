@@ -11,6 +11,8 @@ gradient averaging yields exactly the single-process gradient of the global-batc
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.distributed as dist
 from torch import nn
@@ -91,6 +93,60 @@ def all_true(flag: bool, device: torch.device) -> bool:
     t = torch.tensor([0 if flag else 1], device=device)
     dist.all_reduce(t)
     return int(t.item()) == 0
+
+
+@dataclass
+class Agreement:
+    """What the ranks agreed on at one step (`agree`), on the host."""
+
+    nonfinite_ranks: list[int]  # the ranks whose values were not all finite
+    flags: dict[str, bool]  # each flag: set on any rank
+    means: dict[str, float]  # each value averaged over the ranks
+    maxima: dict[str, float]  # each value's largest over the ranks
+
+    @property
+    def finite(self) -> bool:
+        return not self.nonfinite_ranks
+
+
+def agree(*, finite: torch.Tensor | bool, flags: dict[str, bool], means: dict, maxima: dict,
+          device: torch.device) -> Agreement:
+    """A step's one host synchronisation, on any number of ranks: this rank's finiteness (a 0-d tensor, not read
+    here), its flags (host bools) and its scalars (0-d device tensors or floats) go into one float64 row, which is
+    all-gathered into [world, K] and read once; the host then derives which ranks were not finite, which flags any
+    rank set, and the means and maxima. Every rank passes the same keys."""
+    names = [sorted(flags), sorted(means), sorted(maxima)]
+    on_device, on_host = [], []
+    for i, (group, values) in enumerate(zip(names, (flags, means, maxima))):
+        for k in group:
+            v = values[k]
+            (on_device if isinstance(v, torch.Tensor) else on_host).append((i, k, v))
+    host = torch.tensor([1.0 if v is True else 0.0 if v is False else float(v) for _, _, v in on_host],
+                        dtype=torch.float64)
+    parts = [torch.as_tensor(finite, device=device).reshape(1).to(torch.float64)]
+    parts += [v.detach().reshape(1).to(device, torch.float64) for _, _, v in on_device]
+    parts.append(host.to(device, non_blocking=True))
+    row = torch.cat(parts)
+    if is_distributed():
+        rows = torch.empty(dist.get_world_size() * row.numel(), dtype=row.dtype, device=device)
+        dist.all_gather_into_tensor(rows, row)  # gloo takes a flat output
+        rows = rows.view(-1, row.numel())
+    else:
+        rows = row.reshape(1, -1)
+    table = rows.tolist()  # the one read
+    order = [(i, k) for i, k, _ in on_device] + [(i, k) for i, k, _ in on_host]
+    column = {key: 1 + j for j, key in enumerate(order)}
+    world = len(table)
+
+    def values(i: int, k: str) -> list[float]:
+        return [r[column[(i, k)]] for r in table]
+
+    return Agreement(
+        nonfinite_ranks=[r for r, row_ in enumerate(table) if row_[0] != 1.0],
+        flags={k: any(v != 0.0 for v in values(0, k)) for k in names[0]},
+        means={k: sum(values(1, k)) / world for k in names[1]},
+        maxima={k: max(values(2, k)) for k in names[2]},
+    )
 
 
 def any_true_each(flags: list[bool], device: torch.device) -> list[bool]:

@@ -131,7 +131,7 @@ def test_checkpoint_resumes_on_another_number_of_processes(tiny_shards, tmp_path
     result = _launch(after, _args(tiny_shards, out, "train.max_steps=5"))
     assert "resumed from" in result.stdout and "exported weights" in result.stdout
     steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
-    assert steps == [0, 1, 2, 3, 4]
+    assert steps == [1, 2, 3, 4, 5]  # one numbering: the step after which its checkpoint is named
     weights = load_file(out / "export" / "model.safetensors")
     assert all(torch.isfinite(v).all() for v in weights.values())
 
@@ -376,7 +376,7 @@ def test_non_finite_steps_are_skipped_then_stop_the_run(tiny_shards, tmp_path, m
         assert all(torch.equal(a, b) for a, b in zip(club_before, trainer.club.parameters())) == (step in poisoned)
         trainer.step += 1
     assert trainer.num_skipped == 2 and trainer.num_nonfinite == 1
-    with pytest.raises(TrainingError, match="2 consecutive non-finite steps"):
+    with pytest.raises(TrainingError, match=r"^non-finite loss or gradient in 2 consecutive steps \(the last: step 5;"):
         trainer.train_step(batches)
 
 
@@ -456,7 +456,7 @@ def test_periodic_validation_in_one_process(tiny_shards, tmp_path):
                  "eval.steps=2", "train.max_steps=4")).run()
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     val = [r for r in records if "val_psnr" in r]
-    assert [r["step"] for r in val] == [1, 3]
+    assert [r["step"] for r in val] == [2, 4]
     assert all(r["val_clips"] == 6 and "val_probe_embodiment_from_z_task" in r for r in val)
     assert all(r["val_cond_ratio"] > 0 and r["val_swap_inside_mask"] >= 0 and "val_swap_outside_mask" in r for r in val)
     assert not any(k.startswith("val_transfer") for r in val for k in r)  # no counterparts in these shards

@@ -149,7 +149,7 @@ def test_tiny_run_writes_config_metrics_and_loadable_export(tiny_shards, tmp_pat
     # The resolved config, loadable again, equals what ran.
     assert load_config(Config, ["--config", str(out / "config.yaml")]) == cfg
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in records] == [0, 1, 2]
+    assert [r["step"] for r in records] == [1, 2, 3]
     for r in records:
         assert all(torch.isfinite(torch.tensor(r[k])) for k in ("loss", "loss_fm", "loss_disentangle", "grad_norm"))
     assert records[0]["disentangle_applied"] == 1 and records[1]["disentangle_applied"] == 0

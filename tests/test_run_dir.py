@@ -95,7 +95,7 @@ def test_a_second_run_into_a_busy_directory_is_refused_and_the_first_is_untouche
     assert first.returncode == 0, stderr[-3000:]
     steps = [json.loads(line)["step"] for line in metrics.read_text().splitlines()]
     stopped = ckpt.complete_checkpoints(out)[-1].step
-    assert steps == list(range(stopped)), "the first run's records hold each of its steps once"
+    assert steps == list(range(1, stopped + 1)), "the first run's records hold each of its steps once"
     # The holder is gone: the same command (a requeued job) takes the directory over and resumes.
     again = subprocess.run([sys.executable, "train/main.py", *_args(tiny_shards, out, "train.max_steps=400",
                                                                     "train.stop_after_steps=1")],
@@ -138,7 +138,7 @@ def test_a_checkpoint_continues_into_a_new_directory(reference, tiny_shards, tmp
     ref, ours = final_state(reference, STEPS), final_state(new, STEPS)
     assert all(ref[k].equal(ours[k]) for k in ref)
     assert keys(new)[0] == keys(reference)[0][3:]
-    assert [json.loads(line)["step"] for line in (new / "metrics.jsonl").read_text().splitlines()] == [3, 4, 5]
+    assert [json.loads(line)["step"] for line in (new / "metrics.jsonl").read_text().splitlines()] == [4, 5, 6]
     assert sorted(p.relative_to(old) for p in old.rglob("*")) == before
     # The seed is recorded in the new run's checkpoints and export.
     assert ckpt.read_meta(ckpt.step_dir(new, STEPS))["seeded_from"] == str(seed.resolve())

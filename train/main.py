@@ -10,6 +10,9 @@ Exit status (core/cli.py): 0 trained to train.max_steps and exported, or stopped
 checkpoint to resume from), or nothing left to train (said in one line, nothing rewritten); 2 bad input, in one
 line, with nothing written; 1 the environment (a disk full or read-only: one line naming the path; a checkpoint
 that cannot be written leaves the previous one the newest); 130 Ctrl-C (after a checkpoint).
+In a run of several processes a failing rank (killed, stopped, stuck, or failing itself) ends every rank within
+the collective timeouts (comm.*), with one line for the whole job naming the rank and the cause
+(core/watchdog.py); the launcher then exits non-zero.
 
     core/config.py          what can be set (defaults, help)   train/trainer.py     the loop and its stop policy
     model/conditioned.py    the conditioned Wan2.1-VACE model  train/step.py        one optimizer step
@@ -19,6 +22,7 @@ that cannot be written leaves the previous one the newest); 130 Ctrl-C (after a 
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 
@@ -39,7 +43,13 @@ def _run(cfg: Config) -> None:
     with PreemptionFlag(run_dir=setup.run_dir_of(cfg)) as preemption:
         result = train(cfg, preemption)
     rank = dist_utils.rank()
-    dist_utils.shutdown()
+    from core import watchdog
+
+    watch = watchdog.current()
+    with watch.phase("shutdown") if watch is not None else contextlib.nullcontext():
+        dist_utils.shutdown()
+    if watch is not None:
+        watch.stop()
     if rank == 0 and result.nothing_to_train:
         print(result.nothing_to_train, flush=True)
         return
@@ -82,11 +92,21 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _reported(fn, errors: tuple[type[Exception], ...]) -> None:
-    """fn(); a ConfigError or one of `errors` escaping it is one line and its exit status (core/cli.py)."""
+    """fn(); a ConfigError or one of `errors` escaping it is one line and its exit status (core/cli.py). In a run of
+    several processes any failure goes to the rank's watchdog, which says it once for the job and ends the
+    process (a bug keeps its traceback)."""
+    from core import watchdog
+
     try:
         fn()
     except (ConfigError, *errors) as e:
+        if (watch := watchdog.current()) is not None:
+            watch.failed(e, foreseen=True)
         raise SystemExit(fail(e)) from None
+    except Exception as e:
+        if (watch := watchdog.current()) is not None:
+            watch.failed(e, foreseen=False)
+        raise
 
 
 def _preflight_args(argv: list[str]) -> tuple[list[str], bool, int | None]:

@@ -2,9 +2,11 @@
 
 Per optimizer step, over `train.grad_accum` micro-batches of `data.batch_size` clips on each rank: the
 frozen features (or the precomputed ones), noise and sigmas per sample, the conditioned model, the
-objective (train/objective.py), backward; then one check that every rank's losses and gradient norm are
-finite, the main AdamW step and the CLUB estimator's steps -- or, when anything was not finite on any
-rank, no step at all on any rank.
+objective (train/objective.py), backward; then the step's one host synchronisation (core/distributed.py
+`agree`): every rank's finiteness of its losses and gradient norm, the loop's flags (a preemption signal, a
+timed checkpoint due: `TrainStep.loop`) and the logged scalars, gathered in one small tensor and read once; then
+the main AdamW step and the CLUB estimator's steps -- or, when anything was not finite on any rank, no step at
+all on any rank. The returned metrics are floats, averaged over the ranks (`agreement` holds the rest).
 
 With gradient accumulation FM adds up to exactly the larger batch's; the contrastive losses, the bound
 and the estimator's likelihood are computed per micro-batch (over all ranks), so their batch is
@@ -22,6 +24,7 @@ from typing import Callable
 import torch
 
 from core import distributed as dist_utils
+from core import watchdog
 from core.config import Config
 from model import flops as flop_model
 from model.conditioned import ConditionedVACE
@@ -54,6 +57,8 @@ class TrainStep:
     device: torch.device
     engine: object = None  # a DeepSpeed engine around `model` and `opt`, when that is the parallelism
     on_batch: Callable[[dict, int, int], None] | None = None  # sees (batch, step, micro) as it is read
+    # The loop's part of the step's agreement, asked for just before it: (flags, means, maxima) of this rank.
+    loop: Callable[[], tuple[dict, dict, dict]] | None = None
     stats: StepStats = field(default_factory=StepStats)
 
     def __post_init__(self):
@@ -75,19 +80,20 @@ class TrainStep:
         clip = self.cfg.optim.grad_clip if self.cfg.optim.grad_clip > 0 else float("inf")
         grad_norm = torch.nn.utils.clip_grad_norm_(self.params, clip)
         grad_norm = grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm
-        # The step's one host sync: were the losses and the gradient norm finite on every rank?
         finite = torch.stack([torch.isfinite(v).all() for v in totals.values()] + [torch.isfinite(grad_norm)]).all()
-        applied = dist_utils.all_true(bool(finite), self.device)
-        if applied:
+        agreement = self.agree(finite, dict(totals, grad_norm=grad_norm))
+        if agreement.finite:
             self.opt.step()
-        self._after(applied)
-        return dict(totals, grad_norm=grad_norm.detach(), disentangle_applied=float(apply_dis), applied=float(applied))
+        self._after(agreement.finite)
+        return self._metrics(agreement, apply_dis)
 
     def _deepspeed_step(self, batches, step: int) -> dict:
         apply_dis = self.objective.applies_disentangle(step)
         self.objective.begin_step()
         parts, loss = self.forward(self.next_batch(batches, step, 0), step=step, micro=0, apply_dis=apply_dis)
-        applied = dist_utils.all_true(all(bool(torch.isfinite(v)) for v in parts.values()), self.device)
+        # Agreed before the backward: the engine reduces, clips and applies the gradients itself.
+        agreement = self.agree(torch.stack([torch.isfinite(v).all() for v in parts.values()]).all(), parts)
+        applied = agreement.finite
         grad_norm = float("nan")
         if applied:
             self.engine.backward(loss)
@@ -95,7 +101,21 @@ class TrainStep:
             grad_norm = float(self.engine.get_global_grad_norm() or 0.0)
             applied = bool(getattr(self.engine, "was_step_applied", lambda: True)())
         self._after(applied)
-        return dict(parts, grad_norm=grad_norm, disentangle_applied=float(apply_dis), applied=float(applied))
+        return dict(self._metrics(agreement, apply_dis), grad_norm=grad_norm, applied=float(applied))
+
+    def agree(self, finite: torch.Tensor, values: dict) -> dist_utils.Agreement:
+        """The step's one host sync: finiteness, the loop's flags and every logged scalar of every rank."""
+        flags, means, maxima = self.loop() if self.loop is not None else ({}, {}, {})
+        watchdog.mark("agreeing on the step")
+        agreement = dist_utils.agree(finite=finite, flags=flags, means={**values, **means}, maxima=maxima,
+                                     device=self.device)
+        watchdog.mark("optimizer step")
+        return agreement
+
+    @staticmethod
+    def _metrics(agreement: dist_utils.Agreement, apply_dis: bool) -> dict:
+        return dict(agreement.means, **agreement.maxima, disentangle_applied=float(apply_dis),
+                    applied=float(agreement.finite), agreement=agreement)
 
     def _after(self, applied: bool) -> None:
         if applied:
@@ -103,9 +123,11 @@ class TrainStep:
         self.objective.estimator_steps(applied)
 
     def next_batch(self, batches, step: int, micro: int) -> dict:
+        watchdog.mark(f"reading its batch (micro-batch {micro})")
         t = time.perf_counter()
         batch = next(batches)
         self.stats.data_wait_s += time.perf_counter() - t
+        watchdog.mark(f"forward and backward (micro-batch {micro})")
         if self.on_batch is not None:
             self.on_batch(batch, step, micro)
         return batch

@@ -1,6 +1,7 @@
 """The logged scalars of a step: losses averaged over the ranks, contrastive top-1, the estimator's
 likelihood, throughput (samples and latent tokens per second, TFLOP/s per device, MFU), peak memory and
-the share of time spent waiting for data. A collective: every rank calls it on the same steps."""
+the share of time spent waiting for data. No collective and no host sync here: what comes from every rank
+(the losses, the data wait, the gates, peak memory) came in the step's one agreement (train/step.py)."""
 
 from __future__ import annotations
 
@@ -22,24 +23,25 @@ def peak_memory_gib(device: torch.device) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
 
 
-def gate_abs_mean(model) -> float | None:
-    """Mean |gate| of the decoupled cross-attentions, None for an injection without gates (a collective under
-    FSDP2: call on every rank)."""
+def gate_sums(model) -> dict[str, torch.Tensor]:
+    """Sum and count of |gate| over this rank's part of the decoupled cross-attentions' gates (none for an injection
+    without gates), as device tensors: their means over the ranks give the mean |gate| (no collective, no sync)."""
     gates = [a.gate.detach() for a in model.cond_attn if hasattr(a, "gate")]
     if not gates:
-        return None
-    gates = [g.full_tensor() if hasattr(g, "full_tensor") else g for g in gates]
-    return float(torch.cat([g.abs().reshape(-1) for g in gates]).mean())
+        return {}
+    local = torch.cat([(g.to_local() if hasattr(g, "to_local") else g).abs().reshape(-1).float() for g in gates])
+    return dict(gate_abs_sum=local.sum(), gate_count=torch.tensor(float(local.numel()), device=local.device))
 
 
 def step_metrics(step_metrics: dict, stepper: TrainStep, *, elapsed_s: float, steps: int,
                  peak_tflops: float | None) -> dict[str, float]:
-    """The logged scalars of the step just done, with throughput over the `steps` since the last log."""
-    cfg, device, stats = stepper.cfg, stepper.device, stepper.stats
-    step_metrics = dict(step_metrics, data_wait_fraction=stats.data_wait_s / max(elapsed_s, 1e-9))
+    """The logged scalars of the step just done (the step's agreed floats: means over the ranks, and the maximum of
+    peak memory), with throughput over the `steps` since the last log."""
+    cfg, stats = stepper.cfg, stepper.stats
+    metrics = {k: float(v) for k, v in step_metrics.items() if k != "agreement"}
+    metrics["data_wait_fraction"] = metrics.pop("data_wait_s", stats.data_wait_s) / max(elapsed_s, 1e-9)
     stats.data_wait_s = 0.0
-    metrics = dist_utils.mean_across_ranks(step_metrics, device)
-    metrics.update(dist_utils.max_across_ranks(dict(peak_memory_gib=peak_memory_gib(device)), device))
+    gate_sum, gate_count = metrics.pop("gate_abs_sum", None), metrics.pop("gate_count", None)
     for space in ("task", "emb"):
         # Counts over the globally gathered embeddings: the same on every rank, so the mean is the value.
         hits, anchors = metrics.pop(f"top1_{space}_hits"), metrics.pop(f"top1_{space}_anchors")
@@ -60,7 +62,6 @@ def step_metrics(step_metrics: dict, stepper: TrainStep, *, elapsed_s: float, st
         club_lr=stepper.objective.sched.get_last_lr()[0], step_time_s=step_time,
         **group_lrs(stepper.opt, stepper.sched),
     )
-    gates = gate_abs_mean(stepper.model)
-    if gates is not None:
-        metrics["gate_abs_mean"] = gates
+    if gate_count:
+        metrics["gate_abs_mean"] = gate_sum / gate_count
     return metrics

@@ -9,8 +9,11 @@ A run that would train no step (resumed at train.max_steps with its export writt
 nothing (`NothingToTrain`); one whose train.max_steps is below its checkpoint's step is refused; a refusal
 before the first step leaves a run directory it created behind as it found it (none).
 
-A step whose loss or gradient is not finite on any rank is skipped on every rank, counted and logged;
-`train.max_nonfinite` in a row stop the run. Checkpoints (checkpoints/state.py) hold the run's named
+Steps are numbered from 1: step N is the N-th optimizer step, and its metrics, media and validation are
+logged as step N, the checkpoint after it is `step-N`, an export written then records N steps (wandb's step
+too). A step whose loss or gradient is not finite on any rank is skipped on every rank, counted and logged
+with the ranks that saw it; `train.max_nonfinite` in a row stop the run. In a run of several processes a
+failing rank ends the whole job within the collective timeouts (core/watchdog.py, `comm.*`). Checkpoints (checkpoints/state.py) hold the run's named
 Stateful parts; `train.resume=auto` continues from the newest complete one. SIGUSR1/SIGTERM save and stop
 at the next step boundary (train/preemption.py).
 """
@@ -18,6 +21,7 @@ at the next step boundary (train/preemption.py).
 from __future__ import annotations
 
 import contextlib
+import datetime
 import json
 import os
 import shutil
@@ -27,12 +31,14 @@ from pathlib import Path
 
 import torch
 from accelerate import Accelerator
-from accelerate.utils import DistributedType
+from accelerate.utils import DistributedType, InitProcessGroupKwargs
 
 from checkpoints import state as ckpt
 from checkpoints.export import write_export
 from checkpoints.resume import resume_point
+from core import atomic
 from core import distributed as dist_utils
+from core import watchdog
 from core.config import Config
 from core.config_io import ConfigError, yaml_text
 from data.stream import ShardStream
@@ -46,7 +52,12 @@ from train.progress import Progress
 
 
 class TrainingError(RuntimeError):
-    """A run that cannot go on (repeated non-finite steps, data that does not fit the config)."""
+    """A run that cannot go on (repeated non-finite steps, data that does not fit the config). `collective`: every rank
+    raises it at the same step, by the same agreement (its message names the ranks at fault)."""
+
+    def __init__(self, message: str, *, collective: bool = False):
+        super().__init__(message)
+        self.collective = collective
 
 
 class NothingToTrain(Exception):
@@ -85,6 +96,14 @@ def steps_left(cfg: Config, run_dir: Path, checkpoint: Path) -> int:
     return max_steps - step
 
 
+def _step_of(record: str) -> float:
+    """The step of one line of a run's JSON-lines records; a line cut short by a killed process is past any step."""
+    try:
+        return json.loads(record).get("step", 0)
+    except ValueError:
+        return float("inf")
+
+
 @dataclass
 class TrainResult:
     run_dir: Path
@@ -121,11 +140,17 @@ class Trainer:
         self.cfg = cfg
         setup.check_devices(cfg, local_processes=int(os.environ.get("LOCAL_WORLD_SIZE", 1)),
                             visible_gpus=torch.cuda.device_count() if torch.cuda.is_available() else 0)
-        self.accelerator = Accelerator(cpu=setup.use_cpu(cfg))
+        # The process group's collective timeout is comm.init_timeout_s until the first step is done, then
+        # comm.train_timeout_s (core/watchdog.py).
+        self.accelerator = Accelerator(cpu=setup.use_cpu(cfg), kwargs_handlers=[
+            InitProcessGroupKwargs(timeout=datetime.timedelta(seconds=cfg.comm.init_timeout_s))])
         if cfg.train.device == "cuda" and self.accelerator.device.type != "cuda":
             raise ConfigError("train.device: cuda requested but no CUDA device is visible")
         self.device = self.accelerator.device
         self.rank, self.world = dist_utils.rank(), dist_utils.world_size()
+        self.watch = watchdog.Watchdog(rank=self.rank, world=self.world, init_timeout_s=cfg.comm.init_timeout_s,
+                                       train_timeout_s=cfg.comm.train_timeout_s,
+                                       run_dir=setup.run_dir_of(cfg)).start()
         self.parallelism = setup.choose_parallelism(
             cfg, self.world, deepspeed_launch=self.accelerator.distributed_type == DistributedType.DEEPSPEED)
         self.run_dir = setup.run_dir_of(cfg)
@@ -191,10 +216,13 @@ class Trainer:
         if cfg.checkpoint.async_save and self.world > 1:
             import torch.distributed as dist
 
-            self._async_group = dist.new_group(backend="gloo")  # the writer thread's own collectives
+            self._async_group = dist.new_group(  # the writer thread's own collectives
+                backend="gloo", timeout=datetime.timedelta(seconds=cfg.comm.init_timeout_s))
         self.state = TrainState()
         if resume_from is not None:
             self._load(resume_from)
+            if own:
+                self._trim_records()
 
     def close(self) -> None:
         """Frees the run directory for the next run (run() does, at its end)."""
@@ -248,8 +276,25 @@ class Trainer:
             seeded = f" into a new run directory, {self.run_dir}" if self.seeded_from == str(path.resolve()) else ""
             print(f"resumed from {path} at step {self.step}{seeded}", flush=True)
 
+    def _trim_records(self) -> None:
+        """A run that resumes at step N after it was stopped later than its checkpoint (killed, a rank failed) drops
+        its records of the steps after N, which it trains again: each step is recorded once."""
+        paths = [self.run_dir / f"keys-rank-{self.rank}.jsonl"] + ([self.run_dir / "metrics.jsonl"] if self.rank == 0
+                                                                      else [])
+        for path in paths:
+            if not path.is_file():
+                continue
+            lines = path.read_text().splitlines(keepends=True)
+            kept = [line for line in lines if _step_of(line) <= self.step]
+            if len(kept) != len(lines):
+                atomic.write_text(path, "".join(kept))
+
     def save(self, *, wait: bool = True) -> Path:
         """Checkpoint the current step; with checkpoint.async_save and not `wait`, the write finishes later."""
+        with self.watch.phase(f"checkpoint step-{self.step:08d}", step=self.step):
+            return self._save(wait=wait)
+
+    def _save(self, *, wait: bool) -> Path:
         ckpt.finish(self._pending_save)
         self._pending_save = None
         self.state.samples_seen = self.step * self.cfg.data.batch_size * self.world * self.cfg.train.grad_accum
@@ -266,6 +311,10 @@ class Trainer:
         return path
 
     def export(self, out_dir: Path) -> Path:
+        with self.watch.phase(f"export to {out_dir}", step=self.step):
+            return self._export(out_dir)
+
+    def _export(self, out_dir: Path) -> Path:
         s = self.stepper
         weights = ckpt.full_trainable_weights(s.model, engine=s.engine)  # a collective under FSDP2
         if self.rank == 0:
@@ -280,7 +329,9 @@ class Trainer:
 
     # ------------------------------------------------------------------ the step
     def train_step(self, batches) -> dict:
-        """One optimizer step of both optimizers (train/step.py) and its stop policy; returns its metrics."""
+        """One optimizer step of both optimizers (train/step.py) and its stop policy; returns its metrics. The step's
+        number is self.step + 1 (the loop counts it done afterwards)."""
+        self.watch.step_phase(self.step + 1, "step")
         metrics = self.stepper(batches, self.step)
         if metrics["applied"]:
             self.state.nonfinite_in_a_row = 0
@@ -288,17 +339,22 @@ class Trainer:
         self.state.nonfinite_in_a_row += 1
         self.state.skipped_steps += 1
         n, limit = self.num_nonfinite, self.cfg.train.max_nonfinite
+        ranks = metrics["agreement"].nonfinite_ranks
+        where = f"rank{'s' * (len(ranks) > 1)} {', '.join(map(str, ranks))} of {self.world}" if self.world > 1 else ""
         if self.rank == 0:
-            print(f"step {self.step}: non-finite loss or gradient on some rank, step skipped on all ({n} in a row)",
-                  flush=True)
+            print(f"step {self.step + 1}: non-finite loss or gradient{' on ' + where if where else ''}, step skipped"
+                  f"{' on all ranks' if where else ''} ({n} in a row)", flush=True)
         if n >= limit:
-            raise TrainingError(f"{n} consecutive non-finite steps (train.max_nonfinite={limit}); "
-                                "lower optim.lr or check the data")
+            raise TrainingError(f"{where + ': ' if where else ''}non-finite loss or gradient in {n} consecutive steps "
+                                f"(the last: step "
+                                f"{self.step + 1}; train.max_nonfinite={limit}); lower optim.lr or check the data",
+                                collective=True)
         return metrics
 
     def _record_keys(self, batch: dict, step: int, micro: int) -> None:
+        """`step` is the step's index (from 0, as the stepper counts); recorded by its number (from 1)."""
         with (self.run_dir / f"keys-rank-{self.rank}.jsonl").open("a") as f:
-            f.write(json.dumps(dict(step=step, micro=micro, keys=batch["key"])) + "\n")
+            f.write(json.dumps(dict(step=step + 1, micro=micro, keys=batch["key"])) + "\n")
 
     # ------------------------------------------------------------------ the loop
     def run(self, preemption: PreemptionFlag | None = None) -> TrainResult:
@@ -338,43 +394,58 @@ class Trainer:
         self.model.train()
         metrics: dict = {}
         start, checkpoint = self.step, None
-        t_last, step_last = time.perf_counter(), self.step - 1
+        t_last, step_last = time.perf_counter(), self.step
         self.stepper.stats.data_wait_s = 0.0
-        last_save = time.monotonic()
-        while self.step < cfg.train.max_steps:
-            step_metrics = self.train_step(batches)
-            self.step += 1
-            step = self.step - 1
-            if step % cfg.logging.every == 0 or self.step == cfg.train.max_steps:
-                now = time.perf_counter()
-                metrics = self._log_metrics(step_metrics, elapsed_s=now - t_last, steps=step - step_last)
-                t_last, step_last = now, step
-                log.log(step, metrics)
-                progress.update(self.step, loss=metrics["loss"], samples_per_s=metrics["samples_per_s"])
-            else:
-                progress.update(self.step)
-            if self.validator is not None and self.step % cfg.eval.every_steps == 0:
-                t_last += self._validate(step, log)  # validation time is not training throughput
-            # One all-reduce: a signal on any rank, and rank 0's clock for timed checkpoints.
-            minutes = cfg.checkpoint.every_minutes
-            time_due = self.rank == 0 and minutes > 0 and time.monotonic() - last_save >= minutes * 60
-            preempted, time_due = dist_utils.any_true_each([flag.requested, time_due], self.device)
-            every = cfg.checkpoint.every_steps
-            stop_here = cfg.train.stop_after_steps is not None and self.step - start >= cfg.train.stop_after_steps
-            final = preempted or stop_here or self.step == cfg.train.max_steps
-            if final or time_due or (every and self.step % every == 0):
-                checkpoint = self.save(wait=final)
-                last_save = time.monotonic()
-            if preempted or (stop_here and self.step < cfg.train.max_steps):
-                reason = f"signal {flag.signal}" if preempted else "train.stop_after_steps"
-                self._stopped(reason, checkpoint, progress)
-                return True, checkpoint, metrics
-        ckpt.finish(self._pending_save)
+        self._last_save = time.monotonic()
+        self.stepper.loop = lambda: self._loop_values(flag)  # the loop's part of the step's one agreement
+        try:
+            while self.step < cfg.train.max_steps:
+                step_metrics = self.train_step(batches)
+                self.step += 1
+                step = self.step
+                if step == start + 1:
+                    self.watch.train_timeouts()  # after the first step: comm.train_timeout_s
+                if step % cfg.logging.every == 0 or step == cfg.train.max_steps:
+                    now = time.perf_counter()
+                    metrics = self._log_metrics(step_metrics, elapsed_s=now - t_last, steps=step - step_last)
+                    t_last, step_last = now, step
+                    log.log(step, metrics)
+                    progress.update(step, loss=metrics["loss"], samples_per_s=metrics["samples_per_s"])
+                else:
+                    progress.update(step)
+                if self.validator is not None and step % cfg.eval.every_steps == 0:
+                    t_last += self._validate(step, log)  # validation time is not training throughput
+                flags = step_metrics["agreement"].flags  # agreed in the step: a signal on any rank, rank 0's clock
+                preempted, time_due = flags["preempted"], flags["time_due"]
+                every = cfg.checkpoint.every_steps
+                stop_here = cfg.train.stop_after_steps is not None and step - start >= cfg.train.stop_after_steps
+                final = preempted or stop_here or step == cfg.train.max_steps
+                if final or time_due or (every and step % every == 0):
+                    checkpoint = self.save(wait=final)
+                    self._last_save = time.monotonic()
+                if preempted or (stop_here and step < cfg.train.max_steps):
+                    reason = f"signal {flag.signal}" if preempted else "train.stop_after_steps"
+                    self._stopped(reason, checkpoint, progress)
+                    return True, checkpoint, metrics
+        finally:
+            self.stepper.loop = None
+        with self.watch.phase("the last checkpoint write", step=self.step):
+            ckpt.finish(self._pending_save)
         self._pending_save = None
         return False, checkpoint, metrics
 
+    def _loop_values(self, flag: PreemptionFlag) -> tuple[dict, dict, dict]:
+        """This rank's flags and scalars for the step's agreement (train/step.py): a preemption signal, whether a
+        timed checkpoint is due (rank 0's clock decides), the data wait, the gates, peak memory."""
+        minutes = self.cfg.checkpoint.every_minutes
+        time_due = self.rank == 0 and minutes > 0 and time.monotonic() - self._last_save >= minutes * 60
+        means = dict(data_wait_s=self.stepper.stats.data_wait_s, **throughput.gate_sums(self.model))
+        return (dict(preempted=flag.requested, time_due=time_due), means,
+                dict(peak_memory_gib=throughput.peak_memory_gib(self.device)))
+
     def _stopped(self, reason: str, checkpoint: Path | None, progress: Progress) -> None:
-        ckpt.finish(self._pending_save)
+        with self.watch.phase("the last checkpoint write", step=self.step):
+            ckpt.finish(self._pending_save)
         self._pending_save = None
         if self.rank == 0:
             (self.run_dir / "preempted.json").write_text(json.dumps(
@@ -391,8 +462,9 @@ class Trainer:
     def _validate(self, step: int, log: MetricsLog) -> float:
         """Validation on the held-out set at this step (a collective); returns the seconds it took."""
         e, t0 = self.cfg.eval, time.perf_counter()
-        val = self.validator.run(self.model, self.frozen, self.club, self.device, videos=e.videos, plots=e.plots,
-                                 media_dir=self.run_dir / "media" / f"step-{step:08d}", fps=self.cfg.data.fps)
+        with self.watch.phase("validation", step=step):
+            val = self.validator.run(self.model, self.frozen, self.club, self.device, videos=e.videos, plots=e.plots,
+                                     media_dir=self.run_dir / "media" / f"step-{step:08d}", fps=self.cfg.data.fps)
         log.log(step, val.metrics)
         log.log_media(step, {f"val/{k}": v for k, v in val.images.items()},
                       {f"val/{k}": v for k, v in val.videos.items()})
