@@ -1,7 +1,8 @@
 """Op-level audit of one training step: FLOPs by op and dtype, what runs in float32, what upcasts, host syncs.
 
     python -m bench.audit [--preset wan2.1-vace-1.3b] [--frames 5 --height 64 --width 64] [--batch 2]
-                          [--checkpointing none|full|selective] [--dtype bf16|fp32] [key=value ...]
+                          [--checkpointing none|full|selective] [--dtype bf16|fp32] [--loop] [key=value ...]
+    torchrun --nproc_per_node 2 -m bench.audit --loop --frames 5 --height 32 --width 32   # the loop, 2 ranks
 
 Runs the trainer's own step (train/step.py, built as bench.train builds it: the conditioned model at the preset's
 dimensions with random weights, the frozen backbone cast as training casts it, random precomputed-kind batches)
@@ -14,7 +15,14 @@ with the dtypes the kernels get. It prints
   (the first frame in this package or diffusers);
 - the upcasts: casts from bf16 to float32, with their elements and call sites;
 - the calls that would make the host wait for the GPU on CUDA (`.item()`, `bool(tensor)`, boolean indexing,
-  `nonzero`, `masked_select`, `unique`, a copy to the CPU: data-dependent results), with their call sites.
+  `nonzero`, `masked_select`, `unique`, a copy to the CPU, `.tolist()`: data-dependent results), with their call
+  sites.
+
+`--loop` audits one iteration of the trainer's own loop instead (train/trainer.py `Trainer.iteration`: the step, its
+agreement with the other ranks, the logged metrics, the flags; a logging step, no checkpoint due) of a run on the
+synthetic world written for it and precomputed (data/precompute.py: as for the step, the frozen encoders' work is
+not the step's), on as many processes as it is launched on (torchrun): what a run does each step. Its report is
+rank 0's.
 
 On CPU the step runs in bf16 as it would on a GPU (autocast, `--dtype bf16`, the default); the GPU check
 (bench/device_check.sh) prints the same table on the device. At the real preset (1.3B parameters, 5x64x64, batch 2)
@@ -123,6 +131,27 @@ class Audit(TorchDispatchMode):
             self.syncs[("copy to the CPU", _call_site())] += 1
         return out
 
+    def __enter__(self):
+        # `.tolist()` and `.numpy()` read a tensor without an aten op: on CUDA they copy to the host (counted above as
+        # such), on a CPU-only run they are counted here, as the same wait they would be on a GPU.
+        self._patched = {}
+        if not torch.cuda.is_available():
+            for name in ("tolist", "numpy"):
+                real = getattr(torch.Tensor, name)
+                self._patched[name] = real
+
+                def reading(tensor, *args, _real=real, _name=name, **kwargs):
+                    self.syncs[(f".{_name}() of a tensor (a copy to the host on CUDA)", _call_site())] += 1
+                    return _real(tensor, *args, **kwargs)
+
+                setattr(torch.Tensor, name, reading)
+        return super().__enter__()
+
+    def __exit__(self, *exc):
+        for name, real in self._patched.items():
+            setattr(torch.Tensor, name, real)
+        return super().__exit__(*exc)
+
     def heavy_share(self, dtype: str = "bf16") -> float:
         total = sum(self.flops.values())
         return sum(f for (_, d), f in self.flops.items() if d == dtype) / total if total else float("nan")
@@ -148,6 +177,50 @@ def audit_step(cfg, device: torch.device, dtype: torch.dtype) -> tuple[Audit, li
         with audit:
             stepper(batches, next(counter))
     return audit, sorted({str(w.message).split("(Triggered")[0].strip() for w in caught})
+
+
+def audit_loop(cfg, out: str) -> tuple[Audit, list[str], int]:
+    """One warm-up iteration of the trainer's loop, then one audited one (a logging step), on this launch's ranks;
+    returns the audit, the warnings and the number of processes. `out`: where the run and its shards go."""
+    from data.synthetic import write_dataset
+    from train.metrics_log import MetricsLog
+    from train.preemption import PreemptionFlag
+    from train.progress import Progress
+    from train.trainer import Trainer
+
+    from pathlib import Path
+
+    from data.precompute import precompute_shard
+    from data.shards import list_shards
+    from model import build
+
+    rank = int(os.environ.get("RANK", 0))
+    raw, shards = os.path.join(out, f"raw-rank-{rank}"), Path(out) / f"shards-rank-{rank}"  # each rank its own copy
+    d = cfg.data
+    write_dataset(out=raw, num_clips=16, seed=0, frames=d.num_frames, height=d.height, width=d.width,
+                  image_size=32, clips_per_shard=8)
+    # Precomputed, as the step's audit: the frozen encoders' work (and its host reads) happens before training.
+    _, frozen = build.frozen_models(cfg.model, torch.device("cpu"))
+    shards.mkdir(parents=True, exist_ok=True)
+    for url in list_shards(raw):
+        precompute_shard(url, shards / Path(url).name, cfg, frozen, torch.device("cpu"))
+    del frozen
+    cfg.data.shards, cfg.train.output_dir, cfg.train.resume = str(shards), os.path.join(out, "run"), "never"
+    cfg.train.max_steps, cfg.logging.every, cfg.logging.progress = 3, 1, False
+    trainer = Trainer(cfg)
+    log = MetricsLog(trainer.run_dir, cfg, enabled=trainer.rank == 0, echo=lambda line: None)
+    flag = PreemptionFlag()
+    loop = trainer.loop(flag, Progress(total=3, initial=0, enabled=False), log)
+    batches = iter(trainer.stream)
+    trainer.iteration(loop, batches)
+    audit = Audit()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with audit:
+            trainer.iteration(loop, batches)
+    trainer.stepper.loop = None
+    trainer.close()
+    return audit, sorted({str(w.message).split("(Triggered")[0].strip() for w in caught}), trainer.world
 
 
 def _gflop(flops: float) -> str:
@@ -184,6 +257,10 @@ def report(audit: Audit, warned: list[str], *, title: str) -> str:
 def main(argv=None) -> int:
     parser = Parser(prog="python -m bench.audit", description=__doc__.split("\n\n")[0])
     step_arguments(parser, batch="2", steps=1, checkpointing="none")
+    parser.add_argument("--loop", action="store_true", help="audit one iteration of the trainer's loop (the step, "
+                        "its agreement, metrics and flags) on this launch's ranks, on a synthetic shard set")
+    parser.add_argument("--out", default=None, help="with --loop: where its run and shards go (default: a folder "
+                        "under /tmp named by the launch's port)")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="run-config overrides (core/config.py)")
     args = parser.parse_args(argv)
     check_shape(parser, args)
@@ -198,6 +275,20 @@ def main(argv=None) -> int:
     except ConfigError as exc:
         parser.error(str(exc))
     name = torch.cuda.get_device_name() if device.type == "cuda" else f"CPU ({os.cpu_count()} cores)"
+    if args.loop:
+        import tempfile
+
+        from core import distributed as dist_utils
+
+        out = args.out or os.path.join(tempfile.gettempdir(), f"xembody-audit-{os.environ.get('MASTER_PORT', 'one')}")
+        audit, warned, world = audit_loop(cfg, out)
+        if dist_utils.rank() == 0:
+            print(report(audit, warned, title=(
+                f"audit of one iteration of the training loop on rank 0 of {world} processes: {name}, torch "
+                f"{torch.__version__}, preset {args.preset}, {args.frames}x{args.height}x{args.width}, batch "
+                f"{args.batch[0]} per process, a logging step")))
+        dist_utils.shutdown()
+        return 0
     audit, warned = audit_step(cfg, device, dtype)
     print(report(audit, warned, title=(
         f"audit of one training step: {name}, torch {torch.__version__}, preset {args.preset}, "

@@ -103,6 +103,7 @@ class Agreement:
     flags: dict[str, bool]  # each flag: set on any rank
     means: dict[str, float]  # each value averaged over the ranks
     maxima: dict[str, float]  # each value's largest over the ranks
+    per_rank: dict[str, list[float]]  # each value of every rank, by rank
 
     @property
     def finite(self) -> bool:
@@ -110,14 +111,15 @@ class Agreement:
 
 
 def agree(*, finite: torch.Tensor | bool, flags: dict[str, bool], means: dict, maxima: dict,
-          device: torch.device) -> Agreement:
+          device: torch.device, per_rank: dict | None = None) -> Agreement:
     """A step's one host synchronisation, on any number of ranks: this rank's finiteness (a 0-d tensor, not read
     here), its flags (host bools) and its scalars (0-d device tensors or floats) go into one float64 row, which is
     all-gathered into [world, K] and read once; the host then derives which ranks were not finite, which flags any
-    rank set, and the means and maxima. Every rank passes the same keys."""
-    names = [sorted(flags), sorted(means), sorted(maxima)]
+    rank set, the means and maxima, and each `per_rank` value of every rank. Every rank passes the same keys."""
+    per_rank = per_rank or {}
+    names = [sorted(flags), sorted(means), sorted(maxima), sorted(per_rank)]
     on_device, on_host = [], []
-    for i, (group, values) in enumerate(zip(names, (flags, means, maxima))):
+    for i, (group, values) in enumerate(zip(names, (flags, means, maxima, per_rank))):
         for k in group:
             v = values[k]
             (on_device if isinstance(v, torch.Tensor) else on_host).append((i, k, v))
@@ -129,7 +131,7 @@ def agree(*, finite: torch.Tensor | bool, flags: dict[str, bool], means: dict, m
     row = torch.cat(parts)
     if is_distributed():
         rows = torch.empty(dist.get_world_size() * row.numel(), dtype=row.dtype, device=device)
-        dist.all_gather_into_tensor(rows, row)  # gloo takes a flat output
+        dist.all_gather_single(rows, row)  # gloo takes a flat output
         rows = rows.view(-1, row.numel())
     else:
         rows = row.reshape(1, -1)
@@ -146,6 +148,7 @@ def agree(*, finite: torch.Tensor | bool, flags: dict[str, bool], means: dict, m
         flags={k: any(v != 0.0 for v in values(0, k)) for k in names[0]},
         means={k: sum(values(1, k)) / world for k in names[1]},
         maxima={k: max(values(2, k)) for k in names[2]},
+        per_rank={k: values(3, k) for k in names[3]},
     )
 
 

@@ -160,7 +160,10 @@ def claim(folder: str | Path, *, writer: str, identity: str = "", resume: bool =
     kept: list[str] = []
     if owned:
         if resume and marker.get("identity", "") == identity:
-            kept = owned
+            # A file half-written when the earlier call was killed (core.atomic's temporary name) is not kept.
+            for rel in [r for r in owned if r.endswith(".tmp")]:
+                (folder / rel).unlink(missing_ok=True)
+            kept = [r for r in owned if not r.endswith(".tmp")]
             say(f"{writer}: resuming in {folder}: {len(kept)} files from the earlier call kept")
         else:
             for rel in owned:

@@ -31,6 +31,7 @@ import contextlib
 import datetime
 import json
 import os
+import re
 import signal
 import socket
 import sys
@@ -169,11 +170,9 @@ class Watchdog:
         before = self.timeout_s
         self.mark(what, step=step, timeout_s=self.init_timeout_s)
         _set_collective_timeout(self.init_timeout_s)
-        try:
-            yield
-        finally:
-            self.mark(f"after {what}", timeout_s=before)
-            _set_collective_timeout(self.short_s)
+        yield  # on an exception the record stays where it was raised (what `failed` says)
+        self.mark(f"after {what}", timeout_s=before)
+        _set_collective_timeout(self.short_s)
 
     def train_timeouts(self) -> None:
         """After the first step: every later step's phases and collectives are bounded by comm.train_timeout_s."""
@@ -215,10 +214,11 @@ class Watchdog:
 
     # ------------------------------------------------------------------ the thread
     def _watch(self) -> None:
-        last = 0.0
+        last, published = 0.0, self.seq
         while not self._stop.wait(0.5):
             now = time.time()
-            if now - last >= HEARTBEAT_S:
+            if now - last >= HEARTBEAT_S or self.seq != published:  # a new phase is published within 0.5 s
+                published = self.seq
                 self._publish()
                 last = now
             if self._ending:
@@ -316,13 +316,17 @@ class Watchdog:
         with contextlib.suppress(ValueError):  # not the main thread
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if is_collective_failure(exc):
-            self._report(self._diagnose(f"seen by rank {self.rank} as: {one_line(exc)[:300]}", wait_s=SILENT_S + 2),
-                         ENVIRONMENT)
+            said = re.sub(r"^\[[^\]]*\] ", "", one_line(exc))[:300]  # gloo's source location first
+            how = (f"seen by rank {self.rank} in {self._where(self._own())} as: {said} (the timeout there: "
+                   f"{self._timeout_name()} {self.timeout_s:g} s)")
+            self._report(self._diagnose(how, wait_s=SILENT_S + 2), ENVIRONMENT)
         if debug() or not foreseen:
             traceback.print_exception(exc, file=sys.stderr)
         status = status_of(exc) if foreseen else ENVIRONMENT
-        who = "" if getattr(exc, "collective", False) else f"rank {self.rank}: "  # a collective decision names its ranks
-        self._report((f"{who}{one_line(exc)} (in {self._where(self._own())})", []), status)
+        text = one_line(exc)
+        # A collective decision names its ranks itself, as does a message that starts with this rank.
+        who = "" if getattr(exc, "collective", False) or text.startswith(f"rank {self.rank}:") else f"rank {self.rank}: "
+        self._report((f"{who}{text} (in {self._where(self._own())})", []), status)
 
     def _write_record(self, line: str, status: int) -> None:
         if self.run_dir is None:

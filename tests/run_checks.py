@@ -5,7 +5,9 @@ rank trained on)."""
 from __future__ import annotations
 
 import json
+import os
 import socket
+import sys
 from pathlib import Path
 
 import torch
@@ -13,6 +15,48 @@ from safetensors.torch import load_file
 from torch.distributed.checkpoint.format_utils import dcp_to_torch_save
 
 from checkpoints import state as ckpt
+
+
+# Every multi-process test: one thread per process (2 processes on 2 cores), no warnings in the logs.
+ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+
+
+def train_command(nproc: int, args: list[str]) -> list[str]:
+    """train/main.py in one process, or under `accelerate launch` in `nproc` gloo processes."""
+    if nproc == 1:
+        return [sys.executable, "train/main.py", *args]
+    accelerate = str(Path(sys.executable).with_name("accelerate"))
+    # A port of its own per launch: a previous job's rendezvous port may still be held while it shuts down.
+    return [accelerate, "launch", "--config_file", "launch/accelerate/cpu.yaml", "--num_processes", str(nproc),
+            "--main_process_port", str(free_port()), "train/main.py", *args]
+
+
+def worker_pids(pid: int) -> list[int]:
+    """Descendants of `pid` running train/main.py (the ranks under accelerate's torchrun), by rank when known."""
+    found, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            children = Path(f"/proc/{p}/task/{p}/children").read_text().split()
+        except OSError:
+            continue
+        for c in map(int, children):
+            todo.append(c)
+            try:
+                argv = Path(f"/proc/{c}/cmdline").read_bytes()
+                if b"train/main.py" in argv and b"accelerate" not in argv and b"node.sh" not in argv:
+                    found.append(c)
+            except OSError:
+                pass
+
+    def rank(p: int) -> int:
+        try:
+            env = Path(f"/proc/{p}/environ").read_bytes().split(b"\0")
+            return int(next(e for e in env if e.startswith(b"RANK=")).split(b"=", 1)[1])
+        except (OSError, StopIteration, ValueError):
+            return 1 << 30
+
+    return sorted(found, key=rank)
 
 
 def free_port() -> int:

@@ -22,7 +22,7 @@ from core.config import Config
 from core.config_io import load_config
 from train.trainer import Trainer
 
-from tests.run_checks import assert_same_run, free_port, keys
+from tests.run_checks import ENV, assert_same_run, keys, train_command, worker_pids
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 8  # 3 steps per epoch at 2 ranks x 2 clips over 12 clips: the runs cross two epoch boundaries
@@ -38,16 +38,7 @@ def _args(shards, out, *extra) -> list[str]:
     ]
 
 
-def _command(nproc: int, args: list[str]) -> list[str]:
-    if nproc == 1:
-        return [sys.executable, "train/main.py", *args]
-    accelerate = str(Path(sys.executable).with_name("accelerate"))
-    # A port of its own per launch: a previous job's rendezvous port may still be held while it shuts down.
-    return [accelerate, "launch", "--config_file", "launch/accelerate/cpu.yaml", "--num_processes", str(nproc),
-            "--main_process_port", str(free_port()), "train/main.py", *args]
-
-
-ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+_command = train_command
 
 
 def _launch(nproc: int, args: list[str], timeout: int = 300) -> subprocess.CompletedProcess:
@@ -81,26 +72,6 @@ def test_stopped_and_resumed_run_is_bit_identical(reference, tiny_shards, tmp_pa
     assert_same_run(reference, out, STEPS)
 
 
-def _worker_pids(pid: int) -> list[int]:
-    """Descendants of `pid` running train/main.py (the ranks under accelerate's torchrun)."""
-    found, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            children = Path(f"/proc/{p}/task/{p}/children").read_text().split()
-        except OSError:
-            continue
-        for c in map(int, children):
-            todo.append(c)
-            try:
-                if b"train/main.py" in Path(f"/proc/{c}/cmdline").read_bytes() and b"accelerate" not in Path(
-                        f"/proc/{c}/cmdline").read_bytes():
-                    found.append(c)
-            except OSError:
-                pass
-    return found
-
-
 @pytest.mark.slow
 def test_sigusr1_saves_at_the_next_step_and_resume_matches(reference, tiny_shards, tmp_path):
     out = tmp_path / "run"
@@ -110,7 +81,7 @@ def test_sigusr1_saves_at_the_next_step_and_resume_matches(reference, tiny_shard
     deadline = time.time() + 240
     while time.time() < deadline and not (metrics.exists() and metrics.read_text().strip()):
         time.sleep(0.05)
-    workers = _worker_pids(proc.pid)
+    workers = worker_pids(proc.pid)
     assert len(workers) == 2, workers
     for pid in workers:
         os.kill(pid, signal.SIGUSR1)

@@ -60,8 +60,10 @@ def test_an_unfinished_call_owns_everything_it_left(tmp_path):
     claim(tmp_path, writer="inference.translate", identity="e1")
     (tmp_path / "clip-1.tar").write_bytes(b"1")  # stopped before done()
     said, say = _lines()
+    (tmp_path / "clip-2.tar.tmp").write_bytes(b"half")  # killed while writing clip 2 (core.atomic's temporary)
     c = claim(tmp_path, writer="inference.translate", identity="e1", resume=True, say=say)
     assert c.kept == ["clip-1.tar"] and (tmp_path / "clip-1.tar").exists()
+    assert not (tmp_path / "clip-2.tar.tmp").exists()  # neither kept nor counted: the rerun writes clip 2 again
     assert said == [f"inference.translate: resuming in {tmp_path}: 1 files from the earlier call kept"]
     # another identity is not resumed: the old files go
     claim(tmp_path, writer="inference.translate", identity="e2", resume=True, say=say)

@@ -107,8 +107,11 @@ class TrainStep:
         """The step's one host sync: finiteness, the loop's flags and every logged scalar of every rank."""
         flags, means, maxima = self.loop() if self.loop is not None else ({}, {}, {})
         watchdog.mark("agreeing on the step")
+        # Whose own samples gave a non-finite loss: FM is per sample, unlike the terms over the gathered global batch
+        # and the gradient norm, which a rank's bad sample makes non-finite on every rank.
+        own = values["loss_fm"] if "loss_fm" in values else finite
         agreement = dist_utils.agree(finite=finite, flags=flags, means={**values, **means}, maxima=maxima,
-                                     device=self.device)
+                                     device=self.device, per_rank=dict(own_finite=torch.isfinite(own).all()))
         watchdog.mark("optimizer step")
         return agreement
 

@@ -26,7 +26,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -113,6 +113,20 @@ class TrainResult:
     stopped_early: bool = False
     checkpoint: Path | None = None
     nothing_to_train: str | None = None  # the run was finished already: what was said, nothing rewritten
+
+
+@dataclass
+class Loop:
+    """What the loop carries from one step to the next (Trainer.loop / Trainer.iteration)."""
+
+    flag: PreemptionFlag
+    progress: Progress
+    log: MetricsLog
+    start: int  # the step this invocation started at
+    t_last: float  # perf_counter at the last log
+    step_last: int  # the step of the last log
+    checkpoint: Path | None = None
+    metrics: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -339,13 +353,15 @@ class Trainer:
         self.state.nonfinite_in_a_row += 1
         self.state.skipped_steps += 1
         n, limit = self.num_nonfinite, self.cfg.train.max_nonfinite
-        ranks = metrics["agreement"].nonfinite_ranks
+        agreement = metrics["agreement"]
+        # The ranks whose own samples' loss was not finite (else every rank's: the gradient or a global term).
+        ranks = [r for r, ok in enumerate(agreement.per_rank["own_finite"]) if not ok] or agreement.nonfinite_ranks
         where = f"rank{'s' * (len(ranks) > 1)} {', '.join(map(str, ranks))} of {self.world}" if self.world > 1 else ""
         if self.rank == 0:
             print(f"step {self.step + 1}: non-finite loss or gradient{' on ' + where if where else ''}, step skipped"
                   f"{' on all ranks' if where else ''} ({n} in a row)", flush=True)
         if n >= limit:
-            raise TrainingError(f"{where + ': ' if where else ''}non-finite loss or gradient in {n} consecutive steps "
+            raise TrainingError(f"{where + ': ' if where else ''}non-finite loss or gradient in {n} consecutive step{'s' * (n > 1)} "
                                 f"(the last: step "
                                 f"{self.step + 1}; train.max_nonfinite={limit}); lower optim.lr or check the data",
                                 collective=True)
@@ -376,6 +392,8 @@ class Trainer:
             with contextlib.closing(log), contextlib.closing(progress):  # the bar ends before any error is shown
                 stopped, checkpoint, metrics = self._loop(flag, progress, log)
         export_dir = None
+        if self.rank == 0:  # a failure of an earlier attempt is behind it now (core/watchdog.py wrote the record)
+            (self.run_dir / "failed.json").unlink(missing_ok=True)
         if not stopped:
             if self.rank == 0:
                 (self.run_dir / "preempted.json").unlink(missing_ok=True)
@@ -385,54 +403,63 @@ class Trainer:
 
     def _loop(self, flag: PreemptionFlag, progress: Progress, log: MetricsLog) -> tuple[bool, Path | None, dict]:
         """(stopped early, the last checkpoint, the last logged metrics); every rank runs the same steps."""
-        cfg = self.cfg
         n = sum(p.numel() for p in self.stepper.params)  # a DTensor's numel is its global size
         if self.rank == 0:
             progress.write(f"run directory: {self.run_dir}  trainable parameters: {n:,}  device: {self.device}  "
                            f"processes: {self.world} ({self.parallelism})")
         batches = iter(self.stream)
-        self.model.train()
-        metrics: dict = {}
-        start, checkpoint = self.step, None
-        t_last, step_last = time.perf_counter(), self.step
-        self.stepper.stats.data_wait_s = 0.0
-        self._last_save = time.monotonic()
-        self.stepper.loop = lambda: self._loop_values(flag)  # the loop's part of the step's one agreement
+        loop = self.loop(flag, progress, log)
         try:
-            while self.step < cfg.train.max_steps:
-                step_metrics = self.train_step(batches)
-                self.step += 1
-                step = self.step
-                if step == start + 1:
-                    self.watch.train_timeouts()  # after the first step: comm.train_timeout_s
-                if step % cfg.logging.every == 0 or step == cfg.train.max_steps:
-                    now = time.perf_counter()
-                    metrics = self._log_metrics(step_metrics, elapsed_s=now - t_last, steps=step - step_last)
-                    t_last, step_last = now, step
-                    log.log(step, metrics)
-                    progress.update(step, loss=metrics["loss"], samples_per_s=metrics["samples_per_s"])
-                else:
-                    progress.update(step)
-                if self.validator is not None and step % cfg.eval.every_steps == 0:
-                    t_last += self._validate(step, log)  # validation time is not training throughput
-                flags = step_metrics["agreement"].flags  # agreed in the step: a signal on any rank, rank 0's clock
-                preempted, time_due = flags["preempted"], flags["time_due"]
-                every = cfg.checkpoint.every_steps
-                stop_here = cfg.train.stop_after_steps is not None and step - start >= cfg.train.stop_after_steps
-                final = preempted or stop_here or step == cfg.train.max_steps
-                if final or time_due or (every and step % every == 0):
-                    checkpoint = self.save(wait=final)
-                    self._last_save = time.monotonic()
-                if preempted or (stop_here and step < cfg.train.max_steps):
-                    reason = f"signal {flag.signal}" if preempted else "train.stop_after_steps"
-                    self._stopped(reason, checkpoint, progress)
-                    return True, checkpoint, metrics
+            while self.step < self.cfg.train.max_steps:
+                if self.iteration(loop, batches):
+                    return True, loop.checkpoint, loop.metrics
         finally:
             self.stepper.loop = None
         with self.watch.phase("the last checkpoint write", step=self.step):
             ckpt.finish(self._pending_save)
         self._pending_save = None
-        return False, checkpoint, metrics
+        return False, loop.checkpoint, loop.metrics
+
+    def loop(self, flag: PreemptionFlag, progress: Progress, log: MetricsLog) -> "Loop":
+        """The loop's state, for `iteration` (bench/audit.py audits one iteration of it)."""
+        self.model.train()
+        self.stepper.stats.data_wait_s = 0.0
+        self._last_save = time.monotonic()
+        self.stepper.loop = lambda: self._loop_values(flag)  # the loop's part of the step's one agreement
+        return Loop(flag=flag, progress=progress, log=log, start=self.step, t_last=time.perf_counter(),
+                    step_last=self.step)
+
+    def iteration(self, loop: "Loop", batches) -> bool:
+        """One step of the loop and what follows it (logs, validation, checkpoint, stop); True: stop here."""
+        cfg = self.cfg
+        step_metrics = self.train_step(batches)
+        self.step += 1
+        step = self.step
+        if step == loop.start + 1:
+            self.watch.train_timeouts()  # after the first step: comm.train_timeout_s
+        if step % cfg.logging.every == 0 or step == cfg.train.max_steps:
+            now = time.perf_counter()
+            loop.metrics = self._log_metrics(step_metrics, elapsed_s=now - loop.t_last, steps=step - loop.step_last)
+            loop.t_last, loop.step_last = now, step
+            loop.log.log(step, loop.metrics)
+            loop.progress.update(step, loss=loop.metrics["loss"], samples_per_s=loop.metrics["samples_per_s"])
+        else:
+            loop.progress.update(step)
+        if self.validator is not None and step % cfg.eval.every_steps == 0:
+            loop.t_last += self._validate(step, loop.log)  # validation time is not training throughput
+        flags = step_metrics["agreement"].flags  # agreed in the step: a signal on any rank, rank 0's clock
+        preempted, time_due = flags["preempted"], flags["time_due"]
+        every = cfg.checkpoint.every_steps
+        stop_here = cfg.train.stop_after_steps is not None and step - loop.start >= cfg.train.stop_after_steps
+        final = preempted or stop_here or step == cfg.train.max_steps
+        if final or time_due or (every and step % every == 0):
+            loop.checkpoint = self.save(wait=final)
+            self._last_save = time.monotonic()
+        if preempted or (stop_here and step < cfg.train.max_steps):
+            reason = f"signal {loop.flag.signal}" if preempted else "train.stop_after_steps"
+            self._stopped(reason, loop.checkpoint, loop.progress)
+            return True
+        return False
 
     def _loop_values(self, flag: PreemptionFlag) -> tuple[dict, dict, dict]:
         """This rank's flags and scalars for the step's agreement (train/step.py): a preemption signal, whether a
