@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test install clean rehearse-device lerobot-env
+.PHONY: demo test install clean rehearse-device lerobot-env test-multiprocess
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,13 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q --durations=20
+
+# The multi-process tier (tests marked `multiprocess`) RUNS times in a row with LOAD processes each keeping a core
+# busy (tests/stress.sh): 0 failures before a change to multi-process code lands.
+RUNS ?= 5
+LOAD ?= 1
+test-multiprocess: $(STAMP)
+	PY=$(PY) bash tests/stress.sh $(RUNS) $(LOAD)
 
 # LeRobot's own environment (bench/lerobot_env.txt, installed exactly, --no-deps: lerobot 0.4.4 pins a torch older
 # than this package's): bench/lerobot_act.py loads an exported set with LeRobotDataset and trains ACT on it, and

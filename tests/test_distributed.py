@@ -58,6 +58,7 @@ def reference(tiny_shards, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 @pytest.mark.parametrize("stop", [3, 4], ids=["epoch-boundary", "mid-epoch"])
 def test_stopped_and_resumed_run_is_bit_identical(reference, tiny_shards, tmp_path, stop):
@@ -72,6 +73,7 @@ def test_stopped_and_resumed_run_is_bit_identical(reference, tiny_shards, tmp_pa
     assert_same_run(reference, out, STEPS)
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_sigusr1_saves_at_the_next_step_and_resume_matches(reference, tiny_shards, tmp_path):
     out = tmp_path / "run"
@@ -94,6 +96,7 @@ def test_sigusr1_saves_at_the_next_step_and_resume_matches(reference, tiny_shard
     assert_same_run(reference, out, STEPS)
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 @pytest.mark.parametrize("before, after", [(2, 1), (1, 2)])
 def test_checkpoint_resumes_on_another_number_of_processes(tiny_shards, tmp_path, before, after):
@@ -204,6 +207,7 @@ du.shutdown()
 """
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_fsdp_and_single_process_agree_on_the_first_steps(tiny_shards, tmp_path):
     """The same global batches (4 clips, split 2 + 2 over two processes): fp32 on CPU, so the first steps'
@@ -256,6 +260,7 @@ du.shutdown()
 """
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_fsdp2_gradients_equal_one_process_gradients_and_it_warns_of_no_view(tiny_shards, tmp_path):
     """One step's gradients of every trainable parameter, the same global batch of 4 clips split 2 + 2 over two
@@ -316,6 +321,7 @@ def test_export_from_checkpoint_and_load_exported_prediction(tiny_shards, tmp_pa
     assert torch.equal(ours, trained)
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_async_checkpoints_resume_exactly(reference, tiny_shards, tmp_path):
     out = tmp_path / "run"
@@ -374,6 +380,7 @@ def _torchrun(nproc: int, args: list[str]) -> subprocess.CompletedProcess:
     return result
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_deepspeed_zero2_stop_and_resume_is_bit_identical(tiny_shards, tmp_path):
     """ZeRO-2 on 2 CPU processes (plain torchrun: accelerate's DeepSpeed launch checks batch sizes against
@@ -433,6 +440,7 @@ def test_periodic_validation_in_one_process(tiny_shards, tmp_path):
     assert not any(k.startswith("val_transfer") for r in val for k in r)  # no counterparts in these shards
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_validation_over_a_set_that_does_not_divide_across_ranks(tiny_shards, counterpart_shards, tmp_path):
     """5 held-out clips with counterparts over 2 ranks: rank 0 swaps clips 0 and 2 (human_hand) to clip 4's z_emb

@@ -23,7 +23,7 @@ from tests.run_checks import assert_same_run, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 40  # ~0.2 s a step here: long enough for a signal to land mid-run
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.multiprocess]
 
 ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore", ACCELERATE_CONFIG="launch/accelerate/cpu.yaml")
 
@@ -90,15 +90,66 @@ def slurm():
         pytest.skip(f"SLURM is installed but the one-node cluster did not start: {started.stderr.strip()[-1500:]}")
 
 
-def test_sbatch_preempted_requeued_and_resumed_equals_an_uninterrupted_run(slurm, reference, tiny_shards, tmp_path):
-    run = tmp_path / "run"
+def _release_and_finish(job_id: str, job: dict) -> dict:
+    """A requeued job run again at once, then waited for to its end."""
+    # SLURM holds a requeued job for two minutes (BeginTime); on a cluster that is fine, here it is waiting.
+    # Released only once the node is idle and a few seconds have passed: slurmd revokes the old attempt's
+    # credential at requeue and, comparing whole seconds, refuses a launch in that same second.
+    if job.get("JobState") == "PENDING":
+        deadline = time.time() + 60
+        while time.time() < deadline and subprocess.run(["sinfo", "-h", "-o", "%t"], capture_output=True,
+                                                        text=True).stdout.strip() != "idle":
+            time.sleep(0.5)
+        time.sleep(3)
+        subprocess.run(["scontrol", "update", f"JobId={job_id}", "StartTime=now"], check=True)
+    return _wait_job(job_id, lambda j: j.get("JobState") in ("COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"), "end")
+
+
+def _submit(run: Path, tmp_path: Path, args: list[str]) -> tuple[str, Path]:
     env = dict(ENV, PROCS_PER_NODE="2", RUN_DIR=str(run))
     submit = subprocess.run(
         ["sbatch", "--parsable", "--job-name=xembody-test", "--gpus-per-node=0", "--cpus-per-task=2",
-         "--time=10", f"--output={tmp_path}/%x-%j.out", "launch/slurm/train.sbatch", *_args(tiny_shards, run)[:-1]],
+         "--time=10", f"--output={tmp_path}/%x-%j.out", "launch/slurm/train.sbatch", *args],
         cwd=ROOT, env=env, capture_output=True, text=True, check=True)
     job_id = submit.stdout.strip().split(";")[0]
-    log = tmp_path / f"xembody-test-{job_id}.out"
+    return job_id, tmp_path / f"xembody-test-{job_id}.out"
+
+
+def test_sbatch_a_killed_rank_fails_the_attempt_which_is_requeued_and_resumes(slurm, reference, tiny_shards,
+                                                                               tmp_path):
+    """A rank killed mid-run (an OOM kill, say): the job ends with the line naming it and failed.json, the batch
+    script requeues it (MAX_REQUEUES), and the next attempt resumes from the newest complete checkpoint to the
+    uninterrupted run's state."""
+    run = tmp_path / "run"
+    job_id, log = _submit(run, tmp_path, _args(tiny_shards, run)[:-1] + ["checkpoint.every_steps=5"])
+    try:
+        _wait_for(lambda: ckpt.latest_complete(run) is not None, 240, log, job_id)
+        workers = {}
+        _wait_for(lambda: len(workers.update(_workers(run)) or workers) == 2, 60, log, job_id)
+        os.kill(workers[1][0], signal.SIGKILL)
+        job = _wait_job(job_id, lambda j: j.get("Restarts", "0") != "0", "requeue")
+        job = _release_and_finish(job_id, job)
+        text = log.read_text(errors="replace")
+        assert job["JobState"] == "COMPLETED" and job["Restarts"] == "1", (job, text[-4000:])
+    finally:
+        subprocess.run(["scancel", job_id], capture_output=True)
+    errors = [line for line in text.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and errors[0].startswith("error: rank 1 (") and "is gone (killed or crashed)" in errors[0]
+    assert "a rank failed (" in text and "requeueing (attempt 1 of at most 3 requeues)" in text, text[-4000:]
+    assert "resumed from " in text and not (run / "failed.json").exists(), text[-4000:]
+    assert_same_run(reference, run, STEPS)
+
+
+def _wait_for(until, timeout: float, log: Path, job_id: str) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline and not until():
+        time.sleep(0.1)
+    assert until(), log.read_text()[-3000:] if log.exists() else _job(job_id)
+
+
+def test_sbatch_preempted_requeued_and_resumed_equals_an_uninterrupted_run(slurm, reference, tiny_shards, tmp_path):
+    run = tmp_path / "run"
+    job_id, log = _submit(run, tmp_path, _args(tiny_shards, run)[:-1])
     try:
         metrics = run / "metrics.jsonl"
         deadline = time.time() + 240
@@ -110,17 +161,7 @@ def test_sbatch_preempted_requeued_and_resumed_equals_an_uninterrupted_run(slurm
         job = _wait_job(job_id, lambda j: j.get("Restarts", "0") != "0", "requeue")
         preempted = json.loads((run / "preempted.json").read_text())
         assert 1 <= preempted["step"] < STEPS and preempted["reason"] == "signal 10", preempted
-        # SLURM holds a requeued job for two minutes (BeginTime); on a cluster that is fine, here it is waiting.
-        # Released only once the node is idle and a few seconds have passed: slurmd revokes the old attempt's
-        # credential at requeue and, comparing whole seconds, refuses a launch in that same second.
-        if job.get("JobState") == "PENDING":
-            deadline = time.time() + 60
-            while time.time() < deadline and subprocess.run(["sinfo", "-h", "-o", "%t"], capture_output=True,
-                                                            text=True).stdout.strip() != "idle":
-                time.sleep(0.5)
-            time.sleep(3)
-            subprocess.run(["scontrol", "update", f"JobId={job_id}", "StartTime=now"], check=True)
-        job = _wait_job(job_id, lambda j: j.get("JobState") in ("COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"), "end")
+        job = _release_and_finish(job_id, job)
         text = log.read_text(errors="replace")
         assert job["JobState"] == "COMPLETED" and job["Restarts"] == "1", (job, text[-4000:])
     finally:
@@ -175,8 +216,8 @@ def two_hosts():
                    for ns, _, _ in hosts)
 
 
-def _workers(run: Path) -> dict[int, str]:
-    """{rank: network namespace} of the training processes of `run` (not their launchers)."""
+def _workers(run: Path) -> dict[int, tuple[int, str]]:
+    """{rank: (pid, network namespace)} of the training processes of `run` (not their launchers)."""
     found = {}
     for proc in Path("/proc").iterdir():
         try:
@@ -186,7 +227,7 @@ def _workers(run: Path) -> dict[int, str]:
             if f"train.output_dir={run}".encode() not in argv:
                 continue
             env = dict(e.split(b"=", 1) for e in (proc / "environ").read_bytes().split(b"\0") if b"=" in e)
-            found[int(env[b"RANK"])] = os.readlink(proc / "ns" / "net")
+            found[int(env[b"RANK"])] = (int(proc.name), os.readlink(proc / "ns" / "net"))
         except (OSError, KeyError, ValueError):
             continue
     return found
@@ -203,7 +244,7 @@ def test_two_hosts_over_network_namespaces_equal_one_host(two_hosts, reference, 
     seen: dict[int, str] = {}
     deadline = time.time() + 240
     while time.time() < deadline and len(seen) < 2 and all(p.poll() is None for p in procs):
-        seen.update(_workers(run))
+        seen.update({rank: ns for rank, (_, ns) in _workers(run).items()})
         time.sleep(0.2)
     outs = [_finish(p) for p in procs]
     # Rank r ran in host r's namespace, the two namespaces differ, and rank 0 saw a 2-process group.

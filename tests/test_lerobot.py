@@ -130,6 +130,7 @@ def test_an_interrupted_export_resumes_to_the_same_bytes(human, reference, tmp_p
     assert "complete already" in capsys.readouterr().err
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_two_processes_write_what_one_writes(human, reference, tmp_path):
     out = tmp_path / "two"

@@ -124,6 +124,7 @@ def test_a_folder_holding_other_files_is_refused(tiny_shards, precomputed, tmp_p
         check(precomputed, writer="evaluation.evaluate")
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_two_processes_split_the_shards(tiny_shards, tmp_path):
     import os

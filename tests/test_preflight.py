@@ -222,6 +222,7 @@ def test_dry_run_under_a_launcher_plans_its_world_and_prints_on_rank_0(real_layo
     assert "of NVIDIA H100 80GB HBM3 (989 TFLOP/s" in out and "40 per step (fsdp)" in out
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_dry_run_under_accelerate_launch(real_layout, paper_shards):
     """Two processes started by accelerate (torchrun underneath, launch/accelerate/cpu.yaml): both check, rank 0

@@ -180,6 +180,7 @@ def test_a_killed_prepare_rerun_ends_with_the_same_shards(world, prepared, tmp_p
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_two_processes_give_the_shards_of_one(world, prepared, tmp_path):
     out = tmp_path / "out"

@@ -69,6 +69,7 @@ def reference(setup):
     return out
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_two_processes_equal_one_clip_for_clip(setup, reference):
     out = setup["root"] / "two"

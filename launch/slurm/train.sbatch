@@ -9,9 +9,13 @@
 # --batch JOBID`); it is passed on to the training processes, which checkpoint at the next step boundary and
 # exit 0 with <run>/preempted.json written; the script then requeues the job (scontrol requeue), and the
 # requeued job resumes from that checkpoint (train.resume=auto) in the same run directory and wandb run.
+# A failed rank (killed, stopped, stuck, a checkpoint it could not write: exit status 1 with <run>/failed.json, see
+# core/watchdog.py) ends the whole job; the script then requeues it too, up to MAX_REQUEUES times (default 3,
+# counted by SLURM_RESTART_COUNT), and it resumes from the newest complete checkpoint. Bad input (exit status 2: a
+# config, the data, a loss that stays non-finite) is not requeued: it would fail again.
 # Submit from the repository root (or set REPO); the log goes to <job name>-<job id>.out there, appended across
 # requeues. Knobs (exported before sbatch): RUN_DIR (default runs/<job name>-<job id>), PROCS_PER_NODE
-# (default: the node's GPUs), ACCELERATE_CONFIG (default launch/accelerate/fsdp.yaml), MAIN_PROCESS_PORT;
+# (default: the node's GPUs), ACCELERATE_CONFIG (default launch/accelerate/fsdp.yaml), MAIN_PROCESS_PORT, MAX_REQUEUES;
 # the environment of the training processes is set in launch/slurm/env.sh.
 #SBATCH --job-name=xembody
 #SBATCH --nodes=1
@@ -36,6 +40,8 @@ export PROCS_PER_NODE="${PROCS_PER_NODE:-${SLURM_GPUS_ON_NODE:-8}}"
 export ACCELERATE_CONFIG="${ACCELERATE_CONFIG:-launch/accelerate/fsdp.yaml}"
 RUN_DIR="${RUN_DIR:-runs/$SLURM_JOB_NAME-$SLURM_JOB_ID}"
 attempt="${SLURM_RESTART_COUNT:-0}"
+MAX_REQUEUES="${MAX_REQUEUES:-3}"
+rm -f "$RUN_DIR/failed.json"  # what this attempt's failure, if any, writes
 
 # The submit script and how it was called, beside the resolved config the trainer writes (config.yaml).
 mkdir -p "$RUN_DIR/slurm"
@@ -70,6 +76,14 @@ if [ "$rc" = 0 ] && [ -f "$RUN_DIR/preempted.json" ]; then
     echo "job $SLURM_JOB_ID: checkpoint written ($(cat "$RUN_DIR/preempted.json")); requeueing"
     scontrol requeue "$SLURM_JOB_ID"
     exit 0
+fi
+if [ "$rc" != 0 ] && [ -f "$RUN_DIR/failed.json" ] && grep -q '"status": 1' "$RUN_DIR/failed.json"; then
+    if [ "$attempt" -lt "$MAX_REQUEUES" ]; then
+        echo "job $SLURM_JOB_ID: a rank failed ($(cat "$RUN_DIR/failed.json")); requeueing (attempt $((attempt + 1)) of at most $MAX_REQUEUES requeues)"
+        scontrol requeue "$SLURM_JOB_ID"
+        exit 0
+    fi
+    echo "job $SLURM_JOB_ID: a rank failed again and the job was requeued $attempt times (MAX_REQUEUES=$MAX_REQUEUES): not requeued"
 fi
 echo "job $SLURM_JOB_ID: training finished with exit status $rc"
 exit "$rc"
