@@ -115,10 +115,18 @@ def encode_video(frames: np.ndarray, path: Path, *, fps: float, vcodec: str, crf
 
     with atomic_file(path) as tmp:
         with av.open(str(tmp), "w", format="mp4") as container:
-            stream = container.add_stream(VCODECS[vcodec], rate=_rate(fps), options=dict(g="2", crf=str(crf)))
+            rate = _rate(fps)
+            # x264's macroblock-tree rate control wrote other bytes for the same frames now and then (measured at
+            # 32x32: 1 clip in 5 took 2-4 encodings over 40 tries, with one thread as with several; none with
+            # mbtree=0 or without its assembly): an interrupted and resumed export then differed from an
+            # uninterrupted one. Off, every encoding of the same frames is the same file.
+            options = dict(g="2", crf=str(crf), **({"x264-params": "mbtree=0"} if vcodec == "h264" else {}))
+            stream = container.add_stream(VCODECS[vcodec], rate=rate, options=options)
             stream.pix_fmt, stream.width, stream.height = "yuv420p", frames.shape[2], frames.shape[1]
-            for frame in frames:
-                container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")))
+            for i, frame in enumerate(frames):
+                picture = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+                picture.pts, picture.time_base = i, 1 / rate  # frame i at i / fps, as LeRobot's timestamps say
+                container.mux(stream.encode(picture))
             container.mux(stream.encode())
             name = stream.codec_context.name
     return {"libx264": "h264", "libx265": "hevc", "libsvtav1": "av1", "libdav1d": "av1"}.get(name, name)

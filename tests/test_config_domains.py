@@ -34,6 +34,7 @@ BAD = {
     "train.max_steps": [0, -40], "train.seed": [-1, 2**32], "train.max_nonfinite": [0, -3], "train.grad_accum": [0, -2],
     "train.stop_after_steps": [0, -1], "train.peak_tflops": [0, -989],
     "checkpoint.every_steps": [-1], "checkpoint.every_minutes": [-0.5, "nan"], "checkpoint.keep": [1, 0, -2],
+    "comm.init_timeout_s": [0, -300, "nan"], "comm.train_timeout_s": [0, -1, "nan"],
     "eval.every_steps": [-1], "eval.max_clips": [0, -1], "eval.steps": [0, -10], "eval.videos": [-1],
     "eval.swap_clips": [-1], "optim.groups.gate.lr_scale": [0, -1, "nan"], "optim.groups.gate.weight_decay": [-0.01],
     "logging.every": [0, -5],

@@ -131,6 +131,20 @@ def test_an_interrupted_export_resumes_to_the_same_bytes(human, reference, tmp_p
 
 
 @pytest.mark.multiprocess
+def test_the_same_frames_are_encoded_to_the_same_bytes(human, tmp_path):
+    """What the resume above rests on: x264 with its macroblock tree wrote 2-4 different files for one of these
+    clips over 40 encodings; now every encoding is the same file."""
+    import hashlib
+
+    videos = [clip["video"] for clip in _clips(human)]
+    per_clip: dict[int, set] = {}
+    for _ in range(16):
+        for i, v in enumerate(videos):
+            lerobot.encode_video(v, tmp_path / "v.mp4", fps=15.0, vcodec="h264", crf=23)
+            per_clip.setdefault(i, set()).add(hashlib.sha256((tmp_path / "v.mp4").read_bytes()).hexdigest())
+    assert all(len(h) == 1 for h in per_clip.values()), {i: len(h) for i, h in per_clip.items()}
+
+
 @pytest.mark.slow
 def test_two_processes_write_what_one_writes(human, reference, tmp_path):
     out = tmp_path / "two"

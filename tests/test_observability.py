@@ -69,22 +69,22 @@ def _jsonl(run: Path) -> list[dict]:
 def test_offline_wandb_run_holds_the_dashboard(offline_run):
     (log,) = offline_run.glob("wandb/offline-run-*/run-*.wandb")
     rows = history(log)
-    assert sorted(rows) == [0, 1, 2, 3]
+    assert sorted(rows) == [1, 2, 3, 4]
     for step, row in rows.items():
         missing = [k for k in SCALARS if k not in row]
         assert not missing, f"step {step}: {missing}"
         assert 0.0 <= row["infonce_top1_task"] <= 1.0 and 0.0 <= row["data_wait_fraction"] <= 1.0
         assert row["peak_memory_gib"] > 0 and row["latent_tokens_per_s"] > 0
-    # Validation every 2 steps (after steps 2 and 4, logged at indices 1 and 3): metrics, pictures, a video.
+    # Validation every 2 steps (after steps 2 and 4, logged as steps 2 and 4): metrics, pictures, a video.
     files = log.parent / "files"
-    for step in (1, 3):
+    for step in (2, 4):
         row = rows[step]
         assert "val_psnr" in row and "val_probe_embodiment_from_z_task" in row
         for name in FIGURES:
             assert row[f"val/{name}/_type"] == "image-file", sorted(row)
             assert (files / row[f"val/{name}/path"]).is_file()
         assert row["val/video_0/_type"] == "video-file" and (files / row["val/video_0/path"]).is_file()
-    assert all(not any(k.startswith("val/") for k in rows[s]) for s in (0, 2))
+    assert all(not any(k.startswith("val/") for k in rows[s]) for s in (1, 3))
 
 
 def test_metrics_jsonl_carries_the_same_scalars(offline_run):
@@ -101,7 +101,7 @@ def test_metrics_jsonl_carries_the_same_scalars(offline_run):
         assert wandb_scalars.keys() == scalars[step].keys(), step
         for k, v in wandb_scalars.items():
             assert v == pytest.approx(scalars[step][k], rel=1e-12, nan_ok=True), k
-    assert sorted(media) == [1, 3]
+    assert sorted(media) == [2, 4]
     for step, files in media.items():
         assert sorted(files) == sorted([f"val/{n}" for n in FIGURES] + ["val/video_0"])
         assert all((offline_run / path).is_file() for path in files.values())
