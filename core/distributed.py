@@ -131,7 +131,9 @@ def agree(*, finite: torch.Tensor | bool, flags: dict[str, bool], means: dict, m
     row = torch.cat(parts)
     if is_distributed():
         rows = torch.empty(dist.get_world_size() * row.numel(), dtype=row.dtype, device=device)
-        dist.all_gather_single(rows, row)  # gloo takes a flat output
+        # gloo takes a flat output; all_gather_single is all_gather_into_tensor's name from torch 2.13 on
+        gather = getattr(dist, "all_gather_single", dist.all_gather_into_tensor)
+        gather(rows, row)
         rows = rows.view(-1, row.numel())
     else:
         rows = row.reshape(1, -1)

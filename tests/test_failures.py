@@ -80,6 +80,7 @@ def _ended(procs: list[subprocess.Popen], since: float, bound: float, logs: list
     elapsed = time.time() - since
     text = "\n".join(log.read_text(errors="replace") for log in logs)
     assert all(p.returncode != 0 for p in procs), ([p.returncode for p in procs], text[-3000:])
+    assert "SIGABRT" not in text and "Signal 6 " not in text, text[-3000:]  # no rank aborted in its teardown
     lines = [line for line in text.splitlines() if line.startswith("error: ")]
     assert len(lines) == 1, (lines, text[-4000:])
     assert elapsed <= bound, f"ended {elapsed:.0f} s after the failure, bound {bound} s:\n{text[-2000:]}"
