@@ -389,7 +389,7 @@ class Trainer:
             log = MetricsLog(self.run_dir, self.cfg, enabled=self.rank == 0, resume_id=self.state.wandb_id,
                              echo=progress.write)
             self.state.wandb_id = self.state.wandb_id or log.run_id
-            with contextlib.closing(log), contextlib.closing(progress):  # the bar ends before any error is shown
+            with self._closing(log, progress):  # the bar ends before any error is shown
                 stopped, checkpoint, metrics = self._loop(flag, progress, log)
         export_dir = None
         if self.rank == 0:  # a failure of an earlier attempt is behind it now (core/watchdog.py wrote the record)
@@ -400,6 +400,17 @@ class Trainer:
             export_dir = self.export(self.run_dir / "export")
         return TrainResult(run_dir=self.run_dir, export_dir=export_dir, num_steps=self.step, metrics=metrics,
                            stopped_early=stopped, checkpoint=checkpoint)
+
+    @contextlib.contextmanager
+    def _closing(self, *things):
+        """Close `things` at the end of the block, however it ends, as one long phase: wandb's finish may upload
+        for a while on rank 0 (the other ranks wait for it at the export, within comm.init_timeout_s)."""
+        try:
+            yield
+        finally:
+            with self.watch.phase("closing the logs"):
+                for thing in things:
+                    thing.close()
 
     def _loop(self, flag: PreemptionFlag, progress: Progress, log: MetricsLog) -> tuple[bool, Path | None, dict]:
         """(stopped early, the last checkpoint, the last logged metrics); every rank runs the same steps."""
