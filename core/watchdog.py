@@ -161,13 +161,19 @@ class Watchdog:
         self.mark(what, step=step, timeout_s=self.short_s)
 
     @contextlib.contextmanager
-    def phase(self, what: str, *, step: int | None = None):
+    def phase(self, what: str, *, step: int | None = None, failing: bool = False):
         """Something long (a checkpoint, validation, the export): bounded by comm.init_timeout_s, as are the
-        process group's collectives meanwhile."""
+        process group's collectives meanwhile. `failing`: while an exception is on its way to `failed`, which says
+        where it was raised: the record keeps that place (only the bound is the long one)."""
         if self.world <= 1:
             yield
             return
         before = self.timeout_s
+        if failing:
+            self.since, self.timeout_s = time.time(), self.init_timeout_s
+            _set_collective_timeout(self.init_timeout_s)
+            yield
+            return
         self.mark(what, step=step, timeout_s=self.init_timeout_s)
         _set_collective_timeout(self.init_timeout_s)
         yield  # on an exception the record stays where it was raised (what `failed` says)

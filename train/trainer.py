@@ -405,10 +405,12 @@ class Trainer:
     def _closing(self, *things):
         """Close `things` at the end of the block, however it ends, as one long phase: wandb's finish may upload
         for a while on rank 0 (the other ranks wait for it at the export, within comm.init_timeout_s)."""
+        failing = True
         try:
             yield
+            failing = False
         finally:
-            with self.watch.phase("closing the logs"):
+            with self.watch.phase("closing the logs", failing=failing):
                 for thing in things:
                     thing.close()
 
