@@ -302,7 +302,8 @@ class Watchdog:
             self._call("set", "failure", json.dumps(dict(rank=self.rank, line=line)))
             if status == ENVIRONMENT:  # what launch/slurm/train.sbatch requeues on
                 self._write_record(line, status)
-            print(f"error: {line}", file=sys.stderr, flush=True)
+            # From the line's start: rank 0's progress bar may be mid-line on the same stderr (\r, as the bar's own).
+            print(f"\rerror: {line}", file=sys.stderr, flush=True)
             for q in to_kill:  # a stopped rank on this host would only wait for the launcher's SIGKILL
                 rec = (self._records().get(q) or {})
                 if rec.get("pid"):
