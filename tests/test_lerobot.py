@@ -130,7 +130,6 @@ def test_an_interrupted_export_resumes_to_the_same_bytes(human, reference, tmp_p
     assert "complete already" in capsys.readouterr().err
 
 
-@pytest.mark.multiprocess
 def test_the_same_frames_are_encoded_to_the_same_bytes(human, tmp_path):
     """What the resume above rests on: x264 with its macroblock tree wrote 2-4 different files for one of these
     clips over 40 encodings; now every encoding is the same file."""
@@ -145,6 +144,7 @@ def test_the_same_frames_are_encoded_to_the_same_bytes(human, tmp_path):
     assert all(len(h) == 1 for h in per_clip.values()), {i: len(h) for i, h in per_clip.items()}
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_two_processes_write_what_one_writes(human, reference, tmp_path):
     out = tmp_path / "two"
