@@ -119,6 +119,7 @@ class Watchdog:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._ending = False
+        self._failing_in: dict | None = None  # the record (and its bound) when an exception left the step
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Watchdog":
@@ -170,6 +171,7 @@ class Watchdog:
             return
         before = self.timeout_s
         if failing:
+            self._failing_in = self._failing_in or dict(self._own(), timeout_s=self.timeout_s)
             self.since, self.timeout_s = time.time(), self.init_timeout_s
             _set_collective_timeout(self.init_timeout_s)
             yield
@@ -240,9 +242,9 @@ class Watchdog:
     def _own(self) -> dict:
         return dict(step=self.step, what=self.what, since=self.since, seq=self.seq)
 
-    def _timeout_name(self) -> str:
-        return "comm.train_timeout_s" if self.timeout_s == self.train_timeout_s != self.init_timeout_s \
-            else "comm.init_timeout_s"
+    def _timeout_name(self, timeout_s: float | None = None) -> str:
+        t = self.timeout_s if timeout_s is None else timeout_s
+        return "comm.train_timeout_s" if t == self.train_timeout_s != self.init_timeout_s else "comm.init_timeout_s"
 
     # ------------------------------------------------------------------ finding the rank at fault
     def _diagnose(self, how: str, *, wait_s: float = 0.0) -> tuple[str, list[int]] | None:
@@ -322,10 +324,11 @@ class Watchdog:
         # The launcher SIGTERMs the other ranks once one has ended; this one ends by itself, after saying why.
         with contextlib.suppress(ValueError):  # not the main thread
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        where = self._failing_in or dict(self._own(), timeout_s=self.timeout_s)  # where it was raised
         if is_collective_failure(exc):
             said = re.sub(r"^\[[^\]]*\] ", "", one_line(exc))[:300]  # gloo's source location first
-            how = (f"seen by rank {self.rank} in {self._where(self._own())} as: {said} (the timeout there: "
-                   f"{self._timeout_name()} {self.timeout_s:g} s)")
+            how = (f"seen by rank {self.rank} in {self._where(where)} as: {said} (the timeout there: "
+                   f"{self._timeout_name(where['timeout_s'])} {where['timeout_s']:g} s)")
             self._report(self._diagnose(how, wait_s=SILENT_S + 2), ENVIRONMENT)
         if debug() or not foreseen:
             traceback.print_exception(exc, file=sys.stderr)
@@ -333,7 +336,7 @@ class Watchdog:
         text = one_line(exc)
         # A collective decision names its ranks itself, as does a message that starts with this rank.
         who = "" if getattr(exc, "collective", False) or text.startswith(f"rank {self.rank}:") else f"rank {self.rank}: "
-        self._report((f"{who}{text} (in {self._where(self._own())})", []), status)
+        self._report((f"{who}{text} (in {self._where(where)})", []), status)
 
     def _write_record(self, line: str, status: int) -> None:
         if self.run_dir is None:
