@@ -22,7 +22,7 @@ from core.config import Config
 from core.config_io import load_config
 from train.trainer import Trainer
 
-from tests.run_checks import assert_same_run, free_port, keys
+from tests.run_checks import ENV, assert_same_run, keys, train_command, worker_pids
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 8  # 3 steps per epoch at 2 ranks x 2 clips over 12 clips: the runs cross two epoch boundaries
@@ -38,16 +38,7 @@ def _args(shards, out, *extra) -> list[str]:
     ]
 
 
-def _command(nproc: int, args: list[str]) -> list[str]:
-    if nproc == 1:
-        return [sys.executable, "train/main.py", *args]
-    accelerate = str(Path(sys.executable).with_name("accelerate"))
-    # A port of its own per launch: a previous job's rendezvous port may still be held while it shuts down.
-    return [accelerate, "launch", "--config_file", "launch/accelerate/cpu.yaml", "--num_processes", str(nproc),
-            "--main_process_port", str(free_port()), "train/main.py", *args]
-
-
-ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+_command = train_command
 
 
 def _launch(nproc: int, args: list[str], timeout: int = 300) -> subprocess.CompletedProcess:
@@ -67,6 +58,7 @@ def reference(tiny_shards, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 @pytest.mark.parametrize("stop", [3, 4], ids=["epoch-boundary", "mid-epoch"])
 def test_stopped_and_resumed_run_is_bit_identical(reference, tiny_shards, tmp_path, stop):
@@ -81,26 +73,7 @@ def test_stopped_and_resumed_run_is_bit_identical(reference, tiny_shards, tmp_pa
     assert_same_run(reference, out, STEPS)
 
 
-def _worker_pids(pid: int) -> list[int]:
-    """Descendants of `pid` running train/main.py (the ranks under accelerate's torchrun)."""
-    found, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            children = Path(f"/proc/{p}/task/{p}/children").read_text().split()
-        except OSError:
-            continue
-        for c in map(int, children):
-            todo.append(c)
-            try:
-                if b"train/main.py" in Path(f"/proc/{c}/cmdline").read_bytes() and b"accelerate" not in Path(
-                        f"/proc/{c}/cmdline").read_bytes():
-                    found.append(c)
-            except OSError:
-                pass
-    return found
-
-
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_sigusr1_saves_at_the_next_step_and_resume_matches(reference, tiny_shards, tmp_path):
     out = tmp_path / "run"
@@ -110,7 +83,7 @@ def test_sigusr1_saves_at_the_next_step_and_resume_matches(reference, tiny_shard
     deadline = time.time() + 240
     while time.time() < deadline and not (metrics.exists() and metrics.read_text().strip()):
         time.sleep(0.05)
-    workers = _worker_pids(proc.pid)
+    workers = worker_pids(proc.pid)
     assert len(workers) == 2, workers
     for pid in workers:
         os.kill(pid, signal.SIGUSR1)
@@ -123,6 +96,7 @@ def test_sigusr1_saves_at_the_next_step_and_resume_matches(reference, tiny_shard
     assert_same_run(reference, out, STEPS)
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 @pytest.mark.parametrize("before, after", [(2, 1), (1, 2)])
 def test_checkpoint_resumes_on_another_number_of_processes(tiny_shards, tmp_path, before, after):
@@ -131,7 +105,7 @@ def test_checkpoint_resumes_on_another_number_of_processes(tiny_shards, tmp_path
     result = _launch(after, _args(tiny_shards, out, "train.max_steps=5"))
     assert "resumed from" in result.stdout and "exported weights" in result.stdout
     steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
-    assert steps == [0, 1, 2, 3, 4]
+    assert steps == [1, 2, 3, 4, 5]  # one numbering: the step after which its checkpoint is named
     weights = load_file(out / "export" / "model.safetensors")
     assert all(torch.isfinite(v).all() for v in weights.values())
 
@@ -233,6 +207,7 @@ du.shutdown()
 """
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_fsdp_and_single_process_agree_on_the_first_steps(tiny_shards, tmp_path):
     """The same global batches (4 clips, split 2 + 2 over two processes): fp32 on CPU, so the first steps'
@@ -285,6 +260,7 @@ du.shutdown()
 """
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_fsdp2_gradients_equal_one_process_gradients_and_it_warns_of_no_view(tiny_shards, tmp_path):
     """One step's gradients of every trainable parameter, the same global batch of 4 clips split 2 + 2 over two
@@ -345,6 +321,7 @@ def test_export_from_checkpoint_and_load_exported_prediction(tiny_shards, tmp_pa
     assert torch.equal(ours, trained)
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_async_checkpoints_resume_exactly(reference, tiny_shards, tmp_path):
     out = tmp_path / "run"
@@ -376,7 +353,7 @@ def test_non_finite_steps_are_skipped_then_stop_the_run(tiny_shards, tmp_path, m
         assert all(torch.equal(a, b) for a, b in zip(club_before, trainer.club.parameters())) == (step in poisoned)
         trainer.step += 1
     assert trainer.num_skipped == 2 and trainer.num_nonfinite == 1
-    with pytest.raises(TrainingError, match="2 consecutive non-finite steps"):
+    with pytest.raises(TrainingError, match=r"^non-finite loss or gradient in 2 consecutive steps \(the last: step 5;"):
         trainer.train_step(batches)
 
 
@@ -403,6 +380,7 @@ def _torchrun(nproc: int, args: list[str]) -> subprocess.CompletedProcess:
     return result
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_deepspeed_zero2_stop_and_resume_is_bit_identical(tiny_shards, tmp_path):
     """ZeRO-2 on 2 CPU processes (plain torchrun: accelerate's DeepSpeed launch checks batch sizes against
@@ -456,12 +434,13 @@ def test_periodic_validation_in_one_process(tiny_shards, tmp_path):
                  "eval.steps=2", "train.max_steps=4")).run()
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     val = [r for r in records if "val_psnr" in r]
-    assert [r["step"] for r in val] == [1, 3]
+    assert [r["step"] for r in val] == [2, 4]
     assert all(r["val_clips"] == 6 and "val_probe_embodiment_from_z_task" in r for r in val)
     assert all(r["val_cond_ratio"] > 0 and r["val_swap_inside_mask"] >= 0 and "val_swap_outside_mask" in r for r in val)
     assert not any(k.startswith("val_transfer") for r in val for k in r)  # no counterparts in these shards
 
 
+@pytest.mark.multiprocess
 @pytest.mark.slow
 def test_validation_over_a_set_that_does_not_divide_across_ranks(tiny_shards, counterpart_shards, tmp_path):
     """5 held-out clips with counterparts over 2 ranks: rank 0 swaps clips 0 and 2 (human_hand) to clip 4's z_emb

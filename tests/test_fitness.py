@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from data import fitness, synthetic
+from data import fitness
+from data.synthetic import world as synthetic
 from data.inspect import main as inspect_main
 from data.provenance import stamp
 from data.schema import encode_image, encode_sample

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 
-from data.synthetic import write_dataset
+from data.synthetic.shards import write_dataset
 from train.main import main as train_main
 from train.objective import unpaired
 
