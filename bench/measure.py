@@ -53,8 +53,10 @@ def baseline_cells_of(metrics: dict, novel: str | None = None) -> dict[str, floa
     return cells
 
 
-def measure(settings: EvalSettings, *, novel: str | None, quiet: bool = False) -> dict[str, float | None]:
-    """Evaluate (evaluation.evaluate) and read the cells: the baseline's when `settings.vace_baseline`."""
+def measure(settings: EvalSettings, *, novel: str | None, quiet: bool = False,
+            features: dict | None = None) -> dict[str, float | None]:
+    """Evaluate (evaluation.evaluate; `features`: its cache of the held-out clips' frozen features, shared by the
+    evaluations of one process) and read the cells: the baseline's when `settings.vace_baseline`."""
     with contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext():
-        metrics = evaluate(settings)
+        metrics = evaluate(settings, features=features)
     return baseline_cells_of(metrics, novel) if settings.vace_baseline else cells_of(metrics, novel)

@@ -205,7 +205,7 @@ def run_seed(seed: int, spec, data: Data, *, threads: int | None = None, quiet: 
     if threads is not None:
         import torch
         torch.set_num_threads(threads)
-    store, results, events = Store(spec.cache), {}, []
+    store, results, events, features = Store(spec.cache), {}, [], {}
     provenance = dict(commit=commit(), machine=machine())
     for p in plan(seed, spec, data):
         kept = store.get(p.key)
@@ -219,7 +219,7 @@ def run_seed(seed: int, spec, data: Data, *, threads: int | None = None, quiet: 
             continue
         started = time.time()
         train_to(p, spec, data, quiet=quiet)
-        values = measure(p.settings, novel=spec.backbone.novel, quiet=quiet)
+        values = measure(p.settings, novel=spec.backbone.novel, quiet=quiet, features=features)
         store.put(p.key, p.cell, p.parts, values, seconds=time.time() - started, provenance=provenance)
         results[(p.cell.variant, p.cell.steps)] = values
         events.append(("computed", p.cell, why))

@@ -177,15 +177,21 @@ class EvalSettings:
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in self.LOCATION}
 
 
-def _records(args: EvalSettings, model, frozen, device: torch.device) -> list[dict]:
-    """Each held-out clip's batch, frozen features and embeddings (raw shards only: videos to compare against)."""
+def _records(args: EvalSettings, model, frozen, device: torch.device, features: dict | None = None) -> list[dict]:
+    """Each held-out clip's batch, frozen features and embeddings (raw shards only: videos to compare against);
+    `features` maps a clip's key to its frozen features computed before (and takes the ones computed here)."""
     records = []
     for batch in held_out_batches(args.shards, num_frames=args.num_frames, height=args.height, width=args.width,
                                   mask_kind=args.mask,
                                   fps=args.fps, max_clips=args.max_clips, seed=args.seed):
         if "features" in batch:
             raise RuntimeError("evaluation needs raw shards (videos to compare against), not precomputed ones")
-        x = frozen.inputs(batch, device)
+        key = batch["key"][0]
+        x = features.get(key) if features is not None else None
+        if x is None:
+            x = frozen.inputs(batch, device)
+            if features is not None:
+                features[key] = x
         z_task, z_emb = embed(model, x)
         (task,), (embodiment,) = labels(batch)
         records.append(dict(key=batch["key"][0], task=task, embodiment=embodiment, batch=batch, x=x, z_task=z_task,
@@ -294,10 +300,14 @@ def check_fitness(args, config: dict) -> None:
     fitness.judge(found, "evaluate", allowed).enforce(f"--shards {args.shards}")
 
 
-def evaluate(args: EvalSettings) -> dict:
+def evaluate(args: EvalSettings, *, features: dict | None = None) -> dict:
     """The evaluation's metrics (what OUT/metrics.json holds). Writes --out (core/outputs.py: a folder holding other
     files is refused, an earlier evaluation there is replaced, and the command says so). The folder is checked first
-    and claimed only once every input is read, so that a refusal leaves nothing behind."""
+    and claimed only once every input is read, so that a refusal leaves nothing behind.
+
+    `features`, for a caller that evaluates many exports of one backbone on the same held-out clips and settings (the
+    benchmark): a dict this call reads the clips' frozen features from and adds them to, per backbone (the export's
+    backbone record), so that the frozen encoders run once per clip, not once per evaluation."""
     out = Path(args.out)
     identity = config_hash({k: v for k, v in dataclasses.asdict(args).items() if k != "out"})
     check(out, writer=WRITER, identity=identity)  # the folder's refusals (and whether it can be written) first
@@ -318,7 +328,11 @@ def evaluate(args: EvalSettings) -> dict:
         steps=args.steps, guidance_scale=args.guidance, scheduler=args.scheduler, shift=args.shift)
     pipe = Pipeline(model, frozen, settings=settings, export_dir=args.export)
     stage(f"reading and embedding up to {args.max_clips} held-out clips of {args.shards}")
-    records = _records(args, model, frozen, device)
+    if features is not None:
+        features = features.setdefault(config_hash(dict(read_export_config(args.export)["backbone"],
+                                                        clip=(args.shards, args.num_frames, args.height, args.width,
+                                                              args.fps, args.mask, args.max_clips, args.seed))), {})
+    records = _records(args, model, frozen, device, features)
     output = claim(out, writer=WRITER, identity=identity)
     real_features = i3d(torch.stack([r["batch"]["video"][0] for r in records])) if i3d is not None else None
     neutral_words = settings.replace(agent_words="neutral")
@@ -328,7 +342,8 @@ def evaluate(args: EvalSettings) -> dict:
         `neutral` the backbone reads its prompt without the agent words (prepared once per clip and kind)."""
         key = "prepared_neutral" if neutral else "prepared"
         if key not in r:
-            r[key] = pipe.prepare(r["batch"], settings=neutral_words if neutral else settings)
+            r[key] = pipe.prepare(r["batch"], settings=neutral_words if neutral else settings,
+                                  vace_context=r["x"]["vace_context"])
         out = pipe.sample(r[key], seeds=[clip_seed(args.seed, r["key"])], z_emb=z_emb, settings=settings)
         return out["frames"][0]
 
@@ -341,7 +356,7 @@ def evaluate(args: EvalSettings) -> dict:
             """Clip `r` by the backbone alone with `image` as VACE's reference image, its noise from (--seed, its key):
             the clip's prepared context (the same frozen models') with the image's frame put before it."""
             if "prepared" not in r:
-                r["prepared"] = pipe.prepare(r["batch"], settings=settings)
+                r["prepared"] = pipe.prepare(r["batch"], settings=settings, vace_context=r["x"]["vace_context"])
             prepared = vace.with_references(r["prepared"], [[image]])
             return vace.sample(prepared, seeds=[clip_seed(args.seed, r["key"])], z_emb=blank, settings=settings)["frames"][0]
 

@@ -188,12 +188,14 @@ class Pipeline:
 
     @torch.no_grad()
     def prepare(self, batch: dict, *, settings: Settings | None = None,
-                reference_images: list[list[np.ndarray]] | None = None) -> dict:
+                reference_images: list[list[np.ndarray]] | None = None,
+                vace_context: torch.Tensor | None = None) -> dict:
         """What sampling a batch needs besides the target embodiment, computed once however often it is sampled: the
         backbone's text features (per `settings.agent_words`), z_task, the VACE context of the source with the agent
         masked out. `batch` is in data.collate's format (video uint8 [B, F, H, W, 3], mask bool [B, F, H, W],
         motion, objects, prompt). `reference_images`, per clip the same number of uint8 [h, w, 3] images, go before
-        the clip in the VACE context as WanVACEPipeline puts them (`with_references`)."""
+        the clip in the VACE context as WanVACEPipeline puts them (`with_references`). `vace_context`: the batch's
+        context when the caller holds it already (FrozenModels.features computes the same), not encoded again."""
         s = settings or self.settings
         b, f, h, w, _ = batch["video"].shape
         self.check_size(f, h, w)
@@ -203,8 +205,9 @@ class Pipeline:
                                     motion=batch["motion"].to(device).float(), objects=batch["objects"].to(device).float())
         if s.agent_words == "neutral":  # what the backbone reads; z_task keeps the prompt as it is
             text_features = self.frozen.encode_text([neutral_prompt(p) for p in batch["prompt"]])[0]
-        video, mask = pixels(batch, device=device, dtype=self.frozen.vae.dtype)
-        vace_context = self.frozen.vace_context(conditioning_video(video, mask), mask)
+        if vace_context is None:
+            video, mask = pixels(batch, device=device, dtype=self.frozen.vae.dtype)
+            vace_context = self.frozen.vace_context(conditioning_video(video, mask), mask)
         prepared = dict(text_features=text_features, z_task=z_task, vace_context=vace_context, clips=b, references=0)
         return prepared if reference_images is None else self.with_references(prepared, reference_images)
 
