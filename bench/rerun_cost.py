@@ -129,8 +129,9 @@ def table(runs: list[Run]) -> str:
 
 def report(runs: list[Run], command: str) -> str:
     edits = sorted({r.edited for r in runs if r.edited})
+    threads = os.environ.get("OMP_NUM_THREADS", "unset")
     return (f"# What a rerun of the ablation benchmark costs after an edit\n\n"
-            f"Command: `{command}`\n\nMachine: {machine()}; OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')};"
+            f"Command: `{command}`\n\nMachine: {machine()}; OMP_NUM_THREADS={threads};"
             f" {date.today().isoformat()}, run from commit {commit()}.\n\n"
             f"Each commit's three runs share one output folder: cold, then after each edit in turn. The edits:\n"
             + "".join(f"- {e}\n" for e in edits) + "\n" + table(runs))
