@@ -188,7 +188,7 @@ def test_standardised_estimator_finds_the_class_in_a_small_spread():
 
 def test_standardised_bound_cannot_be_lowered_by_rescaling():
     # The raw bound falls with the scale of z_emb (the encoders lowered it that way,
-    # results/club-paper-form-cpu2-2026-12-14.md); the standardised one does not change under an affine map of
+    # results/archive/club-paper-form-cpu2-2026-12-14.md); the standardised one does not change under an affine map of
     # z_task or a rescaling of z_emb.
     g = torch.Generator().manual_seed(0)
     x, y = _embodiment_like(2048, g, spread=1.0)
