@@ -142,10 +142,9 @@ class ClubConfig:
                             "the margin (docs/architecture.md, Departures from the paper); false = the bound itself, as in the paper")
     null_margin: bool = doc(True, "with club.hinge, the margin follows the batch: the bound's 95th percentile over 16 "
                                   "shufflings of the gathered batch's (z_task, z_emb) pairs, its null (train/objective.py); "
-                                  "false = the constant club.margin (results/null-margin-tuning-backbone-v3-cpu2-2026-12-18-4af2e1d.md)")
-    margin: float = doc(0.2, "with club.hinge and club.null_margin=false, the bound L_disentangle leaves alone: the "
-                             "bound's noise over a batch of 12 on the synthetic benchmark (sd 0.10-0.18 where z_task "
-                             "holds no embodiment), 0 = the plain hinge (results/ablations-cpu2-2026-12-16-7d850ef.md)",
+                                  "false = the constant club.margin")
+    margin: float = doc(0.2, "with club.hinge and club.null_margin=false, the constant margin: a bound at or below "
+                             "it gives the main model no gradient; 0 = the plain hinge, max(bound, 0)",
                         domain=NON_NEGATIVE)
     warmup_steps: int = doc(0, "linear warm-up of the estimator's learning rate", domain=NON_NEGATIVE)
 

@@ -5,12 +5,10 @@ Trained by its own optimizer on detached embeddings (`learning_loss`); the main 
 
 With `standardize` (the default, `club.standardize`) the estimator reads z_task standardised per
 dimension over the batch and predicts the L2-normalised z_emb, the direction the embodiment
-contrast shapes. Both maps are taken with gradient, so the bound does not change when either
-embedding is rescaled, as the mutual information does not. On raw embeddings (`standardize=False`,
-the CLUB reference's form) the bound can be lowered by shrinking z_emb, which the encoders did
-instead of removing what z_task knows of the embodiment. On the synthetic benchmark L_disentangle
-lowered the embodiment probe on z_task only with both maps; with either alone, or neither, it did
-not (results/club-paper-form-cpu2-2026-12-14.md).
+contrast shapes. Both maps are taken with gradient, so the bound does not change under a positive
+affine map of z_task per dimension or a rescaling of z_emb, as the mutual information does not. On
+raw embeddings (`standardize=False`, the CLUB reference's form) the bound also falls when z_emb
+shrinks, a fall that removes nothing z_task knows of the embodiment.
 """
 
 from __future__ import annotations

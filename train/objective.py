@@ -7,8 +7,8 @@ with club.hinge and club.null_margin, or past club.margin) joins on steps 0, clu
 (all ranks' embeddings, gathered with gradient). The estimator learns q(z_emb | z_task) from the step's
 detached embeddings (gathered from all ranks: the batches the bound is taken over, since its
 standardisation uses the batch's statistics) and takes club.estimator_steps AdamW steps on them after
-every applied step: the bound's gradient only removes information while the estimator keeps up with the
-encoders (results/club-paper-form-cpu2-2026-12-14.md).
+every applied step, so that the next step's bound is taken through an estimator fitted to the encoders as
+they now are.
 
 `Objective` owns everything of the estimator's optimisation -- the estimator, its AdamW, its learning-rate
 schedule and the step's buffer of embeddings -- and checkpoints it as one Stateful part

@@ -2,9 +2,9 @@
 
     python -m bench.backbone --out DIR [--seed 0] [--held-out-embodiment gripper_black] [--threads 2]
 
-The method freezes a pretrained VACE; on the synthetic benchmark a random one reconstructs nothing (its VAE scores
-below a constant video), so no edit can be seen. This command pretrains one with the real classes, as Wan and
-VACE are trained, at the `synthetic` preset's dimensions (model/presets.py), in three parts:
+The method freezes a pretrained VACE, and an edit shows only through a backbone that can draw the world it edits.
+This command pretrains one with the real classes, as Wan and VACE are trained, at the `synthetic` preset's
+dimensions (model/presets.py), in three parts:
 
 1. the VAE (`vae.py`): `AutoencoderKLWan` on crops, frames and clips of the synthetic world, the agent's pixels
    weighted, then its decoder alone; its latents' statistics written into its config;
