@@ -4,7 +4,9 @@ The rule: the run's resolved config is compared key by key with the config.yaml 
 
 - keys a resumed run may change (`core.config.RESUMABLE_CHANGES`: max_steps, devices, paths to the frozen
   weights, checkpoint/eval/logging settings) and where the run sits (`core.config.LOCATION`: train.output_dir,
-  train.name) are skipped, so a run directory can move and a checkpoint can seed a new one;
+  train.name) are skipped, so a run directory can move and a checkpoint can seed a new one; except where such a
+  key is the horizon of a schedule that decays over it (`core.config.HORIZONS`: train.max_steps under
+  optim.schedule=cosine), which must be equal, so that the resumed run is the uninterrupted one;
 - a key the checkpoint's config.yaml lacks (it was written before the key existed) is taken at its declared
   old-behaviour value (`core.config.PREDATING`);
 - every other key must be equal. The same comparison that decides also explains: a refusal names each key
@@ -24,7 +26,7 @@ import yaml
 from checkpoints import state as ckpt
 from checkpoints.state import CheckpointError
 from core import distributed as dist_utils
-from core.config import LOCATION, PREDATING, RESUMABLE_CHANGES, Config
+from core.config import HORIZONS, LOCATION, PREDATING, RESUMABLE_CHANGES, Config
 from core.config_io import ConfigError, yaml_text
 
 SHOWN = 4  # differing keys named in a refusal (then "and N more")
@@ -45,10 +47,22 @@ def _free(key: str) -> bool:
     return any(key == f or key.startswith(f + ".") for f in RESUMABLE_CHANGES + LOCATION)
 
 
+def _horizon_of(key: str, ours: dict) -> str | None:
+    """The schedule `key` is the horizon of in the run `ours` (flat), e.g. "optim.schedule=cosine", or None."""
+    found = [f"{k}={v}" for k, v in HORIZONS.get(key, {}).items() if ours.get(k) == v]
+    return " and ".join(found) or None
+
+
 def differences(ours: dict, theirs: dict) -> list[str]:
     """What keeps a run (`ours`, flat) from resuming a checkpoint of `theirs` (flat), one phrase per key."""
     out = []
     for key in sorted(ours.keys() | theirs.keys()):
+        horizon = _horizon_of(key, ours)
+        if horizon and key in theirs and ours.get(key) != theirs[key]:
+            out.append(f"{key} ({ours.get(key)!r} here, {theirs[key]!r} there; the horizon of {horizon}: the "
+                       "learning rates from here on would not be the uninterrupted run's; train.stop_after_steps "
+                       "stops a run earlier)")
+            continue
         if _free(key):
             continue
         if key not in theirs:

@@ -294,6 +294,12 @@ RESUMABLE_CHANGES = (
     "checkpoint", "comm", "eval", "logging", "sampler",
 )
 
+# Settings that are the horizon of a schedule, with the settings under which they are: each, a key of
+# RESUMABLE_CHANGES, may change on resume only while no schedule decays over it (checkpoints/resume.py), else the
+# resumed run's learning rates would not be the uninterrupted run's (train.stop_after_steps stops a run earlier
+# without moving its horizon). The CLUB estimator's schedule is constant after its warm-up: no horizon.
+HORIZONS = {"train.max_steps": {"optim.schedule": "cosine"}}
+
 # Keys added after runs were written, each with the value that behaves as those runs did: a checkpoint whose
 # config.yaml lacks the key resumes in a run that sets that value (checkpoints/resume.py). A new key that changes
 # what a run does gets an entry here.

@@ -7,7 +7,7 @@ import yaml
 
 from checkpoints.resume import check_same_run, differences, flat
 from checkpoints.state import CheckpointError
-from core.config import LOCATION, PREDATING, RESUMABLE_CHANGES, Config
+from core.config import HORIZONS, LOCATION, PREDATING, RESUMABLE_CHANGES, Config
 from core.config_io import load_config, yaml_text
 
 
@@ -33,6 +33,29 @@ def test_every_free_key_is_a_key_or_section_of_the_config():
     for free in RESUMABLE_CHANGES + LOCATION:
         assert any(k == free or k.startswith(free + ".") for k in keys), free
     assert all(k in keys for k in PREDATING)
+
+
+def test_a_horizon_may_change_only_while_nothing_decays_over_it(tmp_path):
+    """train.max_steps is free under a constant schedule; under a cosine one it is the schedule's horizon, and a
+    resumed run with another would not be the uninterrupted run: refused in one line naming the key and why."""
+    (tmp_path / "constant").mkdir()
+    (tmp_path / "cosine").mkdir()
+    constant = _recorded(tmp_path / "constant")
+    check_same_run(load_config(Config, ["train.max_steps=999"]), constant)
+    cosine = _recorded(tmp_path / "cosine", "optim.schedule=cosine")
+    check_same_run(load_config(Config, ["optim.schedule=cosine", "train.stop_after_steps=3"]), cosine)
+    with pytest.raises(CheckpointError) as exc:
+        check_same_run(load_config(Config, ["optim.schedule=cosine", "train.max_steps=999"]), cosine)
+    lines = str(exc.value).splitlines()
+    assert len(lines) == 1 and ("it differs in train.max_steps (999 here, 40 there; the horizon of optim.schedule="
+                                "cosine: the learning rates from here on would not be the uninterrupted run's; "
+                                "train.stop_after_steps stops a run earlier): set them back") in lines[0]
+
+
+def test_every_horizon_is_a_free_key_under_settings_of_the_config():
+    keys = flat(yaml.safe_load(yaml_text(Config())))
+    for key, schedules in HORIZONS.items():
+        assert key in RESUMABLE_CHANGES and key in keys and all(k in keys for k in schedules), key
 
 
 def test_a_changed_key_is_refused_naming_both_values(tmp_path):

@@ -163,6 +163,22 @@ def test_a_refused_checkpoint_says_what_differs_and_the_advice_works(tiny_shards
     _run(tiny_shards, tmp_path / "another", "loss.lambda_emb=0.25", "train.max_steps=1")  # the advice works
 
 
+def test_a_cosine_run_resumes_only_with_its_horizon_and_then_equals_the_uninterrupted_run(tiny_shards, tmp_path):
+    """train.max_steps is the cosine schedule's horizon: a resumed run that moves it is refused, naming the key and
+    why; with it kept (stopping early with train.stop_after_steps) the resumed run is the uninterrupted one."""
+    cosine = ("optim.schedule=cosine", "optim.warmup_steps=1")
+    _run(tiny_shards, tmp_path / "ref", *cosine)
+    out = tmp_path / "run"
+    _run(tiny_shards, out, *cosine, "train.stop_after_steps=2")
+    with pytest.raises(ckpt.CheckpointError) as exc:
+        Trainer(load_config(Config, _args(tiny_shards, out, *cosine, f"train.max_steps={2 * STEPS}")))
+    assert len(str(exc.value).splitlines()) == 1
+    assert (f"it differs in train.max_steps ({2 * STEPS} here, {STEPS} there; the horizon of optim.schedule=cosine: "
+            "the learning rates from here on would not be the uninterrupted run's") in str(exc.value)
+    _run(tiny_shards, out, *cosine)
+    assert_same_run(tmp_path / "ref", out, STEPS)
+
+
 def test_a_checkpoint_from_before_a_key_resumes_with_the_value_that_behaves_as_it_did(tiny_shards, tmp_path):
     """A checkpoint written before club.margin existed (config.yaml without it) resumes with club.margin=0, the
     old behaviour (core.config.PREDATING); with the default the refusal says which value continues it."""
