@@ -27,6 +27,8 @@ from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
 
+from core import atomic
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("core", "model", "data", "checkpoints", "inference", "evaluation", "train", "bench")
 # The config schema: its dataclass fields' defaults enter a key through the resolved config, not through the code.
@@ -158,9 +160,7 @@ def files_digest(paths: list[Path] | tuple[Path, ...], *, relative_to: Path | No
     for path in sorted(Path(p) for p in paths):
         name = path.relative_to(relative_to).as_posix() if relative_to else path.name
         h.update(name.encode() + b"\0")
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
+        atomic.stream_into(h, path)
         h.update(b"\0")
     return h.hexdigest()[:20]
 

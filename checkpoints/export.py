@@ -34,6 +34,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from core.atomic import sha256_of, stream_into
 from core.config import ModelConfig
 from core.config_io import config_hash
 from core.outputs import claim_whole
@@ -140,14 +141,6 @@ def write_export(
         (tmp / "config.json").write_text(json.dumps(config, indent=2, default=str))
         (tmp / "README.md").write_text(_model_card(config, weights))
     return out_dir
-
-
-def sha256_of(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 24):
-            digest.update(chunk)
-    return "sha256:" + digest.hexdigest()
 
 
 def file_record(path: Path) -> dict:
@@ -264,9 +257,7 @@ def export_hash(export_dir: str | Path) -> str:
     files' checksums, config.json `files`, which say whether the files are whole)."""
     digest = hashlib.sha256()
     for name in ("config.json", "model.safetensors"):
-        with open(Path(export_dir) / name, "rb") as f:
-            while chunk := f.read(1 << 24):
-                digest.update(chunk)
+        stream_into(digest, Path(export_dir) / name)
     return "sha256:" + digest.hexdigest()
 
 

@@ -8,11 +8,14 @@ next write replaces.
 What is renamed into place gets the modes the process's umask gives a new file or folder (0644 / 0755 under
 the usual 022), whatever the library that wrote it chose: safetensors writes through a private 0600
 temporary file, which would leave exported weights unreadable to the rest of a shared project's group.
+
+A file's checksum is read here too (`sha256_of`, `stream_into`): in blocks, so a weights file is never read whole.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import shutil
 import stat
@@ -108,3 +111,16 @@ def write_bytes(path: str | Path, data: bytes) -> Path:
 
 def write_text(path: str | Path, text: str) -> Path:
     return write_bytes(path, text.encode("utf-8"))
+
+
+def stream_into(digest, path: str | Path):
+    """`digest` (a hashlib object) updated with the bytes of the file at `path`, read 16 MiB at a time."""
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 24):
+            digest.update(chunk)
+    return digest
+
+
+def sha256_of(path: str | Path) -> str:
+    """"sha256:<hex>" of a file's bytes."""
+    return "sha256:" + stream_into(hashlib.sha256(), path).hexdigest()

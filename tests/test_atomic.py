@@ -32,3 +32,14 @@ def test_a_folder_written_by_safetensors_gets_the_umask_modes(tmp_path, mask):
         assert _mode(tmp_path / "weights.safetensors") == 0o666 & ~mask
     finally:
         os.umask(old)
+
+
+def test_a_files_checksum_is_its_bytes_sha256_read_in_blocks(tmp_path):
+    import hashlib
+
+    data = os.urandom((1 << 24) + 5)  # more than one block
+    (tmp_path / "a").write_bytes(data)
+    (tmp_path / "b").write_bytes(b"tail")
+    assert atomic.sha256_of(tmp_path / "a") == "sha256:" + hashlib.sha256(data).hexdigest()
+    both = atomic.stream_into(atomic.stream_into(hashlib.sha256(), tmp_path / "a"), tmp_path / "b")
+    assert both.hexdigest() == hashlib.sha256(data + b"tail").hexdigest()
