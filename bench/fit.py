@@ -4,7 +4,6 @@ or, for a variant that trains nothing, its freshly built model exported (closed 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import io
 import shutil
 from pathlib import Path
@@ -38,8 +37,8 @@ def fit(cfg: Config, *, trains: bool, quiet: bool = False) -> Path:
     with contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext():
         if trains:
             return train(cfg).export_dir
-        model, frozen = build.build(cfg.model, torch.device("cpu"))
+        model, _ = build.build(cfg.model, torch.device("cpu"))
         club = build.club_estimator(cfg.model, cfg.club)
-        return write_export(run / "export", model=model, club=club, backbone=build.backbone_record(cfg.model, frozen),
+        return write_export(run / "export", model=model, club=club, model_config=cfg.model, club_config=cfg.club,
                             training=dict(num_steps=0, untrained="the backbone with a freshly built adapter"),
-                            sampler=dataclasses.asdict(cfg.sampler), clip=trained_clip(cfg.data))
+                            sampler=cfg.sampler, clip=trained_clip(cfg.data))

@@ -6,10 +6,12 @@ An export is a directory:
                         a plain `WanVACETransformer3DModel`; the new parts sit under `cond_attn.*`,
                         `cond_tokens.*`, `task_encoder.*`, `embodiment_encoder.*`.
     club.safetensors    the CLUB estimator q(z_emb | z_task) (diagnostics: the MI bound).
-    config.json         format version, the backbone (preset, hub id or path, its diffusers config and the
-                        sha256 of its weights), the image encoder, every dimension and setting needed to
-                        rebuild, the conditioning modules' version, the sampler defaults (those of diffusers'
-                        WanVACEPipeline), training summary, `trained_clip` (the clip size, frame count and fps
+    config.json         format version, `model` and `club`: the config sections (core.config ModelConfig,
+                        ClubConfig) the model and the estimator were built from, which the loader rebuilds
+                        them from; the backbone's diffusers config and the sha256 of its weights (checked
+                        against the backbone rebuilt), the conditioning modules' version, the sampler
+                        defaults (core.config.SamplerConfig: diffusers' WanVACEPipeline's, or the run's
+                        `sampler`), training summary, `trained_clip` (the clip size, frame count and fps
                         the model was trained at: inference.translate and evaluation.evaluate warn on another,
                         with its cost, data/fitness.py), and `files`: the size and sha256 of each weights
                         file, checked whenever the export is loaded (a copy cut short or a flipped byte is
@@ -18,9 +20,10 @@ Written into a temporary sibling directory and renamed when complete, so a reade
 is claimed first (core.outputs: a folder holding anything but an earlier export is refused, an earlier export
 is replaced and the command says so).
 
-Format version 3 is the one this package writes and reads (`files`: each weights file's size and sha256,
-checked at load); versions 1 and 2 were written only during this repository's own development and are refused
-in one line naming the version, as an export of another format is.
+Format version 4 is the one this package writes and reads (the `model` and `club` configs; since version 3,
+`files`: each weights file's size and sha256, checked at load); earlier versions (3: the settings read back from
+the modules) are refused in one line naming the version, as an export of another format is: export the
+checkpoint again.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from core.atomic import sha256_of, stream_into
-from core.config import ModelConfig
+from core.config import ClubConfig, ModelConfig, SamplerConfig
 from core.config_io import config_hash
 from core.outputs import claim_whole
 from model import build
@@ -44,25 +47,11 @@ from model.conditioned import CONDITIONING_VERSION, ConditionedVACE
 from model.frozen import FrozenModels
 
 FORMAT = "xembody-export"
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 READ_VERSIONS = (FORMAT_VERSION,)
 FILES = ("config.json", "model.safetensors", "club.safetensors")
 WEIGHTS_FILES = ("model.safetensors", "club.safetensors")  # what config.json `files` records and load checks
 
-# Wan's default negative prompt, in the English that diffusers' Wan pipeline examples pass (Wan's own
-# `sample_neg_prompt` is the Chinese original of the same list).
-WAN_NEGATIVE_PROMPT = (
-    "Bright tones, overexposed, static, blurred details, subtitles, style, works, paintings, images, static, "
-    "overall gray, worst quality, low quality, JPEG compression residue, ugly, incomplete, extra fingers, poorly "
-    "drawn hands, poorly drawn faces, deformed, disfigured, misshapen limbs, fused fingers, still picture, messy "
-    "background, three legs, many people in the background, walking backwards"
-)
-# The sampler an inference package uses by default: diffusers' WanVACEPipeline.__call__ (50 steps, guidance
-# 5.0, conditioning_scale 1.0) with the published Wan2.1 scheduler (UniPCMultistepScheduler, flow_prediction,
-# use_flow_sigmas, flow_shift 3.0 at 480p) and Wan's negative prompt. vace_scale is the model's own.
-SAMPLER_DEFAULTS = dict(scheduler="unipc", steps=50, guidance_scale=5.0, shift=3.0, negative_prompt=WAN_NEGATIVE_PROMPT,
-                        # ours, not WanVACEPipeline's: does the backbone read the prompt's agent words (data.prompts)
-                        agent_words="keep")
 WRITER = "checkpoints.export"  # the name an export folder's output marker carries (core/outputs.py)
 
 
@@ -72,19 +61,6 @@ def _unmarked_export(folder: Path) -> bool:
         return json.loads((folder / "config.json").read_text()).get("format") == FORMAT
     except (OSError, ValueError, AttributeError):
         return False
-
-
-def model_settings(model: ConditionedVACE) -> dict:
-    """The constructor arguments of a ConditionedVACE, read back from the module."""
-    return dict(
-        text_dim=model.task_encoder.text.proj.in_features,
-        image_dim=model.embodiment_encoder.encoder.proj.in_features,
-        embed_dim=model.cond_tokens.task.in_features,
-        encoder_heads=model.task_encoder.text.layer.self_attn.num_heads,
-        num_cond_tokens=model.cond_tokens.num_tokens,
-        vace_scale=model.vace_scale,
-        injection=model.injection,
-    )
 
 
 def _public_config(config) -> dict:
@@ -102,19 +78,21 @@ def write_export(
     *,
     model: ConditionedVACE,
     club: CLUBEstimator,
-    backbone: dict,
+    model_config: ModelConfig,
+    club_config: ClubConfig,
     training: dict,
     weights: dict[str, torch.Tensor] | None = None,
-    sampler: dict | None = None,
+    sampler: SamplerConfig | None = None,
     clip: dict | None = None,
 ) -> Path:
-    """Write an export; `backbone` holds preset, pretrained, image_encoder, seed, max_text_len (and the
-    revisions and image processor of model.build.backbone_record).
+    """Write an export of `model` and `club`, built from `model_config` and `club_config` (model.build): recorded as
+    they are, the loader rebuilds both from them.
 
     `weights` are the trainable weights when the model's own are sharded (from
-    checkpoints.state.full_trainable_weights); by default they are read from the model. `sampler` overrides
-    entries of SAMPLER_DEFAULTS. `clip` is the clip the model was trained at (`trained_clip`); an export written
-    without one (a model not trained here) records none and its users cannot compare sizes.
+    checkpoints.state.full_trainable_weights); by default they are read from the model. `sampler` is the sampler
+    the export records as its default (SamplerConfig's defaults when none). `clip` is the clip the model was trained
+    at (`trained_clip`); an export written without one (a model not trained here) records none and its users cannot
+    compare sizes.
     """
     out_dir = Path(out_dir)
     if weights is None:
@@ -124,13 +102,12 @@ def write_export(
     config = dict(
         format=FORMAT,
         format_version=FORMAT_VERSION,
-        backbone=dict(backbone, transformer_config=_public_config(model.backbone.config),
+        model=dataclasses.asdict(model_config),
+        club=dataclasses.asdict(club_config),
+        backbone=dict(transformer_config=_public_config(model.backbone.config),
                       weights_hash=build.weights_hash(model.backbone)),
-        model=model_settings(model),
         conditioning=dict(version=CONDITIONING_VERSION),
-        sampler=dict(SAMPLER_DEFAULTS, vace_scale=model.vace_scale, **(sampler or {})),
-        club=dict(x_dim=club.mu[0].in_features, y_dim=club.mu[-1].out_features, hidden_dim=club.mu[0].out_features,
-                  standardize=club.standardize),
+        sampler=dict(dataclasses.asdict(sampler or SamplerConfig()), vace_scale=model_config.vace_scale),
         training=training,
         trained_clip=clip,
     )
@@ -181,16 +158,16 @@ def _model_card(config: dict, weights: dict) -> str:
 
 Trained parts of a disentangled cross-embodiment video editing model (xembody export format
 v{config['format_version']}). The frozen backbone is not included: it is the diffusers
-Wan2.1-VACE model `{bb.get('pretrained') or bb['preset']}` (preset `{bb['preset']}`), with the CLIP
-vision encoder `{bb.get('image_encoder')}`.
+Wan2.1-VACE model `{m['pretrained'] or m['preset']}` (preset `{m['preset']}`), with the CLIP
+vision encoder `{m['image_encoder']}`.
 
 - `model.safetensors`: {copied:,} parameters copied from VACE and trained (`vace_blocks.N.*`,
   `vace_patch_embedding.*`, diffusers' names: they load into a plain `WanVACETransformer3DModel`) and
-  {new:,} new ones (`cond_attn.*` decoupled cross-attention, injected by `{m.get('injection', 'gate')}`, `cond_tokens.*`, `task_encoder.*`,
+  {new:,} new ones (`cond_attn.*` decoupled cross-attention, injected by `{m['injection']}`, `cond_tokens.*`, `task_encoder.*`,
   `embodiment_encoder.*`).
 - `club.safetensors`: the CLUB estimator q(z_emb | z_task), for diagnostics.
-- `config.json`: the backbone's config and weights hash (`{bb['weights_hash']}`) and every setting needed
-  to rebuild: embed_dim {m['embed_dim']}, {m['num_cond_tokens']} condition tokens per embedding, VACE scale
+- `config.json`: the model and CLUB configs it was built from and is rebuilt from, the backbone's config and
+  weights hash (`{bb['weights_hash']}`): embed_dim {m['embed_dim']}, {m['num_cond_tokens']} condition tokens per embedding, VACE scale
   {m['vace_scale']}; conditioning modules version {config['conditioning']['version']}; trained on clips of
   {_clip_text(config.get('trained_clip'))}; the sampler defaults
   (diffusers' WanVACEPipeline: {config['sampler']['scheduler']}, {config['sampler']['steps']} steps, guidance
@@ -208,9 +185,11 @@ def _clip_text(clip: dict | None) -> str:
     return f"{clip['num_frames']} frames at {clip['height']}x{clip['width']}, {clip['fps']:g} fps"
 
 
-# What a config must hold that version 1 lacked (section.key).
-_REQUIRED = ("backbone.weights_hash", "conditioning.version", "sampler.scheduler", "sampler.steps",
-             "sampler.guidance_scale", "sampler.shift", "sampler.negative_prompt", "sampler.vace_scale")
+# The config sections an export records as they were built (section: its schema), and what else it must hold.
+_SECTIONS = dict(model=ModelConfig, club=ClubConfig, sampler=SamplerConfig)
+_REQUIRED = ("backbone.transformer_config", "backbone.weights_hash", "conditioning.version", "sampler.vace_scale",
+             *(f"{section}.{f.name}" for section, schema in _SECTIONS.items() for f in dataclasses.fields(schema)),
+             *(f"files.{name}" for name in WEIGHTS_FILES))
 
 
 def read_export_config(export_dir: str | Path) -> dict:
@@ -234,22 +213,22 @@ def read_export_config(export_dir: str | Path) -> dict:
     version = config.get("format_version")
     if version not in READ_VERSIONS:
         newer = isinstance(version, int) and version > FORMAT_VERSION
+        again = "" if newer else "; export its checkpoint again (python -m checkpoints.export)"
         raise ValueError(f"{path}: format_version {version!r} is {'newer than' if newer else 'not'} the one this "
-                         f"package reads ({FORMAT!r} version {' or '.join(map(str, READ_VERSIONS))})")
-    required = _REQUIRED + tuple(f"files.{name}" for name in WEIGHTS_FILES)
-    absent = [k for k in required if k.split(".", 1)[1] not in (config.get(k.split(".")[0]) or {})]
+                         f"package reads ({FORMAT!r} version {' or '.join(map(str, READ_VERSIONS))}){again}")
+    absent = [k for k in _REQUIRED if k.split(".", 1)[1] not in (config.get(k.split(".")[0]) or {})]
     if absent:
         raise ValueError(f"{path}: format_version {version} but no {', '.join(absent)}")
+    known = {section: {f.name for f in dataclasses.fields(schema)} for section, schema in _SECTIONS.items()}
+    known["sampler"].add("vace_scale")
+    unknown = [f"{section}.{k}" for section, names in known.items() for k in config[section] if k not in names]
+    if unknown:
+        raise ValueError(f"{path}: {', '.join(unknown)} is no setting this package knows (an export of a newer one?)")
     version = config["conditioning"]["version"]
     if version != CONDITIONING_VERSION:
         raise ValueError(f"{path}: conditioning modules of version {version}, this package builds version "
                          f"{CONDITIONING_VERSION}")
     return config
-
-
-def sampler_defaults(config: dict) -> dict:
-    """An export's sampler defaults: its config's sampler, over SAMPLER_DEFAULTS (for a key added since)."""
-    return {**SAMPLER_DEFAULTS, **config["sampler"]}
 
 
 def export_hash(export_dir: str | Path) -> str:
@@ -261,22 +240,27 @@ def export_hash(export_dir: str | Path) -> str:
     return "sha256:" + digest.hexdigest()
 
 
+# How training ran the model, not what it is: an export is rebuilt with these settings' defaults.
+_HOW_IT_RAN = ("activation_checkpointing", "compile", "attention_backend")
+
+
 def export_model_config(config: dict, *, pretrained: str | None = None, image_encoder: str | None = None,
                         dtype: torch.dtype = torch.float32) -> ModelConfig:
-    """The model config an export's config.json names (its backbone and its settings). A path given here replaces
-    the recorded reference with its revision (and, for the image encoder, the recorded processor override); exports
-    older than the revision keys record none."""
-    bb, settings = config["backbone"], config["model"]
-    return ModelConfig(preset=bb["preset"], pretrained=pretrained or bb.get("pretrained"),
-                       pretrained_revision=None if pretrained else bb.get("pretrained_revision"),
-                       image_encoder=image_encoder or bb.get("image_encoder"),
-                       image_encoder_revision=None if image_encoder else bb.get("image_encoder_revision"),
-                       image_processor=None if image_encoder else bb.get("image_processor"),
-                       max_text_len=bb.get("max_text_len"),
-                       seed=bb.get("seed", 0), backbone_dtype=str(dtype).removeprefix("torch."),
-                       embed_dim=settings["embed_dim"], encoder_heads=settings["encoder_heads"],
-                       num_cond_tokens=settings["num_cond_tokens"], vace_scale=settings["vace_scale"],
-                       injection=settings["injection"])
+    """The model config an export was built from (config.json `model`), to rebuild it with the backbone in `dtype`.
+    A path given here replaces the recorded reference with its revision (and, for the image encoder, the recorded
+    processor override)."""
+    m = dict(config["model"], backbone_dtype=str(dtype).removeprefix("torch."))
+    m.update({f.name: f.default for f in dataclasses.fields(ModelConfig) if f.name in _HOW_IT_RAN})
+    if pretrained:
+        m.update(pretrained=pretrained, pretrained_revision=None)
+    if image_encoder:
+        m.update(image_encoder=image_encoder, image_encoder_revision=None, image_processor=None)
+    return ModelConfig(**m)
+
+
+def frozen_identity(config: dict) -> dict:
+    """What an export's frozen models are: the model settings they are built from and the backbone's record."""
+    return dict(config["backbone"], **{k: config["model"][k] for k in build.FROZEN_SETTINGS})
 
 
 def load_exported(
@@ -295,17 +279,13 @@ def load_exported(
     export_dir = Path(export_dir)
     config = read_export_config(export_dir)
     check_files(export_dir, config)  # before anything is built: a damaged copy is refused at once
-    bb, settings = config["backbone"], config["model"]
+    bb = config["backbone"]
     m = export_model_config(config, pretrained=pretrained, image_encoder=image_encoder, dtype=dtype)
     backbone, frozen = build.frozen_models(m, torch.device(device))
     expected, actual = bb["transformer_config"], _public_config(backbone.config)
     diff = sorted(k for k in expected.keys() | actual.keys() if expected.get(k) != actual.get(k))
     if diff:
         raise ValueError(f"{export_dir}: the backbone differs from the one trained against in {diff}")
-    dims = dict(text_dim=frozen.text_dim, image_dim=frozen.image_dim)
-    if dims != {k: settings[k] for k in dims}:
-        raise ValueError(f"{export_dir}: trained with encoder widths {dict((k, settings[k]) for k in dims)}, "
-                         f"the frozen encoders give {dims}")
     model = build.conditioned_model(m, backbone, frozen, torch.device(device))
     expected_hash, actual_hash = bb["weights_hash"], build.weights_hash(model.backbone)
     where = m.pretrained or f"the {m.preset} preset (seed {m.seed})"
@@ -313,12 +293,17 @@ def load_exported(
         raise ValueError(f"{export_dir}: the backbone {where} has weights {actual_hash}, the export was trained "
                          f"against {expected_hash} (config.json backbone.weights_hash)")
     weights = _weights(export_dir / "model.safetensors")
-    expected_keys = set(model.trainable_state_dict())
-    missing, unexpected = sorted(expected_keys - set(weights)), sorted(set(weights) - expected_keys)
+    expected = {k: v.shape for k, v in model.trainable_state_dict().items()}
+    missing, unexpected = sorted(expected.keys() - set(weights)), sorted(set(weights) - expected.keys())
     if missing or unexpected:
         raise ValueError(f"{export_dir}/model.safetensors: missing {missing[:5]}, unexpected {unexpected[:5]}")
+    shaped = [f"{k} {list(v.shape)} (built: {list(expected[k])})" for k, v in sorted(weights.items())
+              if v.shape != expected[k]]
+    if shaped:
+        raise ValueError(f"{export_dir}/model.safetensors: {len(shaped)} weights are not of the shape the model "
+                         f"config.json `model` builds with these frozen encoders has: {', '.join(shaped[:3])}")
     model.load_state_dict(weights, strict=False)
-    club = CLUBEstimator(**config["club"])
+    club = build.club_estimator(m, ClubConfig(**config["club"]))
     club.load_state_dict(_weights(export_dir / "club.safetensors"))
     return model, club.to(device), frozen
 
@@ -355,15 +340,15 @@ def _main(argv: list[str] | None) -> int:
         return fail(f"--out {exc}")
     meta = ckpt.read_meta(path)
     cfg = load_config(Config, ["--config", str(path / "config.yaml")])
-    model, frozen = build.build(cfg.model, torch.device("cpu"))
+    model, _ = build.build(cfg.model, torch.device("cpu"))
     ckpt.load_trainable_weights(path, model)
     club = build.club_estimator(cfg.model, cfg.club)
     ckpt.load_estimator_weights(path, club)
     out = write_export(
-        args.out, model=model, club=club, backbone=build.backbone_record(cfg.model, frozen),
+        args.out, model=model, club=club, model_config=cfg.model, club_config=cfg.club,
         training=dict(num_steps=meta["step"], checkpoint=str(path),
                       samples_seen=meta["records"]["train_state"].get("samples_seen")),
-        sampler=dataclasses.asdict(cfg.sampler), clip=trained_clip(cfg.data),
+        sampler=cfg.sampler, clip=trained_clip(cfg.data),
     )
     print(f"exported weights: {out}")
     return 0

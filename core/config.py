@@ -230,16 +230,33 @@ class CommConfig:
                                  domain=POSITIVE)
 
 
+# Wan's default negative prompt, in the English that diffusers' Wan pipeline examples pass (Wan's own
+# `sample_neg_prompt` is the Chinese original of the same list).
+WAN_NEGATIVE_PROMPT = (
+    "Bright tones, overexposed, static, blurred details, subtitles, style, works, paintings, images, static, "
+    "overall gray, worst quality, low quality, JPEG compression residue, ugly, incomplete, extra fingers, poorly "
+    "drawn hands, poorly drawn faces, deformed, disfigured, misshapen limbs, fused fingers, still picture, messy "
+    "background, three legs, many people in the background, walking backwards"
+)
+
+
 @dataclass(kw_only=True)
 class SamplerConfig:
-    """The sampler an export records as its default (inference.Pipeline and evaluation.evaluate use it); the defaults
-    are diffusers' WanVACEPipeline's with its published UniPC scheduler at 480p."""
+    """The sampler an export records as its default (inference.Pipeline and evaluation.evaluate use it), and the one
+    place its defaults are written (inference.pipeline.Settings is this plus the model's vace_scale): diffusers'
+    WanVACEPipeline's (50 steps, guidance 5.0) with its published UniPC scheduler at 480p (flow_prediction,
+    use_flow_sigmas, flow_shift 3.0) and Wan's negative prompt."""
 
     scheduler: Literal["unipc", "euler"] = doc("unipc", "unipc = WanVACEPipeline's UniPCMultistepScheduler; euler = "
                                                         "FlowMatchEulerDiscreteScheduler")
     steps: int = doc(50, "denoising steps (paper: 50)", domain=AT_LEAST_1)
     guidance_scale: float = doc(5.0, "classifier-free guidance on the prompt (<= 1: off)", domain=NON_NEGATIVE)
     shift: float = doc(3.0, "the scheduler's flow shift (Wan: 3.0 at 480p, 5.0 at 720p)", domain=POSITIVE)
+    negative_prompt: str = doc(WAN_NEGATIVE_PROMPT, "the prompt classifier-free guidance steers away from (Wan's)")
+    agent_words: Literal["keep", "neutral"] = doc(
+        "keep", "ours, not WanVACEPipeline's: keep = the backbone's text cross-attention reads the source prompt as it "
+        "is; neutral = with its agent words replaced by 'the agent' (data.prompts), so that only z_emb names the "
+        "embodiment (z_task reads it as it is)")
 
 
 @dataclass(kw_only=True)

@@ -83,7 +83,7 @@ from pathlib import Path
 
 import torch
 
-from checkpoints.export import load_exported, read_export_config, sampler_defaults
+from checkpoints.export import frozen_identity, load_exported, read_export_config
 from core.cli import Parser, refusing
 from core.clip_shape import shape_problem
 from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, SEED, Domain, config_hash
@@ -307,7 +307,8 @@ def evaluate(args: EvalSettings, *, features: dict | None = None) -> dict:
 
     `features`, for a caller that evaluates many exports of one backbone on the same held-out clips and settings (the
     benchmark): a dict this call reads the clips' frozen features from and adds them to, per backbone (the export's
-    backbone record), so that the frozen encoders run once per clip, not once per evaluation."""
+    frozen models, checkpoints.export.frozen_identity), so that the frozen encoders run once per clip, not once per
+    evaluation."""
     out = Path(args.out)
     identity = config_hash({k: v for k, v in dataclasses.asdict(args).items() if k != "out"})
     check(out, writer=WRITER, identity=identity)  # the folder's refusals (and whether it can be written) first
@@ -324,12 +325,12 @@ def evaluate(args: EvalSettings, *, features: dict | None = None) -> dict:
     if not frozen.loaded:
         raise RuntimeError("the export's frozen encoders could not be loaded")
     # The inference a user runs: the export's sampler settings, unless the command overrides them.
-    settings = Settings(**sampler_defaults(read_export_config(args.export))).replace(
+    settings = Settings(**read_export_config(args.export)["sampler"]).replace(
         steps=args.steps, guidance_scale=args.guidance, scheduler=args.scheduler, shift=args.shift)
     pipe = Pipeline(model, frozen, settings=settings, export_dir=args.export)
     stage(f"reading and embedding up to {args.max_clips} held-out clips of {args.shards}")
     if features is not None:
-        features = features.setdefault(config_hash(dict(read_export_config(args.export)["backbone"],
+        features = features.setdefault(config_hash(dict(frozen_identity(read_export_config(args.export)),
                                                         clip=(args.shards, args.num_frames, args.height, args.width,
                                                               args.fps, args.mask, args.max_clips, args.seed))), {})
     records = _records(args, model, frozen, device, features)

@@ -29,9 +29,9 @@ import numpy as np
 import torch
 from diffusers import WanVACETransformer3DModel
 
-from checkpoints.export import (SAMPLER_DEFAULTS, export_hash, export_model_config, load_exported, read_export_config,
-                                sampler_defaults)
+from checkpoints.export import export_hash, export_model_config, load_exported, read_export_config
 from core.clip_shape import shape_problem
+from core.config import SamplerConfig
 from data.embodiment_image import DEFAULT_BACKGROUND, conversion_line, load_image, to_rgb8
 from data.prompts import AGENT_WORDS, neutral_prompt
 from inference.sampler import SCHEDULERS, clip_noise, sample_latents
@@ -40,19 +40,12 @@ from model.conditioned import ConditionedVACE
 from model.frozen import FrozenModels, cast_frozen, conditioning_video, pixels
 
 
-@dataclass(frozen=True, kw_only=True)
-class Settings:
-    """How a clip is sampled. The defaults are diffusers' WanVACEPipeline's (an export records its own)."""
+@dataclass(kw_only=True)
+class Settings(SamplerConfig):
+    """How a clip is sampled: core.config.SamplerConfig (its defaults are diffusers' WanVACEPipeline's; an export
+    records its own) and the scale of the adapter's hints."""
 
-    steps: int = SAMPLER_DEFAULTS["steps"]
-    guidance_scale: float = SAMPLER_DEFAULTS["guidance_scale"]
-    negative_prompt: str = SAMPLER_DEFAULTS["negative_prompt"]
-    scheduler: str = SAMPLER_DEFAULTS["scheduler"]
-    shift: float = SAMPLER_DEFAULTS["shift"]
     vace_scale: float = 1.0
-    # keep: the backbone's text cross-attention reads the source prompt as it is; neutral: with its agent words
-    # replaced by "the agent" (data.prompts), so that only z_emb names the embodiment (z_task reads it as it is)
-    agent_words: str = SAMPLER_DEFAULTS["agent_words"]
 
     def __post_init__(self):
         if self.steps < 1:
@@ -94,7 +87,7 @@ def load(export_dir: str | Path, *, device: str | torch.device | None = None, dt
         cast_frozen(frozen.image_encoder, dtype)
     model.to(device).eval()
     frozen.to(device=device)
-    return Pipeline(model, frozen, settings=Settings(**sampler_defaults(config)), export_dir=export_dir,
+    return Pipeline(model, frozen, settings=Settings(**config["sampler"]), export_dir=export_dir,
                     sources=(pretrained, image_encoder))
 
 
@@ -118,11 +111,8 @@ def vace_only(pipe: "Pipeline") -> "Pipeline":
                                  image_encoder=pipe.sources[1])
     fresh, _ = build.frozen_models(config, torch.device("cpu"), encoders=False)
     with torch.random.fork_rng(devices=[]):  # the unused encoders' init leaves the caller's random state alone
-        model = ConditionedVACE(fresh, text_dim=m.task_encoder.text.proj.in_features,
-                                image_dim=m.embodiment_encoder.encoder.proj.in_features,
-                                embed_dim=m.cond_tokens.task.in_features,
-                                encoder_heads=m.task_encoder.text.layer.self_attn.num_heads,
-                                num_cond_tokens=m.cond_tokens.num_tokens, vace_scale=1.0, injection=m.injection)
+        model = build.conditioned_model(dataclasses.replace(config, vace_scale=1.0), fresh, pipe.frozen,
+                                        torch.device("cpu"))
     model.backbone = m.backbone  # the loaded one (cast, on the device); the fresh copy goes
     dtype = m.vace_patch_embedding.weight.dtype
     if dtype != torch.float32:

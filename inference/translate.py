@@ -58,7 +58,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from checkpoints.export import export_hash, read_export_config, sampler_defaults
+from checkpoints.export import export_hash, read_export_config
 from core.cli import Parser, fail, refusing
 from core.config_io import AT_LEAST_1, POSITIVE, SEED, UNIT
 from data.clips import clip_from
@@ -117,7 +117,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _settings(args, config: dict) -> Settings:
-    base = Settings(**sampler_defaults(config))
+    base = Settings(**config["sampler"])
     return base.replace(steps=args.steps, guidance_scale=args.guidance_scale, negative_prompt=args.negative_prompt,
                         scheduler=args.scheduler, shift=args.shift, vace_scale=args.vace_scale,
                         agent_words=args.agent_words)

@@ -23,13 +23,15 @@ from model.conditioned import ConditionedVACE
 from model.frozen import FrozenModels, build_frozen, cast_frozen, freeze
 
 
+# The model settings the frozen models (backbone, text and image encoders) are built from: what they are.
+FROZEN_SETTINGS = ("preset", "pretrained", "pretrained_revision", "image_encoder", "image_encoder_revision",
+                   "image_processor", "max_text_len", "seed")
+
+
 def frozen_models(m: ModelConfig, device: torch.device, *, encoders: bool = True) -> tuple[torch.nn.Module, FrozenModels]:
     """(backbone in float32 on the CPU, frozen encoders frozen and cast on `device`); without `encoders`
     only the backbone is loaded (training from precomputed shards)."""
-    backbone, frozen = build_frozen(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder,
-                                    max_text_len=m.max_text_len, seed=m.seed, encoders=encoders,
-                                    image_processor=m.image_processor, pretrained_revision=m.pretrained_revision,
-                                    image_encoder_revision=m.image_encoder_revision)
+    backbone, frozen = build_frozen(**{k: getattr(m, k) for k in FROZEN_SETTINGS}, encoders=encoders)
     for module in frozen.modules().values():
         freeze(module)
     frozen.to(device=device, dtype=getattr(torch, m.backbone_dtype))
@@ -60,13 +62,6 @@ def build(m: ModelConfig, device: torch.device, *, encoders: bool = True) -> tup
 def club_estimator(m: ModelConfig, c: ClubConfig) -> CLUBEstimator:
     """The CLUB estimator q(z_emb | z_task) of a config (float32, on the CPU)."""
     return CLUBEstimator(x_dim=m.embed_dim, y_dim=m.embed_dim, hidden_dim=c.hidden_dim, standardize=c.standardize)
-
-
-def backbone_record(m: ModelConfig, frozen: FrozenModels) -> dict:
-    """What an export records of the frozen models a model was trained against (rebuilt from it by the loader)."""
-    return dict(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder, seed=m.seed,
-                max_text_len=frozen.max_text_len, pretrained_revision=m.pretrained_revision,
-                image_encoder_revision=m.image_encoder_revision, image_processor=m.image_processor)
 
 
 def weights_hash(module: torch.nn.Module) -> str:

@@ -50,17 +50,18 @@ def translation_inputs(root: Path, *, clip: dict | None = None, sampler: dict | 
     import torch
 
     from checkpoints.export import write_export
-    from core.config import ClubConfig, ModelConfig
+    from core.config import ClubConfig, ModelConfig, SamplerConfig
     from model import build
 
     m = ModelConfig(preset="tiny")
-    net, frozen = build.build(m, torch.device("cpu"))
+    net, _ = build.build(m, torch.device("cpu"))
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for _, p in net.trainable_named_parameters():
             p.add_(torch.randn(p.shape, generator=g) * 0.01)
-    export = write_export(root / "export", model=net, club=build.club_estimator(m, ClubConfig()),
-                          backbone=build.backbone_record(m, frozen), training={}, clip=clip, sampler=sampler)
+    export = write_export(root / "export", model=net, club=build.club_estimator(m, ClubConfig()), model_config=m,
+                          club_config=ClubConfig(), training={}, clip=clip,
+                          sampler=SamplerConfig(**sampler) if sampler else None)
     robot = synthetic.render_clip(index=1, seed=0, frames=5, height=32, width=32, fps=15.0, image_size=32)
     cv2.imwrite(str(root / "robot.png"), robot.embodiment_image[..., ::-1])
     shards = root / "human"

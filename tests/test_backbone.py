@@ -180,7 +180,7 @@ def test_the_benchmark_runs_on_a_pretrained_backbone_and_other_weights_retrain_i
     cells = json.loads((out / "results.json").read_text())["results"]["0"]["full"]["1"]
     assert cells["novel_agent_psnr"] is not None and cells["embodiment_from_mask"] is not None
     exported = json.loads((out / "runs" / "seed-0" / "full" / "export" / "config.json").read_text())
-    assert exported["backbone"]["preset"] == "synthetic" and exported["sampler"]["guidance_scale"] == 1.0
+    assert exported["model"]["preset"] == "synthetic" and exported["sampler"]["guidance_scale"] == 1.0
     assert (out / "figure.png").stat().st_size > 0
     capsys.readouterr()
     assert A.main(argv) == 0

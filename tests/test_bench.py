@@ -93,3 +93,20 @@ def test_bad_arguments_are_one_line_and_exit_2(args, words, capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: python -m bench.train: ") and all(w in err[0] for w in words), err
+
+
+def test_a_variant_that_trains_nothing_exports_the_format_training_writes(tmp_path):
+    """bench.fit's untrained export (the VACE baseline) records the configs its model was built from, as a trained
+    run's export does, and loads as one."""
+    import dataclasses
+
+    from bench.fit import fit, resolve
+    from checkpoints.export import load_exported, read_export_config
+
+    cfg = resolve(["model.num_cond_tokens=3"], train_data=tmp_path / "no-data", run=tmp_path / "run", steps=1,
+                  seed=0, frames=5, size=32, batch_size=2, resume=False)
+    export = fit(cfg, trains=False, quiet=True)
+    config = read_export_config(export)
+    assert config["model"] == dataclasses.asdict(cfg.model) and config["club"] == dataclasses.asdict(cfg.club)
+    assert config["sampler"] == dict(dataclasses.asdict(cfg.sampler), vace_scale=cfg.model.vace_scale)
+    assert config["training"]["num_steps"] == 0 and load_exported(export)[0].cond_tokens.num_tokens == 3

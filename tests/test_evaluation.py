@@ -450,9 +450,9 @@ def tiny_export(tmp_path_factory):
     from model import build
 
     m = ModelConfig(preset="tiny")
-    net, frozen = build.build(m, torch.device("cpu"))
+    net, _ = build.build(m, torch.device("cpu"))
     return write_export(tmp_path_factory.mktemp("eval-export") / "export", model=net,
-                        club=build.club_estimator(m, ClubConfig()), backbone=build.backbone_record(m, frozen),
+                        club=build.club_estimator(m, ClubConfig()), model_config=m, club_config=ClubConfig(),
                         training={})
 
 

@@ -12,13 +12,17 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from checkpoints.export import file_record, load_exported, read_export_config, write_export
+from core.config import ClubConfig, ModelConfig
 from core.outputs import MARKER, OutputError
 from model import presets
 from model.club import CLUBEstimator
 from model.frozen import build_frozen
 from model.conditioned import ConditionedVACE
 
-BACKBONE = dict(preset="tiny", pretrained=None, image_encoder=None, seed=0, max_text_len=16)
+# The configs _trained_like's model and estimator are built from.
+MODEL = ModelConfig(preset="tiny", embed_dim=16, encoder_heads=2, num_cond_tokens=2)
+CLUB = ClubConfig(hidden_dim=8)
+BUILT = dict(model_config=MODEL, club_config=CLUB)
 
 
 def _trained_like(seed=0, pretrained=None, image_encoder=None):
@@ -26,12 +30,13 @@ def _trained_like(seed=0, pretrained=None, image_encoder=None):
     backbone, frozen = build_frozen(
         preset="tiny", pretrained=pretrained, image_encoder=image_encoder, max_text_len=None, seed=0
     )
-    model = ConditionedVACE(backbone, text_dim=32, image_dim=32, embed_dim=16, encoder_heads=2, num_cond_tokens=2)
+    model = ConditionedVACE(backbone, text_dim=32, image_dim=32, embed_dim=MODEL.embed_dim,
+                            encoder_heads=MODEL.encoder_heads, num_cond_tokens=MODEL.num_cond_tokens)
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for _, p in model.trainable_named_parameters():
             p.add_(torch.randn(p.shape, generator=g) * 0.01)
-    club = CLUBEstimator(x_dim=16, y_dim=16, hidden_dim=8)
+    club = CLUBEstimator(x_dim=MODEL.embed_dim, y_dim=MODEL.embed_dim, hidden_dim=CLUB.hidden_dim)
     return model, club, frozen
 
 
@@ -53,13 +58,14 @@ def _inputs(batch=1):
 def test_club_settings_round_trip(tmp_path, standardize):
     model, _, _ = _trained_like()
     club = CLUBEstimator(x_dim=16, y_dim=16, hidden_dim=8, standardize=standardize)
-    out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={})
+    out = write_export(tmp_path / "export", model=model, club=club, model_config=MODEL,
+                       club_config=ClubConfig(hidden_dim=8, standardize=standardize), training={})
     assert load_exported(out)[1].standardize is standardize
 
 
 def test_round_trip_same_weights_and_predictions(tmp_path):
     model, club, _ = _trained_like()
-    out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={"num_steps": 1})
+    out = write_export(tmp_path / "export", model=model, club=club, **BUILT, training={"num_steps": 1})
     assert sorted(p.name for p in out.iterdir()) == [MARKER, "README.md", "club.safetensors", "config.json",
                                                      "model.safetensors"]
     assert "vace_blocks.N" in (out / "README.md").read_text()
@@ -77,7 +83,7 @@ def test_round_trip_same_weights_and_predictions(tmp_path):
 
 def test_copied_parts_load_into_plain_vace_model(tmp_path):
     model, club, _ = _trained_like(seed=1)
-    out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={})
+    out = write_export(tmp_path / "export", model=model, club=club, **BUILT, training={})
     weights = load_file(out / "model.safetensors")
     names = {k for k in weights if k.startswith(("vace_blocks.", "vace_patch_embedding."))}
     new = set(weights) - names
@@ -106,8 +112,10 @@ def test_copied_parts_load_into_plain_vace_model(tmp_path):
 def test_export_of_a_pretrained_run_reloads_from_recorded_paths(tmp_path):
     wan, clip = presets.save_tiny_pretrained(tmp_path / "weights", seed=4)
     model, club, _ = _trained_like(pretrained=str(wan), image_encoder=str(clip))
-    backbone = dict(BACKBONE, pretrained=str(wan), image_encoder=str(clip))
-    out = write_export(tmp_path / "export", model=model, club=club, backbone=backbone, training={})
+    pretrained = ModelConfig(preset="tiny", pretrained=str(wan), image_encoder=str(clip), embed_dim=16,
+                             encoder_heads=2, num_cond_tokens=2)
+    out = write_export(tmp_path / "export", model=model, club=club, model_config=pretrained, club_config=CLUB,
+                       training={})
     loaded, _, frozen = load_exported(out, dtype=torch.bfloat16)
     assert loaded.backbone.blocks[0].attn1.to_q.weight.dtype == torch.bfloat16
     assert loaded.backbone.blocks[0].norm2.weight.dtype == torch.float32  # Wan's keep-in-fp32 modules
@@ -119,7 +127,7 @@ def test_export_of_a_pretrained_run_reloads_from_recorded_paths(tmp_path):
 
 def test_bad_exports_are_refused_with_their_path(tmp_path):
     model, club, _ = _trained_like()
-    out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={})
+    out = write_export(tmp_path / "export", model=model, club=club, **BUILT, training={})
     with pytest.raises(FileNotFoundError, match="not an export"):
         load_exported(tmp_path)
     config = json.loads((out / "config.json").read_text())
@@ -151,9 +159,9 @@ def test_an_export_records_each_files_checksum_and_a_damaged_copy_is_refused_nam
     """Issue 26: a model.safetensors cut short, or with a byte flipped, is refused in one line naming the file
     (before the backbone is built); a weights file that does not parse at all is one line naming it too."""
     model, club, _ = _trained_like()
-    out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={})
+    out = write_export(tmp_path / "export", model=model, club=club, **BUILT, training={})
     config = read_export_config(out)
-    assert config["format_version"] == 3 and sorted(config["files"]) == ["club.safetensors", "model.safetensors"]
+    assert config["format_version"] == 4 and sorted(config["files"]) == ["club.safetensors", "model.safetensors"]
     assert config["files"]["model.safetensors"] == file_record(out / "model.safetensors")
     whole = (out / "model.safetensors").read_bytes()
     (out / "model.safetensors").write_bytes(whole[: len(whole) // 2])
@@ -181,18 +189,18 @@ def test_an_export_refuses_a_foreign_folder_and_replaces_its_own_saying_so(tmp_p
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
     with pytest.raises(OutputError, match=r"not empty and not written by checkpoints.export \(notes.txt\)"):
-        write_export(foreign, model=model, club=club, backbone=BACKBONE, training={})
+        write_export(foreign, model=model, club=club, **BUILT, training={})
     assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"] and not (tmp_path / "foreign.tmp").exists()
-    out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={"num_steps": 1})
+    out = write_export(tmp_path / "export", model=model, club=club, **BUILT, training={"num_steps": 1})
     capsys.readouterr()
     other, _, _ = _trained_like(seed=1)
-    write_export(out, model=other, club=club, backbone=BACKBONE, training={"num_steps": 2})
+    write_export(out, model=other, club=club, **BUILT, training={"num_steps": 2})
     said = capsys.readouterr().err.strip().splitlines()
     assert len(said) == 1 and said[0].startswith(f"checkpoints.export: replacing 4 files it wrote earlier in {out} (it was ")
     assert json.loads((out / "config.json").read_text())["training"]["num_steps"] == 2
     # an export written before exports carried markers is still this writer's own
     (out / MARKER).unlink()
-    write_export(out, model=model, club=club, backbone=BACKBONE, training={"num_steps": 3})
+    write_export(out, model=model, club=club, **BUILT, training={"num_steps": 3})
     # weights are as readable as the rest (safetensors writes 0600 by itself)
     mask = os.umask(0o022)
     os.umask(mask)
@@ -213,3 +221,38 @@ def test_the_export_command_refuses_in_one_line_and_a_read_only_out_is_the_envir
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {read_only_dir}: "), err
     assert list(read_only_dir.iterdir()) == [] and not (tmp_path / "out").exists()
+
+
+def test_an_export_holds_the_configs_it_was_built_from_and_is_rebuilt_from_them(tmp_path):
+    """config.json `model` and `club` are the config sections the model and the estimator were built from (not
+    settings read back from the modules); the loader rebuilds both from them, as training ran them aside."""
+    import dataclasses
+
+    from model import build
+
+    m = ModelConfig(preset="tiny", embed_dim=8, encoder_heads=2, num_cond_tokens=3, vace_scale=0.5,
+                    injection="zero_proj", activation_checkpointing="full", attention_backend="flash")
+    c = ClubConfig(hidden_dim=6, standardize=False, lr=3e-4)
+    model, _ = build.build(dataclasses.replace(m, attention_backend=None), torch.device("cpu"))
+    out = write_export(tmp_path / "export", model=model, club=build.club_estimator(m, c), model_config=m,
+                       club_config=c, training={})
+    config = read_export_config(out)
+    assert config["model"] == dataclasses.asdict(m) and config["club"] == dataclasses.asdict(c)
+    assert config["sampler"]["vace_scale"] == 0.5
+    loaded, club, _ = load_exported(out)
+    assert (loaded.injection, loaded.vace_scale, loaded.cond_tokens.num_tokens) == ("zero_proj", 0.5, 3)
+    assert club.standardize is False and club.mu[0].out_features == 6
+    for k, v in model.trainable_state_dict().items():
+        assert torch.equal(loaded.trainable_state_dict()[k], v), k
+
+    original = (out / "config.json").read_text()
+    for edit, words in ((lambda c: c["model"].update(embed_dim=16), "weights are not of the shape the model "
+                         "config.json `model` builds with these frozen encoders has: cond_tokens."),
+                        (lambda c: c["club"].pop("hidden_dim"), "format_version 4 but no club.hidden_dim"),
+                        (lambda c: c["model"].update(width=3), "model.width is no setting this package knows")):
+        changed = json.loads(original)
+        edit(changed)
+        (out / "config.json").write_text(json.dumps(changed))
+        with pytest.raises(ValueError) as err:
+            load_exported(out)
+        assert words in str(err.value) and "\n" not in str(err.value), err.value

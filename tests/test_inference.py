@@ -3,6 +3,7 @@ self-describing (sampler defaults, backbone weights hash, conditioning version) 
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import json
 import warnings
@@ -14,8 +15,8 @@ from diffusers import FlowMatchEulerDiscreteScheduler, UniPCMultistepScheduler, 
 
 import inference
 from inference.pipeline import read_image as inference_read_image
-from checkpoints.export import SAMPLER_DEFAULTS, WAN_NEGATIVE_PROMPT, load_exported, write_export
-from core.config import ClubConfig, ModelConfig
+from checkpoints.export import load_exported, write_export
+from core.config import WAN_NEGATIVE_PROMPT, ClubConfig, ModelConfig, SamplerConfig
 from data.synthetic import world as synthetic
 from model import build, presets
 from model.frozen import conditioning_video, pixels
@@ -25,9 +26,9 @@ STEPS = 3
 
 def _fresh_export(path, **model):
     m = ModelConfig(preset="tiny", **model)
-    net, frozen = build.build(m, torch.device("cpu"))
-    return write_export(path, model=net, club=build.club_estimator(m, ClubConfig()),
-                        backbone=build.backbone_record(m, frozen), training={})
+    net, _ = build.build(m, torch.device("cpu"))
+    return write_export(path, model=net, club=build.club_estimator(m, ClubConfig()), model_config=m,
+                        club_config=ClubConfig(), training={})
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +88,7 @@ def test_defaults_are_wan_vace_pipelines(export, pipe):
     assert pipe.settings.scheduler == "unipc" and pipe.settings.shift == 3.0  # the published scheduler at 480p
     assert pipe.settings.negative_prompt == WAN_NEGATIVE_PROMPT
     config = json.loads((export / "config.json").read_text())
-    assert config["sampler"] == dict(SAMPLER_DEFAULTS, vace_scale=1.0)
+    assert config["sampler"] == dict(dataclasses.asdict(SamplerConfig()), vace_scale=1.0)
     assert config["conditioning"]["version"] == 1
     assert config["backbone"]["weights_hash"] == build.weights_hash(pipe.model.backbone)
     # The published scheduler config (as save_tiny_published writes it) is what "unipc" builds.
@@ -176,16 +177,19 @@ def test_a_backbone_with_other_weights_and_the_same_config_is_refused(tmp_path):
 
 
 def test_an_export_of_another_format_version_is_refused_in_one_line_naming_it(tmp_path):
-    """Format 1 (before the backbone's weights hash, the conditioning version and the sampler) is refused as an
-    unknown format is, by both loaders; so is one newer than this package."""
+    """Format 1 (before the backbone's weights hash, the conditioning version and the sampler) and format 3 (the
+    settings read back from the modules, not the configs the model was built from) are refused as an unknown format
+    is, by both loaders, saying how to get one this package reads; so is one newer than this package."""
     out = _fresh_export(tmp_path / "export")
     config = json.loads((out / "config.json").read_text())
     for key in ("sampler", "conditioning"):
         del config[key]
     del config["backbone"]["weights_hash"]
-    for version, words in ((1, "format_version 1 is not the one this package reads ('xembody-export' version 3)"),
+    again = "; export its checkpoint again (python -m checkpoints.export)"
+    for version, words in ((1, "format_version 1 is not the one this package reads ('xembody-export' version 4)"),
                            (2, "format_version 2 is not the one this package reads"),
-                           (4, "format_version 4 is newer than the one this package reads")):
+                           (3, f"format_version 3 is not the one this package reads ('xembody-export' version 4){again}"),
+                           (5, "format_version 5 is newer than the one this package reads ('xembody-export' version 4)")):
         (out / "config.json").write_text(json.dumps(dict(config, format_version=version)))
         for load in (inference.load, load_exported):
             with pytest.raises(ValueError) as err:

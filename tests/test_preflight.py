@@ -122,7 +122,6 @@ def test_published_layouts_load_as_hub_ids_offline(published, offline_cache):
     local = build.frozen_models(ModelConfig(preset="tiny", pretrained=str(published[0]), image_encoder=str(published[1])),
                                 torch.device("cpu"))[0]
     torch.testing.assert_close(backbone.state_dict(), local.state_dict(), rtol=0, atol=0)
-    assert build.backbone_record(m, frozen)["pretrained_revision"] == commits[VACE_ID]
 
 
 def test_a_partial_download_serves_what_it_holds(published, tmp_path, monkeypatch):

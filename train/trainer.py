@@ -340,7 +340,7 @@ class Trainer:
         if self.rank == 0:
             write_export(
                 out_dir, model=s.model, club=s.objective.club, weights=weights,
-                backbone=build.backbone_record(self.cfg.model, s.frozen), sampler=asdict(self.cfg.sampler),
+                model_config=self.cfg.model, club_config=self.cfg.club, sampler=self.cfg.sampler,
                 clip=trained_clip(self.cfg.data),
                 training=dict(num_steps=self.step, skipped_steps=self.num_skipped, run_dir=os.fspath(self.run_dir),
                               world_size=self.world, seeded_from=self.seeded_from),
