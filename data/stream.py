@@ -408,16 +408,6 @@ class ShardStream:
         return dict(version=STATE_VERSION, digest=self.digest, seed=self.seed, shuffle=self.shuffle,
                     epoch=self.epoch, session=session.to_dict(), positions=positions)
 
-    @staticmethod
-    def merge_states(states: list[dict]) -> dict:
-        """Combine the per-rank states of ranks that each ran without torch.distributed (tests, tools)."""
-        merged = dict(states[0], positions=list(states[0]["positions"]))
-        for s in states:
-            for r, p in enumerate(s["positions"]):
-                if p is not None:
-                    merged["positions"][r] = p
-        return merged
-
     def load_state_dict(self, state: dict) -> None:
         if state.get("version") != STATE_VERSION:
             raise DataError(f"stream state version {state.get('version')} is not {STATE_VERSION}")

@@ -126,11 +126,3 @@ def iter_raw_samples(url: str, start: int = 0, stop: int | None = None, errors: 
         if position >= start:
             raw[URL] = url
             yield position, raw
-
-
-def count_samples(url: str) -> int:
-    """Samples in a shard: from its index when local, by a sequential pass otherwise."""
-    if is_local(url):
-        return len(index_shard(url))
-    return sum(1 for _ in iter_raw_samples(url))
-

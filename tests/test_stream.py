@@ -138,7 +138,8 @@ def test_resume_on_another_number_of_ranks_repeats_nothing(uneven, old, new):
     for s in streams:
         it = iter(s)
         before += [key for _ in range(k) for key in next(it)["key"]]
-    state = ShardStream.merge_states([s.state_dict() for s in streams])
+    # What state_dict gathers over a process group: every rank's local_state (here each rank is a stream of its own).
+    state = dict(streams[0].state_dict(), positions=[s.local_state() for s in streams])
     after = []
     steps = set()
     for r in range(new):
