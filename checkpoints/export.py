@@ -223,7 +223,7 @@ def read_export_config(export_dir: str | Path) -> dict:
     known["sampler"].add("vace_scale")
     unknown = [f"{section}.{k}" for section, names in known.items() for k in config[section] if k not in names]
     if unknown:
-        raise ValueError(f"{path}: {', '.join(unknown)} is no setting this package knows (an export of a newer one?)")
+        raise ValueError(f"{path}: {', '.join(unknown)}: not a setting this package knows (an export of a newer one?)")
     version = config["conditioning"]["version"]
     if version != CONDITIONING_VERSION:
         raise ValueError(f"{path}: conditioning modules of version {version}, this package builds version "
@@ -300,8 +300,8 @@ def load_exported(
     shaped = [f"{k} {list(v.shape)} (built: {list(expected[k])})" for k, v in sorted(weights.items())
               if v.shape != expected[k]]
     if shaped:
-        raise ValueError(f"{export_dir}/model.safetensors: {len(shaped)} weights are not of the shape the model "
-                         f"config.json `model` builds with these frozen encoders has: {', '.join(shaped[:3])}")
+        raise ValueError(f"{export_dir}/model.safetensors: {len(shaped)} weights differ in shape from the model "
+                         f"config.json `model` builds with these frozen encoders: {', '.join(shaped[:3])}")
     model.load_state_dict(weights, strict=False)
     club = build.club_estimator(m, ClubConfig(**config["club"]))
     club.load_state_dict(_weights(export_dir / "club.safetensors"))

@@ -246,10 +246,10 @@ def test_an_export_holds_the_configs_it_was_built_from_and_is_rebuilt_from_them(
         assert torch.equal(loaded.trainable_state_dict()[k], v), k
 
     original = (out / "config.json").read_text()
-    for edit, words in ((lambda c: c["model"].update(embed_dim=16), "weights are not of the shape the model "
-                         "config.json `model` builds with these frozen encoders has: cond_tokens."),
+    for edit, words in ((lambda c: c["model"].update(embed_dim=16), "weights differ in shape from the model "
+                         "config.json `model` builds with these frozen encoders: cond_tokens."),
                         (lambda c: c["club"].pop("hidden_dim"), "format_version 4 but no club.hidden_dim"),
-                        (lambda c: c["model"].update(width=3), "model.width is no setting this package knows")):
+                        (lambda c: c["model"].update(width=3), "model.width: not a setting this package knows")):
         changed = json.loads(original)
         edit(changed)
         (out / "config.json").write_text(json.dumps(changed))
