@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import torch
 
-from core.cli import Parser, refusing
+from core.cli import Parser, UserError, refusing
 from core.config_io import AT_LEAST_1, SEED
 from data.counterparts import counterparts_of, cut_like
 from data.masks import MASK_KINDS
@@ -36,7 +36,7 @@ def _label(image: np.ndarray, text: str) -> np.ndarray:
 @torch.no_grad()
 def transfer_figure(export: str | Path, shards: str | Path, out: str | Path, *, frames: int, size: int, seed: int = 0,
                     mask_kind: str = "tracked", scale: int = 2) -> Path:
-    """Write the picture (PNG) and return its path; ValueError when the shards hold no human clip with counterparts
+    """Write the picture (PNG) and return its path; UserError when the shards hold no human clip with counterparts
     or no clip of another embodiment."""
     pipe = load(export, device="cpu")
     batches = list(held_out_batches(str(shards), num_frames=frames, height=size, width=size, mask_kind=mask_kind))
@@ -47,7 +47,7 @@ def transfer_figure(export: str | Path, shards: str | Path, out: str | Path, *, 
     human = next((b for b in batches if b["key"][0] in found and labels(b)[1][0] == SOURCE), None)
     targets = sorted(e for e in by_embodiment if e != SOURCE)
     if human is None or not targets:
-        raise ValueError(f"{shards}: needs a {SOURCE} clip with counterparts and clips of other embodiments "
+        raise UserError(f"{shards}: needs a {SOURCE} clip with counterparts and clips of other embodiments "
                          f"({why or 'none found'})")
     key = human["key"][0]
     prepared = pipe.prepare(human)
@@ -66,7 +66,7 @@ def transfer_figure(export: str | Path, shards: str | Path, out: str | Path, *, 
     return out
 
 
-@refusing(FileNotFoundError, ValueError)
+@refusing()
 def main(argv: list[str] | None = None) -> int:
     parser = Parser(prog="python -m bench.figure", description=__doc__.split("\n\n")[0])
     count = AT_LEAST_1.arg(int)

@@ -34,6 +34,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from core.cli import UserError
 from core.config import ModelConfig
 from core.config_io import config_hash
 from core.outputs import claim_whole
@@ -63,6 +64,10 @@ SAMPLER_DEFAULTS = dict(scheduler="unipc", steps=50, guidance_scale=5.0, shift=3
                         # ours, not WanVACEPipeline's: does the backbone read the prompt's agent words (data.prompts)
                         agent_words="keep")
 WRITER = "checkpoints.export"  # the name an export folder's output marker carries (core/outputs.py)
+
+
+class ExportError(UserError):
+    """An export that cannot be used: damaged, of another format or version, or trained against another backbone."""
 
 
 def _unmarked_export(folder: Path) -> bool:
@@ -156,27 +161,27 @@ def file_record(path: Path) -> dict:
 
 
 def check_files(export_dir: str | Path, config: dict) -> None:
-    """ValueError, one line naming the file, unless every weights file is as config.json `files` records it."""
+    """ExportError, one line naming the file, unless every weights file is as config.json `files` records it."""
     export_dir = Path(export_dir)
     for name, want in (config.get("files") or {}).items():
         path = export_dir / name
         size = path.stat().st_size
         if size != want["bytes"]:
             how = "truncated" if size < want["bytes"] else "longer than it was written"
-            raise ValueError(f"{path}: {how} ({size} bytes, config.json files records {want['bytes']}); the export "
+            raise ExportError(f"{path}: {how} ({size} bytes, config.json files records {want['bytes']}); the export "
                              "is damaged: copy it again or export it again (python -m checkpoints.export)")
         actual = sha256_of(path)
         if actual != want["sha256"]:
-            raise ValueError(f"{path}: damaged, its {actual[:19]}... is not the {want['sha256'][:19]}... config.json "
+            raise ExportError(f"{path}: damaged, its {actual[:19]}... is not the {want['sha256'][:19]}... config.json "
                              "files records; copy it again or export it again (python -m checkpoints.export)")
 
 
 def _weights(path: Path) -> dict[str, torch.Tensor]:
-    """A safetensors file's tensors; ValueError naming the file when it does not parse (cut short, say)."""
+    """A safetensors file's tensors; ExportError naming the file when it does not parse (cut short, say)."""
     try:
         return load_file(path)
     except SafetensorError as exc:
-        raise ValueError(f"{path}: not a readable safetensors file ({' '.join(str(exc).split())}); the export is "
+        raise ExportError(f"{path}: not a readable safetensors file ({' '.join(str(exc).split())}); the export is "
                          "damaged: copy it again or export it again (python -m checkpoints.export)") from None
 
 
@@ -221,7 +226,7 @@ _REQUIRED = ("backbone.weights_hash", "conditioning.version", "sampler.scheduler
 
 
 def read_export_config(export_dir: str | Path) -> dict:
-    """The checked config.json of a complete export; FileNotFoundError / ValueError naming what is missing."""
+    """The checked config.json of a complete export; FileNotFoundError / ExportError naming what is missing."""
     export_dir = Path(export_dir)
     if not export_dir.is_dir():
         raise FileNotFoundError(f"{export_dir}: no such export directory")
@@ -235,21 +240,21 @@ def read_export_config(export_dir: str | Path) -> dict:
     try:
         config = json.loads(path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not JSON ({exc})") from None
+        raise ExportError(f"{path}: not JSON ({exc})") from None
     if not isinstance(config, dict) or config.get("format") != FORMAT:
-        raise ValueError(f"{path}: format {config.get('format') if isinstance(config, dict) else None!r} is not {FORMAT!r}")
+        raise ExportError(f"{path}: format {config.get('format') if isinstance(config, dict) else None!r} is not {FORMAT!r}")
     version = config.get("format_version")
     if version not in READ_VERSIONS:
         newer = isinstance(version, int) and version > FORMAT_VERSION
-        raise ValueError(f"{path}: format_version {version!r} is {'newer than' if newer else 'not'} the one this "
+        raise ExportError(f"{path}: format_version {version!r} is {'newer than' if newer else 'not'} the one this "
                          f"package reads ({FORMAT!r} version {' or '.join(map(str, READ_VERSIONS))})")
     required = _REQUIRED + tuple(f"files.{name}" for name in WEIGHTS_FILES)
     absent = [k for k in required if k.split(".", 1)[1] not in (config.get(k.split(".")[0]) or {})]
     if absent:
-        raise ValueError(f"{path}: format_version {version} but no {', '.join(absent)}")
+        raise ExportError(f"{path}: format_version {version} but no {', '.join(absent)}")
     version = config["conditioning"]["version"]
     if version != CONDITIONING_VERSION:
-        raise ValueError(f"{path}: conditioning modules of version {version}, this package builds version "
+        raise ExportError(f"{path}: conditioning modules of version {version}, this package builds version "
                          f"{CONDITIONING_VERSION}")
     return config
 
@@ -310,22 +315,22 @@ def load_exported(
     expected, actual = bb["transformer_config"], _public_config(backbone.config)
     diff = sorted(k for k in expected.keys() | actual.keys() if expected.get(k) != actual.get(k))
     if diff:
-        raise ValueError(f"{export_dir}: the backbone differs from the one trained against in {diff}")
+        raise ExportError(f"{export_dir}: the backbone differs from the one trained against in {diff}")
     dims = dict(text_dim=frozen.text_dim, image_dim=frozen.image_dim)
     if dims != {k: settings[k] for k in dims}:
-        raise ValueError(f"{export_dir}: trained with encoder widths {dict((k, settings[k]) for k in dims)}, "
+        raise ExportError(f"{export_dir}: trained with encoder widths {dict((k, settings[k]) for k in dims)}, "
                          f"the frozen encoders give {dims}")
     model = build.conditioned_model(m, backbone, frozen, torch.device(device))
     expected_hash, actual_hash = bb["weights_hash"], build.weights_hash(model.backbone)
     where = m.pretrained or f"the {m.preset} preset (seed {m.seed})"
     if expected_hash != actual_hash:
-        raise ValueError(f"{export_dir}: the backbone {where} has weights {actual_hash}, the export was trained "
+        raise ExportError(f"{export_dir}: the backbone {where} has weights {actual_hash}, the export was trained "
                          f"against {expected_hash} (config.json backbone.weights_hash)")
     weights = _weights(export_dir / "model.safetensors")
     expected_keys = set(model.trainable_state_dict())
     missing, unexpected = sorted(expected_keys - set(weights)), sorted(set(weights) - expected_keys)
     if missing or unexpected:
-        raise ValueError(f"{export_dir}/model.safetensors: missing {missing[:5]}, unexpected {unexpected[:5]}")
+        raise ExportError(f"{export_dir}/model.safetensors: missing {missing[:5]}, unexpected {unexpected[:5]}")
     model.load_state_dict(weights, strict=False)
     club = CLUBEstimator(**config["club"])
     club.load_state_dict(_weights(export_dir / "club.safetensors"))
@@ -336,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
     """python -m checkpoints.export RUN_OR_STEP_DIR --out DIR: an export from a training checkpoint."""
     from core.cli import refusing
 
-    return refusing(FileNotFoundError, ValueError, RuntimeError)(_main)(argv)
+    return refusing()(_main)(argv)
 
 
 def _main(argv: list[str] | None) -> int:

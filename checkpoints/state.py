@@ -53,14 +53,14 @@ from torch.distributed.checkpoint.state_dict import (
 from core import atomic
 from core import distributed as dist_utils
 from core import watchdog
-from core.cli import EnvironmentFailure, one_line
+from core.cli import EnvironmentFailure, UserError, one_line
 
 FORMAT = "xembody-checkpoint"
 FORMAT_VERSION = 2
 _NAME = re.compile(r"^step-(\d{8})$")
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(UserError):
     """A checkpoint that cannot be used for this run (foreign, incomplete, unreadable)."""
 
 

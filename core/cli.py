@@ -8,16 +8,21 @@ The exit status, for every command (README, "Errors and exit status"):
   a killed worker, another rank that never finished; the line names the path and the cause;
 - INTERRUPTED (130): Ctrl-C, reported in one line.
 
-`status_of` is the one place that tells the first two kinds apart: an OSError of the system other than a missing
-file is the environment's (one the package raises about a file's content, without an errno, is not), as are
-EnvironmentFailure, running out of memory and a killed worker. No traceback is printed unless asked for:
-`--debug` (every Parser has it) or XEMBODY_DEBUG=1 in the environment. An exception a command does not foresee
-(a bug) is not caught here and keeps its traceback.
+Bad input is a `UserError` (a ValueError): every error the package raises about what it was given derives from it
+(ConfigError, OutputError, CheckpointError, DataError, TrainingError, ...; `InputError` for a command's own checks).
+`foreseen` is the one rule of what a command reports in one line: a UserError, an OSError, or a failure of the
+environment; anything else (a torch shape or dtype error, a plain ValueError, RuntimeError or TypeError) is a bug
+and keeps its traceback. `status_of` is the one place that tells the first two kinds apart: an OSError of the
+system other than a missing file is the environment's (one the package raises about a file's content, without an
+errno, is not), as are EnvironmentFailure, running out of memory and a killed worker. No traceback is printed
+unless asked for: `--debug` (every Parser has it) or XEMBODY_DEBUG=1 in the environment.
 
 - `fail`: prints a failure (a message or the exception that stopped the command) as that one line and returns
   the exit status, for `return fail(...)` in a main() or `raise SystemExit(fail(...))` deeper down.
-- `refusing`: a main() whose given exceptions (and the environment's failures) are failures: one escaping it is
-  reported by `fail`; Ctrl-C is reported by `interrupted`.
+- `refusing`: the one wrapper of every command's main(): a foreseen failure escaping it is reported by `fail`,
+  Ctrl-C by `interrupted`; anything else propagates with its traceback.
+- `require_extra`: an optional dependency that is not installed, refused in one line naming the install command
+  (before the command writes anything).
 - `Parser`: argparse with every usage error reported the same way (`error: PROG: MESSAGE`). Number arguments
   take the config's domains (core.config_io.Domain.arg).
 """
@@ -27,6 +32,7 @@ from __future__ import annotations
 import argparse
 import errno
 import functools
+import importlib.util
 import os
 import re
 import sys
@@ -44,6 +50,15 @@ F = TypeVar("F", bound=Callable[..., int])
 
 class EnvironmentFailure(RuntimeError):
     """The command could not finish where it ran (a disk, a worker, another rank); its status is ENVIRONMENT."""
+
+
+class UserError(ValueError):
+    """Bad input: an argument, a file or a folder a command refuses, in one line naming it; its status is BAD_INPUT.
+    The base of every error the package raises about what it was given."""
+
+
+class InputError(UserError):
+    """A command's own check of its arguments and inputs failed (the message names the flag or the file)."""
 
 
 # A missing file or folder is an input the user named wrongly; every other OSError is the environment's.
@@ -100,6 +115,12 @@ def is_environment(problem: str | BaseException) -> bool:
     return isinstance(problem, RuntimeError) and bool(_KILLED_WORKER.search(str(problem)))
 
 
+def foreseen(problem: BaseException) -> bool:
+    """Whether a command reports `problem` in one line (bad input, a UserError; or the environment's failure, an
+    OSError among them) rather than let it keep its traceback as a bug."""
+    return isinstance(problem, (UserError, OSError)) or is_environment(problem)
+
+
 def status_of(problem: str | BaseException) -> int:
     """The exit status of a command stopped by `problem`: ENVIRONMENT for the environment's failures, else
     BAD_INPUT."""
@@ -121,11 +142,11 @@ def interrupted(what: str = "") -> int:
     return INTERRUPTED
 
 
-def refusing(*errors: type[Exception], interrupted_say: str = "") -> Callable[[F], F]:
-    """A decorator for a command's main(argv) -> int: one of `errors`, or a failure of the environment
-    (`is_environment`), escaping it is reported by `fail` and its status returned; Ctrl-C is reported in one line
-    (`interrupted_say`: what the user has and can do then) and returns INTERRUPTED. A usage error (Parser) stays
-    a SystemExit with its status."""
+def refusing(*, interrupted_say: str = "") -> Callable[[F], F]:
+    """A decorator for a command's main(argv) -> int: a `foreseen` failure escaping it is reported by `fail` and its
+    status returned; Ctrl-C is reported in one line (`interrupted_say`: what the user has and can do then) and
+    returns INTERRUPTED; any other exception (a bug) propagates with its traceback. A usage error (Parser) stays a
+    SystemExit with its status."""
 
     def wrap(main: F) -> F:
         @functools.wraps(main)
@@ -135,13 +156,25 @@ def refusing(*errors: type[Exception], interrupted_say: str = "") -> Callable[[F
             except KeyboardInterrupt:
                 return interrupted(interrupted_say)
             except Exception as exc:
-                if isinstance(exc, errors) or is_environment(exc):
+                if foreseen(exc):
                     return fail(exc)
                 raise
 
         return run  # type: ignore[return-value]
 
     return wrap
+
+
+def require_extra(module: str, extra: str, what: str = "") -> None:
+    """Refuse (InputError, one line) when the optional dependency `module` is not installed: the message names
+    `pip install '.[EXTRA]'`. `what`: the command or feature that needs it, for the message."""
+    try:
+        found = importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):  # a parent package missing, or a module set to None in sys.modules
+        found = False
+    if not found:
+        raise InputError(f"{what or module} needs the optional {extra!r} dependencies ({module} is not installed): "
+                         f"pip install '.[{extra}]'")
 
 
 class _Debug(argparse.Action):

@@ -15,7 +15,6 @@ import hashlib
 import json
 import math
 import os
-import sys
 import types
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
@@ -23,7 +22,7 @@ from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_
 
 import yaml
 
-from core.cli import fail
+from core.cli import UserError
 
 __all__ = [
     "AT_LEAST_1",
@@ -40,17 +39,15 @@ __all__ = [
     "field_help",
     "from_dict",
     "load_config",
-    "run_cli",
     "to_dict",
 ]
 
 T = TypeVar("T")
-R = TypeVar("R")
 
 _NONE = type(None)
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError):
     """A user-facing configuration problem; the message names the offending dotted key."""
 
 
@@ -543,24 +540,3 @@ def _plain(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _plain(v) for k, v in value.items()}
     return value
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-def run_cli(
-    cls: type[T],
-    argv: Iterable[str] | None,
-    fn: Callable[[T], R],
-    *,
-    user_errors: tuple[type[Exception], ...] = (),
-) -> R:
-    """Return ``fn(load_config(cls, argv))`` (argv None: ``sys.argv[1:]``).
-
-    A ConfigError, or one of ``user_errors``, raised while loading or inside ``fn`` prints a single
-    ``error: <message>`` line to stderr and exits with status 2.
-    """
-    try:
-        return fn(load_config(cls, sys.argv[1:] if argv is None else argv))
-    except (ConfigError, *user_errors) as e:
-        raise SystemExit(fail(e)) from None

@@ -17,8 +17,10 @@ import socket
 import time
 from pathlib import Path
 
+from core.cli import UserError
 
-class Busy(RuntimeError):
+
+class Busy(UserError):
     """The folder's lock is held; the message names the holder."""
 
 

@@ -33,13 +33,14 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from core.atomic import atomic_dir, write_text
+from core.cli import UserError
 
 MARKER = ".xembody-output.json"
 _WRITING, _DONE = "writing", "done"
 _SHOWN = 5  # names shown in a refusal
 
 
-class OutputError(ValueError):
+class OutputError(UserError):
     """An output folder that this command may not write into; the message names the folder and why."""
 
 

@@ -51,6 +51,7 @@ import cv2
 import numpy as np
 import yaml
 
+from core.cli import UserError
 from model.image_input import letterbox  # the one letterbox (also the CLIP encoder's); ingest imports it from here
 
 SOURCES = ("catalogue", "agent_crop", "first_frame")  # what data.ingest and data.trajectories count
@@ -76,7 +77,7 @@ def parse_background(value) -> tuple[int, int, int] | None:
     except (TypeError, ValueError):
         rgb = ()
     if len(rgb) != 3 or not all(0 <= v <= 255 for v in rgb):
-        raise ValueError(f"background {value!r}: expected white, black, grey, none or R,G,B in 0-255")
+        raise UserError(f"background {value!r}: expected white, black, grey, none or R,G,B in 0-255")
     return rgb
 
 
@@ -95,19 +96,19 @@ def to_rgb8(image: np.ndarray, *, background=DEFAULT_BACKGROUND, what: str = "im
         x = np.round(x.astype(np.float32) / 257.0).astype(np.uint8)  # 65535 -> 255 exactly
         notes.append("16-bit, converted to 8 bits (value / 257)")
     elif x.dtype != np.uint8:
-        raise ValueError(f"{what}: samples of type {x.dtype}; expected 8- or 16-bit integers")
+        raise UserError(f"{what}: samples of type {x.dtype}; expected 8- or 16-bit integers")
     if x.ndim == 2:
         x = x[..., None]
     if x.ndim != 3 or x.shape[-1] not in (1, 2, 3, 4):
-        raise ValueError(f"{what}: shape {list(np.asarray(image).shape)} is not an image")
+        raise UserError(f"{what}: shape {list(np.asarray(image).shape)} is not an image")
     colour, alpha = (x[..., :-1], x[..., -1]) if x.shape[-1] in (2, 4) else (x, None)
     colour = np.repeat(colour, 3, axis=-1) if colour.shape[-1] == 1 else colour
     if alpha is not None and alpha.min() < 255:
         if alpha.max() == 0:
-            raise ValueError(f"{what}: fully transparent (its alpha channel is 0 everywhere): nothing to see")
+            raise UserError(f"{what}: fully transparent (its alpha channel is 0 everywhere): nothing to see")
         rgb = parse_background(background)
         if rgb is None:
-            raise ValueError(f"{what}: has transparent pixels (an alpha channel); give a background to composite it "
+            raise UserError(f"{what}: has transparent pixels (an alpha channel); give a background to composite it "
                              "on (white, black, grey or R,G,B)")
         a = alpha[..., None].astype(np.float32) / 255.0
         colour = np.round(colour * a + np.asarray(rgb, np.float32) * (1 - a)).astype(np.uint8)
@@ -115,7 +116,7 @@ def to_rgb8(image: np.ndarray, *, background=DEFAULT_BACKGROUND, what: str = "im
     return np.ascontiguousarray(colour), ", ".join(notes) or None
 
 
-class NotAnImage(ValueError):
+class NotAnImage(UserError):
     """A file that does not decode as an image."""
 
 
@@ -152,7 +153,7 @@ def conversion_line(what: str, note: str | None) -> str | None:
 
 
 
-class CatalogueError(ValueError):
+class CatalogueError(UserError):
     """A catalogue that cannot be used; the message names the file and what is wrong."""
 
 

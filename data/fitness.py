@@ -22,6 +22,7 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass, field
 
+from core.cli import UserError
 from core.clip_shape import PATCH, latent_shape
 from data.provenance import EMPTY_MASK_COVERAGE, Survey
 
@@ -163,7 +164,7 @@ class Verdict:
         return (f"{subject}: {first.text}: {check.why}{also}; {check.fix}, or {how} "
                 f"{override(self.command, {*self.allowed, *self.refused})} to {verb} it anyway")
 
-    def enforce(self, subject: str, *, error: type[Exception] = ValueError, say: bool = True) -> None:
+    def enforce(self, subject: str, *, error: type[Exception] = UserError, say: bool = True) -> None:
         """Raise `error` with the refusal's one line, else print each warning on stderr (when `say`: rank 0)."""
         if self.refused:
             raise error(self.refusal(subject))
@@ -193,7 +194,7 @@ def judge(findings: dict[str, Finding], command: str, allowed=()) -> Verdict:
 
 
 def parse_allowed(text: str | None, command: str) -> tuple[str, ...]:
-    """--allow-departures NAME[,NAME]: the names, checked against what `command` checks (ValueError naming the
+    """--allow-departures NAME[,NAME]: the names, checked against what `command` checks (UserError naming the
     unknown one)."""
     if not text:
         return ()
@@ -201,7 +202,7 @@ def parse_allowed(text: str | None, command: str) -> tuple[str, ...]:
     known = names_for(command)
     for name in names:
         if name not in known:
-            raise ValueError(f"--allow-departures: {name!r} is not a check this command makes ({', '.join(known)})")
+            raise UserError(f"--allow-departures: {name!r} is not a check this command makes ({', '.join(known)})")
     return names
 
 

@@ -96,7 +96,7 @@ def precompute_shard(url: str, out_path: Path, cfg: Config, frozen: FrozenModels
     return dict(shard=url, out=str(out_path), samples=written, bad=bad, tar_errors=[e[1] for e in errors])
 
 
-@refusing(FileNotFoundError, ValueError)
+@refusing()
 def main(argv: list[str] | None = None) -> int:
     parser = Parser(prog="python -m data.precompute", description=__doc__.split("\n\n")[0])
     parser.add_argument("--shards", required=True, help="raw shards: a directory, glob or brace pattern")

@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from core.cli import UserError
 from data.clips import cut_clip
 from data.collate import collate
 from data.schema import FEATURES, SampleError, decode_precomputed, decode_sample, is_precomputed
@@ -55,7 +56,7 @@ log = logging.getLogger(__name__)
 STATE_VERSION = 1
 
 
-class DataError(RuntimeError):
+class DataError(UserError):
     """The data cannot feed the run (too much of it is bad, or a stream state that does not fit)."""
 
 

@@ -84,7 +84,7 @@ from pathlib import Path
 import torch
 
 from checkpoints.export import load_exported, read_export_config, sampler_defaults
-from core.cli import Parser, refusing
+from core.cli import InputError, Parser, refusing
 from core.clip_shape import shape_problem
 from core.config_io import AT_LEAST_1, NON_NEGATIVE, POSITIVE, SEED, Domain, config_hash
 from core.outputs import check, claim
@@ -119,7 +119,7 @@ def _load_i3d(path: str, device: torch.device) -> Callable[[torch.Tensor], torch
             detector = torch.jit.load(path, map_location=device).eval()
     except (RuntimeError, ValueError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else repr(exc)
-        raise ValueError(f"--i3d {path}: not a TorchScript module ({first})") from None
+        raise InputError(f"--i3d {path}: not a TorchScript module ({first})") from None
 
     def features(videos: torch.Tensor) -> torch.Tensor:
         rows = []
@@ -128,7 +128,7 @@ def _load_i3d(path: str, device: torch.device) -> Callable[[torch.Tensor], torch
                 x = chunk.to(device).permute(0, 4, 1, 2, 3).float() / 127.5 - 1
                 f = detector(x, rescale=False, resize=True, return_features=True)
                 if not isinstance(f, torch.Tensor) or f.ndim != 2 or len(f) != len(chunk):
-                    raise ValueError(f"--i3d {path}: expected features [{len(chunk)}, D] for {len(chunk)} clips, got "
+                    raise InputError(f"--i3d {path}: expected features [{len(chunk)}, D] for {len(chunk)} clips, got "
                                      f"{tuple(f.shape) if isinstance(f, torch.Tensor) else type(f).__name__}")
                 rows.append(f.double().cpu())
         return torch.cat(rows)
@@ -185,7 +185,8 @@ def _records(args: EvalSettings, model, frozen, device: torch.device, features: 
                                   mask_kind=args.mask,
                                   fps=args.fps, max_clips=args.max_clips, seed=args.seed):
         if "features" in batch:
-            raise RuntimeError("evaluation needs raw shards (videos to compare against), not precomputed ones")
+            raise InputError(f"--shards {args.shards}: evaluation needs raw shards (videos to compare against), not "
+                             "precomputed ones")
         key = batch["key"][0]
         x = features.get(key) if features is not None else None
         if x is None:
@@ -281,19 +282,19 @@ class _Stages:
 
 def clip_defaults(args, config: dict) -> None:
     """--num-frames, --height, --width and --fps not given: the export's `trained_clip`, else 17 x 64 x 64 at 15
-    fps (the demo's); ValueError for a shape the backbone does not take."""
+    fps (the demo's); InputError for a shape the backbone does not take."""
     trained = config.get("trained_clip") or {}
     for name, default in (("num_frames", 17), ("height", 64), ("width", 64), ("fps", 15.0)):
         if getattr(args, name) is None:
             setattr(args, name, trained.get(name, default))
     problem = shape_problem(args.num_frames, args.height, args.width, names=("--num-frames", "--height", "--width"))
     if problem:
-        raise ValueError(problem)
+        raise InputError(problem)
 
 
 def check_fitness(args, config: dict) -> None:
     """The held-out set and the clip size judged by data/fitness.py before the export loads: a refusal is a
-    ValueError (one line), a warning one line on stderr."""
+    UserError (one line), a warning one line on stderr."""
     allowed = fitness.parse_allowed(args.allow_departures, "evaluate")
     found = fitness.found(survey(list_shards(args.shards)), "evaluate")
     found.update(fitness.clip_size(config.get("trained_clip"), args.num_frames, args.height, args.width))
@@ -322,7 +323,7 @@ def evaluate(args: EvalSettings, *, features: dict | None = None) -> dict:
     model, club, frozen = load_exported(args.export, device=device)
     model.eval()
     if not frozen.loaded:
-        raise RuntimeError("the export's frozen encoders could not be loaded")
+        raise InputError(f"--export {args.export}: its frozen encoders could not be loaded")
     # The inference a user runs: the export's sampler settings, unless the command overrides them.
     settings = Settings(**sampler_defaults(read_export_config(args.export))).replace(
         steps=args.steps, guidance_scale=args.guidance, scheduler=args.scheduler, shift=args.shift)
@@ -406,8 +407,7 @@ def evaluate(args: EvalSettings, *, features: dict | None = None) -> dict:
     return result
 
 
-@refusing(FileNotFoundError, ValueError, RuntimeError,
-          interrupted_say="the evaluation in --out is unfinished; the same command replaces it")
+@refusing(interrupted_say="the evaluation in --out is unfinished; the same command replaces it")
 def main(argv: list[str] | None = None) -> int:
     parser = Parser(prog="python -m evaluation.evaluate", description=__doc__.split("\n\n")[0])
     count, size = AT_LEAST_1.arg(int), Domain(lo=16).arg(int)

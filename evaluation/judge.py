@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from core.cli import UserError
 from data.embodiment_image import box_crop
 
 CROP = 32  # crop side in pixels
@@ -95,13 +96,13 @@ def save(judge: Judge, path: str | Path, **meta) -> None:
 
 
 def load(path: str | Path) -> Judge:
-    """A judge saved by `save`; ValueError naming the file when it is not one."""
+    """A judge saved by `save`; UserError naming the file when it is not one."""
     try:
         saved = torch.load(path, weights_only=True)
         judge = Judge(saved["classes"])
         judge.load_state_dict(saved["state"])
     except (OSError, RuntimeError, KeyError, TypeError, EOFError, pickle.UnpicklingError) as exc:
-        raise ValueError(f"--judge {path}: not a judge written by evaluation.judge ({type(exc).__name__})") from None
+        raise UserError(f"--judge {path}: not a judge written by evaluation.judge ({type(exc).__name__})") from None
     return judge.eval()
 
 

@@ -25,11 +25,15 @@ Files are torch pickles of tensors (read with weights_only=True) or .safetensors
 
 from __future__ import annotations
 
+import pickle
 import re
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from torch import nn
+
+from core.cli import UserError
 
 LIN_FILE = "alex.pth"
 TRUNK_FILE = "alexnet-owt-7be5be79.pth"
@@ -95,13 +99,16 @@ class LPIPS(nn.Module):
 
 
 def _read(path: Path) -> dict[str, torch.Tensor]:
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
 
-        return load_file(str(path))
-    state = torch.load(path, map_location="cpu", weights_only=True)
+            return load_file(str(path))
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, pickle.UnpicklingError, SafetensorError) as exc:
+        raise UserError(f"{path}: not a readable weights file ({type(exc).__name__})") from None
     if not isinstance(state, dict):
-        raise ValueError(f"{path}: expected a state_dict (a dict of tensors), got {type(state).__name__}")
+        raise UserError(f"{path}: expected a state_dict (a dict of tensors), got {type(state).__name__}")
     return state
 
 
@@ -132,10 +139,10 @@ def load_lpips(path: str | Path) -> LPIPS:
             loaded[name] = value
     missing = sorted(set(wanted) - set(loaded))
     if missing:
-        raise ValueError(f"{path}: LPIPS weights lack {', '.join(missing[:4])}{' ...' if len(missing) > 4 else ''}")
+        raise UserError(f"{path}: LPIPS weights lack {', '.join(missing[:4])}{' ...' if len(missing) > 4 else ''}")
     for name, value in loaded.items():
         if tuple(value.shape) != tuple(wanted[name].shape):
-            raise ValueError(f"{path}: {name} has shape {tuple(value.shape)}, expected {tuple(wanted[name].shape)}")
+            raise UserError(f"{path}: {name} has shape {tuple(value.shape)}, expected {tuple(wanted[name].shape)}")
     model.load_state_dict({k: v.float() for k, v in loaded.items()})
     return model
 

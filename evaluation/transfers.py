@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from core.cli import UserError
 from data.counterparts import counterparts_of, cut_like
 from data.embodiment_image import agent_box, box_crop
 from evaluation import media
@@ -51,7 +52,7 @@ def cut_counterparts(shards: str, batches: list[dict], *, num_frames: int, heigh
             cut[key] = {embodiment: cut_like(c, metas[key], num_frames=num_frames, height=height, width=width)
                         for embodiment, c in by_embodiment.items()}
         except ValueError as exc:
-            raise ValueError(f"{shards}: sample {key}: its counterparts cannot be cut as the clip was ({exc})") from None
+            raise UserError(f"{shards}: sample {key}: its counterparts cannot be cut as the clip was ({exc})") from None
     return cut, why
 
 

@@ -41,6 +41,7 @@ from evaluation.transfers import cut_counterparts, measure_swap
 from inference.sampler import sample_latents
 from model.conditioned import injection_ratios, recording_injection
 from core import distributed as dist_utils
+from core.config_io import ConfigError
 
 
 @dataclass
@@ -56,7 +57,7 @@ class Validator:
         clips = list(held_out_batches(shards, num_frames=num_frames, height=height, width=width, fps=fps,
                                       max_clips=max_clips, seed=seed, mask_kind=mask_kind))
         if not clips:
-            raise ValueError(f"eval.shards: no usable clip in {shards}")
+            raise ConfigError(f"eval.shards: no usable clip in {shards}")
         self.num_clips, self.steps, self.seed = len(clips), steps, seed
         rank, world = dist_utils.rank(), dist_utils.world_size()
         mine = clips[rank::world]

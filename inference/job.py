@@ -32,7 +32,7 @@ import torch
 
 from core import distributed as D
 from core.atomic import write_text
-from core.cli import BAD_INPUT, ENVIRONMENT
+from core.cli import BAD_INPUT, ENVIRONMENT, InputError
 from core.outputs import Claim, OutputError, check, claim, read_marker
 from data.shards import shard_name, write_manifest, write_shard
 from data.tarindex import ShardIndex, index_shard, read_sample
@@ -43,10 +43,6 @@ PARTS = "parts"
 JOB_RECORD = "job.json"  # under PARTS while the job runs: its identity, for a rerun that differs to name what
 REPORT = "report.json"
 MANIFEST_FORMAT = "xembody-translation"
-
-
-class InputError(ValueError):
-    """Bad input to the command: reported as one line, exit status 2."""
 
 
 @dataclass(frozen=True)

@@ -59,7 +59,7 @@ import numpy as np
 
 from core import distributed as D
 from core.atomic import atomic_file, write_text
-from core.cli import BAD_INPUT, Parser, fail, refusing
+from core.cli import BAD_INPUT, InputError, Parser, fail, refusing, require_extra
 from core.config_io import UNIT
 from core.outputs import OutputError, check, claim, read_marker
 from data import fitness
@@ -78,10 +78,7 @@ QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 ACTION_RULE = "action[t] = observation.state[t + 1]; the last frame's action is its own state (hold)"
 AXES = ("x", "y", "z", "r0", "r1", "r2", "r3", "r4", "r5", "grip")
-
-
-class InputError(ValueError):
-    """Bad input to the command: reported as one line, exit status 2."""
+EXTRA_MODULES = ("av", "pyarrow", "pandas")  # the lerobot extra (pyproject)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -319,6 +316,8 @@ def _check_args(args) -> None:
 
 
 def run(args) -> dict:
+    for module in EXTRA_MODULES:  # refused before anything is written, not midway through the export
+        require_extra(module, "lerobot", f"python -m {WRITER}")
     _check_args(args)
     try:
         shards = list_shards(args.shards)
@@ -463,8 +462,7 @@ def repo_id(args) -> str:
     return args.repo_id or f"local/{Path(os.path.abspath(args.out)).name}"
 
 
-@refusing(InputError, FileNotFoundError, ValueError,
-          interrupted_say="the clips finished so far are kept; rerun the same command to go on")
+@refusing(interrupted_say="the clips finished so far are kept; rerun the same command to go on")
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     report = run(args)

@@ -31,6 +31,7 @@ from diffusers import WanVACETransformer3DModel
 
 from checkpoints.export import (SAMPLER_DEFAULTS, export_hash, export_model_config, load_exported, read_export_config,
                                 sampler_defaults)
+from core.cli import UserError
 from core.clip_shape import shape_problem
 from data.embodiment_image import DEFAULT_BACKGROUND, conversion_line, load_image, to_rgb8
 from data.prompts import AGENT_WORDS, neutral_prompt
@@ -56,15 +57,15 @@ class Settings:
 
     def __post_init__(self):
         if self.steps < 1:
-            raise ValueError(f"steps: {self.steps} (needs at least 1)")
+            raise UserError(f"steps: {self.steps} (needs at least 1)")
         if self.scheduler not in SCHEDULERS:
-            raise ValueError(f"scheduler: {self.scheduler!r} is not one of {', '.join(SCHEDULERS)}")
+            raise UserError(f"scheduler: {self.scheduler!r} is not one of {', '.join(SCHEDULERS)}")
         if self.shift <= 0:
-            raise ValueError(f"shift: {self.shift} (needs > 0)")
+            raise UserError(f"shift: {self.shift} (needs > 0)")
         if self.agent_words not in AGENT_WORDS:
-            raise ValueError(f"agent_words: {self.agent_words!r} is not one of {', '.join(AGENT_WORDS)}")
+            raise UserError(f"agent_words: {self.agent_words!r} is not one of {', '.join(AGENT_WORDS)}")
         if self.guidance_scale < 0:
-            raise ValueError(f"guidance_scale: {self.guidance_scale} (needs >= 0; <= 1 turns guidance off)")
+            raise UserError(f"guidance_scale: {self.guidance_scale} (needs >= 0; <= 1 turns guidance off)")
 
     def replace(self, **changes) -> "Settings":
         return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})

@@ -248,7 +248,7 @@ def check_fitness(args, config: dict, shards: list[str], indexes: list[ShardInde
 
 
 def prepare(args) -> dict:
-    """Every check that needs no model and writes nothing; InputError / FileNotFoundError / ValueError otherwise."""
+    """Every check that needs no model and writes nothing; a UserError (InputError, ...) otherwise."""
     fitness.parse_allowed(args.allow_departures, "translate")  # a name it does not know: refused first
     if args.batch_size < 1:
         raise InputError(f"--batch-size: {args.batch_size} (needs >= 1)")
@@ -326,8 +326,7 @@ def run(args) -> dict:
                       max_failed_fraction=args.max_failed_fraction)
 
 
-@refusing(InputError, FileNotFoundError, ValueError,
-          interrupted_say="the clips finished so far are kept; rerun the same command to go on")
+@refusing(interrupted_say="the clips finished so far are kept; rerun the same command to go on")
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     report = run(args)

@@ -41,11 +41,11 @@ def test_a_traceback_only_when_asked_for(capsys, monkeypatch):
         raise OSError(errno.EROFS, "Read-only file system", "/ro/out")
 
     monkeypatch.delenv(cli.DEBUG_ENV, raising=False)
-    assert cli.refusing(ValueError)(main)() == cli.ENVIRONMENT
+    assert cli.refusing()(main)() == cli.ENVIRONMENT
     err = capsys.readouterr().err
     assert err == "error: /ro/out: read-only file system (a read-only file system: choose a writable folder)\n"
     monkeypatch.setenv(cli.DEBUG_ENV, "1")
-    assert cli.refusing(ValueError)(main)() == cli.ENVIRONMENT
+    assert cli.refusing()(main)() == cli.ENVIRONMENT
     err = capsys.readouterr().err
     assert err.startswith("Traceback (most recent call last):") and err.endswith(err.splitlines()[-1] + "\n")
     assert err.splitlines()[-1].startswith("error: /ro/out: read-only file system")
@@ -60,11 +60,71 @@ def test_ctrl_c_is_one_line_and_130_and_a_bug_keeps_its_traceback(capsys):
     def interrupted(argv=None):
         raise KeyboardInterrupt
 
-    assert cli.refusing(ValueError, interrupted_say="rerun to go on")(interrupted)() == cli.INTERRUPTED == 130
+    assert cli.refusing(interrupted_say="rerun to go on")(interrupted)() == cli.INTERRUPTED == 130
     assert capsys.readouterr().err == "interrupted: rerun to go on\n"
 
     def bug(argv=None):
         raise TypeError("a bug")
 
     with pytest.raises(TypeError):  # neither bad input nor the environment's: not hidden behind one line
-        cli.refusing(ValueError)(bug)()
+        cli.refusing()(bug)()
+
+
+def _domain_errors():
+    from checkpoints.export import ExportError
+    from checkpoints.state import CheckpointError
+    from core.config_io import ConfigError
+    from core.lock import Busy
+    from data.embodiment_image import CatalogueError, NotAnImage
+    from data.stream import DataError
+    from train.trainer import TrainingError
+
+    return [ConfigError, OutputError, CheckpointError, ExportError, DataError, TrainingError, CatalogueError,
+            NotAnImage, Busy, cli.InputError]
+
+
+def test_every_domain_error_is_bad_input_and_one_line(capsys):
+    for error in _domain_errors():
+        assert issubclass(error, cli.UserError), error
+
+        def main(argv=None):
+            raise error("--shards /x: a refusal\nnaming it")
+
+        assert cli.refusing()(main)() == cli.BAD_INPUT, error
+        assert capsys.readouterr().err == "error: --shards /x: a refusal naming it\n", error
+
+
+@pytest.mark.parametrize("bug", [
+    RuntimeError("The size of tensor a (4) must match the size of tensor b (3) at non-singleton dimension 1"),
+    RuntimeError("expected scalar type Float but found Half"),
+    ValueError("too many values to unpack (expected 2)"),
+    KeyError("shape"),
+    AttributeError("'NoneType' object has no attribute 'shape'"),
+])
+def test_a_bug_keeps_its_traceback_whatever_its_type(bug, capsys):
+    def main(argv=None):
+        raise bug
+
+    assert not cli.foreseen(bug)
+    with pytest.raises(type(bug)):
+        cli.refusing()(main)()
+    assert capsys.readouterr().err == ""  # not said as an error line either
+
+
+def test_the_environment_and_a_missing_file_are_foreseen():
+    for problem in (OSError(errno.ENOSPC, "No space left on device", "/full/x"), cli.EnvironmentFailure("rank 3"),
+                    FileNotFoundError(errno.ENOENT, "No such file or directory", "/no/such"),
+                    RuntimeError("DataLoader worker (pid 123) is killed by signal: Killed."), MemoryError()):
+        assert cli.foreseen(problem), problem
+
+
+def test_a_missing_optional_extra_is_one_line_naming_the_install_command(monkeypatch):
+    import sys
+
+    cli.require_extra("json", "lerobot")  # installed: nothing said
+    monkeypatch.setitem(sys.modules, "av", None)  # as Python marks a module that cannot be imported
+    with pytest.raises(cli.UserError, match=r"python -m x needs the optional 'lerobot' dependencies \(av is not "
+                                            r"installed\): pip install '\.\[lerobot\]'"):
+        cli.require_extra("av", "lerobot", "python -m x")
+    with pytest.raises(cli.UserError, match="no_such_module_here"):
+        cli.require_extra("no_such_module_here.sub", "extra")

@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 from core.config import PARAM_GROUP_NAMES, Config
-from core.config_io import field_domain, load_config, run_cli
+from core.cli import refusing
+from core.config_io import field_domain, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -73,9 +74,8 @@ def test_every_numeric_field_declares_a_domain_and_is_in_the_table():
 
 @pytest.mark.parametrize("key, value", [(k, v) for k, values in BAD.items() for v in values])
 def test_a_value_outside_the_domain_is_one_line_and_exit_2(key, value, capsys):
-    with pytest.raises(SystemExit) as exc:
-        run_cli(Config, [f"{key}={value}"], lambda cfg: pytest.fail(f"{key}={value} was accepted"))
-    assert exc.value.code == 2
+    command = refusing()(lambda: load_config(Config, [f"{key}={value}"]) and pytest.fail(f"{key}={value} was accepted"))
+    assert command() == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {key}") and "must be" in err[0], err
 
@@ -108,9 +108,9 @@ TRAJECTORY_MODELS = [f"{stage}.model=x" for stage in ("detection", "tracking", "
 def test_a_trajectory_value_outside_its_domain_is_one_line_naming_it(key, value, capsys):
     from data.trajectory.config import TrajectoryConfig
 
-    with pytest.raises(SystemExit) as exc:
-        run_cli(TrajectoryConfig, [*TRAJECTORY_MODELS, f"{key}={value}"], lambda cfg: pytest.fail(f"{key}={value}"))
-    assert exc.value.code == 2
+    command = refusing()(lambda: load_config(TrajectoryConfig, [*TRAJECTORY_MODELS, f"{key}={value}"])
+                         and pytest.fail(f"{key}={value}"))
+    assert command() == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {key}: must be "), err
 

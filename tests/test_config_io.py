@@ -14,7 +14,6 @@ from core.config_io import (
     field_help,
     from_dict,
     load_config,
-    run_cli,
     to_dict,
 )
 
@@ -394,26 +393,12 @@ def test_doc_builds_fields():
 # ---------------------------------------------------------------- CLI
 
 
-def test_run_cli_success():
-    assert run_cli(Cfg, ["train.steps=3"], lambda cfg: cfg.train.steps) == 3
+def test_a_command_loading_a_config_says_a_config_error_in_one_line_and_exits_2(capsys):
+    from core.cli import refusing
 
-
-def test_run_cli_config_error_exits_2(capsys):
-    with pytest.raises(SystemExit) as e:
-        run_cli(Cfg, ["train.lr=abc"], lambda cfg: None)
-    assert e.value.code == 2
+    main = refusing()(lambda argv: load_config(Cfg, argv).train.steps)
+    assert main(["train.steps=3"]) == 3
+    assert main(["train.lr=abc"]) == 2
     out, err = capsys.readouterr()
     assert out == ""
     assert err == "error: train.lr: expected float, got 'abc'\n"
-
-
-def test_run_cli_user_errors(capsys):
-    def fn(cfg):
-        raise FileNotFoundError("missing shard\nshard-0001.tar")
-
-    with pytest.raises(SystemExit) as e:
-        run_cli(Cfg, [], fn, user_errors=(FileNotFoundError,))
-    assert e.value.code == 2
-    assert capsys.readouterr().err == "error: missing shard shard-0001.tar\n"
-    with pytest.raises(FileNotFoundError):  # not listed: propagates with its traceback
-        run_cli(Cfg, [], fn)

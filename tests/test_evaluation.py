@@ -500,3 +500,22 @@ def test_a_refused_evaluation_leaves_nothing_and_a_running_one_says_what_it_does
     code, err = _evaluate(capsys, tiny_export, tiny_shards, tmp_path / "eval-stopped")
     assert code == 130 and err[-1].startswith("interrupted: the evaluation in --out is unfinished") and not any(
         "Traceback" in line for line in err), err
+
+
+def test_a_bug_inside_an_evaluation_leaves_with_its_traceback_and_bad_input_is_one_line(tiny_export, tiny_shards,
+                                                                                      tmp_path, capsys, monkeypatch):
+    """Issue 44: a torch shape error inside an evaluation is a bug: it leaves with its traceback, not as one line and
+    exit 2; bad input is still one line, exit 2, nothing written."""
+    from evaluation import metrics
+
+    psnr = metrics.psnr
+    monkeypatch.setattr(metrics, "psnr", lambda fake, real: psnr(fake[:, :-1], real))  # a bug planted: a frame lost
+    with pytest.raises(RuntimeError, match="must match the size"):
+        _evaluate(capsys, tiny_export, tiny_shards, tmp_path / "eval")
+    assert "error:" not in capsys.readouterr().err  # not said as bad input
+    code, err = _evaluate(capsys, tiny_export, tmp_path / "no-shards", tmp_path / "eval-refused")
+    assert code == 2 and len([line for line in err if not line.startswith("evaluate: [")]) == 1, err
+    assert err[-1].startswith("error: ") and str(tmp_path / "no-shards") in err[-1], err
+    assert not (tmp_path / "eval-refused").exists()
+    code, err = _evaluate(capsys, tiny_export, tiny_shards, tmp_path / "eval-bad-size", "--fps", "7")
+    assert code == 2 and err[-1].startswith("error: ") and "Traceback" not in "\n".join(err), err

@@ -213,3 +213,38 @@ def test_the_export_command_refuses_in_one_line_and_a_read_only_out_is_the_envir
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {read_only_dir}: "), err
     assert list(read_only_dir.iterdir()) == [] and not (tmp_path / "out").exists()
+
+
+def test_a_bug_inside_the_export_command_leaves_with_its_traceback(tiny_shards, tmp_path, capsys, monkeypatch):
+    """Issue 44: a torch shape error inside the export is a bug: it leaves with its traceback, not as `error: ...`
+    and exit 2; bad input to the same command is still one line and exit 2."""
+    from pathlib import Path
+
+    from checkpoints import state
+    from checkpoints.export import main as export_main
+    from core.config import Config
+    from core.config_io import load_config
+    from train.trainer import train
+
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    run = tmp_path / "run"
+    train(load_config(Config, ["--config", str(configs / "demo.yaml"), f"data.shards={tiny_shards}",
+                               "data.num_frames=5", "data.height=32", "data.width=32", "data.batch_size=6",
+                               "train.max_steps=1", f"train.output_dir={run}"]))
+    load_trainable_weights = state.load_trainable_weights
+
+    def misshapen(path, model):  # a bug planted inside the export: torch's own shape error
+        load_trainable_weights(path, model)
+        torch.zeros(2, 3) @ torch.zeros(4, 5)
+
+    monkeypatch.setattr(state, "load_trainable_weights", misshapen)
+    capsys.readouterr()
+    with pytest.raises(RuntimeError, match="cannot be multiplied"):
+        export_main([str(run), "--out", str(tmp_path / "export")])
+    assert "error:" not in capsys.readouterr().err  # not said as bad input
+    monkeypatch.undo()
+    assert export_main([str(run / "checkpoints"), "--out", str(tmp_path / "export")]) == 2  # bad input: one line
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: {run / 'checkpoints'}: no complete checkpoint (neither a step-N directory nor a run with "
+                   "one)"], err
+    assert export_main([str(run), "--out", str(tmp_path / "export")]) == 0  # the same command, the bug gone

@@ -28,9 +28,9 @@ import sys
 
 # Only the config's modules at import time, so that --help answers at once; the run's (torch, diffusers) load in
 # main().
-from core.cli import EnvironmentFailure, fail, set_debug
+from core.cli import fail, foreseen, refusing, set_debug
 from core.config import Config
-from core.config_io import ConfigError, field_help, run_cli
+from core.config_io import field_help, load_config
 
 
 def _run(cfg: Config) -> None:
@@ -72,40 +72,41 @@ def _help() -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    argv = sys.argv[1:] if argv is None else argv
+    """The command (core/cli.py's `refusing`, as every command): returns when it did what was asked, else exits
+    (SystemExit) with its status; a bug keeps its traceback."""
+    status = _main(sys.argv[1:] if argv is None else argv)
+    if status:
+        raise SystemExit(status)
+
+
+@refusing()
+def _main(argv: list[str]) -> int:
     if "-h" in argv or "--help" in argv:
         _help()
-        return
+        return 0
     argv, dry, world_size = _preflight_args(argv)
-    cfg = run_cli(Config, argv, lambda cfg: cfg)  # a bad config is one line at once, before torch loads
+    cfg = load_config(Config, argv)  # a bad config is one line at once, before torch loads
     if dry:
         from train import plan
 
-        _reported(lambda: plan.dry_run(cfg, world_size=world_size), (FileNotFoundError, OSError, EnvironmentFailure))
-        return
-    from checkpoints.state import CheckpointError
-    from data.stream import DataError
-    from train.trainer import TrainingError
-
-    _reported(lambda: _run(cfg),
-              (FileNotFoundError, TrainingError, DataError, CheckpointError, OSError, EnvironmentFailure))
+        plan.dry_run(cfg, world_size=world_size)
+        return 0
+    with _watched():
+        _run(cfg)
+    return 0
 
 
-def _reported(fn, errors: tuple[type[Exception], ...]) -> None:
-    """fn(); a ConfigError or one of `errors` escaping it is one line and its exit status (core/cli.py). In a run of
-    several processes any failure goes to the rank's watchdog, which says it once for the job and ends the
-    process (a bug keeps its traceback)."""
+@contextlib.contextmanager
+def _watched():
+    """In a run of several processes a failure goes to the rank's watchdog, which says it once for the job and ends
+    the process (a foreseen one in its line and status, a bug with its traceback); alone, it goes on to `refusing`."""
     from core import watchdog
 
     try:
-        fn()
-    except (ConfigError, *errors) as e:
-        if (watch := watchdog.current()) is not None:
-            watch.failed(e, foreseen=True)
-        raise SystemExit(fail(e)) from None
+        yield
     except Exception as e:
         if (watch := watchdog.current()) is not None:
-            watch.failed(e, foreseen=False)
+            watch.failed(e, foreseen=foreseen(e))
         raise
 
 

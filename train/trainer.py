@@ -40,6 +40,7 @@ from checkpoints.resume import resume_point
 from core import atomic
 from core import distributed as dist_utils
 from core import watchdog
+from core.cli import UserError
 from core.config import Config
 from core.config_io import ConfigError, yaml_text
 from data.stream import ShardStream
@@ -52,7 +53,7 @@ from train.preemption import PreemptionFlag
 from train.progress import Progress
 
 
-class TrainingError(RuntimeError):
+class TrainingError(UserError):
     """A run that cannot go on (repeated non-finite steps, data that does not fit the config). `collective`: every rank
     raises it at the same step, by the same agreement (its message names the ranks at fault)."""
 

@@ -126,7 +126,7 @@ def pretrain(out: Path, s: dict, *, progress: bool = True, command: str = "") ->
     return result
 
 
-@refusing(FileNotFoundError, ValueError)
+@refusing()
 def main(argv: list[str] | None = None) -> int:
     parser = Parser(prog="python -m bench.backbone", description=(__import__("bench.backbone").backbone.__doc__
                                                                    .split("\n\n")[0]))
