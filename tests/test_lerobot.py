@@ -207,6 +207,21 @@ def test_bad_input_is_one_line_and_writes_nothing(human, tmp_path, capsys, argv,
     assert len(lines) == 1 and lines[0].startswith("error: " + says) and not out.exists()
 
 
+@pytest.mark.parametrize("missing", ["av", "pyarrow"])
+def test_without_the_lerobot_extra_the_export_is_refused_in_one_line_before_anything_is_written(human, tmp_path,
+                                                                                                capsys, monkeypatch,
+                                                                                                missing):
+    """Issue 44: not a ModuleNotFoundError traceback midway through the export, but one line naming the install
+    command, exit 2, no folder. The extra's module is made missing as Python marks one (None in sys.modules)."""
+    out = tmp_path / "robot"
+    monkeypatch.setitem(sys.modules, missing, None)
+    assert export(["--shards", str(human), "--out", str(out), "--no-progress"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"error: python -m inference.lerobot needs the optional 'lerobot' dependencies ({missing} is not installed): "
+        "pip install '.[lerobot]'"]
+    assert not out.exists()
+
+
 def test_precomputed_shards_are_refused_naming_what_they_hold(tmp_path, capsys):
     import torch
 
