@@ -45,7 +45,7 @@ from collections import Counter
 from collections.abc import Iterable
 
 from core.atomic import write_text
-from core.cli import BAD_INPUT, Parser, fail
+from core.cli import BAD_INPUT, Parser, fail, refusing
 from core.config import DataConfig
 from data.clips import frame_step
 from data import fitness
@@ -461,6 +461,7 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+@refusing()
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     try:
