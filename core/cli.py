@@ -170,7 +170,7 @@ def require_extra(module: str, extra: str, what: str = "") -> None:
     `pip install '.[EXTRA]'`. `what`: the command or feature that needs it, for the message."""
     try:
         found = importlib.util.find_spec(module) is not None
-    except (ImportError, ValueError):  # a parent package missing, or a module set to None in sys.modules
+    except (ImportError, ValueError):  # a parent package missing, or a module imported without a spec
         found = False
     if not found:
         raise InputError(f"{what or module} needs the optional {extra!r} dependencies ({module} is not installed): "
