@@ -37,6 +37,7 @@ import shutil
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -58,6 +59,12 @@ from core.cli import EnvironmentFailure, one_line
 FORMAT = "xembody-checkpoint"
 FORMAT_VERSION = 2
 _NAME = re.compile(r"^step-(\d{8})$")
+
+# The parts' names, the same for save, load and export: tensors (DCP keys) ...
+MODEL, OPTIM, OBJECTIVE = "model", "optim", "objective"
+# ... and records (meta.json `records`).
+SCHEDULE, STREAM, TRAIN_STATE = "schedule", "stream", "train_state"
+DCP = "dcp"  # meta.json `engine` of a checkpoint whose tensors are all in dcp/ (no native part)
 
 
 class CheckpointError(RuntimeError):
@@ -196,21 +203,32 @@ class OptimizerState:
         set_optimizer_state_dict(self.model, self.opt, state, options=_options())
 
 
+class NativePart(Protocol):
+    """A part that writes its own files into a checkpoint (a DeepSpeed engine's model and optimizer:
+    train/backend.py), beside the DCP tensors."""
+
+    kind: str  # meta.json `engine`: a run resumes only a checkpoint whose native part is of its own kind
+    name: str  # what an error calls its checkpoints
+    reshards: bool  # loadable on another number of ranks
+    weights: tuple[str, str]  # (file in the checkpoint, key): its whole trainable weights, read by export
+
+    def save(self, directory: Path) -> None: ...
+
+    def load(self, directory: Path) -> None: ...
+
+
 @dataclass
 class Parts:
-    """The named Stateful parts of a checkpoint: `tensors` through DCP, `records` as JSON in meta.json.
-    Under DeepSpeed the engine writes the model and its optimizer itself (`deepspeed/`), so they are not
-    among the tensors then."""
+    """The named Stateful parts of a checkpoint: `tensors` through DCP, `records` as JSON in meta.json, and a
+    `native` part that writes its own files (then the model and its optimizer are not among the tensors)."""
 
     tensors: dict
     records: dict
-    engine: object = None
+    native: NativePart | None = None
 
 
-def full_trainable_weights(model, engine=None) -> dict[str, torch.Tensor]:
+def full_trainable_weights(model) -> dict[str, torch.Tensor]:
     """Unsharded float32 CPU copies of the trainable weights (a collective under FSDP2)."""
-    if engine is not None:  # ZeRO-2 keeps whole parameters on every rank; ZeRO-3 would gather them
-        return {k: v.detach().float().cpu() for k, v in model.trainable_state_dict().items()}
     state = get_model_state_dict(model, options=_options(full=True))
     return {k: v.detach().float().cpu() for k, v in state.items() if not k.startswith("backbone.")}
 
@@ -238,15 +256,15 @@ def set_rng_state(state: dict) -> None:
 
 
 def save(run_dir: str | Path, step: int, parts: Parts, *, meta: dict, keep: int, config_yaml: str,
-         async_group=None):
-    """Write checkpoint `step` collectively; returns its path (after the rename) on every rank.
+         async_group=None) -> "Write":
+    """Write checkpoint `step` collectively; returns its `Write` on every rank (`path`: after the rename).
 
     `meta` (where the run was seeded from, ...) is stored beside the records; `config_yaml`, the resolved
     config, is what a resuming run is compared with (checkpoints/resume.py). With `async_group` (a
     process group of its own, so that the writer thread's collectives never interleave with training's)
-    the tensor files are written by a background thread once the state is staged in host memory, and a
-    pending save is returned: `finish(pending)` (collective) waits for it and completes the rename; call it
-    before the next save and before exit.
+    the tensor files are written by a background thread once the state is staged in host memory, and the
+    write returned is pending: its `finish()` (collective) waits for it and completes the rename; call it
+    before the next save and before exit (on a write that is complete it does nothing).
     """
     final = step_dir(run_dir, step)
     tmp = atomic.tmp_sibling(final)
@@ -271,44 +289,50 @@ def _save(run_dir, step: int, parts: Parts, *, meta: dict, keep: int, config_yam
         (tmp / "config.yaml").write_text(config_yaml)
     state = {name: part.state_dict() for name, part in parts.tensors.items()}
     records = {name: part.state_dict() for name, part in parts.records.items()}  # may be collectives
+    native = parts.native
     meta = dict(meta, format=FORMAT, format_version=FORMAT_VERSION, step=step,
-                world_size=dist_utils.world_size(),
-                engine="deepspeed" if parts.engine is not None else "dcp", records=records)
-    if parts.engine is not None:
-        parts.engine.save_checkpoint(str(tmp / "deepspeed"), tag="state", save_latest=False,
-                                     exclude_frozen_parameters=True)
+                world_size=dist_utils.world_size(), engine=native.kind if native is not None else DCP,
+                records=records)
+    if native is not None:
+        meta["native_weights"] = list(native.weights)
+        native.save(tmp)
         async_group = None
-    if async_group is not None and dist_utils.is_distributed():
+    if async_group is not None:
         future = dcp.async_save(state, checkpoint_id=str(tmp / "dcp"), process_group=async_group)
-        return _Pending(future, tmp, final, meta, keep, run_dir)
+        return Write(final, _Pending(future, tmp, meta, keep, run_dir))
     watchdog.mark("checkpoint: writing the tensors (torch.distributed.checkpoint)")
     with _single_process_quiet():
         dcp.save(state, checkpoint_id=str(tmp / "dcp"), no_dist=not dist_utils.is_distributed())
     _complete(tmp, final, meta, keep, run_dir)
-    return final
+    return Write(final)
 
 
 @dataclass
 class _Pending:
     future: object
     tmp: Path
-    final: Path
     meta: dict
     keep: int
     run_dir: Path
 
 
-def finish(pending) -> Path | None:
-    """Wait for an async save and complete it (collective); a path passes through."""
-    if pending is None or isinstance(pending, Path):
-        return pending
-    future = pending.future
-    try:
-        (future.result if hasattr(future, "result") else future.upload_completion.result)()
-        _complete(pending.tmp, pending.final, pending.meta, pending.keep, pending.run_dir)
-    except (OSError, RuntimeError, CheckpointException) as exc:
-        raise _write_failed(exc, pending.final, pending.tmp, pending.run_dir) from None
-    return pending.final
+@dataclass
+class Write:
+    """A checkpoint written (`path`), or still being written in the background (`pending`) until `finish()`."""
+
+    path: Path
+    pending: _Pending | None = None
+
+    def finish(self) -> Path:
+        """Wait for the background write and complete it (collective); a complete write returns at once."""
+        p, self.pending = self.pending, None
+        if p is not None:
+            try:
+                (p.future.result if hasattr(p.future, "result") else p.future.upload_completion.result)()
+                _complete(p.tmp, self.path, p.meta, p.keep, p.run_dir)
+            except (OSError, RuntimeError, CheckpointException) as exc:
+                raise _write_failed(exc, self.path, p.tmp, p.run_dir) from None
+        return self.path
 
 
 def _complete(tmp: Path, final: Path, meta: dict, keep: int, run_dir) -> None:
@@ -339,18 +363,17 @@ def load(path: Path, parts: Parts) -> dict:
     a rank that has no file in the checkpoint (the run grew) keeps its fresh seeding.
     """
     meta = read_meta(path)
-    engine = parts.engine
-    written_by = meta.get("engine", "dcp")
-    if written_by != ("deepspeed" if engine is not None else "dcp"):
-        raise CheckpointError(f"checkpoint {path}: written by the {written_by} path, this run uses the "
-                              f"{'deepspeed' if engine is not None else 'dcp'} one (train.parallelism)")
-    if engine is not None and meta["world_size"] != dist_utils.world_size():
-        raise CheckpointError(f"checkpoint {path}: a DeepSpeed ZeRO checkpoint of {meta['world_size']} ranks cannot "
+    native = parts.native
+    written_by, ours = meta.get("engine", DCP), native.kind if native is not None else DCP
+    if written_by != ours:
+        raise CheckpointError(f"checkpoint {path}: written by the {written_by} path, this run uses the {ours} one "
+                              "(train.parallelism)")
+    if native is not None and not native.reshards and meta["world_size"] != dist_utils.world_size():
+        raise CheckpointError(f"checkpoint {path}: a {native.name} checkpoint of {meta['world_size']} ranks cannot "
                               f"resume on {dist_utils.world_size()} (FSDP2 checkpoints can)")
     _load_tensors(path, parts)
-    if engine is not None:
-        engine.load_checkpoint(str(path / "deepspeed"), tag="state", load_optimizer_states=True,
-                               load_lr_scheduler_states=False, load_module_strict=False)
+    if native is not None:
+        native.load(path)
     for name, part in parts.records.items():
         part.load_state_dict(meta["records"][name])
     rng_file = path / f"rng-rank-{dist_utils.rank():05d}.pt"
@@ -365,23 +388,26 @@ def load(path: Path, parts: Parts) -> dict:
 def load_trainable_weights(path: Path, model) -> None:
     """Load only the trainable weights of a checkpoint into a single-process model (for export).
 
-    From a DeepSpeed checkpoint these are the engine's module weights: float32 on CPU, bf16 (the compute
-    copy, not the float32 masters in the ZeRO partitions) when it trained in bf16.
+    From a checkpoint with a native part these are the weights its file holds (`native_weights`): a DeepSpeed
+    engine's module weights, bf16 (the compute copy, not the float32 masters in the ZeRO partitions) when it
+    trained in bf16.
     """
-    if read_meta(path).get("engine") == "deepspeed":
-        module = torch.load(path / "deepspeed" / "state" / "mp_rank_00_model_states.pt", weights_only=True)["module"]
+    native = read_meta(path).get("native_weights")
+    if native is not None:
+        file, key = native
+        module = torch.load(path / file, weights_only=True)[key]
         _set_trainable(model, {k: v.float() for k, v in module.items() if not k.startswith("backbone.")}, path)
         return
-    state = {"model": get_model_state_dict(model, options=_options())}
+    state = {MODEL: get_model_state_dict(model, options=_options())}
     with _single_process_quiet():
         dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=True)
-    _set_trainable(model, state["model"], path)
+    _set_trainable(model, state[MODEL], path)
 
 
 def load_estimator_weights(path: Path, club) -> None:
     """Load only the CLUB estimator's weights of a checkpoint (for export)."""
     read_meta(path)
-    state = {"objective": {"estimator": get_model_state_dict(club)}}
+    state = {OBJECTIVE: {"estimator": get_model_state_dict(club)}}
     with _single_process_quiet():
         dcp.load(state, checkpoint_id=str(path / "dcp"), no_dist=True)
-    set_model_state_dict(club, state["objective"]["estimator"])
+    set_model_state_dict(club, state[OBJECTIVE]["estimator"])

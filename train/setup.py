@@ -22,15 +22,24 @@ from data.shards import list_shards
 from model import build, parallelize
 from model.conditioned import ConditionedVACE
 from model.frozen import FrozenModels
+from train import backend
 from train.objective import Objective
 from train.optim import main_optimizer
 from train.step import TrainStep
 
 
 def seed_everything(seed: int) -> None:
+    """The same on every rank: identical initial weights."""
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
+
+
+def seed_rank(seed: int, rank: int, step: int = 0) -> None:
+    """The global torch RNG of one rank from the step on (anything random but the per-sample noise and sigmas,
+    which are drawn from (seed, step, index in the global batch)): reseeded per rank once the model is built, and
+    derived from the step where a checkpoint could not restore it (resumed on another number of ranks)."""
+    torch.manual_seed(seed * 1_000_003 + rank + 7919 * step)
 
 
 def use_cpu(cfg: Config) -> bool:
@@ -179,8 +188,5 @@ def training_step(cfg: Config, model: ConditionedVACE, frozen: FrozenModels, dev
     parallelize.parallelize(model, cfg.model, device=device, fsdp=parallelism == "fsdp", bf16_compute=bf16_compute)
     objective = Objective(cfg, build.club_estimator(cfg.model, cfg.club), device=device)
     opt, sched = main_optimizer(model.trainable_named_parameters(), cfg.optim, total_steps=cfg.train.max_steps)
-    engine = None
-    if parallelism == "deepspeed":
-        engine = parallelize.init_deepspeed(model, opt, cfg, accelerator)
     return TrainStep(cfg=cfg, model=model, frozen=frozen, objective=objective, opt=opt, sched=sched, device=device,
-                     engine=engine)
+                     backend=backend.make(cfg, model, opt, parallelism=parallelism, accelerator=accelerator))

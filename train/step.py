@@ -10,9 +10,9 @@ all on any rank. The returned metrics are floats, averaged over the ranks (`agre
 
 With gradient accumulation FM adds up to exactly the larger batch's; the contrastive losses, the bound
 and the estimator's likelihood are computed per micro-batch (over all ranks), so their batch is
-data.batch_size x processes, not the accumulated global batch. Under DeepSpeed the engine reduces, clips
-and applies the gradients itself, so a non-finite loss (checked on every rank first) skips the backward
-and the step altogether.
+data.batch_size x processes, not the accumulated global batch. How the main model backpropagates, agrees and
+steps is its backend's (train/backend.py: FSDP2 or one process, or a DeepSpeed engine that agrees before its
+backward); the step is the same code for both.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from model import flops as flop_model
 from model.conditioned import ConditionedVACE
 from model.frozen import FrozenModels
 from train import losses
+from train.backend import Backend
 from train.objective import UNPAIRED, Objective
 
 
@@ -56,7 +57,7 @@ class TrainStep:
     opt: torch.optim.Optimizer
     sched: torch.optim.lr_scheduler.LRScheduler
     device: torch.device
-    engine: object = None  # a DeepSpeed engine around `model` and `opt`, when that is the parallelism
+    backend: Backend  # how `model` and `opt` backpropagate, step and are checkpointed (train/backend.py)
     on_batch: Callable[[dict, int, int], None] | None = None  # sees (batch, step, micro) as it is read
     # The loop's part of the step's agreement, asked for just before it: (flags, means, maxima) of this rank.
     loop: Callable[[], tuple[dict, dict, dict]] | None = None
@@ -66,41 +67,17 @@ class TrainStep:
         self.params = [p for _, p in self.model.trainable_named_parameters()]
 
     def __call__(self, batches, step: int) -> dict:
-        if self.engine is not None:
-            return self._deepspeed_step(batches, step)
         accum = self.cfg.train.grad_accum
         apply_dis = self.objective.applies_disentangle(step)
-        self.opt.zero_grad(set_to_none=True)
+        self.backend.zero_grad()
         self.objective.begin_step()
         totals: dict[str, torch.Tensor] = {}
         for micro in range(accum):
             parts, loss = self.forward(self.next_batch(batches, step, micro), step=step, micro=micro, apply_dis=apply_dis)
-            (loss * (1.0 / accum)).backward()
+            self.backend.backward(loss, 1.0 / accum)
             for k, v in parts.items():  # kept on the device: no host sync until the step's one check
                 totals[k] = totals.get(k, 0.0) + v / accum
-        clip = self.cfg.optim.grad_clip if self.cfg.optim.grad_clip > 0 else float("inf")
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, clip)
-        grad_norm = grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm
-        finite = torch.stack([torch.isfinite(v).all() for v in totals.values()] + [torch.isfinite(grad_norm)]).all()
-        agreement = self.agree(finite, dict(totals, grad_norm=grad_norm))
-        if agreement.finite:
-            self.opt.step()
-        self._after(agreement.finite)
-        return self._metrics(agreement, apply_dis)
-
-    def _deepspeed_step(self, batches, step: int) -> dict:
-        apply_dis = self.objective.applies_disentangle(step)
-        self.objective.begin_step()
-        parts, loss = self.forward(self.next_batch(batches, step, 0), step=step, micro=0, apply_dis=apply_dis)
-        # Agreed before the backward: the engine reduces, clips and applies the gradients itself.
-        agreement = self.agree(torch.stack([torch.isfinite(v).all() for v in parts.values()]).all(), parts)
-        applied = agreement.finite
-        grad_norm = float("nan")
-        if applied:
-            self.engine.backward(loss)
-            self.engine.step()
-            grad_norm = float(self.engine.get_global_grad_norm() or 0.0)
-            applied = bool(getattr(self.engine, "was_step_applied", lambda: True)())
+        agreement, applied, grad_norm = self.backend.step(totals, self.agree)
         self._after(applied)
         return dict(self._metrics(agreement, apply_dis), grad_norm=grad_norm, applied=float(applied))
 
@@ -148,9 +125,8 @@ class TrainStep:
         # A bf16 backbone runs under autocast: float32 trainable weights are cast per op; their gradients
         # and optimizer state stay float32.
         bf16 = self.cfg.model.backbone_dtype == "bfloat16"
-        model = self.engine if self.engine is not None else self.model
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16):
-            out = model(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **inputs)
+            out = self.backend.module(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **inputs)
         return self.objective.losses(out, latents=latents, noise=noise, batch=batch, apply_dis=apply_dis, step=step,
                                      micro=micro)
 
