@@ -371,7 +371,7 @@ def _main(argv: list[str] | None) -> int:
     out = write_export(
         args.out, model=model, club=club, backbone=build.backbone_record(cfg.model, frozen),
         training=dict(num_steps=meta["step"], checkpoint=str(path),
-                      samples_seen=meta["records"]["train_state"].get("samples_seen")),
+                      samples_seen=meta["records"][ckpt.TRAIN_STATE].get("samples_seen")),
         sampler=dataclasses.asdict(cfg.sampler), clip=trained_clip(cfg.data),
     )
     print(f"exported weights: {out}")

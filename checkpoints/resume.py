@@ -23,9 +23,8 @@ import yaml
 
 from checkpoints import state as ckpt
 from checkpoints.state import CheckpointError
-from core import distributed as dist_utils
 from core.config import LOCATION, PREDATING, RESUMABLE_CHANGES, Config
-from core.config_io import ConfigError, yaml_text
+from core.config_io import yaml_text
 
 SHOWN = 4  # differing keys named in a refusal (then "and N more")
 
@@ -105,33 +104,3 @@ def find_resume(cfg: Config, run_dir: Path, resume: str) -> Path | None:
     ckpt.read_meta(path)  # a checkpoint of this package's format
     check_same_run(cfg, path)
     return path
-
-
-def resume_point(cfg: Config, run_dir: Path) -> tuple[Path | None, str | None]:
-    """(the checkpoint to load, the checkpoint of another run this one was seeded from) for train.resume.
-
-    train.resume=PATH outside the run directory seeds a new one: it must hold no checkpoints yet, except those
-    of this very seeding (a requeued or restarted job, which continues from its own newest)."""
-    resume, own = cfg.train.resume, ckpt.complete_checkpoints(run_dir)
-    if resume in ("auto", "never"):
-        path = find_resume(cfg, run_dir, resume)
-        if path is None and own:
-            raise ConfigError(
-                f"train.resume: {resume}, but {run_dir} holds checkpoints of an earlier run; a fresh run there would mix "
-                "with them: resume it (train.resume=auto), remove them, or choose another train.output_dir")
-        return path, ckpt.read_meta(path).get("seeded_from") if path is not None else None
-    given = Path(resume)
-    if given.resolve().parent == ckpt.root(run_dir).resolve():  # one of this run's own checkpoints
-        path = find_resume(cfg, run_dir, resume)
-        return path, ckpt.read_meta(path).get("seeded_from")
-    seed = str(given.resolve())
-    if own:
-        newest = own[-1].path
-        if ckpt.read_meta(newest).get("seeded_from") != seed:
-            raise ConfigError(
-                f"train.resume: {resume} would seed {run_dir}, which holds checkpoints already (not seeded from it); "
-                "choose a new, empty train.output_dir, or resume this one with train.resume=auto")
-        if dist_utils.rank() == 0:
-            print(f"train.resume: {resume} seeded this run; continuing from its own newest checkpoint {newest}", flush=True)
-        return find_resume(cfg, run_dir, "auto"), seed
-    return find_resume(cfg, run_dir, resume), seed

@@ -6,16 +6,17 @@ the step: building it (train/setup.py), resuming it, the loop and its stop polic
 train.stop_after_steps, repeated non-finite steps), validation, checkpoints and the export.
 
 A run that would train no step (resumed at train.max_steps with its export written) says so and changes
-nothing (`NothingToTrain`); one whose train.max_steps is below its checkpoint's step is refused; a refusal
-before the first step leaves a run directory it created behind as it found it (none).
+nothing (TrainResult.nothing_to_train); one whose train.max_steps is below its checkpoint's step is refused; a
+refusal before the first step leaves a run directory it created behind as it found it (none).
 
 Steps are numbered from 1: step N is the N-th optimizer step, and its metrics, media and validation are
 logged as step N, the checkpoint after it is `step-N`, an export written then records N steps (wandb's step
 too). A step whose loss or gradient is not finite on any rank is skipped on every rank, counted and logged
 with the ranks that saw it; `train.max_nonfinite` in a row stop the run. In a run of several processes a
 failing rank ends the whole job within the collective timeouts (core/watchdog.py, `comm.*`). Checkpoints (checkpoints/state.py) hold the run's named
-Stateful parts; `train.resume=auto` continues from the newest complete one. SIGUSR1/SIGTERM save and stop
-at the next step boundary (train/preemption.py).
+Stateful parts; where a run starts, when it saves and the write in flight are its checkpointer's
+(checkpoints/checkpointer.py); `train.resume=auto` continues from the newest complete one. SIGUSR1/SIGTERM save
+and stop at the next step boundary (train/preemption.py).
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ from accelerate import Accelerator
 from accelerate.utils import DistributedType, InitProcessGroupKwargs
 
 from checkpoints import state as ckpt
+from checkpoints.checkpointer import Checkpointer, resume_point
 from checkpoints.export import trained_clip, write_export
-from checkpoints.resume import resume_point
 from core import atomic
 from core import distributed as dist_utils
 from core import watchdog
@@ -59,42 +60,6 @@ class TrainingError(RuntimeError):
     def __init__(self, message: str, *, collective: bool = False):
         super().__init__(message)
         self.collective = collective
-
-
-class NothingToTrain(Exception):
-    """The run is at train.max_steps already and its export is that step's: nothing to do, nothing rewritten. The
-    message says so; `train()` returns it as TrainResult.nothing_to_train (train/main.py prints it, exit 0)."""
-
-    def __init__(self, message: str, *, step: int, export_dir: Path):
-        super().__init__(message)
-        self.step, self.export_dir = step, export_dir
-
-
-def _exported_step(export_dir: Path) -> int | None:
-    """The step an export in `export_dir` was written at (its config.json training.num_steps), if it is one."""
-    try:
-        config = json.loads((export_dir / "config.json").read_text())
-        missing = [n for n in ("model.safetensors", "club.safetensors") if not (export_dir / n).is_file()]
-        return None if missing else int(config["training"]["num_steps"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-
-
-def steps_left(cfg: Config, run_dir: Path, checkpoint: Path) -> int:
-    """How many steps a run resuming from `checkpoint` trains. ConfigError when train.max_steps is below the
-    checkpoint's step (a run does not go back); NothingToTrain when it is that step and the run's export is that
-    step's (relaunching a finished run rewrites nothing)."""
-    step, max_steps = ckpt.read_meta(checkpoint)["step"], cfg.train.max_steps
-    if step > max_steps:
-        raise ConfigError(f"train.max_steps: {max_steps}, but {checkpoint} is at step {step}: nothing to train and a "
-                          f"run does not go back; raise train.max_steps above {step} to train on, or start a new run "
-                          "in another train.output_dir")
-    export = run_dir / "export"
-    if step == max_steps and _exported_step(export) == step:
-        raise NothingToTrain(f"{run_dir}: finished at step {step} (train.max_steps {max_steps}): nothing to train, "
-                             f"nothing rewritten; exported weights: {export} (raise train.max_steps to train on)",
-                             step=step, export_dir=export)
-    return max_steps - step
 
 
 def _step_of(record: str) -> float:
@@ -126,7 +91,6 @@ class Loop:
     start: int  # the step this invocation started at
     t_last: float  # perf_counter at the last log
     step_last: int  # the step of the last log
-    checkpoint: Path | None = None
     metrics: dict = field(default_factory=dict)
 
 
@@ -204,44 +168,40 @@ class Trainer:
         self.close()
 
     def _build(self, cfg: Config) -> None:
-        resume_from, self.seeded_from = resume_point(cfg, self.run_dir)
-        if resume_from is not None:
-            steps_left(cfg, self.run_dir, resume_from)
-        # A run seeded from another run's checkpoint starts its own records, as a fresh one does.
-        own = resume_from is not None and resume_from.resolve().parent == ckpt.root(self.run_dir).resolve()
+        self.resume = resume_point(cfg, self.run_dir)
+        self.seeded_from = self.resume.seeded_from
+        if self.resume.finished:  # nothing built, nothing touched: run() says so
+            return
         d = cfg.data
         self.validator = None
         if cfg.eval.shards and cfg.eval.every_steps:
             self.validator = Validator(cfg.eval.shards, max_clips=cfg.eval.max_clips, steps=cfg.eval.steps,
                                        num_frames=d.num_frames, height=d.height, width=d.width, fps=d.fps,
                                        seed=cfg.train.seed, swap_clips=cfg.eval.swap_clips, mask_kind=d.mask)
-        setup.seed_everything(cfg.train.seed)  # the same on every rank: identical initial weights
+        setup.seed_everything(cfg.train.seed)
         # Precomputed shards carry the frozen encoders' outputs: then only the backbone is loaded.
         encoders = self.stream.kind != "precomputed" or self.validator is not None  # validation reads raw clips
         model, frozen = build.build(cfg.model, self.device, encoders=encoders)
         self.stepper = setup.training_step(cfg, model, frozen, self.device, parallelism=self.parallelism,
                                            accelerator=self.accelerator)
-        setup.prepare_run_dir(cfg, self.run_dir, fresh=not own)  # once the model is built: nothing to refuse after
+        # Once the model is built: nothing to refuse after. A seeded run starts its own records, as a fresh one does.
+        setup.prepare_run_dir(cfg, self.run_dir, fresh=not self.resume.own)
         if cfg.train.record_keys:
             self.stepper.on_batch = self._record_keys
         # Noise and sigmas are drawn per sample from (seed, step, index in the global batch): the same for any
         # split of the global batch over ranks, and reproduced exactly on resume. The global RNGs (anything
         # else random) are reseeded per rank and checkpointed.
-        torch.manual_seed(cfg.train.seed * 1_000_003 + self.rank)
+        setup.seed_rank(cfg.train.seed, self.rank)
         self.peak_tflops = cfg.train.peak_tflops or (
             flop_model.peak_tflops_of(torch.cuda.get_device_name(self.device)) if self.device.type == "cuda" else None
         )
-        self._pending_save = None
-        self._async_group = None
-        if cfg.checkpoint.async_save and self.world > 1:
-            import torch.distributed as dist
-
-            self._async_group = dist.new_group(  # the writer thread's own collectives
-                backend="gloo", timeout=datetime.timedelta(seconds=cfg.comm.init_timeout_s))
         self.state = TrainState()
-        if resume_from is not None:
-            self._load(resume_from)
-            if own:
+        self.checkpointer = Checkpointer(self.checkpoint_parts(), cfg.checkpoint, self.run_dir,
+                                         meta=dict(seeded_from=self.seeded_from), config_yaml=yaml_text(cfg),
+                                         watch=self.watch, export=self.export, timeout_s=cfg.comm.init_timeout_s)
+        if self.resume.path is not None:
+            self._load(self.resume.path)
+            if self.resume.own:
                 self._trim_records()
 
     def close(self) -> None:
@@ -280,18 +240,17 @@ class Trainer:
 
     # ------------------------------------------------------------------ state
     def checkpoint_parts(self) -> ckpt.Parts:
-        """The run's named Stateful parts: what a checkpoint holds and a resume restores."""
+        """The run's named Stateful parts: what a checkpoint holds and a resume restores (the model and its optimizer
+        as its backend keeps them, train/backend.py)."""
         s = self.stepper
-        tensors = {"objective": s.objective}
-        if s.engine is None:  # DeepSpeed writes the model and its optimizer itself
-            tensors = {"model": ckpt.TrainableWeights(s.model), "optim": ckpt.OptimizerState(s.model, s.opt), **tensors}
-        records = {"schedule": s.sched, "stream": self.stream, "train_state": self.state}
-        return ckpt.Parts(tensors=tensors, records=records, engine=s.engine)
+        tensors = {**s.backend.tensors(), ckpt.OBJECTIVE: s.objective}
+        records = {ckpt.SCHEDULE: s.sched, ckpt.STREAM: self.stream, ckpt.TRAIN_STATE: self.state}
+        return ckpt.Parts(tensors=tensors, records=records, native=s.backend.native())
 
     def _load(self, path: Path) -> None:
-        meta = ckpt.load(path, self.checkpoint_parts())
+        meta = self.checkpointer.load(path)
         if meta["world_size"] != self.world:  # global RNG states could not be restored: derive them from the step
-            torch.manual_seed(self.cfg.train.seed * 1_000_003 + self.rank + 7919 * self.step)
+            setup.seed_rank(self.cfg.train.seed, self.rank, self.step)
         if self.rank == 0:
             seeded = f" into a new run directory, {self.run_dir}" if self.seeded_from == str(path.resolve()) else ""
             print(f"resumed from {path} at step {self.step}{seeded}", flush=True)
@@ -309,34 +268,13 @@ class Trainer:
             if len(kept) != len(lines):
                 atomic.write_text(path, "".join(kept))
 
-    def save(self, *, wait: bool = True) -> Path:
-        """Checkpoint the current step; with checkpoint.async_save and not `wait`, the write finishes later."""
-        with self.watch.phase(f"checkpoint step-{self.step:08d}", step=self.step):
-            return self._save(wait=wait)
-
-    def _save(self, *, wait: bool) -> Path:
-        ckpt.finish(self._pending_save)
-        self._pending_save = None
-        self.state.samples_seen = self.step * self.cfg.data.batch_size * self.world * self.cfg.train.grad_accum
-        result = ckpt.save(self.run_dir, self.step, self.checkpoint_parts(),
-                           meta=dict(seeded_from=self.seeded_from),
-                           keep=self.cfg.checkpoint.keep, config_yaml=yaml_text(self.cfg),
-                           async_group=None if wait else self._async_group)
-        if isinstance(result, Path):
-            path = result
-        else:
-            self._pending_save, path = result, result.final
-        if self.cfg.checkpoint.export_every_save:
-            self.export(self.run_dir / "exports" / path.name)
-        return path
-
     def export(self, out_dir: Path) -> Path:
         with self.watch.phase(f"export to {out_dir}", step=self.step):
             return self._export(out_dir)
 
     def _export(self, out_dir: Path) -> Path:
         s = self.stepper
-        weights = ckpt.full_trainable_weights(s.model, engine=s.engine)  # a collective under FSDP2
+        weights = s.backend.full_weights()  # a collective under FSDP2
         if self.rank == 0:
             write_export(
                 out_dir, model=s.model, club=s.objective.club, weights=weights,
@@ -417,6 +355,9 @@ class Trainer:
             self.close()
 
     def _run(self, preemption: PreemptionFlag | None) -> TrainResult:
+        if self.resume.finished:  # its export as it stands
+            return TrainResult(run_dir=self.run_dir, export_dir=self.run_dir / "export", num_steps=self.resume.step,
+                               metrics={}, nothing_to_train=self.resume.finished)
         with contextlib.ExitStack() as stack:
             flag = preemption if preemption is not None else stack.enter_context(PreemptionFlag())
             progress = Progress(total=self.cfg.train.max_steps, initial=self.step,
@@ -426,7 +367,7 @@ class Trainer:
                              echo=progress.write)
             self.state.wandb_id = self.state.wandb_id or log.run_id
             with self._closing(log, progress):  # the bar ends before any error is shown
-                stopped, checkpoint, metrics = self._loop(flag, progress, log)
+                stopped, metrics = self._loop(flag, progress, log)
         export_dir = None
         if self.rank == 0:  # a failure of an earlier attempt is behind it now (core/watchdog.py wrote the record)
             (self.run_dir / "failed.json").unlink(missing_ok=True)
@@ -435,7 +376,7 @@ class Trainer:
                 (self.run_dir / "preempted.json").unlink(missing_ok=True)
             export_dir = self.export(self.run_dir / "export")
         return TrainResult(run_dir=self.run_dir, export_dir=export_dir, num_steps=self.step, metrics=metrics,
-                           stopped_early=stopped, checkpoint=checkpoint)
+                           stopped_early=stopped, checkpoint=self.checkpointer.latest)
 
     @contextlib.contextmanager
     def _closing(self, *things):
@@ -450,8 +391,8 @@ class Trainer:
                 for thing in things:
                     thing.close()
 
-    def _loop(self, flag: PreemptionFlag, progress: Progress, log: MetricsLog) -> tuple[bool, Path | None, dict]:
-        """(stopped early, the last checkpoint, the last logged metrics); every rank runs the same steps."""
+    def _loop(self, flag: PreemptionFlag, progress: Progress, log: MetricsLog) -> tuple[bool, dict]:
+        """(stopped early, the last logged metrics); every rank runs the same steps."""
         n = sum(p.numel() for p in self.stepper.params)  # a DTensor's numel is its global size
         if self.rank == 0:
             progress.write(f"run directory: {self.run_dir}  trainable parameters: {n:,}  device: {self.device}  "
@@ -461,19 +402,17 @@ class Trainer:
         try:
             while self.step < self.cfg.train.max_steps:
                 if self.iteration(loop, batches):
-                    return True, loop.checkpoint, loop.metrics
+                    return True, loop.metrics
         finally:
             self.stepper.loop = None
-        with self.watch.phase("the last checkpoint write", step=self.step):
-            ckpt.finish(self._pending_save)
-        self._pending_save = None
-        return False, loop.checkpoint, loop.metrics
+        self.checkpointer.finish()
+        return False, loop.metrics
 
     def loop(self, flag: PreemptionFlag, progress: Progress, log: MetricsLog) -> "Loop":
         """The loop's state, for `iteration` (bench/audit.py audits one iteration of it)."""
         self.model.train()
         self.stepper.stats.data_wait_s = 0.0
-        self._last_save = time.monotonic()
+        self.checkpointer.restart_clock()
         self.stepper.loop = lambda: self._loop_values(flag)  # the loop's part of the step's one agreement
         return Loop(flag=flag, progress=progress, log=log, start=self.step, t_last=time.perf_counter(),
                     step_last=self.step)
@@ -497,32 +436,27 @@ class Trainer:
         if self.validator is not None and step % cfg.eval.every_steps == 0:
             loop.t_last += self._validate(step, loop.log)  # validation time is not training throughput
         flags = step_metrics["agreement"].flags  # agreed in the step: a signal on any rank, rank 0's clock
-        preempted, time_due = flags["preempted"], flags["time_due"]
-        every = cfg.checkpoint.every_steps
+        preempted = flags["preempted"]
         stop_here = cfg.train.stop_after_steps is not None and step - loop.start >= cfg.train.stop_after_steps
-        final = preempted or stop_here or step == cfg.train.max_steps
-        if final or time_due or (every and step % every == 0):
-            loop.checkpoint = self.save(wait=final)
-            self._last_save = time.monotonic()
+        self.state.samples_seen = step * cfg.data.batch_size * self.world * cfg.train.grad_accum
+        self.checkpointer.maybe_save(step, last=preempted or stop_here or step == cfg.train.max_steps,
+                                     due=flags["time_due"])
         if preempted or (stop_here and step < cfg.train.max_steps):
             reason = f"signal {loop.flag.signal}" if preempted else "train.stop_after_steps"
-            self._stopped(reason, loop.checkpoint, loop.progress)
+            self._stopped(reason, loop.progress)
             return True
         return False
 
     def _loop_values(self, flag: PreemptionFlag) -> tuple[dict, dict, dict]:
         """This rank's flags and scalars for the step's agreement (train/step.py): a preemption signal, whether a
         timed checkpoint is due (rank 0's clock decides), the data wait, the gates, peak memory."""
-        minutes = self.cfg.checkpoint.every_minutes
-        time_due = self.rank == 0 and minutes > 0 and time.monotonic() - self._last_save >= minutes * 60
+        time_due = self.rank == 0 and self.checkpointer.due()
         means = dict(data_wait_s=self.stepper.stats.data_wait_s, **throughput.gate_sums(self.model))
         return (dict(preempted=flag.requested, time_due=time_due), means,
                 dict(peak_memory_gib=throughput.peak_memory_gib(self.device)))
 
-    def _stopped(self, reason: str, checkpoint: Path | None, progress: Progress) -> None:
-        with self.watch.phase("the last checkpoint write", step=self.step):
-            ckpt.finish(self._pending_save)
-        self._pending_save = None
+    def _stopped(self, reason: str, progress: Progress) -> None:
+        checkpoint = self.checkpointer.finish()
         if self.rank == 0:
             (self.run_dir / "preempted.json").write_text(json.dumps(
                 dict(step=self.step, checkpoint=str(checkpoint), reason=reason)))
@@ -550,9 +484,4 @@ class Trainer:
 def train(cfg: Config, preemption: PreemptionFlag | None = None) -> TrainResult:
     """Train `cfg`'s run to train.max_steps; a run finished already returns its export untouched (`nothing_to_train`
     says so)."""
-    try:
-        trainer = Trainer(cfg)
-    except NothingToTrain as done:
-        return TrainResult(run_dir=setup.run_dir_of(cfg), export_dir=done.export_dir, num_steps=done.step, metrics={},
-                           nothing_to_train=str(done))
-    return trainer.run(preemption)
+    return Trainer(cfg).run(preemption)
