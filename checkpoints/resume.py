@@ -12,7 +12,8 @@ The rule: the run's resolved config is compared key by key with the config.yaml 
 
 `train.resume=auto` continues from the newest complete checkpoint of the run directory, `never` starts afresh
 (refused where checkpoints of an earlier run would mix with the new one), a path resumes from that checkpoint;
-a checkpoint of another run directory seeds a new, empty one (recorded as `seeded_from`).
+a checkpoint of another run directory seeds a new, empty one (recorded as `seeded_from`): checkpoints/checkpointer.py
+`resume_point` applies these.
 """
 
 from __future__ import annotations

@@ -183,7 +183,8 @@ def prepare_run_dir(cfg: Config, run_dir: Path, *, fresh: bool) -> None:
 def training_step(cfg: Config, model: ConditionedVACE, frozen: FrozenModels, device: torch.device, *,
                   parallelism: str = "single", accelerator=None) -> TrainStep:
     """The step of a run around a built model: parallelism applied (activation checkpointing -> compile ->
-    FSDP2), the main AdamW and its schedule (DeepSpeed wraps both), the objective with its CLUB estimator."""
+    FSDP2), the main AdamW and its schedule with the backend that steps them (train/backend.py: a DeepSpeed engine
+    wraps both), the objective with its CLUB estimator."""
     bf16_compute = device.type == "cuda" and cfg.model.backbone_dtype == "bfloat16"
     parallelize.parallelize(model, cfg.model, device=device, fsdp=parallelism == "fsdp", bf16_compute=bf16_compute)
     objective = Objective(cfg, build.club_estimator(cfg.model, cfg.club), device=device)
