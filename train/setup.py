@@ -22,15 +22,24 @@ from data.shards import list_shards
 from model import build, parallelize
 from model.conditioned import ConditionedVACE
 from model.frozen import FrozenModels
+from train import backend
 from train.objective import Objective
 from train.optim import main_optimizer
 from train.step import TrainStep
 
 
 def seed_everything(seed: int) -> None:
+    """The same on every rank: identical initial weights."""
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
+
+
+def seed_rank(seed: int, rank: int, step: int = 0) -> None:
+    """The global torch RNG of one rank from the step on (anything random but the per-sample noise and sigmas,
+    which are drawn from (seed, step, index in the global batch)): reseeded per rank once the model is built, and
+    derived from the step where a checkpoint could not restore it (resumed on another number of ranks)."""
+    torch.manual_seed(seed * 1_000_003 + rank + 7919 * step)
 
 
 def use_cpu(cfg: Config) -> bool:
@@ -174,13 +183,11 @@ def prepare_run_dir(cfg: Config, run_dir: Path, *, fresh: bool) -> None:
 def training_step(cfg: Config, model: ConditionedVACE, frozen: FrozenModels, device: torch.device, *,
                   parallelism: str = "single", accelerator=None) -> TrainStep:
     """The step of a run around a built model: parallelism applied (activation checkpointing -> compile ->
-    FSDP2), the main AdamW and its schedule (DeepSpeed wraps both), the objective with its CLUB estimator."""
+    FSDP2), the main AdamW and its schedule with the backend that steps them (train/backend.py: a DeepSpeed engine
+    wraps both), the objective with its CLUB estimator."""
     bf16_compute = device.type == "cuda" and cfg.model.backbone_dtype == "bfloat16"
     parallelize.parallelize(model, cfg.model, device=device, fsdp=parallelism == "fsdp", bf16_compute=bf16_compute)
     objective = Objective(cfg, build.club_estimator(cfg.model, cfg.club), device=device)
     opt, sched = main_optimizer(model.trainable_named_parameters(), cfg.optim, total_steps=cfg.train.max_steps)
-    engine = None
-    if parallelism == "deepspeed":
-        engine = parallelize.init_deepspeed(model, opt, cfg, accelerator)
     return TrainStep(cfg=cfg, model=model, frozen=frozen, objective=objective, opt=opt, sched=sched, device=device,
-                     engine=engine)
+                     backend=backend.make(cfg, model, opt, parallelism=parallelism, accelerator=accelerator))
