@@ -117,10 +117,10 @@ def _export(run, num_steps: int) -> None:
     from core.config import ClubConfig, ModelConfig
     from model import build
 
-    m = ModelConfig(preset="tiny")
-    net, frozen = build.build(m, torch.device("cpu"), encoders=False)
-    write_export(run / "export", model=net, club=build.club_estimator(m, ClubConfig()),
-                 backbone=build.backbone_record(m, frozen), training=dict(num_steps=num_steps))
+    m, c = ModelConfig(preset="tiny"), ClubConfig()
+    net, _ = build.build(m, torch.device("cpu"), encoders=False)
+    write_export(run / "export", model=net, club=build.club_estimator(m, c), model_config=m, club_config=c,
+                 training=dict(num_steps=num_steps))
 
 
 def test_where_a_run_resumes_and_whether_it_is_finished(tmp_path):
