@@ -22,6 +22,7 @@ demo: $(STAMP)
 	$(PY) train/main.py --config configs/demo.yaml eval.shards=runs/demo-heldout eval.every_steps=20
 
 test: $(STAMP)
+	$(PY) -m ruff check .
 	$(PY) -m pytest -q --durations=20
 
 # The multi-process tier (tests marked `multiprocess`) RUNS times in a row with LOAD processes each keeping a core
