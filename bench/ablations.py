@@ -71,14 +71,16 @@ def parser_and_catalogue() -> tuple[Parser, V.Catalogue]:
                                       "variant; default: --seed")
     add("--seed", type=SEED.arg(int), default=0, help="one training seed (when --seeds is not given)")
     add("--held-out-seeds", default="", help="comma-separated training seeds fixed before the claims are measured and "
-                                             "never used to choose a setting; reported apart from --seeds (the tuning seeds)")
+                                             "never used to choose a setting; reported apart from --seeds "
+                                             "(the tuning seeds)")
     add("--check", nargs="?", const=str(ROOT / "bench" / "claims.yaml"), default=None, metavar="FILE",
         help="hold the results against the claims of FILE (default bench/claims.yaml); exit 1 if one fails")
     add("--jobs", type=count, default=1, help="seeds trained at once, each in its own process")
     add("--clips", type=count, default=96, help="training clips (data seed 0)")
     add("--held-out", type=count, default=96, help="held-out clips (data seed 1)")
     add("--backbone", default=None, help="the frozen backbone: 'tiny' (random, built in code) or a bench.backbone "
-                                         "folder (default: the committed bench/synthetic-backbone when present, else tiny)")
+                                         "folder (default: the committed bench/synthetic-backbone when present, "
+                                         "else tiny)")
     add("--mask", choices=MASK_KINDS, default="tracked", help="the agent mask trained and evaluated with (data.mask)")
     add("--figure", action="store_true",
         help="also draw OUT/figure.png: a held-out human clip, its transfers and their counterparts")
@@ -168,7 +170,8 @@ def merged(folders: list[str], *, out: Path, catalogue: V.Catalogue, check: str 
     s = first[1]
     backbone = resolve_backbone(s["backbone"], mask=s["mask"], sample_steps=s["sample_steps"])
     if backbone.digest != s["backbone_digest"]:
-        raise ValueError(f"--merge: the backbone {s['backbone']} is not the one the folders ran on (its weights changed)")
+        raise ValueError(f"--merge: the backbone {s['backbone']} is not the one the folders ran on "
+                         "(its weights changed)")
     unknown = [slug for slug in slugs if slug not in catalogue.variants]
     if unknown:
         raise ValueError(f"--merge: variant {unknown[0]} is not in bench/variants.yaml")

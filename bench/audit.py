@@ -122,7 +122,8 @@ class Audit(TorchDispatchMode):
             self.upcasts[_call_site()] += args[0].numel()
         if name in SYNCS or (name == "index" and any(isinstance(i, torch.Tensor) and i.dtype == torch.bool
                                                      for i in (args[1] if len(args) > 1 else ()))):
-            what, stack = SYNCS.get(name, "indexing by a boolean mask (data-dependent shape)"), traceback.extract_stack()
+            what, stack = (SYNCS.get(name, "indexing by a boolean mask (data-dependent shape)"),
+                           traceback.extract_stack())
             if _in_optimizer(stack):
                 self.host_only[what] += 1
             else:

@@ -79,7 +79,8 @@ def time_stream(shards: Path, size: dict, workers: int, batches: int) -> tuple[f
 def main(argv=None) -> None:
     parser = Parser(prog="python -m bench.data", description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", default="demo,paper")
-    parser.add_argument("--clips", type=AT_LEAST_1.arg(int), default=8, help="clips written per size (the stream cycles over them)")
+    parser.add_argument("--clips", type=AT_LEAST_1.arg(int), default=8,
+                        help="clips written per size (the stream cycles over them)")
     parser.add_argument("--batches", type=AT_LEAST_1.arg(int), default=6, help="timed batches of 2")
     parser.add_argument("--workers", type=NON_NEGATIVE.arg(int), default=0)
     parser.add_argument("--dir", default=None, help="where to write the shards (default: a temporary directory)")

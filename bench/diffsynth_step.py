@@ -168,7 +168,8 @@ def main(argv=None) -> None:
     peak = flop_model.peak_tflops_of(name) if device.type == "cuda" else None
     shape = f"{args.frames}x{args.height}x{args.width}"
     print(f"side by side: {name}  torch {torch.__version__}  preset {args.preset}  {dtype}  checkpointing "
-          f"{args.checkpointing} (theirs: {'per block' if args.checkpointing != 'none' else 'off'})  compile {args.compile}")
+          f"{args.checkpointing} (theirs: {'per block' if args.checkpointing != 'none' else 'off'})  "
+          f"compile {args.compile}")
     print(f"{'shape':<12} {'batch':>5} {'ours s':>9} {'theirs s':>9} {'theirs/ours':>11} {'ours MFU':>8} "
           f"{'ours GiB':>8} {'theirs GiB':>10}  theirs trainable")
     for batch in args.batch:
@@ -178,7 +179,8 @@ def main(argv=None) -> None:
         x = next(batches)["features"]
         per_sample = flop_model.step_flops(ours.flop_dims(x["latents"], x)).model
         counter = itertools.count()
-        ours_s, ours_mem = _time(lambda: ours(batches, next(counter)), device, args)
+        # the step's parts bound as defaults: the lambda is gone before the `del` below frees them
+        ours_s, ours_mem = _time(lambda ours=ours, batches=batches: ours(batches, next(counter)), device, args)
         del ours, batches, x
         _free(device)
         theirs, trainable, version = diffsynth_step(args, batch, device)

@@ -78,7 +78,8 @@ def margins(results: dict[int, dict], spec) -> list[str]:
     for title, a, b, step, name in (
             (f"emb <- z_task at step {first}, w/o L_dis minus full", "no_disentangle", "full", first,
              "embodiment_from_z_task"),
-            (f"task <- z_task at step {last}, full minus w/o L_dis", "full", "no_disentangle", last, "task_from_z_task"),
+            (f"task <- z_task at step {last}, full minus w/o L_dis", "full", "no_disentangle", last,
+             "task_from_z_task"),
             (f"emb <- z_task at step {last}, full minus w/o L_dis", "full", "no_disentangle", last,
              "embodiment_from_z_task"),
             (f"task <- z_task at step {last}, full minus w/o L_contrast", "full", "no_contrast", last,

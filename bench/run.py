@@ -106,7 +106,8 @@ def prepare(spec, say=print) -> Data:
     judge = out / "judge.pt"
     _once(judge, dict(settings=dict(clips=spec.clips, frames=spec.frames, size=spec.size, mask=spec.mask),
                       code=keys.code_digest(["bench.judge"]), versions=keys.versions()),
-          lambda: say(f"judge: {train_judge(judge, clips=spec.clips, frames=spec.frames, size=spec.size, mask=spec.mask)}"),
+          lambda: say(f"judge: "
+                      f"{train_judge(judge, clips=spec.clips, frames=spec.frames, size=spec.size, mask=spec.mask)}"),
           say)
     return Data(train_data, held, _shards_digest(train_data), _shards_digest(held), judge,
                 keys.files_digest([judge]))
@@ -166,8 +167,10 @@ def plan(seed: int, spec, data: Data) -> list[Planned]:
         overrides = (*spec.backbone.overrides, *variant.overrides, *spec.overrides)
         for i, count in enumerate(spec.steps):
             schedule = tuple(spec.steps[:i + 1]) if variant.trains else (0,)
-            tk = _training(spec, data, run=run, overrides=overrides, seed=seed, trains=variant.trains, schedule=schedule)
-            settings = eval_settings(spec, export=run / "export", held_out=data.held_out, out=run / f"eval-step-{count}",
+            tk = _training(spec, data, run=run, overrides=overrides, seed=seed, trains=variant.trains,
+                           schedule=schedule)
+            settings = eval_settings(spec, export=run / "export", held_out=data.held_out,
+                                     out=run / f"eval-step-{count}",
                                      seed=seed, baseline=not variant.trains, judge=data.judge)
             ek = evaluation_key(settings=_measured(settings, data), held_out=data.held_out_digest)
             cells.append(Planned(Cell(seed, variant.slug, count), cell_key(tk, ek), dict(training=tk, evaluation=ek),

@@ -62,7 +62,8 @@ def bench_config(args, batch: int) -> Config:
     """The run config the step is built from: the shape, batch and model settings of the command line."""
     dtype = "bfloat16" if args.bf16 else "float32"
     overrides = [f"data.batch_size={batch}", f"data.num_frames={args.frames}", f"data.height={args.height}",
-                 f"data.width={args.width}", f"model.backbone_dtype={dtype}", f"model.compile={str(args.compile).lower()}",
+                 f"data.width={args.width}", f"model.backbone_dtype={dtype}",
+                 f"model.compile={str(args.compile).lower()}",
                  f"model.activation_checkpointing={args.checkpointing}", "data.shards=unused"]
     if args.attention_backend:
         overrides.append(f"model.attention_backend={args.attention_backend}")
@@ -196,7 +197,8 @@ def _data_rates(args) -> None:
         need = "".join(f"; the step at batch {b} ({b / med:.2f} samples/s) needs {b / med / rate:.2f} such cores"
                        for b, med in args.timed)
         print(f"data stream {shape} {'raw clips' if kind == 'raw' else 'precomputed'}: {rate:.2f} samples/s on one "
-              f"core{need}" + (" (plus the frozen encoders' time: raw clips are encoded on the GPU)" if kind == "raw" else ""))
+              f"core{need}" + (" (plus the frozen encoders' time: raw clips are encoded on the GPU)"
+                               if kind == "raw" else ""))
 
 
 def batch_sizes(text: str) -> list[int]:
@@ -219,7 +221,8 @@ def step_arguments(parser: argparse.ArgumentParser, *, batch: str, steps: int, c
     parser.add_argument("--compile", action="store_true", help=compile_help)
     parser.add_argument("--checkpointing", default=checkpointing, choices=["none", "full", "selective"],
                         help="activation checkpointing per block (model.activation_checkpointing)")
-    parser.add_argument("--dtype", default=None, choices=["bf16", "fp32"], help="backbone dtype (default: bf16 on CUDA)")
+    parser.add_argument("--dtype", default=None, choices=["bf16", "fp32"],
+                        help="backbone dtype (default: bf16 on CUDA)")
 
 
 def check_shape(parser: argparse.ArgumentParser, args) -> None:
@@ -234,7 +237,8 @@ def main(argv=None) -> None:
     step_arguments(parser, batch="1,2", steps=5, checkpointing="none")
     parser.add_argument("--attention-backend", default=None,
                         help="diffusers attention backend (model.attention_backend), e.g. _flash_3; default: SDPA")
-    parser.add_argument("--peak-tflops", type=POSITIVE.arg(float), default=None, help="peak for MFU (default: from the device name)")
+    parser.add_argument("--peak-tflops", type=POSITIVE.arg(float), default=None,
+                        help="peak for MFU (default: from the device name)")
     parser.add_argument("--no-data", action="store_true", help="skip the data-stream line")
     parser.add_argument("--stream", default=None, choices=["precomputed"],
                         help="read the batches from the real stream (precomputed shards) and measure the data wait")
@@ -258,7 +262,8 @@ def main(argv=None) -> None:
         parser.error(str(exc))
     print(f"device: {name}  torch {torch.__version__}  preset {args.preset}  backbone {dtype}  "
           f"compile {args.compile}  checkpointing {args.checkpointing}  attention backend "
-          f"{args.attention_backend or 'sdpa'}  estimator steps {first.club.estimator_steps}  peak {peak or '-'} TFLOP/s")
+          f"{args.attention_backend or 'sdpa'}  estimator steps {first.club.estimator_steps}  "
+          f"peak {peak or '-'} TFLOP/s")
     header = (f"{'shape':<12} {'batch':>5} {'tokens':>7} {'step s (med)':>12} {'samples/s':>9} "
               f"{'TFLOP/s':>8} {'MFU':>6} {'peak GiB':>8}  attention" + ("  data wait" if args.stream else ""))
     print(header)

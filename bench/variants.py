@@ -38,7 +38,8 @@ def _flatten(tree: dict, prefix: str = "") -> list[str]:
         if isinstance(value, dict):
             out += _flatten(value, f"{prefix}{key}.")
         else:
-            out.append(f"{prefix}{key}={'null' if value is None else str(value).lower() if isinstance(value, bool) else value}")
+            out.append(f"{prefix}{key}="
+                       f"{'null' if value is None else str(value).lower() if isinstance(value, bool) else value}")
     return out
 
 

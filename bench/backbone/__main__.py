@@ -25,7 +25,8 @@ from model.frozen import FrozenModels
 
 WRITER = "bench.backbone"
 DEFAULTS = dict(seed=0, clips=2048, frames=9, size=64, held_out_embodiment="gripper_black", crop=32,
-                vae_crop_steps=6000, vae_frame_steps=600, vae_clip_steps=600, vae_agent_steps=1500, vae_agent_weight=4.0,
+                vae_crop_steps=6000, vae_frame_steps=600, vae_clip_steps=600, vae_agent_steps=1500,
+                vae_agent_weight=4.0,
                 vae_decoder_steps=1000, vae_batch_crops=16, vae_batch_frames=8, vae_batch_clips=2, vae_lr=3e-4,
                 kl_weight=1e-6, contexts=2, dit_steps=4000, dit_batch=16, dit_lr=5e-4, shift=3.0, drop_prompt=0.1,
                 report_clips=48, report_steps=20, save_every=200)
@@ -155,10 +156,12 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m bench.backbone " + " ".join(argv if argv is not None else sys.argv[1:])
     result = pretrain(Path(args.out), settings, progress=not args.quiet, command=command)
     f = result["figures"]
-    print(f"backbone: {args.out}\n  VAE round trip {f['vae_psnr']:.2f} dB PSNR ({f['vae_psnr_agent']:.2f} in the agent's "
+    print(f"backbone: {args.out}\n  VAE round trip {f['vae_psnr']:.2f} dB PSNR "
+          f"({f['vae_psnr_agent']:.2f} in the agent's "
           f"mask); with the agent masked {f['masked_psnr_outside']:.2f} dB outside the mask, "
           f"{f['masked_psnr_inside']:.2f} dB inside ({f['held_out_clips']} held-out clips)\n"
-          f"  model.preset=synthetic model.pretrained={args.out} model.image_encoder={os.path.join(args.out, 'image_encoder')}")
+          f"  model.preset=synthetic model.pretrained={args.out} "
+          f"model.image_encoder={os.path.join(args.out, 'image_encoder')}")
     return 0
 
 

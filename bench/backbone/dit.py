@@ -49,7 +49,8 @@ def context_masks(data: Data, *, contexts: int, seed: int) -> np.ndarray:
 
 
 @torch.no_grad()
-def encode_contexts(frozen: FrozenModels, data: Data, masks: np.ndarray, batch: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
+def encode_contexts(frozen: FrozenModels, data: Data, masks: np.ndarray,
+                    batch: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
     """(target latents [N, 16, T', h, w], VACE contexts [N, contexts, 96, T', h, w]) through FrozenModels, as the
     method's training builds them."""
     targets, contexts = [], []

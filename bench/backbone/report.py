@@ -65,7 +65,8 @@ def footprint(data: Data, *, spatial: int, patch: tuple[int, int, int]) -> dict[
     out = {}
     for emb, values in sorted(rows.items()):
         v = np.array(values, dtype=float)
-        out[emb] = dict(frames=len(v), side_min=round(float(v[:, 0].min()), 2), side_p5=round(float(np.percentile(v[:, 0], 5)), 2),
+        out[emb] = dict(frames=len(v), side_min=round(float(v[:, 0].min()), 2),
+                        side_p5=round(float(np.percentile(v[:, 0], 5)), 2),
                         side_mean=round(float(v[:, 0].mean()), 2), side_share_4=round(float((v[:, 0] >= 4).mean()), 4),
                         tokens_min=int(v[:, 1].min()), tokens_mean=round(float(v[:, 1].mean()), 1),
                         tokens_share_16=round(float((v[:, 1] >= 16).mean()), 4))
@@ -116,10 +117,12 @@ def measure(out: Path, *, clips: int, seed: int, frames: int, size: int, held_ou
 def readme(report: dict, command: str) -> str:
     r, s = report["figures"], report["settings"]
     t, v = presets.SYNTHETIC_TRANSFORMER, presets.SYNTHETIC_VAE
-    rows = "\n".join(f"| {e}{' (held out of the transformer)' if e == r['held_out_embodiment'] else ''} | {x['clips']} | "
+    rows = "\n".join(f"| {e}{' (held out of the transformer)' if e == r['held_out_embodiment'] else ''} | "
+                     f"{x['clips']} | "
                      f"{x['vae']:.2f} | {x['vae_agent']:.2f} | {x['outside']:.2f} | {x['inside']:.2f} | "
                      f"{x['sharpness']:.2f} |" for e, x in r["per_embodiment"].items())
-    feet = "\n".join(f"| {e} | {f['side_min']:.2f} | {f['side_p5']:.2f} | {f['side_mean']:.2f} | {f['side_share_4']:.1%} | "
+    feet = "\n".join(f"| {e} | {f['side_min']:.2f} | {f['side_p5']:.2f} | {f['side_mean']:.2f} | "
+                     f"{f['side_share_4']:.1%} | "
                      f"{f['tokens_min']} | {f['tokens_mean']:.1f} | {f['tokens_share_16']:.1%} |"
                      for e, f in r["footprint"].items())
     keys = report["keys"]
@@ -158,4 +161,4 @@ and the transformer tokens it touches.
 | embodiment | side min | side 5th pct | side mean | frames >= 4 | tokens min | tokens mean | frames >= 16 |
 |---|---|---|---|---|---|---|---|
 {feet}
-"""
+"""  # noqa: E501 - a markdown table's row is one line

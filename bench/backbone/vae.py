@@ -79,7 +79,8 @@ def train_vae(s: dict, data: Data, *, config: dict, key: str, work: Path, save_e
         return vae_loss(vae, pixels(crops), s["kl_weight"])
 
     def frame_loss(step):
-        idx = torch.randint(len(frames_u8), (s["vae_batch_frames"],), generator=generator(s["seed"], "vae-frames", step))
+        idx = torch.randint(len(frames_u8), (s["vae_batch_frames"],),
+                            generator=generator(s["seed"], "vae-frames", step))
         return vae_loss(vae, pixels(frames_u8[idx.numpy()]), s["kl_weight"])
 
     def clip_loss(step):
@@ -100,7 +101,8 @@ def train_vae(s: dict, data: Data, *, config: dict, key: str, work: Path, save_e
                                      ("vae-frames", frame_loss, s["vae_frame_steps"], s["vae_lr"] / 3),
                                      ("vae-clips", clip_loss, s["vae_clip_steps"], s["vae_lr"] / 3),
                                      ("vae-agent", weighted_loss("vae-agent"), s["vae_agent_steps"], s["vae_lr"] / 3)):
-        history[name] = Stage(name, vae, steps=steps, lr=lr, key=f"{key}/{name}", **common).run(loss_of, progress=progress)
+        history[name] = Stage(name, vae, steps=steps, lr=lr, key=f"{key}/{name}",
+                              **common).run(loss_of, progress=progress)
     # The decoder alone (its optimizer holds only the parameters that require a gradient).
     vae.requires_grad_(False)
     vae.decoder.requires_grad_(True)
