@@ -6,7 +6,8 @@
 DIR/<embodiment>/<photo>.{png,jpg,jpeg,webp,bmp}: the subfolder's name is the embodiment as the episodes name it
 (PH2D: each episode's `embodiment` attribute, e.g. human_zed, h1_inspire; EgoDex: human). Every photo must
 decode (a 16-bit photo is scaled to 8 bits, a transparent one composited on --background, written into the
-catalogue as its `background`; each said in one line, data/embodiment_image.py); an embodiment with fewer than --min-images photos is refused, naming it. The catalogue lists the photos
+catalogue as its `background`; each said in one line, data/embodiment_image.py); an embodiment with fewer than
+--min-images photos is refused, naming it. The catalogue lists the photos
 sorted by name, with paths relative to FILE and a provenance line per photo (--provenance, else the photo's path
 under DIR: edit it to say where each came from). data.prepare / data.ingest / data.trajectories then give every
 clip of an embodiment one of its photos, chosen from the clip's key (reproducible).
@@ -22,8 +23,8 @@ import yaml
 
 from core.atomic import write_text
 from core.cli import Parser, fail, refusing
-from data.embodiment_image import (BACKGROUND_HELP, DEFAULT_BACKGROUND, CatalogueError, load_catalogue, parse_background,
-                                   photo_note)
+from data.embodiment_image import (BACKGROUND_HELP, DEFAULT_BACKGROUND, CatalogueError, load_catalogue,
+                                   parse_background, photo_note)
 
 PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
 

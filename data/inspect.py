@@ -238,8 +238,9 @@ def build_report(spec: str, shard_results: list[dict], *, num_frames: int | None
     over good samples; label_ids {task: {name: id}, embodiment: {name: id}} (data.collate.label_id);
     frames {min, median, max, histogram [{lo, hi, count}]}; fps {"15": n}; frame_sizes {"HxW": n};
     embodiment_image_sizes {"HxW": n}; embodiment_image_sources {embodiment: {source: n}} (meta.embodiment_image_source:
-    catalogue, agent_crop, first_frame, rendered; "unrecorded" for shards written before it); hands {"1": n}; objects {"1": n}; members {member: samples
-    holding it} over all samples read, extra_members (not in the raw schema) over the raw ones; not_raw
+    catalogue, agent_crop, first_frame, rendered; "unrecorded" for shards written before it); hands {"1": n};
+    objects {"1": n}; members {member: samples holding it} over all samples read, extra_members (not in the raw
+    schema) over the raw ones; not_raw
     {count, members, per_task, per_embodiment, samples [{shard, key, members}]}; duplicate_keys
     [{key, count}]; bad_samples [{shard, key, member, problem, reason}]; damaged_shards [{shard,
     error, samples}]; clip_check null, or {num_frames, fps, too_short [{shard, key, frames, fps,
@@ -372,7 +373,8 @@ def format_report(report: dict) -> str:
     lines += ["", "fps:", *_table(r["fps"])]
     lines += ["", "frame sizes (HxW):", *_table(r["frame_sizes"])]
     lines += ["", "embodiment image sizes (HxW):", *_table(r["embodiment_image_sizes"])]
-    lines += ["", "embodiment images per embodiment, by how they were obtained (first_frame: the scene, not the agent):"]
+    lines += ["", "embodiment images per embodiment, by how they were obtained "
+                  "(first_frame: the scene, not the agent):"]
     sources = r["embodiment_image_sources"]
     lines += [f"  {e}: " + ", ".join(f"{k} {v}" for k, v in sources[e].items()) for e in sources] or ["  (none)"]
     lines += ["", *fitness.report_lines(r["provenance"], "inspect")]
@@ -450,9 +452,12 @@ def _parser() -> argparse.ArgumentParser:
     parser = Parser(prog="python -m data.inspect", description=__doc__.split("\n\n")[0])
     parser.add_argument("shards", metavar="DIR", help="a directory of .tar shards, a glob or a brace pattern")
     parser.add_argument("--json", metavar="OUT", help="also write the report as JSON to OUT")
-    parser.add_argument("--num-frames", type=int, metavar="N", help="count samples too short for clips of this many frames")
-    parser.add_argument("--fps", type=float, metavar="F", help="at this frame rate (with --num-frames; default: each sample's own)")
-    parser.add_argument("--workers", type=int, default=1, metavar="W", help="shards read in parallel processes (default 1)")
+    parser.add_argument("--num-frames", type=int, metavar="N",
+                        help="count samples too short for clips of this many frames")
+    parser.add_argument("--fps", type=float, metavar="F",
+                        help="at this frame rate (with --num-frames; default: each sample's own)")
+    parser.add_argument("--workers", type=int, default=1, metavar="W",
+                        help="shards read in parallel processes (default 1)")
     parser.add_argument("--max-bad-fraction", type=float, default=MAX_BAD_FRACTION, metavar="F",
                         help="the share of unusable samples training accepts (default: data.max_bad_fraction's, "
                              f"{MAX_BAD_FRACTION:g})")

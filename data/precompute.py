@@ -83,7 +83,8 @@ def precompute_shard(url: str, out_path: Path, cfg: Config, frozen: FrozenModels
         for _, raw in iter_raw_samples(url, errors=errors):
             try:
                 sample = cut_clip(decode_sample(raw), num_frames=clip["num_frames"], fps=clip["fps"],
-                                  height=clip["height"], width=clip["width"], rng=clip_rng(raw["__key__"], cfg.train.seed),
+                                  height=clip["height"], width=clip["width"],
+                                  rng=clip_rng(raw["__key__"], cfg.train.seed),
                                   mask_kind=clip["mask"])
             except SampleError as exc:
                 bad.append(dict(shard=url, key=exc.key, why=str(exc)))
@@ -125,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     mine = [s for i, s in enumerate(shards) if i % state.num_processes == state.process_index]
     reports, t0 = [], time.perf_counter()
     for url in mine:
-        reports.append(precompute_shard(url, out / shard_name(url), cfg, frozen, state.device, batch_size=args.batch_size))
+        reports.append(precompute_shard(url, out / shard_name(url), cfg, frozen, state.device,
+                                        batch_size=args.batch_size))
         r = reports[-1]
         print(f"{url}: {r['samples']} samples, {len(r['bad'])} bad -> {r['out']}", flush=True)
     summary = dict(rank=state.process_index, world_size=state.num_processes, clip=clip_settings(cfg),

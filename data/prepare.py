@@ -218,10 +218,10 @@ def format_report(report: dict) -> str:
                      f"({i['clips_skipped']} clips skipped, {i['empty_masks']} with an empty mask)")
     if "trajectories" in s:
         t = s["trajectories"]
-        lines.append(f"  trajectories  {t['clips_in']} clips -> {t['clips_out']} kept ({t['failed']} failed, {t['bad']} "
-                     f"bad, {t['not_processed']} not processed)" if "clips_in" in t else
-                     f"  trajectories  stopped after {t['clips_processed']} clips ({t['ok']} ok, {t['failed']} failed), "
-                     "not merged")
+        lines.append(f"  trajectories  {t['clips_in']} clips -> {t['clips_out']} kept ({t['failed']} failed, "
+                     f"{t['bad']} bad, {t['not_processed']} not processed)" if "clips_in" in t else
+                     f"  trajectories  stopped after {t['clips_processed']} clips ({t['ok']} ok, "
+                     f"{t['failed']} failed), not merged")
     if "precomputed" in s:
         p = s["precomputed"]
         lines.append(f"  precompute    {p['clips_in']} clips -> {p['clips_out']} ({p['bad']} bad)")

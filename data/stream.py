@@ -169,7 +169,8 @@ class _ChunkReader(IterableDataset):
         worker, workers = (info.id, info.num_workers) if info is not None else (0, 1)
         c = self.start.chunk + worker
         while True:
-            yield self.stream._read_chunk(self.epoch, self.session, c, self.start.offset if c == self.start.chunk else 0)
+            yield self.stream._read_chunk(self.epoch, self.session, c,
+                                          self.start.offset if c == self.start.chunk else 0)
             c += workers
 
 
@@ -280,7 +281,8 @@ class ShardStream:
                         sample = self._check_precomputed(decode_precomputed(raw))
                     else:
                         sample = cut_clip(decode_sample(raw), num_frames=self.num_frames, fps=self.fps,
-                                          height=self.height, width=self.width, rng=_rng(self.seed, epoch, 2, positions[k]),
+                                          height=self.height, width=self.width,
+                                          rng=_rng(self.seed, epoch, 2, positions[k]),
                                           mask_kind=self.mask_kind)
                 except SampleError as exc:
                     bad.append((exc.url or "?", exc.key or "?", str(exc)))
@@ -430,7 +432,8 @@ class ShardStream:
         self.epoch = state["epoch"]
         old = Session.from_dict(state["session"])
         positions = state["positions"]
-        layout_same = (old.world_size, old.batch_size, old.chunk_size) == (self.world_size, self.batch_size, self.chunk_size)
+        layout_same = ((old.world_size, old.batch_size, old.chunk_size)
+                       == (self.world_size, self.batch_size, self.chunk_size))
         if layout_same and positions[self.rank] is not None:
             p = positions[self.rank]
             self.session = old

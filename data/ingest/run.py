@@ -133,9 +133,9 @@ def ingest(*, opts: Options, input_dir: str, out: str, shard_size_mb: float = 10
             clips = tally.totals["clips"]
             if give_up_after and clips >= give_up_after and tally.empty_masks == clips:
                 raise GaveUp(f"the first {clips} clips all have an empty agent mask (the projected hand joints fall "
-                             "outside the frame): the episodes' intrinsics (camera/intrinsic, else EgoDex's default) or "
-                             f"--camera-convention are likely wrong; stopped (--give-up-after {give_up_after}; 0 "
-                             "ingests every episode)")
+                             "outside the frame): the episodes' intrinsics (camera/intrinsic, else EgoDex's default) "
+                             f"or --camera-convention are likely wrong; stopped (--give-up-after {give_up_after}; "
+                             "0 ingests every episode)")
     manifest = {
         "source": opts.source,
         "counts": {**tally.totals, "shards": len(shards.names), "skipped_clips": len(tally.skipped),

@@ -29,10 +29,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image-size", type=count, default=64)
     parser.add_argument("--clips-per-shard", type=count, default=16)
     parser.add_argument("--prompts", choices=PROMPT_MODES, default="named",
-                        help="named: the prompt names the task; generic: a task-free phrasing (the task only in the trajectories); "
+                        help="named: the prompt names the task; generic: a task-free phrasing "
+                             "(the task only in the trajectories); "
                              "agent: that phrasing said of the clip's agent ('a human hand handles ...')")
     parser.add_argument("--embodiments", default=None, metavar="A,B",
-                        help=f"a subset of the embodiments, comma-separated (default all: {','.join(EMBODIMENT_NAMES)})")
+                        help=f"a subset of the embodiments, comma-separated "
+                             f"(default all: {','.join(EMBODIMENT_NAMES)})")
     parser.add_argument("--counterparts", action="store_true",
                         help="also store each clip drawn with every other embodiment's look (same trajectories, "
                              "background, lighting): counterpart.<embodiment>.mp4 and .mask.mp4, the ground truth "
@@ -40,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.height % 2 or args.width % 2:
         parser.error(f"--height and --width must be even (mp4), got {args.height}x{args.width}")
-    embodiments = None if args.embodiments is None else tuple(n.strip() for n in args.embodiments.split(",") if n.strip())
+    embodiments = (None if args.embodiments is None
+                   else tuple(n.strip() for n in args.embodiments.split(",") if n.strip()))
     try:
         chosen = embodiment_set(embodiments)
     except ValueError as exc:

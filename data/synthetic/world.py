@@ -198,7 +198,8 @@ def agent_parts(embodiment: str, grip: float):
         for x, open_deg, closed_deg in ((-0.024, 18, -8), (-0.008, 6, -3), (0.008, -6, 3), (0.024, -18, 8)):
             length = 0.043 if abs(x) > 0.01 else 0.05  # finger strokes fan open, close inwards
             v, f = box((0.013, length, 0.014), (0.0, length / 2, 0.0))
-            parts.append((v @ rot_z(np.deg2rad(open_deg + (closed_deg - open_deg) * grip)).T + [x, -0.045, 0.0], f, finger))
+            parts.append((v @ rot_z(np.deg2rad(open_deg + (closed_deg - open_deg) * grip)).T + [x, -0.045, 0.0], f,
+                          finger))
         v, f = box((0.015, 0.045, 0.016), (0.0, 0.0225, 0.0))  # the thumb swings in as the hand closes
         parts.append((v @ rot_z(np.deg2rad(45 - 63 * grip)).T + [-0.035, -0.07, 0.0], f, finger))
         return parts
@@ -330,7 +331,8 @@ def episode_trajectory(*, task: Task, embodiment: Embodiment, num_frames: int, r
 
     carried = u >= t_closed
     offset = grasp - obj0  # agent grasp point relative to the object, in the world at grasp time
-    agent_pos = np.where(carried[:, None], obj_pos + np.einsum("fij,j->fi", np.stack([rot_y(a) for a in yaw]), offset), reach)
+    agent_pos = np.where(carried[:, None], obj_pos + np.einsum("fij,j->fi", np.stack([rot_y(a) for a in yaw]), offset),
+                         reach)
     if task.name == "carry":  # release and lift off after placing
         lift_off = speed_profile((u - t_done) / (1.0 - t_done + 1e-6), prof)
         agent_pos = agent_pos - np.outer(lift_off, [0.0, 0.04, 0.0])

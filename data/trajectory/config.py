@@ -17,7 +17,8 @@ from core.config_io import AT_LEAST_1, NON_NEGATIVE, UNIT, Domain, doc
 
 @dataclass(kw_only=True)
 class DetectionConfig:
-    model: str | None = doc(None, "Grounding DINO directory or hub id (GroundingDinoForObjectDetection + its processor)")
+    model: str | None = doc(None, "Grounding DINO directory or hub id "
+                                  "(GroundingDinoForObjectDetection + its processor)")
     object_text: str | None = doc(
         None, "fixed object phrase for every clip; none = the object named in the clip's prompt (detect.object_phrase)")
     agent_text: str = doc("hand. robot gripper.", "Grounding DINO phrases of the agent (the end effector to redraw)")
@@ -99,9 +100,11 @@ class LiftConfig:
 
 @dataclass(kw_only=True)
 class IcpConfig:
-    trim_fraction: float = doc(0.5, "least fraction of correspondences kept per iteration (1 and no lambda = plain ICP)",
+    trim_fraction: float = doc(0.5, "least fraction of correspondences kept per iteration "
+                                    "(1 and no lambda = plain ICP)",
                                domain=Domain(lo=0, hi=1, lo_open=True))
-    overlap_lambda: float | None = doc(2.0, "keep the closest fraction f minimising rms(f)/f^lambda; none = exactly trim_fraction")
+    overlap_lambda: float | None = doc(2.0, "keep the closest fraction f minimising rms(f)/f^lambda; "
+                                            "none = exactly trim_fraction")
     max_iterations: int = doc(100, "ICP iterations at most")
     tolerance_m: float = doc(1e-5, "convergence: an update moves a unit sphere's points less than this")
     inlier_distance_m: float = doc(0.005, "a point within this distance of its match after alignment is an inlier")

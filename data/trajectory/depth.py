@@ -125,7 +125,8 @@ def sample(maps: np.ndarray, anchors: Anchors, window_px: int) -> np.ndarray:
     height, width = maps.shape[1:]
     out = np.full(len(anchors), np.nan)
     for i, (t, u, v) in enumerate(zip(anchors.frame, np.round(anchors.u).astype(int), np.round(anchors.v).astype(int))):
-        patch = maps[t, max(0, v - window_px):min(height, v + window_px + 1), max(0, u - window_px):min(width, u + window_px + 1)]
+        patch = maps[t, max(0, v - window_px):min(height, v + window_px + 1),
+                     max(0, u - window_px):min(width, u + window_px + 1)]
         patch = patch[np.isfinite(patch)]
         if patch.size:
             out[i] = np.median(patch)

@@ -124,7 +124,8 @@ def icp(source: np.ndarray, target: np.ndarray | Target, *, init: np.ndarray | N
         options: IcpOptions = IcpOptions()) -> IcpResult:
     """Align `source` onto `target`; returns the transform and its fit statistics.
 
-    Each iteration matches every moved source point [N, 3] to its nearest target point, keeps the closest pairs (`trimmed`) and solves for the rigid update. It stops when an
+    Each iteration matches every moved source point [N, 3] to its nearest target point, keeps the closest pairs
+    (`trimmed`) and solves for the rigid update. It stops when an
     update moves no point of a 1 m sphere by more than `tolerance` metres (rotation angle +
     translation) or the estimate comes back to one of the last eight (the kept set alternating
     between a few choices), or after max_iterations (then `converged` is False).
@@ -153,7 +154,8 @@ def icp(source: np.ndarray, target: np.ndarray | Target, *, init: np.ndarray | N
             break
         history = [*history[-7:], transform]
     distance, _ = index.tree.query(apply(transform, source))
-    return IcpResult(transform=transform, rms_m=rms, inlier_fraction=float(np.mean(distance < options.inlier_distance_m)),
+    return IcpResult(transform=transform, rms_m=rms,
+                     inlier_fraction=float(np.mean(distance < options.inlier_distance_m)),
                      iterations=iterations, converged=converged)
 
 

@@ -76,7 +76,8 @@ def _detect(video: np.ndarray, prompt: str, models: Models, cfg: TrajectoryConfi
     num_frames = video.shape[0]
     phrase = cfg.detection.object_text or object_phrase(prompt)
     stats["object_phrase"] = phrase
-    tried = sorted({int(round(x)) for x in np.linspace(0, num_frames - 1, min(cfg.detection.search_frames, num_frames))})
+    tried = sorted({int(round(x))
+                    for x in np.linspace(0, num_frames - 1, min(cfg.detection.search_frames, num_frames))})
     found = None
     for frame_idx in tried:
         objects = models.detector(video[frame_idx], phrase)

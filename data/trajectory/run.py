@@ -234,7 +234,8 @@ def wait_for_ranks(out: Path, world_size: int, timeout_s: float, *, since: float
         time.sleep(poll_s)
 
 
-def _embodiment_image(raw: dict, meta: dict, record: dict, catalogue: Catalogue | None) -> tuple[bytes, str, str | None]:
+def _embodiment_image(raw: dict, meta: dict, record: dict,
+                      catalogue: Catalogue | None) -> tuple[bytes, str, str | None]:
     """The kept clip's embodiment.png bytes, its source (SOURCES) and how it was made (None: unchanged)."""
     key, old = str(raw[KEY]), raw[EMBODIMENT]
     size = decode_image(old)
@@ -328,9 +329,9 @@ def merge(cfg: TrajectoryConfig, shards: list[str], out: Path, *, catalogue: Cat
         entry["clips"] += 1
         entry["kept"] += record["status"] == "ok"
     if images["first_frame"]:
-        print(f"warning: embodiment image: the clip's first frame (the scene, not the agent) in {images['first_frame']} "
-              f"kept clips (no tracked agent, no catalogue entry)", file=log)
-    report = {"counts": counts, "embodiment_images": images, "shards": names, "episodes": episodes, "left_out": left_out, "clips": clips,
-              "config": to_dict(cfg)}
+        print(f"warning: embodiment image: the clip's first frame (the scene, not the agent) in "
+              f"{images['first_frame']} kept clips (no tracked agent, no catalogue entry)", file=log)
+    report = {"counts": counts, "embodiment_images": images, "shards": names, "episodes": episodes,
+              "left_out": left_out, "clips": clips, "config": to_dict(cfg)}
     write_bytes(out / REPORT, json.dumps(report, indent=1).encode("utf-8"))
     return report

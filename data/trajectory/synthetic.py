@@ -57,7 +57,8 @@ def box_hit(directions: np.ndarray, R: np.ndarray, centre: np.ndarray, half: np.
 
 def render(*, num_frames: int = 24, height: int = 144, width: int = 192, focal: float = 240.0, noise_m: float = 0.001,
            step_deg: float = 3.0, step_m: tuple[float, float, float] = (0.006, -0.002, 0.004),
-           size_m: tuple[float, float, float] = (0.10, 0.07, 0.06), occluder: bool = True, seed: int = 0) -> RgbdSequence:
+           size_m: tuple[float, float, float] = (0.10, 0.07, 0.06), occluder: bool = True,
+           seed: int = 0) -> RgbdSequence:
     """A box translated by step_m and turned by step_deg about a tilted axis per frame (see module doc)."""
     rng = np.random.default_rng(seed)
     K = np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
@@ -131,9 +132,11 @@ def main(argv: list[str] | None = None) -> None:
     clouds = [backproject(seq.depth[t], seq.object_mask[t], seq.K, erode_px=1, seed=t) for t in range(args.frames)]
     traj = register_sequence(clouds)
     err = trajectory_errors(seq, traj.rotations, traj.positions)
-    print(f"{args.frames} frames, depth noise {args.noise_mm} mm: rotation error max {err['rotation_deg'].max():.2f} deg "
+    print(f"{args.frames} frames, depth noise {args.noise_mm} mm: "
+          f"rotation error max {err['rotation_deg'].max():.2f} deg "
           f"(final {err['rotation_deg'][-1]:.2f}), frame-to-frame max {err['step_rotation_deg'].max():.2f} deg, "
-          f"position error max {err['position_m'].max() * 1000:.2f} mm; good frames {int(traj.good.sum())}/{args.frames}")
+          f"position error max {err['position_m'].max() * 1000:.2f} mm; "
+          f"good frames {int(traj.good.sum())}/{args.frames}")
 
 
 if __name__ == "__main__":

@@ -60,7 +60,8 @@ def save_grounding_dino(path: Path, *, seed: int = 0) -> Path:
         torch.manual_seed(seed)
         model = GroundingDinoForObjectDetection(config).eval()
     model.save_pretrained(path)
-    image_processor = GroundingDinoImageProcessorPil(size={"shortest_edge": 2 * IMAGE_SIZE, "longest_edge": 3 * IMAGE_SIZE})
+    image_processor = GroundingDinoImageProcessorPil(size={"shortest_edge": 2 * IMAGE_SIZE,
+                                                           "longest_edge": 3 * IMAGE_SIZE})
     GroundingDinoProcessor(image_processor=image_processor, tokenizer=tokenizer).save_pretrained(path)
     return path
 

@@ -66,7 +66,8 @@ class Tracker:
 
     def _pixels(self, video: np.ndarray) -> torch.Tensor:
         frames = torch.from_numpy(video).permute(0, 3, 1, 2).float() / 255.0
-        frames = F.interpolate(frames, size=(self.size, self.size), mode="bilinear", align_corners=False, antialias=True)
+        frames = F.interpolate(frames, size=(self.size, self.size), mode="bilinear", align_corners=False,
+                               antialias=True)
         mean = torch.tensor(self.mean).view(1, 3, 1, 1)
         std = torch.tensor(self.std).view(1, 3, 1, 1)
         return (frames - mean) / std
