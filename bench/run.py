@@ -106,7 +106,7 @@ def prepare(spec, say=print) -> Data:
     judge = out / "judge.pt"
     _once(judge, dict(settings=dict(clips=spec.clips, frames=spec.frames, size=spec.size, mask=spec.mask),
                       code=keys.code_digest(["bench.judge"]), versions=keys.versions()),
-          lambda: say(f"judge: "
+          lambda: say("judge: "
                       f"{train_judge(judge, clips=spec.clips, frames=spec.frames, size=spec.size, mask=spec.mask)}"),
           say)
     return Data(train_data, held, _shards_digest(train_data), _shards_digest(held), judge,

@@ -1,1 +1,2 @@
-"""The model layer: the conditioned Wan2.1-VACE model, its frozen parts, the CLUB estimator, the FLOP model, build and parallelize."""
+"""The model layer: the conditioned Wan2.1-VACE model, its frozen parts, the CLUB estimator, the FLOP model, build and
+parallelize."""

@@ -23,7 +23,8 @@ from model.conditioned import ConditionedVACE
 from model.frozen import FrozenModels, build_frozen, cast_frozen, freeze
 
 
-def frozen_models(m: ModelConfig, device: torch.device, *, encoders: bool = True) -> tuple[torch.nn.Module, FrozenModels]:
+def frozen_models(m: ModelConfig, device: torch.device, *,
+                  encoders: bool = True) -> tuple[torch.nn.Module, FrozenModels]:
     """(backbone in float32 on the CPU, frozen encoders frozen and cast on `device`); without `encoders`
     only the backbone is loaded (training from precomputed shards)."""
     backbone, frozen = build_frozen(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder,

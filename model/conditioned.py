@@ -35,7 +35,8 @@ from model.encoders import EmbodimentEncoder, TaskEncoder
 # The conditioning modules' version, recorded in an export: a change to what the trainable parts compute or
 # how their weights are named bumps it, and the loader refuses an export of another version.
 CONDITIONING_VERSION = 1
-TRAINABLE_PREFIXES = ("vace_patch_embedding.", "vace_blocks.", "cond_attn.", "cond_tokens.", "task_encoder.", "embodiment_encoder.")
+TRAINABLE_PREFIXES = ("vace_patch_embedding.", "vace_blocks.", "cond_attn.", "cond_tokens.", "task_encoder.",
+                      "embodiment_encoder.")
 
 
 INJECTIONS = ("gate", "channel_gate", "zero_proj")

@@ -114,7 +114,8 @@ def step_flops(d: Dims, *, checkpointing: bool = False) -> StepFlops:
     fw["adapter_blocks"] = adapter_lin + adapter_core
     fw["patch_embeddings"] = _lin(n, d.in_channels * d.patch, c) + _lin(n, d.vace_in_channels * d.patch, c)
     fw["output_projection"] = _lin(n, c, d.out_channels * d.patch)
-    fw["embedders"] = _lin(1, d.freq_dim, c) + _lin(1, c, c) + _lin(1, c, 6 * c) + _lin(L, d.text_dim, c) + _lin(L, c, c)
+    fw["embedders"] = (_lin(1, d.freq_dim, c) + _lin(1, c, c) + _lin(1, c, 6 * c) + _lin(L, d.text_dim, c)
+                       + _lin(L, c, c))
     fw["condition_tokens"] = 2 * _lin(1, d.embed_dim, k2 // 2 * c)
 
     enc_in = [(L, d.text_dim), (d.motion_tokens, 10), (d.object_tokens, 9), (d.image_tokens, d.image_dim)]
@@ -240,9 +241,11 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{shape}, per sample: model {s.model / 1e15:.4g} PFLOP (attention products "
           f"{s.attention / s.model:.0%}), with activation-checkpoint recompute {s.hardware / 1e15:.4g} PFLOP")
     for name in s.forward:
-        print(f"  {name:<18} forward {s.forward[name] / 1e12:11.4g} TFLOP  backward {s.backward.get(name, 0) / 1e12:11.4g} TFLOP")
+        print(f"  {name:<18} forward {s.forward[name] / 1e12:11.4g} TFLOP  "
+              f"backward {s.backward.get(name, 0) / 1e12:11.4g} TFLOP")
     for card, peak in PEAK_TFLOPS.items():
-        print(f"  floor on {card:<5} ({peak:.0f} TFLOP/s dense bf16): {s.model / (peak * 1e12):.4g} s per sample at 100% MFU")
+        print(f"  floor on {card:<5} ({peak:.0f} TFLOP/s dense bf16): {s.model / (peak * 1e12):.4g} s per sample "
+              "at 100% MFU")
 
 
 if __name__ == "__main__":

@@ -165,7 +165,8 @@ class FrozenModels:
         reconstruction target), vace_context [B,96,T',H',W'] and the encoders' inputs (`encoder_inputs`)."""
         encoders = self.encoder_inputs(batch, device=device)
         video, mask = pixels(batch, device=device, dtype=self.vae.dtype)
-        return dict(latents=self.encode_video(video), vace_context=self.vace_context(conditioning_video(video, mask), mask),
+        return dict(latents=self.encode_video(video),
+                    vace_context=self.vace_context(conditioning_video(video, mask), mask),
                     **encoders)
 
     def inputs(self, batch: dict, device: torch.device) -> dict[str, torch.Tensor]:
@@ -245,7 +246,8 @@ def build_frozen(
     Without `encoders` only the backbone is loaded (training from precomputed shards)."""
     if pretrained:
         if not image_encoder:
-            raise ConfigError("model.image_encoder: a CLIPVisionModel directory or hub id is required with model.pretrained")
+            raise ConfigError("model.image_encoder: a CLIPVisionModel directory or hub id is required with "
+                              "model.pretrained")
         src = sources.checked_sources(preset=preset, pretrained=pretrained, image_encoder=image_encoder,
                                       image_processor=image_processor, pretrained_revision=pretrained_revision,
                                       image_encoder_revision=image_encoder_revision)

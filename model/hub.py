@@ -90,7 +90,8 @@ def _snapshot(ref: HubRef, *, what: str, allow_patterns: list[str] | None, ignor
     from huggingface_hub import errors, snapshot_download
 
     cache, is_offline = hub_cache_dir(), offline()
-    missing = f"{what}: {ref} is not a local directory, and as a hub id it is not in the {'offline ' if is_offline else ''}" \
+    missing = f"{what}: {ref} is not a local directory, and as a hub id it is not in the " \
+              f"{'offline ' if is_offline else ''}" \
               f"hub cache {cache}; fetch it on a machine with internet into that cache: {fetch_command(ref)}"
     try:
         return Path(snapshot_download(ref.repo_id, revision=ref.revision, cache_dir=cache, local_files_only=is_offline,
@@ -136,7 +137,8 @@ def resolve(ref: str | Path, *, what: str, revision: str | None = None, allow_pa
     local = Path(text).expanduser()
     if local.exists() or parse_hub_ref(text) is None:
         if not local.is_dir():
-            raise ConfigError(f"{what}: {text} is not a directory" + ("" if local.exists() else " (nor a hub id ORG/NAME)"))
+            raise ConfigError(f"{what}: {text} is not a directory"
+                              + ("" if local.exists() else " (nor a hub id ORG/NAME)"))
         if revision:
             raise ConfigError(f"{what}: {text} is a local directory; a revision ({revision}) applies to hub ids only")
         return local

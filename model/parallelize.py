@@ -70,7 +70,8 @@ def init_deepspeed(model: nn.Module, optimizer: torch.optim.Optimizer, cfg, acce
         "gradient_clipping": cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else 0.0,
         # Not elastic: DeepSpeed's elastic ZeRO-1/2 restore asserts a "step" in the param groups, which
         # torch's AdamW keeps per parameter; a DeepSpeed checkpoint resumes on the same number of ranks.
-        "zero_optimization": {"stage": stage, "elastic_checkpoint": False, "overlap_comm": accelerator.device.type == "cuda"},
+        "zero_optimization": {"stage": stage, "elastic_checkpoint": False,
+                              "overlap_comm": accelerator.device.type == "cuda"},
         "bf16": {"enabled": bf16},
         "steps_per_print": 10**12,
         "wall_clock_breakdown": False,

@@ -168,12 +168,15 @@ def save_tiny_pretrained(root: str | Path, *, seed: int = 0) -> tuple[Path, Path
 # The published repositories the tiny twins are laid out as (their model_index.json, as diffusers writes it).
 VACE_REPO, I2V_REPO = "Wan2.1-VACE-1.3B-diffusers", "Wan2.1-I2V-14B-480P-Diffusers"
 VACE_INDEX = {"_class_name": "WanVACEPipeline", "_diffusers_version": "0.35.0.dev0",
-              "scheduler": ["diffusers", "UniPCMultistepScheduler"], "text_encoder": ["transformers", "UMT5EncoderModel"],
+              "scheduler": ["diffusers", "UniPCMultistepScheduler"],
+              "text_encoder": ["transformers", "UMT5EncoderModel"],
               "tokenizer": ["transformers", "PreTrainedTokenizerFast"],  # T5TokenizerFast in the published one
               "transformer": ["diffusers", "WanVACETransformer3DModel"], "vae": ["diffusers", "AutoencoderKLWan"]}
 I2V_INDEX = {"_class_name": "WanImageToVideoPipeline", "_diffusers_version": "0.33.0.dev0",
-             "image_encoder": ["transformers", "CLIPVisionModel"], "image_processor": ["transformers", "CLIPImageProcessor"],
-             "scheduler": ["diffusers", "UniPCMultistepScheduler"], "text_encoder": ["transformers", "UMT5EncoderModel"],
+             "image_encoder": ["transformers", "CLIPVisionModel"],
+             "image_processor": ["transformers", "CLIPImageProcessor"],
+             "scheduler": ["diffusers", "UniPCMultistepScheduler"],
+             "text_encoder": ["transformers", "UMT5EncoderModel"],
              "tokenizer": ["transformers", "T5TokenizerFast"], "transformer": ["diffusers", "WanTransformer3DModel"],
              "vae": ["diffusers", "AutoencoderKLWan"]}
 

@@ -185,5 +185,6 @@ def checked_sources(*, preset: str, pretrained: str, image_encoder: str, image_p
     if text.get("d_model") != config.get("text_dim", presets.WAN_VACE_1_3B["text_dim"]):
         raise ConfigError(f"model.pretrained: text_encoder/ of {root} is d_model {text.get('d_model')}, the backbone "
                           f"reads text_dim {config.get('text_dim')}")
-    encoder, processor = image_encoder_sources(image_encoder, revision=image_encoder_revision, processor=image_processor)
+    encoder, processor = image_encoder_sources(image_encoder, revision=image_encoder_revision,
+                                               processor=image_processor)
     return Sources(root=root, image_encoder=encoder, image_processor=processor)

@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
                              "(the task only in the trajectories); "
                              "agent: that phrasing said of the clip's agent ('a human hand handles ...')")
     parser.add_argument("--embodiments", default=None, metavar="A,B",
-                        help=f"a subset of the embodiments, comma-separated "
+                        help="a subset of the embodiments, comma-separated "
                              f"(default all: {','.join(EMBODIMENT_NAMES)})")
     parser.add_argument("--counterparts", action="store_true",
                         help="also store each clip drawn with every other embodiment's look (same trajectories, "

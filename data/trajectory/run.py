@@ -329,7 +329,7 @@ def merge(cfg: TrajectoryConfig, shards: list[str], out: Path, *, catalogue: Cat
         entry["clips"] += 1
         entry["kept"] += record["status"] == "ok"
     if images["first_frame"]:
-        print(f"warning: embodiment image: the clip's first frame (the scene, not the agent) in "
+        print("warning: embodiment image: the clip's first frame (the scene, not the agent) in "
               f"{images['first_frame']} kept clips (no tracked agent, no catalogue entry)", file=log)
     report = {"counts": counts, "embodiment_images": images, "shards": names, "episodes": episodes,
               "left_out": left_out, "clips": clips, "config": to_dict(cfg)}
