@@ -98,8 +98,9 @@ def into_hub_cache(folder: Path, hf_home: Path, repo_id: str, *, commit: str | N
         from huggingface_hub._tree_cache import TreeCacheEntry, write_tree_cache
 
         listed = {str(p.relative_to(folder)): p.stat().st_size for p in folder.rglob("*") if p.is_file()}
-        write_tree_cache(str(repo), commit, {path: TreeCacheEntry(size=size, blob_id=hashlib.sha1(path.encode()).hexdigest())
-                                             for path, size in {**listed, **not_fetched}.items()})
+        write_tree_cache(str(repo), commit,
+                         {path: TreeCacheEntry(size=size, blob_id=hashlib.sha1(path.encode()).hexdigest())
+                          for path, size in {**listed, **not_fetched}.items()})
     for path in sorted(p for p in folder.rglob("*") if p.is_file()):
         data = path.read_bytes()
         blob = repo / "blobs" / hashlib.sha256(data).hexdigest()

@@ -40,7 +40,8 @@ def test_the_layout_is_the_published_one_and_loads_through_model_build(pretraine
     for part in ("transformer", "vae", "text_encoder", "tokenizer", "scheduler", "image_encoder", "image_processor"):
         assert (pretrained / part).is_dir(), part
     index = json.loads((pretrained / "model_index.json").read_text())
-    assert index["_class_name"] == "WanVACEPipeline" and index["transformer"] == ["diffusers", "WanVACETransformer3DModel"]
+    assert index["_class_name"] == "WanVACEPipeline"
+    assert index["transformer"] == ["diffusers", "WanVACETransformer3DModel"]
     vae_config = json.loads((pretrained / "vae" / "config.json").read_text())
     assert len(vae_config["latents_mean"]) == len(vae_config["latents_std"]) == 16  # measured, not Wan's defaults
     from diffusers import AutoencoderKLWan
@@ -49,7 +50,8 @@ def test_the_layout_is_the_published_one_and_loads_through_model_build(pretraine
     model, frozen = build.build(report.model_config(pretrained), torch.device("cpu"))
     assert model.backbone.config.num_layers == 6 and frozen.vae.config.base_dim == 24
     written = json.loads((pretrained / "report.json").read_text())
-    assert written["figures"]["held_out_embodiment"] == "gripper_black" and set(written["keys"]) == {"vae", "dit", "report"}
+    assert written["figures"]["held_out_embodiment"] == "gripper_black"
+    assert set(written["keys"]) == {"vae", "dit", "report"}
     assert written["weights"] == B.weights_digest(pretrained)
     assert "model.preset=synthetic model.pretrained=" in (pretrained / "README.md").read_text()
     assert not (pretrained / "work").exists()
@@ -206,7 +208,8 @@ def test_the_agent_weighted_vae_loss_weighs_the_masked_pixels():
     vae = AutoencoderKLWan(base_dim=8, z_dim=4, dim_mult=[1, 1], num_res_blocks=1, temperal_downsample=[False])
     x = torch.rand(1, 3, 1, 16, 16) * 2 - 1
     plain = vae_stages.vae_loss(vae, x, 0.0)
-    assert vae_stages.vae_loss(vae, x, 0.0, torch.full((1, 1, 1, 16, 16), 3.0)).item() == pytest.approx(plain.item(), rel=1e-6)
+    assert vae_stages.vae_loss(vae, x, 0.0, torch.full((1, 1, 1, 16, 16), 3.0)).item() == pytest.approx(plain.item(),
+                                                                                                      rel=1e-6)
     mask = torch.zeros(1, 1, 1, 16, 16)
     mask[..., :4, :4] = 1.0
     err = (vae_stages.decode_for_training(vae, vae.encode(x).latent_dist.mode()) - x).square()
@@ -228,4 +231,5 @@ def test_the_decoder_stage_leaves_the_encoder_and_its_latents_alone():
     loss.backward()
     assert all(p.grad is None for p in [*vae.encoder.parameters(), *vae.quant_conv.parameters()])
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in vae.post_quant_conv.parameters())
-    assert loss.item() == pytest.approx(vae_stages.vae_loss(vae, x, 0.0, weight).item(), rel=1e-6)  # no KL, whatever its weight
+    # no KL, whatever its weight
+    assert loss.item() == pytest.approx(vae_stages.vae_loss(vae, x, 0.0, weight).item(), rel=1e-6)

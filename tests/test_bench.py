@@ -82,8 +82,9 @@ def test_the_side_by_side_times_diffsynths_step_and_ours_in_one_process(capsys):
     assert ours > 0 and theirs > 0 and abs(ratio - theirs / ours) < 0.01 * ratio + 0.01, out
 
 
-@pytest.mark.parametrize("args, words", [(["--steps", "0"], ["--steps", ">= 1"]), (["--batch", "1,0"], ["--batch", ">= 1"]),
-                                         (["--batch", "-2"], ["--batch"]), (["--warmup", "-1"], ["--warmup", ">= 0"]),
+@pytest.mark.parametrize("args, words", [(["--steps", "0"], ["--steps", ">= 1"]),
+                                         (["--batch", "1,0"], ["--batch", ">= 1"]), (["--batch", "-2"], ["--batch"]),
+                                         (["--warmup", "-1"], ["--warmup", ">= 0"]),
                                          (["--frames", "16"], ["4k+1"]), (["data.fps=0"], ["data.fps", "> 0"])])
 def test_bad_arguments_are_one_line_and_exit_2(args, words, capsys):
     from bench.train import main
@@ -92,4 +93,5 @@ def test_bad_arguments_are_one_line_and_exit_2(args, words, capsys):
         main(["--no-data", *args])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: python -m bench.train: ") and all(w in err[0] for w in words), err
+    assert len(err) == 1 and err[0].startswith("error: python -m bench.train: ") and all(w in err[0] for w in words), \
+        err

@@ -56,7 +56,8 @@ def test_the_table_has_a_row_per_variant_and_step_and_the_margins_per_seed():
     assert margins[0] == "- emb <- z_task at step 40, w/o L_dis minus full: seed 0 +0.30, seed 2 +0.28"
     assert margins[1] == "- task <- z_task at step 200, full minus w/o L_dis: seed 0 -0.07, seed 2 -0.27"
     assert not any("L_contrast" in m for m in margins)  # that variant did not run
-    assert margins[-1] == "- swap out / swap in at step 200, full objective (0 of 2 seeds at most 1/5): seed 0 1.00, seed 2 1.00"
+    assert margins[-1] == ("- swap out / swap in at step 200, full objective (0 of 2 seeds at most 1/5): "
+                           "seed 0 1.00, seed 2 1.00")
     results[2][("full", 200)]["swap_out"] = 0.05
     assert "(1 of 2 seeds at most 1/5): seed 0 1.00, seed 2 0.10" in R.margins(results, _spec())[-1]
 
@@ -65,7 +66,8 @@ def test_the_vace_baseline_is_a_row_of_its_own_that_trains_nothing():
     baseline = CATALOGUE.variants["vace_reference"]
     assert not baseline.trains and "vace_reference" in CATALOGUE.ablations
     cells = dict.fromkeys(R.COLUMNS) | dict(transfer_agent_psnr=9.0, background_psnr=20.0)
-    results = {0: {("full", 200): _cells(transfer_agent_psnr=11.0), ("vace_finetuned", 200): _cells(transfer_agent_psnr=10.0),
+    results = {0: {("full", 200): _cells(transfer_agent_psnr=11.0),
+                   ("vace_finetuned", 200): _cells(transfer_agent_psnr=10.0),
                    ("vace_reference", 40): cells, ("vace_reference", 200): cells}}
     spec = _spec(slugs=("full", "vace_finetuned", "vace_reference"))
     rows = R.table(results, spec).splitlines()
@@ -107,7 +109,8 @@ LABELS = {slug: v.label for slug, v in CATALOGUE.variants.items()}
 
 
 def test_a_claim_holds_on_a_share_of_each_seed_group_and_the_report_names_them():
-    results = {s: {("full", 40): _cells(embodiment_from_z_task=0.30), ("no_disentangle", 40): _cells(embodiment_from_z_task=v)}
+    results = {s: {("full", 40): _cells(embodiment_from_z_task=0.30),
+                   ("no_disentangle", 40): _cells(embodiment_from_z_task=v)}
                for s, v in ((0, 0.60), (1, 0.40), (7, 0.50), (8, 0.31))}
     tuning, held = C.check(results, [_claim()], {"tuning": (0, 1), "held-out": (7, 8)})
     assert (tuning["group"], tuning["held"], tuning["holds"]) == ("tuning", [0], True)  # 1 of 2 >= 50%
@@ -216,12 +219,14 @@ def test_a_digest_of_the_code_ignores_comments_docstrings_and_config_defaults_bu
     before = keys.code_digests(["train.losses", "core.config"], tmp_path)
     losses = tmp_path / "train" / "losses.py"
     text = losses.read_text()
-    losses.write_text('"""Another docstring."""\n# a comment\n' + text.split('"""', 2)[2].replace("\n\n\n", "\n\n\n# x\n", 1))
+    losses.write_text('"""Another docstring."""\n# a comment\n'
+                      + text.split('"""', 2)[2].replace("\n\n\n", "\n\n\n# x\n", 1))
     config = tmp_path / "core" / "config.py"
     config.write_text(config.read_text().replace('margin: float = doc(0.2,', 'margin: float = doc(0.3,'))
     assert keys.code_digests(["train.losses", "core.config"], tmp_path) == before
     losses.write_text(text.replace("def ", "def _unused():\n    return 1\n\n\ndef ", 1))
-    assert keys.changed_modules(before, keys.code_digests(["train.losses", "core.config"], tmp_path)) == ["train.losses"]
+    assert keys.changed_modules(before, keys.code_digests(["train.losses", "core.config"], tmp_path)) == \
+        ["train.losses"]
     assert {"core", "core.config", "model.club", "train"} <= set(keys.closure(["train.objective"]))  # and its parents
 
 
@@ -241,8 +246,8 @@ def _copy_package(root: Path) -> Path:
 def _bench(root: Path, out: Path, *extra) -> tuple[dict, str]:
     """python -m bench.ablations in the copy at `root`: ({cell: computed / reused}, stdout)."""
     env = dict(os.environ, PYTHONPATH=str(root), OMP_NUM_THREADS="1")
-    done = subprocess.run([sys.executable, "-m", "bench.ablations", "--out", str(out), *TINY, *extra], cwd=root, env=env,
-                          capture_output=True, text=True, timeout=600)
+    done = subprocess.run([sys.executable, "-m", "bench.ablations", "--out", str(out), *TINY, *extra], cwd=root,
+                          env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     counts = re.search(r"cells: (\d+) reused, (\d+) computed", done.stdout)
     computed = re.findall(r"computed (\S+)@\d+ \(seed (\d+)\)", done.stdout)
@@ -270,7 +275,8 @@ def test_a_cell_is_computed_again_exactly_when_something_it_consumed_changed(tmp
     assert _bench(root, out, *variants)[0] == dict(reused=2, computed=[])
     # Comments and docstrings, in the trainer's code, the evaluation's and the benchmark's own, and in a module the
     # cells do not import at all.
-    _edit(root / "train" / "objective.py", '"""The training objective', '"""What the model learns from: the training objective')
+    _edit(root / "train" / "objective.py", '"""The training objective',
+          '"""What the model learns from: the training objective')
     _edit(root / "train" / "objective.py", "\nclass Objective:", "\n# the losses of a micro-batch\nclass Objective:")
     _edit(root / "evaluation" / "evaluate.py", "def mask_features(", "# the agent mask's shape\ndef mask_features(")
     _edit(root / "bench" / "fit.py", '"""A cell\'s training half', '"""The training half of a cell')
@@ -297,8 +303,8 @@ def test_a_cell_is_computed_again_exactly_when_something_it_consumed_changed(tmp
 @pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_runs_made_apart_merge_into_the_run_made_at_once(tmp_path, capsys):
-    """Two seeds run into two folders, and at once into a third (about 2 min here, loaded): the merge's tables equal the run
-    at once's; folders with other settings are refused."""
+    """Two seeds run into two folders, and at once into a third (about 2 min here, loaded): the merge's tables equal
+    the run at once's; folders with other settings are refused."""
     root = _copy_package(tmp_path / "package")
     common = ["--variants", "vace_finetuned,vace_reference"]
     _bench(root, tmp_path / "a", *common, "--seeds", "0")
@@ -306,8 +312,9 @@ def test_runs_made_apart_merge_into_the_run_made_at_once(tmp_path, capsys):
     at_once, _ = _bench(root, tmp_path / "c", *common, "--seeds", "0", "--held-out-seeds", "1")
     assert at_once["computed"] == ["vace_finetuned/0", "vace_finetuned/1", "vace_reference/0", "vace_reference/1"]
     env = dict(os.environ, PYTHONPATH=str(root), OMP_NUM_THREADS="1")
-    merge = subprocess.run([sys.executable, "-m", "bench.ablations", "--merge", str(tmp_path / "a"), str(tmp_path / "b"),
-                            "--out", str(tmp_path / "m")], cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    merge = subprocess.run([sys.executable, "-m", "bench.ablations", "--merge", str(tmp_path / "a"),
+                            str(tmp_path / "b"), "--out", str(tmp_path / "m")],
+                           cwd=root, env=env, capture_output=True, text=True, timeout=600)
     assert merge.returncode == 0, merge.stderr[-2000:]
     assert "cells: 4 reused, 0 computed" in merge.stdout
     table = lambda d: (d / "table.md").read_text()  # noqa: E731

@@ -193,7 +193,8 @@ def test_standardised_bound_cannot_be_lowered_by_rescaling():
     g = torch.Generator().manual_seed(0)
     x, y = _embodiment_like(2048, g, spread=1.0)
     for standardize in (True, False):
-        est = _fit(CLUBEstimator(x_dim=16, y_dim=16, standardize=standardize), lambda n: _embodiment_like(n, g, spread=1.0))
+        est = _fit(CLUBEstimator(x_dim=16, y_dim=16, standardize=standardize),
+                   lambda n: _embodiment_like(n, g, spread=1.0))
         scale = torch.tensor(1.0, requires_grad=True)
         bound = est.bound(x, scale * y)
         bound.backward()

@@ -45,7 +45,8 @@ def _launch(nproc: int, args: list[str], timeout: int = 300) -> subprocess.Compl
     result = subprocess.run(_command(nproc, args), cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=ENV)
     if result.returncode != 0:  # pytest cuts long messages: the lines that say why come first
         why = [line for line in result.stderr.splitlines()
-               if any(w in line for w in ("Error", "error:", "terminate", "what()", "Signal", "Traceback", "Exception"))]
+               if any(w in line
+                      for w in ("Error", "error:", "terminate", "what()", "Signal", "Traceback", "Exception"))]
         pytest.fail(f"launch exited {result.returncode}: " + " | ".join(why[:12]) + "\n--- stderr tail ---\n"
                     + result.stderr[-3000:] + "\n--- stdout tail ---\n" + result.stdout[-1000:])
     return result
@@ -145,7 +146,8 @@ def test_a_checkpoint_of_another_format_is_refused_naming_it(tiny_shards, tmp_pa
     stopped = ckpt.complete_checkpoints(run)[-1].path
     meta = json.loads((stopped / "meta.json").read_text())
     (stopped / "meta.json").write_text(json.dumps(dict(meta, format_version=1)))
-    with pytest.raises(ckpt.CheckpointError, match=r"not a xembody-checkpoint v2 checkpoint \(format 'xembody-checkpoint' v1\)"):
+    with pytest.raises(ckpt.CheckpointError,
+                       match=r"not a xembody-checkpoint v2 checkpoint \(format 'xembody-checkpoint' v1\)"):
         Trainer(_cfg(tiny_shards, run, "train.max_steps=3"))
 
 
@@ -221,7 +223,8 @@ def test_fsdp_and_single_process_agree_on_the_first_steps(tiny_shards, tmp_path)
     # The two-process side also recomputes every block in backward (activation checkpointing under FSDP2).
     args = _args(tiny_shards, tmp_path / "run", "data.batch_size=2", "model.activation_checkpointing=full")
     torchrun = str(Path(sys.executable).with_name("torchrun"))
-    _checked([torchrun, "--standalone", "--nproc_per_node", "2", str(_script(tmp_path)), json.dumps(args), str(tmp_path)])
+    _checked([torchrun, "--standalone", "--nproc_per_node", "2", str(_script(tmp_path)), json.dumps(args),
+              str(tmp_path)])
     single = _args(tiny_shards, tmp_path / "run1", "data.batch_size=4", "train.device=cpu")
     _checked([sys.executable, str(_script(tmp_path)), json.dumps(single), str(tmp_path)])
     two = json.loads((tmp_path / "losses-2.json").read_text())
@@ -360,7 +363,8 @@ def test_non_finite_steps_are_skipped_then_stop_the_run(tiny_shards, tmp_path, m
 def test_resumed_run_continues_the_same_wandb_run(tiny_shards, tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_SILENT", "true")
     out = tmp_path / "run"
-    first = Trainer(_cfg(tiny_shards, out, "logging.wandb.mode=offline", "train.stop_after_steps=2", "train.max_steps=4"))
+    first = Trainer(_cfg(tiny_shards, out, "logging.wandb.mode=offline", "train.stop_after_steps=2",
+                         "train.max_steps=4"))
     result = first.run()
     run_id = ckpt.read_meta(result.checkpoint)["records"]["train_state"]["wandb_id"]
     assert run_id
@@ -374,8 +378,8 @@ def test_resumed_run_continues_the_same_wandb_run(tiny_shards, tmp_path, monkeyp
 
 def _torchrun(nproc: int, args: list[str]) -> subprocess.CompletedProcess:
     torchrun = str(Path(sys.executable).with_name("torchrun"))
-    result = subprocess.run([torchrun, "--standalone", "--nproc_per_node", str(nproc), "train/main.py", *args], cwd=ROOT,
-                            capture_output=True, text=True, timeout=300, env=ENV)
+    result = subprocess.run([torchrun, "--standalone", "--nproc_per_node", str(nproc), "train/main.py", *args],
+                            cwd=ROOT, capture_output=True, text=True, timeout=300, env=ENV)
     assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-4000:])
     return result
 
@@ -398,7 +402,8 @@ def test_deepspeed_zero2_stop_and_resume_is_bit_identical(tiny_shards, tmp_path)
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
     assert {rank: records[2:] for rank, records in keys(tmp_path / "ref").items()} == keys(tmp_path / "res")
     assert export_main([str(tmp_path / "res"), "--out", str(tmp_path / "from-ckpt")]) == 0
-    a, b = load_file(tmp_path / "res" / "export" / "model.safetensors"), load_file(tmp_path / "from-ckpt" / "model.safetensors")
+    a, b = (load_file(tmp_path / "res" / "export" / "model.safetensors"),
+            load_file(tmp_path / "from-ckpt" / "model.safetensors"))
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
@@ -419,7 +424,8 @@ def test_gradient_accumulation_equals_the_larger_batch(tiny_shards, tmp_path):
         scale = p.grad.abs().max().item() + 1e-12
         assert (p.grad - q.grad).abs().max().item() <= 1e-4 * scale + 1e-9, n  # fp32 summation order
     with pytest.raises(Exception, match="global_batch_size"):
-        Trainer(_cfg(tiny_shards, tmp_path / "bad", "data.batch_size=2", "train.grad_accum=2", "data.global_batch_size=8"))
+        Trainer(_cfg(tiny_shards, tmp_path / "bad", "data.batch_size=2", "train.grad_accum=2",
+                     "data.global_batch_size=8"))
 
 
 def test_timed_checkpoints(tiny_shards, tmp_path):

@@ -1,4 +1,5 @@
-"""Embodiment images after data.trajectories: the catalogue's, else a crop of the tracked agent (data/embodiment_image.py)."""
+"""Embodiment images after data.trajectories: the catalogue's, else a crop of the tracked agent
+(data/embodiment_image.py)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from data.shards import ShardSetWriter
 from data.trajectories import main as trajectories_main
 from data.trajectory.config import TrajectoryConfig
 from data.trajectory.pipeline import ClipResult
-from data.trajectory.run import REPORT, iter_samples, merge, save_result
+from data.trajectory.run import REPORT, merge, save_result
 from core.config_io import load_config
 from tests.test_trajectory_pipeline import PERMISSIVE, models, samples_of  # noqa: F401 - the fixture
 
@@ -126,7 +127,7 @@ def test_trajectories_end_to_end_crops_inside_the_dilated_mask(models, first_fra
         assert _inside(box, _bbox(sample["mask"][frame]))
 
 
-# --- issue 43: transparent and 16-bit images are converted explicitly and said, or refused ---------------------
+# --- transparent and 16-bit images are converted explicitly and said, or refused -------------------------------
 
 
 def _rgba16(path, alpha: int = 32768):
@@ -145,7 +146,8 @@ def test_alpha_is_composited_on_a_stated_background_and_16_bits_scaled_or_refuse
     rgba[1, 1] = (0, 0, 255, 255)
     rgb, note = to_rgb8(rgba)
     assert note == "alpha composited on white (255, 255, 255)"
-    assert rgb[0, 0].tolist() == [255, 127, 127] and rgb[1, 1].tolist() == [0, 0, 255] and rgb[0, 1].tolist() == [255] * 3
+    assert rgb[0, 0].tolist() == [255, 127, 127] and rgb[1, 1].tolist() == [0, 0, 255]
+    assert rgb[0, 1].tolist() == [255] * 3
     assert to_rgb8(rgba, background="0,0,0")[0][0, 1].tolist() == [0, 0, 0]
     assert to_rgb8(np.full((2, 2, 3), 65535, np.uint16))[0].tolist() == np.full((2, 2, 3), 255).tolist()
     assert to_rgb8(np.full((2, 2, 4), 255, np.uint8))[1] is None  # opaque everywhere: nothing to say
@@ -197,4 +199,5 @@ def test_translate_says_the_conversion_of_its_target_image_or_refuses_it(tmp_pat
     from data.tarindex import index_shard, read_sample
 
     first = decode_sample(read_sample(index_shard(str(sorted((tmp_path / "out").glob("*.tar"))[0])), 0))
-    assert first["embodiment_image"][8, 8].tolist() == [128, 0, 0] and first["embodiment_image"][0, 0].tolist() == [0] * 3
+    assert first["embodiment_image"][8, 8].tolist() == [128, 0, 0]
+    assert first["embodiment_image"][0, 0].tolist() == [0] * 3

@@ -7,7 +7,8 @@ import pytest
 import torch
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
-from evaluation.metrics import cross_correlation, frechet_distance, frechet_distance_of_features, linear_probe, psnr, ssim
+from evaluation.metrics import (cross_correlation, frechet_distance, frechet_distance_of_features, linear_probe, psnr,
+                                ssim)
 
 
 class StandInI3D(torch.nn.Module):
@@ -115,7 +116,8 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert code == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["clips"] == 8
-    # Sampled as a user's inference samples: the export's settings, --steps overriding one of them; what ran is recorded.
+    # Sampled as a user's inference samples: the export's settings, --steps overriding one of them; what ran is
+    # recorded.
     exported = json.loads((export / "config.json").read_text())["sampler"]
     assert m["sampler"] == dict(exported, steps=2) and m["sampler"]["scheduler"] == "unipc"
     assert m["export"]["path"] == str(export) and m["export"]["hash"] and m["shards"] == str(tiny_shards)
@@ -182,8 +184,10 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
     assert swap["transfer_probe"]["transfers"] == 6 and "transfer_fvd" not in m["unavailable"]
     vace = swap["vace_baseline"]  # the backbone alone with the target image as reference, on the same swaps
     assert vace["clips"] == 6 and vace["counterpart"]["clips"] == 6 and 0 < vace["counterpart"]["agent_psnr"] < 100
-    assert set(vace["counterpart"]["by_target"]) == {"human_hand", "gripper_grey"} and 0 < vace["background"]["psnr"] < 100
-    assert vace["counterpart"]["agent_psnr"] != swap["counterpart"]["agent_psnr"] and "vace_baseline" not in m["unavailable"]
+    assert set(vace["counterpart"]["by_target"]) == {"human_hand", "gripper_grey"}
+    assert 0 < vace["background"]["psnr"] < 100
+    assert vace["counterpart"]["agent_psnr"] != swap["counterpart"]["agent_psnr"]
+    assert "vace_baseline" not in m["unavailable"]
     # The judge: the same classifier reads the model's transfers and the baseline's, and the held-out renders (the 6
     # clips and their 12 counterparts).
     for judged in (swap["judge"], vace["judge"]):
@@ -196,7 +200,8 @@ def test_evaluate_on_an_export_writes_what_it_can_and_names_the_rest(tiny_shards
         assert evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out",
                               str(tmp_path / "eval-bad-i3d"), "--i3d", str(bad)]) == 2
     # --agent-words neutral: both renderings of a swap read the prompt without its agent words.
-    code = evaluate_main(["--export", str(export), "--shards", str(tiny_shards), "--out", str(tmp_path / "eval-neutral"),
+    code = evaluate_main(["--export", str(export), "--shards", str(tiny_shards),
+                          "--out", str(tmp_path / "eval-neutral"),
                           "--steps", "1", "--max-clips", "8", "--swap-clips", "2", "--videos", "0", "--num-frames", "5",
                           "--height", "32", "--width", "32", "--agent-words", "neutral"])
     assert code == 0
@@ -272,9 +277,11 @@ def test_sampling_is_seeded_and_decodes_to_video():
     backbone, frozen = build_frozen(preset="tiny", pretrained=None, image_encoder=None, max_text_len=None, seed=0)
     model = ConditionedVACE(backbone, text_dim=32, image_dim=32).eval()
     g = torch.Generator().manual_seed(0)
-    kw = dict(vace_context=torch.randn(1, 96, 2, 4, 4, generator=g), text_features=torch.randn(1, 16, 32, generator=g),
+    kw = dict(vace_context=torch.randn(1, 96, 2, 4, 4, generator=g),
+              text_features=torch.randn(1, 16, 32, generator=g),
               z_task=torch.randn(1, 64, generator=g), z_emb=torch.randn(1, 64, generator=g), steps=3)
-    a, b, c = sample_latents(model, **kw, seed=1), sample_latents(model, **kw, seed=1), sample_latents(model, **kw, seed=2)
+    a, b, c = (sample_latents(model, **kw, seed=1), sample_latents(model, **kw, seed=1),
+               sample_latents(model, **kw, seed=2))
     assert a.shape == (1, 16, 2, 4, 4) and torch.equal(a, b) and not torch.equal(a, c)
     with pytest.raises(ValueError, match="negative_text_features"):
         sample_latents(model, **kw, guidance=3.0)
@@ -286,8 +293,8 @@ def test_sampling_is_seeded_and_decodes_to_video():
 
 @pytest.mark.slow
 def test_transfers_are_measured_against_counterparts_in_the_agent_region_and_over_the_frame(tmp_path):
-    """`swap_transfers` on synthetic clips with counterparts, through the evaluation's stream cut, with stand-in renders:
-    a perfect transfer (the counterpart itself) and one that changes nothing (the source)."""
+    """`swap_transfers` on synthetic clips with counterparts, through the evaluation's stream cut, with stand-in
+    renders: a perfect transfer (the counterpart itself) and one that changes nothing (the source)."""
     from types import SimpleNamespace
 
     from data.counterparts import counterparts_of, cut_like
@@ -355,7 +362,8 @@ def test_transfers_are_measured_against_counterparts_in_the_agent_region_and_ove
 
     args.probe_folds, args.seed = 4, 0
     assert transfer_probe(args, records[:5], own, transfers[:5], None, None, unavailable) is None
-    assert "5 held-out clips with agent pixels in their mask (of 5), of 2 embodiment(s)" in unavailable["transfer_probe"]
+    assert "5 held-out clips with agent pixels in their mask (of 5), of 2 embodiment(s)" in \
+        unavailable["transfer_probe"]
     blind = [dict(r, batch=dict(r["batch"], mask=torch.zeros_like(r["batch"]["mask"]))) for r in records]
     assert transfer_probe(args, blind, own, transfers, None, None, unavailable) is None
     assert unavailable["transfer_probe"].startswith("0 held-out clips with agent pixels in their mask (of 9)")
@@ -392,7 +400,8 @@ def test_transfer_fvd_per_target_embodiment_with_a_stand_in_i3d(tmp_path):
     assert transfer_fvd(SimpleNamespace(fvd_min_clips=5), records, transfers, i3d, real_features, unavailable) is None
     assert "--fvd-min-clips 5" in unavailable["transfer_fvd"] and "a: 4 transfers, 4 held-out clips" in \
         unavailable["transfer_fvd"]
-    assert transfer_fvd(args, records, transfers, None, None, unavailable) is None and "--i3d" in unavailable["transfer_fvd"]
+    assert transfer_fvd(args, records, transfers, None, None, unavailable) is None
+    assert "--i3d" in unavailable["transfer_fvd"]
 
     class Flat(torch.nn.Module):
         def forward(self, x: torch.Tensor, rescale: bool = False, resize: bool = True,
@@ -415,7 +424,8 @@ def test_linear_probe_classifies_derived_embeddings_with_a_probe_that_never_saw_
     z = torch.randn(24, 6, generator=g) + 6 * torch.nn.functional.one_hot(torch.tensor(labels), 6).float()
     derived = z[:6] + 0.01 * torch.randn(6, 6, generator=g)
     flipped = z[[1, 2, 0]]  # rows that read as another sample's label
-    result = linear_probe(z, labels, folds=4, seed=0, apply_to=(torch.cat([derived, flipped]), [0, 1, 2, 3, 4, 5, 0, 1, 2]))
+    result = linear_probe(z, labels, folds=4, seed=0,
+                          apply_to=(torch.cat([derived, flipped]), [0, 1, 2, 3, 4, 5, 0, 1, 2]))
     assert result["accuracy"] == 1.0 and result["applied"] == labels[:6] + [1, 2, 0]
     one_split = linear_probe(z, labels, seed=0, apply_to=(derived, list(range(6))))["applied"]
     assert None in one_split  # samples in the training split: no probe tested them
@@ -424,8 +434,8 @@ def test_linear_probe_classifies_derived_embeddings_with_a_probe_that_never_saw_
 
 
 def test_stratified_folds_do_not_lean_against_the_origin_of_uninformative_derived_rows():
-    """10 draws of 30 samples of 3 labels; derived rows that carry nothing (one vector, barely perturbed): a probe fit without
-    their origin leans against the origin's label unless the folds are stratified."""
+    """10 draws of 30 samples of 3 labels; derived rows that carry nothing (one vector, barely perturbed): a probe fit
+    without their origin leans against the origin's label unless the folds are stratified."""
     rates = {False: [], True: []}
     for trial in range(10):
         g = torch.Generator().manual_seed(trial)
@@ -440,7 +450,7 @@ def test_stratified_folds_do_not_lean_against_the_origin_of_uninformative_derive
     assert plain > 0.69 and abs(stratified - 2 / 3) < 0.01, (plain, stratified)  # measured 0.707, 0.667
 
 
-# ----------------------------------------------------------------------------- issue 26: refusals leave nothing behind
+# ----------------------------------------------------------------------------- refusals leave nothing behind
 
 
 @pytest.fixture(scope="module")

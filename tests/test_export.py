@@ -1,4 +1,5 @@
-"""The export format: round trip, the copied VACE parts load into a plain WanVACETransformer3DModel, bad exports refused."""
+"""The export format: round trip, the copied VACE parts load into a plain WanVACETransformer3DModel, bad exports
+refused."""
 
 from __future__ import annotations
 
@@ -81,7 +82,8 @@ def test_copied_parts_load_into_plain_vace_model(tmp_path):
     weights = load_file(out / "model.safetensors")
     names = {k for k in weights if k.startswith(("vace_blocks.", "vace_patch_embedding."))}
     new = set(weights) - names
-    assert new and all(k.startswith(("cond_attn.", "cond_tokens.", "task_encoder.", "embodiment_encoder.")) for k in new)
+    assert new and all(k.startswith(("cond_attn.", "cond_tokens.", "task_encoder.", "embodiment_encoder."))
+                       for k in new)
 
     plain = presets.tiny_components(seed=0)["transformer"]
     vace_keys = {k for k in plain.state_dict() if k.startswith(("vace_blocks.", "vace_patch_embedding."))}
@@ -148,7 +150,7 @@ def test_bad_exports_are_refused_with_their_path(tmp_path):
 
 
 def test_an_export_records_each_files_checksum_and_a_damaged_copy_is_refused_naming_the_file(tmp_path):
-    """Issue 26: a model.safetensors cut short, or with a byte flipped, is refused in one line naming the file
+    """A model.safetensors cut short, or with a byte flipped, is refused in one line naming the file
     (before the backbone is built); a weights file that does not parse at all is one line naming it too."""
     model, club, _ = _trained_like()
     out = write_export(tmp_path / "export", model=model, club=club, backbone=BACKBONE, training={})
@@ -188,7 +190,8 @@ def test_an_export_refuses_a_foreign_folder_and_replaces_its_own_saying_so(tmp_p
     other, _, _ = _trained_like(seed=1)
     write_export(out, model=other, club=club, backbone=BACKBONE, training={"num_steps": 2})
     said = capsys.readouterr().err.strip().splitlines()
-    assert len(said) == 1 and said[0].startswith(f"checkpoints.export: replacing 4 files it wrote earlier in {out} (it was ")
+    assert len(said) == 1
+    assert said[0].startswith(f"checkpoints.export: replacing 4 files it wrote earlier in {out} (it was ")
     assert json.loads((out / "config.json").read_text())["training"]["num_steps"] == 2
     # an export written before exports carried markers is still this writer's own
     (out / MARKER).unlink()

@@ -110,7 +110,7 @@ def test_a_killed_rank_ends_the_job_at_once_and_the_run_resumes(reference, tiny_
     os.kill(workers[1], signal.SIGKILL)
     killed = time.time()
     _, line = _ended([job], killed, 30, [log])
-    assert line.startswith(f"error: rank 1 (") and f"pid {workers[1]}) is gone (killed or crashed)" in line, line
+    assert line.startswith("error: rank 1 (") and f"pid {workers[1]}) is gone (killed or crashed)" in line, line
     failed = (out / "failed.json").read_text()
     assert '"rank": 0' in failed and '"status": 1' in failed and "step-00000002" in failed  # the reporter: rank 0
     _resumes_to_the_reference(out, reference, tiny_shards, 2)
@@ -195,7 +195,8 @@ def test_a_rank_whose_checkpoint_write_fails_ends_the_job(reference, tiny_shards
     _, line = _ended(procs, time.time(), 60, logs)
     step4 = ckpt.step_dir(out, 4)
     assert line.startswith(f"error: rank 1: checkpoint {step4} could not be written (") and \
-        "read-only file system" in line.lower() and "(in step 4, checkpoint: writing this rank's files)" in line and f"the newest complete checkpoint is still {ckpt.step_dir(out, 2)}" in line
+        "read-only file system" in line.lower() and "(in step 4, checkpoint: writing this rank's files)" in line and \
+        f"the newest complete checkpoint is still {ckpt.step_dir(out, 2)}" in line
     assert not step4.exists() and not Path(f"{step4}.tmp").exists()  # rank 0 removed the partial write
     _resumes_to_the_reference(out, reference, tiny_shards, 2)
 
@@ -241,7 +242,8 @@ def test_a_rank_whose_loss_alone_is_not_finite_ends_the_job_naming_it(reference,
     _wait("the step-2 checkpoint", _checkpointed(out, 2), procs)
     _over_each_shard(machines, tiny_shards, lambda shard: poisoned / shard.name)
     _, line = _ended(procs, time.time(), 60, logs)
-    assert line.startswith("error: rank 1 of 2: non-finite loss or gradient in 1 consecutive step (the last: step "), line
+    assert line.startswith("error: rank 1 of 2: non-finite loss or gradient in 1 consecutive step (the last: step "), \
+        line
     text = logs[0].read_text()
     assert "non-finite loss or gradient on rank 1 of 2, step skipped on all ranks (1 in a row)" in text
     _resumes_to_the_reference(out, reference, tiny_shards, 2)

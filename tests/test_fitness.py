@@ -87,8 +87,9 @@ def test_empty_masks_are_counted_and_refused_by_inspect_and_training_unless_name
     empty = inputs["empty"]
     assert inspect_main([str(empty), "--json", str(tmp_path / "r.json")]) == 2
     out = capsys.readouterr().out.strip().splitlines()
-    assert out[-1].startswith(f"NOT OK: the set: 4 of 4 clips surveyed have an empty agent mask (coverage < 0.1%): "
-                              "there is no agent to redraw") and "--allow-departures empty_mask" in out[-1]
+    assert out[-1].startswith("NOT OK: the set: 4 of 4 clips surveyed have an empty agent mask "
+                              "(coverage < 0.1%): there is no agent to redraw")
+    assert "--allow-departures empty_mask" in out[-1]
     report = json.loads((tmp_path / "r.json").read_text())
     assert sum(e["empty_masks"] for e in report["provenance"]["per_embodiment"].values()) == 4
     assert report["ok"] is False and report["provenance"]["departures"].keys() == {"empty_mask"}
@@ -151,7 +152,8 @@ def test_the_export_records_its_clip_and_another_size_is_warned_with_its_cost_or
     assert translate_main(_translate(inputs, inputs["long"], out)) == 0
     warning = [x for x in _err(capsys) if x.startswith("warning:")]
     assert len(warning) == 1 and ("clip_size: clips of 9 frames at 32x32 (12 tokens), the export was trained at 5 "
-                                  "frames at 32x32 (8 tokens): 1.5x the tokens, so at least 1.5x the time") in warning[0]
+                                  "frames at 32x32 (8 tokens): 1.5x the tokens, so at least 1.5x the time") in \
+        warning[0]
     assert len(list(out.glob("*.tar"))) == 1
 
 

@@ -133,7 +133,8 @@ def test_a_non_square_robot_photo_gives_training_and_inference_the_same_z_emb(pi
     # What inference did before: the processor alone, which centre-crops away both ends of the photo.
     cropped = pipe.frozen.image_processor(images=[photo], return_tensors="pt", input_data_format="channels_last")
     with torch.no_grad():
-        hidden = pipe.frozen.image_encoder(pixel_values=cropped.pixel_values, output_hidden_states=True).hidden_states[-2]
+        hidden = pipe.frozen.image_encoder(pixel_values=cropped.pixel_values,
+                                           output_hidden_states=True).hidden_states[-2]
         assert not torch.allclose(pipe.model.embodiment_encoder(hidden.float()), inference, atol=1e-4)
 
 
@@ -209,8 +210,8 @@ def test_neutral_agent_words_reach_the_backbone_without_the_agent(pipe):
 
 @pytest.mark.parametrize("size", [3, 4])
 def test_a_tiny_embodiment_image_is_read_channels_last(pipe, size):
-    """Issue 26: the CLIP processor guessed channels-first for an image 3 or 4 pixels high; a uniform red image
-    of any size is the same picture once resized, so it gives the features of a large one."""
+    """An embodiment image 3 or 4 pixels high is read channels-last (the CLIP processor would guess channels-first):
+    a uniform red image of any size is the same picture once resized, so it gives the features of a large one."""
     red = np.zeros((size, size, 3), np.uint8)
     red[..., 0] = 255
     large = np.zeros((32, 32, 3), np.uint8)
@@ -291,8 +292,10 @@ def test_the_call_takes_generators_latents_callbacks_output_types_and_resizes(pi
     out = pipe(**big, num_frames=6, generator=torch.Generator().manual_seed(0)).frames
     assert out.shape == (1, 5, 64, 64, 3)
     assert inference.pipeline.valid_size(83, 481, 850) == (81, 480, 848)
-    for bad, words in ((dict(output_type="mp4"), "output_type"), (dict(num_videos_per_prompt=0), "num_videos_per_prompt"),
-                       (dict(callback_on_step_end_tensor_inputs=["prompt_embeds"]), "callback_on_step_end_tensor_inputs"),
+    for bad, words in ((dict(output_type="mp4"), "output_type"),
+                       (dict(num_videos_per_prompt=0), "num_videos_per_prompt"),
+                       (dict(callback_on_step_end_tensor_inputs=["prompt_embeds"]),
+                        "callback_on_step_end_tensor_inputs"),
                        (dict(generator=[torch.Generator()] * 3), "3 generators for 1 videos")):
         with pytest.raises(ValueError, match=words):
             pipe(**kw, **bad)

@@ -249,7 +249,8 @@ def test_ph2d_with_a_catalogue_stores_its_image_for_every_clip(ph2d_dir, tmp_pat
         if meta["embodiment"] == "h1_inspire":
             assert meta["embodiment_image_source"] == "catalogue"
             assert np.abs(s["embodiment_image"].astype(int) - expected).max() <= 2  # PNG is lossless; BGR<->RGB only
-            assert "h1.png" in meta["derived"]["embodiment_image"] and "solid green" in meta["derived"]["embodiment_image"]
+            assert "h1.png" in meta["derived"]["embodiment_image"]
+            assert "solid green" in meta["derived"]["embodiment_image"]
         else:
             assert meta["embodiment_image_source"] == "first_frame"
 

@@ -49,7 +49,8 @@ def planted(tmp_path_factory):
     (root / "shard-000003.tar").write_bytes(b"this is not a tar file" * 100)  # not a tar at all
     bad = {bad_video["__key__"]: "video.mp4", missing["__key__"]: "motion.npy", wrong_shape["__key__"]: "motion.npy",
            bad_npy["__key__"]: "objects.npy", empty_image["__key__"]: "embodiment.png"}
-    return root, bad, short["__key__"], extra_ok["__key__"], not_raw["__key__"], ["shard-000002.tar", "shard-000003.tar"]
+    return (root, bad, short["__key__"], extra_ok["__key__"], not_raw["__key__"],
+            ["shard-000002.tar", "shard-000003.tar"])
 
 
 def _run(capsys, *argv) -> tuple[int, str, str]:
@@ -96,7 +97,8 @@ def test_json_keys_are_stable(good, tmp_path, capsys):
     assert list(report) == [
         "version", "spec", "ok", "verdict", "num_shards", "num_samples", "num_good", "num_bad", "num_not_raw",
         "num_damaged_shards", "per_shard", "per_task", "per_embodiment", "per_pair", "per_source", "label_ids",
-        "frames", "fps", "frame_sizes", "embodiment_image_sizes", "embodiment_image_sources", "hands", "objects", "members", "extra_members",
+        "frames", "fps", "frame_sizes", "embodiment_image_sizes", "embodiment_image_sources", "hands", "objects",
+        "members", "extra_members",
         "not_raw", "duplicate_keys", "bad_samples", "damaged_shards", "clip_check", "provenance",
     ]
     assert report["version"] == 4 and report["spec"] == str(out)
@@ -221,7 +223,9 @@ def test_histogram_bins_many_lengths():
 def test_cli_exit_codes_through_a_subprocess(good, planted, tmp_path):
     def cli(*argv):
         return subprocess.run([sys.executable, "-m", "data.inspect", *map(str, argv)], cwd=ROOT, capture_output=True,
-                              text=True, timeout=120, env=dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))))
+                              text=True, timeout=120,
+                              env=dict(os.environ, PYTHONPATH=os.pathsep.join(
+                                  filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))))
 
     ok = cli(good[0], "--json", tmp_path / "r.json")
     assert ok.returncode == 0, ok.stderr
@@ -245,8 +249,8 @@ def test_pipe_shards_are_read_sequentially(good, capsys, tmp_path):
 
 
 def test_a_set_training_refuses_is_not_ok(tmp_path, capsys):
-    """Issue 26: an empty shard set (tars without samples) and one whose only shard is a text file named .tar were
-    "OK" (exit 0) here while training refuses them."""
+    """An empty shard set (tars without samples) and one whose only shard is a text file named .tar are not "OK"
+    (exit 2, not 0): training refuses them."""
     import tarfile
 
     empty, damaged = tmp_path / "empty", tmp_path / "damaged"
@@ -263,7 +267,7 @@ def test_a_set_training_refuses_is_not_ok(tmp_path, capsys):
 
 
 def test_the_verdict_is_trainings(tmp_path, capsys):
-    """Issue 26: the verdict equals what training accepts. Training skips a bad sample and a damaged shard's unread
+    """The verdict equals what training accepts. Training skips a bad sample and a damaged shard's unread
     rest and stops only past data.max_bad_fraction; so does the verdict, listing every problem either way."""
     faults = planted_samples()
     root = tmp_path / "set"

@@ -37,7 +37,8 @@ def test_a_judge_trained_on_renders_reads_held_out_renders_and_keeps_in_a_file(t
     assert len(crops) == len(labels) and set(labels) == {"human_hand", "gripper_grey", "gripper_black"}
     judge = J.load(path)
     with torch.no_grad():
-        assert judge(torch.from_numpy(crops)).argmax(-1).tolist() == J.load(path)(torch.from_numpy(crops)).argmax(-1).tolist()
+        assert judge(torch.from_numpy(crops)).argmax(-1).tolist() == \
+            J.load(path)(torch.from_numpy(crops)).argmax(-1).tolist()
     (tmp_path / "bad.pt").write_text("not a judge")
     with pytest.raises(ValueError, match="not a judge written by evaluation.judge"):
         J.load(tmp_path / "bad.pt")

@@ -240,7 +240,8 @@ def test_two_hosts_over_network_namespaces_equal_one_host(two_hosts, reference, 
     for rank, (ns, dev, _) in enumerate(two_hosts):
         env = dict(ENV, NUM_MACHINES="2", MACHINE_RANK=str(rank), PROCS_PER_NODE="1",
                    MAIN_PROCESS_IP=two_hosts[0][2], MAIN_PROCESS_PORT=port, GLOO_SOCKET_IFNAME=dev)
-        procs.append(_node(_args(tiny_shards, run) + ["train.resume=never"], env=env, prefix=("ip", "netns", "exec", ns)))
+        procs.append(_node(_args(tiny_shards, run) + ["train.resume=never"], env=env,
+                           prefix=("ip", "netns", "exec", ns)))
     seen: dict[int, str] = {}
     deadline = time.time() + 240
     while time.time() < deadline and len(seen) < 2 and all(p.poll() is None for p in procs):

@@ -73,7 +73,8 @@ def test_the_dataset_holds_what_it_declares(human, reference):
     assert (info["total_episodes"], info["total_frames"]) == (5, 25) and info["splits"] == {"train": "0:5"}
     feats = info["features"]
     assert feats["observation.state"]["shape"] == [10] == feats["action"]["shape"]
-    assert feats["observation.state"]["names"][:3] == ["x", "y", "z"] and feats["observation.state"]["names"][-1] == "grip"
+    assert feats["observation.state"]["names"][:3] == ["x", "y", "z"]
+    assert feats["observation.state"]["names"][-1] == "grip"
     assert feats["observation.images.head"]["shape"] == [32, 32, 3]
     assert feats["observation.images.head"]["info"]["video.codec"] == "h264"
 
@@ -215,7 +216,8 @@ def test_precomputed_shards_are_refused_naming_what_they_hold(tmp_path, capsys):
     features = {n: torch.zeros(2) for n in ("latents", "vace_context", "text_features", "text_mask", "image_features",
                                            "motion", "objects")}
     (tmp_path / "pre").mkdir()
-    write_tar(tmp_path / "pre" / "shard-000000.tar", [encode_precomputed(key="ep/0", features=features, meta={"clip": {}})])
+    write_tar(tmp_path / "pre" / "shard-000000.tar",
+              [encode_precomputed(key="ep/0", features=features, meta={"clip": {}})])
     out = tmp_path / "robot"
     assert export(["--shards", str(tmp_path / "pre"), "--out", str(out), "--no-progress"]) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()

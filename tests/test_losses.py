@@ -148,7 +148,8 @@ def _reference_infonce(features, labels, temperature):
             continue
         negatives = sum(math.exp(float(z[i] @ z[k]) / temperature) for k in range(n) if labels[k] != labels[i])
         total += sum(-math.log(math.exp(float(z[i] @ z[p]) / temperature)
-                               / (math.exp(float(z[i] @ z[p]) / temperature) + negatives)) for p in positives) / len(positives)
+                               / (math.exp(float(z[i] @ z[p]) / temperature) + negatives))
+                     for p in positives) / len(positives)
         count += 1
     return total / count
 

@@ -115,7 +115,8 @@ def test_lpips_of_videos(weights_dir):
     a = torch.randint(0, 256, (2, 3, 32, 32, 3), generator=g, dtype=torch.uint8)
     b = torch.randint(0, 256, (2, 3, 32, 32, 3), generator=g, dtype=torch.uint8)
     assert lpips_video(model, a, a) == 0.0
-    frames = [model(a[i, f].permute(2, 0, 1)[None].float() / 127.5 - 1, b[i, f].permute(2, 0, 1)[None].float() / 127.5 - 1)
+    frames = [model(a[i, f].permute(2, 0, 1)[None].float() / 127.5 - 1,
+                    b[i, f].permute(2, 0, 1)[None].float() / 127.5 - 1)
               for i in range(2) for f in range(3)]
     assert lpips_video(model, a, b) == pytest.approx(float(torch.cat(frames).mean()), rel=1e-5)
     with pytest.raises(ValueError, match="too small"):

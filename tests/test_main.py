@@ -27,7 +27,8 @@ def _cli(*args: str, cwd: Path = ROOT, timeout: int = 300) -> subprocess.Complet
         [sys.executable, "train/main.py", *args], cwd=cwd, capture_output=True, text=True, timeout=timeout,
         # The packages of this checkout, whichever checkout the environment was installed from (`python
         # train/main.py` puts train/, not the repository root, first on sys.path).
-        env=dict(os.environ, PYTHONWARNINGS="ignore", PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))),
+        env=dict(os.environ, PYTHONWARNINGS="ignore",
+                 PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))),
     )
 
 
@@ -58,7 +59,8 @@ def _tiny_args(shards: Path, out: Path, *extra: str) -> list[str]:
 def test_bad_input_is_one_line_and_exit_2(args, words, capsys, tiny_shards, tmp_path):
     # Valid shards unless the case is about them, so that each case fails on its own input; a run directory of the
     # test's own (runs/demo of a checkout that ran `make demo` holds a finished run).
-    base = ["--config", str(CONFIGS / "demo.yaml"), f"data.shards={tiny_shards}", f"train.output_dir={tmp_path / 'run'}"]
+    base = ["--config", str(CONFIGS / "demo.yaml"), f"data.shards={tiny_shards}",
+            f"train.output_dir={tmp_path / 'run'}"]
     with pytest.raises(SystemExit) as exc:
         main([*base, *args] if args[0] != "--config" else args)
     assert exc.value.code == 2
@@ -86,7 +88,7 @@ def test_help_lists_every_key(capsys):
 
 
 def test_help_shows_the_defaults_and_answers_without_loading_torch():
-    """Issue 26: --help showed no defaults and took 14 s (it imported the trainer)."""
+    """--help shows every option's default and answers without importing the trainer (or torch)."""
     script = ("import runpy, sys; sys.argv = ['train/main.py', '--help']; runpy.run_path('train/main.py', "
               "run_name='__main__'); print('torch loaded' if 'torch' in sys.modules else 'torch not loaded')")
     result = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=60,
@@ -94,13 +96,15 @@ def test_help_shows_the_defaults_and_answers_without_loading_torch():
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     assert lines[-1] == "torch not loaded"
-    assert any(line.split() == ["train.max_steps", "optimizer", "steps", "to", "run", "(default:", "40)"] for line in lines)
+    assert any(line.split() == ["train.max_steps", "optimizer", "steps", "to", "run", "(default:", "40)"]
+               for line in lines)
     assert any(line.split()[:1] == ["optim.betas"] and line.endswith("(default: [0.9, 0.999])") for line in lines)
 
 
 def test_the_built_in_defaults_are_not_the_demo_run_and_the_override_hint_is_a_key():
-    """Issue 26: `python train/main.py` after `make demo` was refused as "from another run" (the defaults named the
-    demo's run directory), and a malformed override was told to look like train.lr=1e-4, which is no key."""
+    """The built-in defaults name another run directory than the demo's (so `python train/main.py` after `make demo`
+    is not refused as "from another run"), and a malformed override is refused (exit 2) with an example that is a
+    key (optim.lr=1e-4)."""
     from train.setup import run_dir_of
 
     defaults, demo = load_config(Config, []), load_config(Config, ["--config", str(CONFIGS / "demo.yaml")])
@@ -118,7 +122,8 @@ def test_a_failure_prints_its_traceback_when_asked(tmp_path, capsys, monkeypatch
     with pytest.raises(SystemExit) as exc:
         main(["--debug", "train.max_steps=abc"])
     err = capsys.readouterr().err
-    assert exc.value.code == 2 and err.startswith("Traceback") and err.splitlines()[-1].startswith("error: train.max_steps")
+    assert exc.value.code == 2 and err.startswith("Traceback")
+    assert err.splitlines()[-1].startswith("error: train.max_steps")
 
 
 @pytest.mark.parametrize("name", ["demo.yaml", "ph2d.yaml", "ablations/no_disentangle.yaml",

@@ -148,7 +148,8 @@ def test_adapter_layout_and_names(tiny):
     names = set(model.trainable_state_dict())
     plain_vace = {k for k in plain.state_dict() if k.startswith(("vace_blocks.", "vace_patch_embedding."))}
     assert plain_vace <= names
-    assert all(n.startswith(("vace_", "cond_attn.", "cond_tokens.", "task_encoder.", "embodiment_encoder.")) for n in names)
+    assert all(n.startswith(("vace_", "cond_attn.", "cond_tokens.", "task_encoder.", "embodiment_encoder."))
+               for n in names)
     assert all(not p.requires_grad for p in model.backbone.parameters())
     assert all(p.requires_grad for _, p in model.trainable_named_parameters())
     assert all(a.gate.item() == 0.0 for a in model.cond_attn)
@@ -265,7 +266,8 @@ def test_compiled_blocks_match_eager(tiny):
         tokens = torch.randn(1, 8, 32, generator=torch.Generator().manual_seed(5))
         out = model.denoise(**x, cond_tokens=tokens)
         out.square().mean().backward()
-        results.append((out.detach(), {n: p.grad.clone() for n, p in model.trainable_named_parameters() if p.grad is not None}))
+        results.append((out.detach(),
+                        {n: p.grad.clone() for n, p in model.trainable_named_parameters() if p.grad is not None}))
     torch.testing.assert_close(results[1][0], results[0][0], rtol=1e-4, atol=1e-5)
     for n, g in results[0][1].items():
         torch.testing.assert_close(results[1][1][n], g, rtol=1e-3, atol=1e-6)
@@ -318,7 +320,8 @@ def test_trainer_loads_pretrained_directories(tmp_path):
 def test_missing_pretrained_subdirectory_is_named(tmp_path):
     wan, clip = presets.save_tiny_pretrained(tmp_path)
     with pytest.raises(ConfigError, match="model.image_encoder"):
-        build_frozen(preset="tiny", pretrained=str(wan), image_encoder=str(tmp_path / "nope"), max_text_len=None, seed=0)
+        build_frozen(preset="tiny", pretrained=str(wan), image_encoder=str(tmp_path / "nope"), max_text_len=None,
+                     seed=0)
     shutil.rmtree(wan / "vae")
     with pytest.raises(ConfigError, match="vae"):
         build_frozen(preset="tiny", pretrained=str(wan), image_encoder=str(clip), max_text_len=None, seed=0)

@@ -48,7 +48,8 @@ def test_the_bound_counts_past_the_margin(margin):
 def test_a_bound_within_the_margin_adds_nothing_and_the_paper_form_adds_the_bound():
     _, bound, added = _loss_parts(["club.null_margin=false", "club.margin=1000"])
     assert bound < 1000 and added == 0
-    cfg, bound, added = _loss_parts(["club.hinge=false", "club.null_margin=false", "club.margin=1000"])  # the paper's form: no margin
+    # the paper's form: no margin
+    cfg, bound, added = _loss_parts(["club.hinge=false", "club.null_margin=false", "club.margin=1000"])
     assert added == pytest.approx(cfg.loss.lambda_dis * bound, rel=1e-5)
     assert _loss_parts([], apply_dis=False)[2] == 0  # not a disentangle step
 

@@ -92,7 +92,10 @@ def test_the_objective_adds_the_bound_exactly_when_it_applies(tiny_shards, tmp_p
                                    apply_dis=applies)
         without = terms["fm"] + lc.lambda_task * terms["task"] + lc.lambda_emb * terms["emb"]
         params = [p for p in trainer.model.task_encoder.parameters()]
-        grad = lambda x: torch.cat([g.flatten() for g in torch.autograd.grad(x, params, retain_graph=True)])
+
+        def grad(x):
+            return torch.cat([g.flatten() for g in torch.autograd.grad(x, params, retain_graph=True)])
+
         added, bound = grad(loss) - grad(without), grad(lambda_dis * terms["dis"])
         scale = float(grad(without).norm())
         if lambda_dis == 0:  # equal up to float32 rounding of the same sums

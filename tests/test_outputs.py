@@ -81,8 +81,8 @@ def test_a_file_in_place_of_the_folder_and_a_broken_marker_are_named(tmp_path):
 
 
 def test_a_folder_that_cannot_be_written_is_an_os_error_naming_it_before_anything_is_written(read_only_dir):
-    """Issue 26: the environment's failure (exit status 1 in the commands), found by the check, not by a traceback
-    midway."""
+    """A folder that cannot be written is the environment's failure (exit status 1 in the commands), found by the
+    check before anything is written, not by a traceback midway."""
     import errno
 
     for folder in (read_only_dir, read_only_dir / "new" / "deeper"):

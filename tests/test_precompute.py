@@ -26,7 +26,8 @@ SIZE = ["data.num_frames=5", "data.height=32", "data.width=32", "train.device=cp
 @pytest.fixture(scope="module")
 def precomputed(tiny_shards, tmp_path_factory):
     out = tmp_path_factory.mktemp("precomputed")
-    code = main(["--shards", str(tiny_shards), "--out", str(out), "--config", str(ROOT / "configs" / "demo.yaml"), *SIZE])
+    code = main(["--shards", str(tiny_shards), "--out", str(out), "--config", str(ROOT / "configs" / "demo.yaml"),
+                 *SIZE])
     assert code == 0
     return out
 

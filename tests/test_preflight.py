@@ -96,7 +96,8 @@ def _exit_2_line(capsys, argv: list[str]) -> str:
 @pytest.mark.parametrize("encoder", ["root", "image_encoder"])
 def test_published_layouts_load_from_local_directories(published, encoder):
     vace, i2v = published
-    m = ModelConfig(preset="tiny", pretrained=str(vace), image_encoder=str(i2v if encoder == "root" else i2v / "image_encoder"))
+    m = ModelConfig(preset="tiny", pretrained=str(vace),
+                    image_encoder=str(i2v if encoder == "root" else i2v / "image_encoder"))
     backbone, frozen = build.frozen_models(m, torch.device("cpu"))
     mem = presets.tiny_components(seed=5)
     torch.testing.assert_close(backbone.state_dict(), mem["transformer"].state_dict(), rtol=0, atol=0)
@@ -119,8 +120,8 @@ def test_published_layouts_load_as_hub_ids_offline(published, offline_cache):
     src = sources.checked_sources(preset="tiny", pretrained=VACE_ID, image_encoder=f"{I2V_ID}@main")
     snapshots = hf_home / "hub" / f"models--{I2V_ID.replace('/', '--')}" / "snapshots"
     assert src.image_encoder.parent.parent == snapshots and src.image_processor.name == "image_processor"
-    local = build.frozen_models(ModelConfig(preset="tiny", pretrained=str(published[0]), image_encoder=str(published[1])),
-                                torch.device("cpu"))[0]
+    local = build.frozen_models(ModelConfig(preset="tiny", pretrained=str(published[0]),
+                                            image_encoder=str(published[1])), torch.device("cpu"))[0]
     torch.testing.assert_close(backbone.state_dict(), local.state_dict(), rtol=0, atol=0)
     assert build.backbone_record(m, frozen)["pretrained_revision"] == commits[VACE_ID]
 
@@ -131,8 +132,9 @@ def test_a_partial_download_serves_what_it_holds(published, tmp_path, monkeypatc
     incomplete (IncompleteSnapshotError): the run goes on when the files it reads are there."""
     pytest.importorskip("huggingface_hub._tree_cache")
     _, i2v = published
-    layouts.into_hub_cache(i2v, tmp_path, I2V_ID, not_fetched={"transformer/diffusion_pytorch_model.safetensors": 10**10,
-                                                               "image_encoder/pytorch_model.bin": 10**9})
+    layouts.into_hub_cache(i2v, tmp_path, I2V_ID,
+                           not_fetched={"transformer/diffusion_pytorch_model.safetensors": 10**10,
+                                        "image_encoder/pytorch_model.bin": 10**9})
     monkeypatch.setenv("HF_HOME", str(tmp_path))
     monkeypatch.delenv("HF_HUB_CACHE", raising=False)
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
@@ -330,7 +332,8 @@ def _fake(module: torch.nn.Module, dtype: torch.dtype) -> torch.nn.Module:
     for sub in module.modules():
         for name, p in list(sub._parameters.items()):
             if p is not None:
-                sub._parameters[name] = torch.nn.Parameter(torch.zeros(p.shape, dtype=dtype), requires_grad=p.requires_grad)
+                sub._parameters[name] = torch.nn.Parameter(torch.zeros(p.shape, dtype=dtype),
+                                                           requires_grad=p.requires_grad)
         for name, b in list(sub._buffers.items()):
             if b is not None:
                 sub._buffers[name] = torch.zeros(b.shape, dtype=dtype if b.is_floating_point() else b.dtype)

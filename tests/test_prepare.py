@@ -56,7 +56,8 @@ def wrists_in_view(n, seed):
     """PH2D poses with the wrists in front of the camera (the trajectories' metric scale needs them in view)."""
     _, rot, dist = layouts.ph2d_poses(n, seed)
     rng = np.random.default_rng(seed)
-    pos = np.stack([rng.uniform(-0.1, 0.1, (n, 2)), rng.uniform(-0.08, 0.08, (n, 2)), rng.uniform(0.3, 0.7, (n, 2))], -1)
+    pos = np.stack([rng.uniform(-0.1, 0.1, (n, 2)), rng.uniform(-0.08, 0.08, (n, 2)), rng.uniform(0.3, 0.7, (n, 2))],
+                   -1)
     return pos, rot, dist
 
 
@@ -297,7 +298,8 @@ def test_the_catalogue_command_checks_each_photo_and_the_count(tmp_path, capsys)
 
 
 @pytest.mark.slow
-def test_sbatch_prepares_the_shards_of_one_process(slurm, world, prepared, tmp_path):
+@pytest.mark.usefixtures("slurm")
+def test_sbatch_prepares_the_shards_of_one_process(world, prepared, tmp_path):
     from tests.test_launch import ENV, _job, _wait_job
 
     out = tmp_path / "out"
@@ -351,7 +353,7 @@ def test_bad_usage_is_one_line_and_exit_2_before_any_stage(tmp_path, capsys):
     assert not (tmp_path / "o").exists() and sorted(p.name for p in theirs.iterdir()) == ["notes.txt"]
 
 
-# --- issue 43: every mistake caught before the hours ------------------------------------------------------------
+# --- every mistake caught before the hours ----------------------------------------------------------------------
 
 
 @pytest.fixture(scope="module")

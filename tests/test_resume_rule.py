@@ -57,7 +57,8 @@ def test_a_key_the_checkpoint_lacks_takes_its_declared_old_value(tmp_path):
     key, old = next(iter(PREDATING.items()))
     path = _recorded(tmp_path, f"{key}={old}", drop=key)
     check_same_run(load_config(Config, [f"{key}={old}"]), path)
-    with pytest.raises(CheckpointError, match=rf"{key} \(.* here; the checkpoint predates the key; {key}={old} behaves"):
+    with pytest.raises(CheckpointError,
+                       match=rf"{key} \(.* here; the checkpoint predates the key; {key}={old} behaves"):
         check_same_run(load_config(Config, [f"{key}={old + 0.5}"]), path)
 
 

@@ -62,7 +62,8 @@ def test_a_folder_lock_has_one_holder_and_names_it(tmp_path):
 def test_a_lock_whose_holder_died_is_free(tmp_path):
     """What a requeued SLURM job meets: the first attempt killed outright, its record left in the file."""
     holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from core.lock import FolderLock; "
-                               f"lock = FolderLock({str(tmp_path)!r}).acquire(); print('held', flush=True); time.sleep(60)"],
+                               f"lock = FolderLock({str(tmp_path)!r}).acquire(); print('held', flush=True); "
+                               "time.sleep(60)"],
                               cwd=ROOT, env=ENV, stdout=subprocess.PIPE, text=True)
     assert holder.stdout.readline().strip() == "held"
     with pytest.raises(Busy, match=f"PID {holder.pid}"):
@@ -174,7 +175,8 @@ def test_a_checkpoint_from_before_a_key_resumes_with_the_value_that_behaves_as_i
     (path / "config.yaml").write_text(yaml.safe_dump(config))
     with pytest.raises(ckpt.CheckpointError) as exc:
         Trainer(load_config(Config, _args(tiny_shards, out)))
-    assert "club.margin (0.2 here; the checkpoint predates the key; club.margin=0.0 behaves as it did)" in str(exc.value)
+    assert "club.margin (0.2 here; the checkpoint predates the key; club.margin=0.0 behaves as it did)" in \
+        str(exc.value)
     trainer = Trainer(load_config(Config, _args(tiny_shards, out, "club.margin=0")))
     assert trainer.step == 2
     trainer.close()
@@ -232,7 +234,7 @@ def test_a_second_ctrl_c_stops_at_once_naming_the_last_complete_checkpoint(tiny_
     assert ckpt.is_complete(named) and named == ckpt.complete_checkpoints(out)[-1].path
 
 
-# ----------------------------------------------------------------------------- issue 26: no silent no-ops, no leftovers
+# ----------------------------------------------------------------------------- no silent no-ops, no leftovers
 
 
 def _snapshot(run: Path) -> dict[str, tuple[bytes, int]]:
@@ -311,7 +313,8 @@ def test_a_checkpoint_that_cannot_be_written_leaves_the_previous_one_the_newest_
     monkeypatch.setattr(ckpt.dcp, "save", full_at_the_second)
     code, _, err = _main(capsys, _args(tiny_shards, out, "checkpoint.every_steps=1", "train.max_steps=3"))
     assert code == 1 and err[-1].startswith(f"error: checkpoint {ckpt.step_dir(out, 2)} could not be written ("
-                                            f"{ckpt.step_dir(out, 2)}.tmp/dcp/__0_0.distcp: no space left on device"), err
+                                            f"{ckpt.step_dir(out, 2)}.tmp/dcp/__0_0.distcp: "
+                                            "no space left on device"), err
     assert "; the newest complete checkpoint is still " + str(ckpt.step_dir(out, 1)) in err[-1]
     assert "free space there and resume with the same command" in err[-1] and not any("Traceback" in e for e in err)
     assert ckpt.latest_complete(out) == ckpt.step_dir(out, 1)

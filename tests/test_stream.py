@@ -90,7 +90,9 @@ def test_resume_in_a_new_process_yields_the_same_batches(uneven, tmp_path, worke
     state.write_text(json.dumps(first.state_dict()))  # JSON-able, as a checkpoint stores it
     out = tmp_path / "resumed.pt"
     subprocess.run([sys.executable, "-c", RESUME_SCRIPT, json.dumps([uneven, str(state), str(out), workers, n])],
-                   cwd=ROOT, check=True, timeout=120, env=dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))))
+                   cwd=ROOT, check=True, timeout=120,
+                   env=dict(os.environ, PYTHONPATH=os.pathsep.join(
+                       filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))))
     resumed = torch.load(out, weights_only=False)
     _assert_batches_equal(resumed, reference[k:])
     assert {b["epoch"] for b in resumed} == {0, 1}

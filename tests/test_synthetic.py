@@ -195,7 +195,8 @@ def test_generic_prompts_name_no_task_and_change_nothing_else(tmp_path):
         generic = synthetic.render_clip(index=index, seed=0, fps=15.0, prompts="generic", **SIZE)
         assert generic.meta["prompt"] in synthetic.GENERIC_PROMPTS
         assert not words & set(generic.meta["prompt"].split()), generic.meta["prompt"]
-        assert {k: v for k, v in generic.meta.items() if k != "prompt"} == {k: v for k, v in named.meta.items() if k != "prompt"}
+        assert {k: v for k, v in generic.meta.items() if k != "prompt"} == \
+            {k: v for k, v in named.meta.items() if k != "prompt"}
         for name in ("video", "mask", "motion", "objects", "embodiment_image"):
             np.testing.assert_array_equal(getattr(named, name), getattr(generic, name))
         prompts.add(generic.meta["prompt"])
@@ -346,7 +347,8 @@ def test_counterparts_are_stored_keyed_by_embodiment_and_training_still_reads_th
 
 
 def test_a_read_only_out_is_one_line_naming_it_and_exit_1(read_only_dir, capsys):
-    """Issue 26: an OSError traceback before."""
+    """An --out that cannot be written is one line naming it, exit 1, and nothing written (not an OSError
+    traceback)."""
     assert synthetic_cli.main(["--out", str(read_only_dir / "data"), "--num-clips", "2", "--seed", "0"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {read_only_dir}: "), err

@@ -27,7 +27,8 @@ OUTLIER_FRACTION = 0.3
 
 
 def clouds_of(seq, **kw):
-    return [backproject(seq.depth[t], seq.object_mask[t], seq.K, erode_px=1, seed=t, **kw) for t in range(len(seq.depth))]
+    return [backproject(seq.depth[t], seq.object_mask[t], seq.K, erode_px=1, seed=t, **kw)
+            for t in range(len(seq.depth))]
 
 
 def motion_between(seq, a: int, b: int) -> np.ndarray:
@@ -52,7 +53,8 @@ def test_backproject_inverts_the_projection():
     eroded = backproject(depth, mask, K, erode_px=2)
     assert len(eroded) < len(points)
     assert len(backproject(depth, mask, K, max_points=50, seed=3)) == 50
-    assert np.array_equal(backproject(depth, mask, K, max_points=50, seed=3), backproject(depth, mask, K, max_points=50, seed=3))
+    assert np.array_equal(backproject(depth, mask, K, max_points=50, seed=3),
+                          backproject(depth, mask, K, max_points=50, seed=3))
 
 
 def test_kabsch_recovers_a_rigid_motion():

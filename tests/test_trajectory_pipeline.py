@@ -134,7 +134,8 @@ def test_no_detection_is_reported_and_left_out(models, shards, tmp_path, capsys)
     report = json.loads((out / REPORT).read_text())
     assert report["counts"] == {"clips": 3, "kept": 0, "failed": 3, "bad": 0, "not_processed": 0, "duplicate": 0}
     for entry in report["left_out"]:
-        assert entry["reason"].startswith("detection: no box for ") and "above box_threshold 1.01 in frames [0, 4]" in entry["reason"]
+        assert entry["reason"].startswith("detection: no box for ")
+        assert "above box_threshold 1.01 in frames [0, 4]" in entry["reason"]
     assert samples_of(out) == []
     record = json.loads(result_paths(out, report["left_out"][0]["key"])[0].read_text())
     assert record["status"] == "failed" and record["stats"]["object_phrase"] in ("red box", "blue block", "green nut")

@@ -115,7 +115,8 @@ def test_output_passes_inspect_and_trains(setup, reference, capsys):
     batch = next(iter(stream))
     assert batch["video"].shape == (2, 5, 32, 32, 3) and {m["embodiment"] for m in batch["meta"]} == {"robot_x"}
     # A translated sample: the generated video, the source's mask, motion, objects and meta, and its provenance.
-    out_shard, src_shard = index_shard(str(reference / "shard-000000.tar")), index_shard(str(setup["shards"] / "shard-000000.tar"))
+    out_shard, src_shard = (index_shard(str(reference / "shard-000000.tar")),
+                            index_shard(str(setup["shards"] / "shard-000000.tar")))
     ours, source = decode_sample(read_sample(out_shard, 1)), decode_sample(read_sample(src_shard, 1))
     assert ours["key"] == source["key"]
     assert np.array_equal(ours["mask"], source["mask"]) and np.array_equal(ours["motion"], source["motion"])
@@ -191,7 +192,7 @@ def test_a_backbone_whose_hash_differs_is_refused(setup, capsys, tmp_path):
     assert err.count("sha256:") == 2
 
 
-# ----------------------------------------------------------------------------- issue 26: failures that tell the truth
+# ----------------------------------------------------------------------------- failures that tell the truth
 
 
 def _outcome(capsys, argv) -> tuple[int, list[str], str]:
@@ -299,4 +300,5 @@ def test_ctrl_c_and_a_read_only_out_are_one_line_each(setup, capsys, tmp_path, r
     monkeypatch.setattr(command.Translator, "run_batch", interrupted)
     code, errors, err = _outcome(capsys, _args(setup, tmp_path / "out"))
     assert code == 130 and not errors and "Traceback" not in err
-    assert err.strip().splitlines()[-1] == "interrupted: the clips finished so far are kept; rerun the same command to go on"
+    assert err.strip().splitlines()[-1] == \
+        "interrupted: the clips finished so far are kept; rerun the same command to go on"
