@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import re
 import shlex
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -50,6 +52,20 @@ def test_readme_quick_start_is_make_demo_and_make_test():
 def test_ci_calls_make_test():
     ci = (ROOT / ".ci" / "run").read_text()
     assert "make test" in ci and ci.startswith("#!/usr/bin/env bash")
+
+
+def test_make_test_lints_first_and_the_lint_refuses_a_line_over_120_columns_or_an_unused_import(tmp_path):
+    recipe = (ROOT / "Makefile").read_text().split("\ntest:", 1)[1].split("\n\n", 1)[0]
+    assert recipe.index("-m ruff check .") < recipe.index("-m pytest")
+    (tmp_path / "pyproject.toml").write_text((ROOT / "pyproject.toml").read_text())  # the repository's [tool.ruff]
+    (tmp_path / "ok.py").write_text(f"X = {'1' * 116}\n")  # 120 columns
+    (tmp_path / "bad.py").write_text(f"import os\n\nX = {'1' * 117}\n")
+    done = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", "--output-format", "concise", "."],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1, done.stdout + done.stderr
+    found = sorted(line.split(" ", 2)[:2] for line in done.stdout.splitlines() if line.startswith("bad.py:"))
+    assert found == [["bad.py:1:8:", "F401"], ["bad.py:3:121:", "E501"]], done.stdout
+    assert "ok.py" not in done.stdout
 
 
 def test_dockerfile_copies_what_exists_and_runs_the_entry_point():
