@@ -28,7 +28,8 @@ FROZEN_SETTINGS = ("preset", "pretrained", "pretrained_revision", "image_encoder
                    "image_processor", "max_text_len", "seed")
 
 
-def frozen_models(m: ModelConfig, device: torch.device, *, encoders: bool = True) -> tuple[torch.nn.Module, FrozenModels]:
+def frozen_models(m: ModelConfig, device: torch.device, *,
+                  encoders: bool = True) -> tuple[torch.nn.Module, FrozenModels]:
     """(backbone in float32 on the CPU, frozen encoders frozen and cast on `device`); without `encoders`
     only the backbone is loaded (training from precomputed shards)."""
     backbone, frozen = build_frozen(**{k: getattr(m, k) for k in FROZEN_SETTINGS}, encoders=encoders)
