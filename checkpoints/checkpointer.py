@@ -63,7 +63,8 @@ def _checkpoint(cfg: Config, run_dir: Path) -> tuple[Path | None, str | None]:
         path = find_resume(cfg, run_dir, resume)
         if path is None and own:
             raise ConfigError(
-                f"train.resume: {resume}, but {run_dir} holds checkpoints of an earlier run; a fresh run there would mix "
+                f"train.resume: {resume}, but {run_dir} holds checkpoints of an earlier run; a fresh run there "
+                "would mix "
                 "with them: resume it (train.resume=auto), remove them, or choose another train.output_dir")
         return path, ckpt.read_meta(path).get("seeded_from") if path is not None else None
     given = Path(resume)
@@ -78,7 +79,8 @@ def _checkpoint(cfg: Config, run_dir: Path) -> tuple[Path | None, str | None]:
                 f"train.resume: {resume} would seed {run_dir}, which holds checkpoints already (not seeded from it); "
                 "choose a new, empty train.output_dir, or resume this one with train.resume=auto")
         if dist_utils.rank() == 0:
-            print(f"train.resume: {resume} seeded this run; continuing from its own newest checkpoint {newest}", flush=True)
+            print(f"train.resume: {resume} seeded this run; continuing from its own newest checkpoint {newest}",
+                  flush=True)
         return find_resume(cfg, run_dir, "auto"), seed
     return find_resume(cfg, run_dir, resume), seed
 

@@ -168,11 +168,13 @@ vision encoder `{m['image_encoder']}`.
 
 - `model.safetensors`: {copied:,} parameters copied from VACE and trained (`vace_blocks.N.*`,
   `vace_patch_embedding.*`, diffusers' names: they load into a plain `WanVACETransformer3DModel`) and
-  {new:,} new ones (`cond_attn.*` decoupled cross-attention, injected by `{m['injection']}`, `cond_tokens.*`, `task_encoder.*`,
+  {new:,} new ones (`cond_attn.*` decoupled cross-attention, injected by `{m['injection']}`, `cond_tokens.*`, \
+`task_encoder.*`,
   `embodiment_encoder.*`).
 - `club.safetensors`: the CLUB estimator q(z_emb | z_task), for diagnostics.
 - `config.json`: the model and CLUB configs it was built from and is rebuilt from, the backbone's config and
-  weights hash (`{bb['weights_hash']}`): embed_dim {m['embed_dim']}, {m['num_cond_tokens']} condition tokens per embedding, VACE scale
+  weights hash (`{bb['weights_hash']}`): embed_dim {m['embed_dim']}, \
+{m['num_cond_tokens']} condition tokens per embedding, VACE scale
   {m['vace_scale']}; conditioning modules version {config['conditioning']['version']}; trained on clips of
   {_clip_text(config.get('trained_clip'))}; the sampler defaults
   (diffusers' WanVACEPipeline: {config['sampler']['scheduler']}, {config['sampler']['steps']} steps, guidance
@@ -214,7 +216,8 @@ def read_export_config(export_dir: str | Path) -> dict:
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ExportError(f"{path}: not JSON ({exc})") from None
     if not isinstance(config, dict) or config.get("format") != FORMAT:
-        raise ExportError(f"{path}: format {config.get('format') if isinstance(config, dict) else None!r} is not {FORMAT!r}")
+        raise ExportError(
+            f"{path}: format {config.get('format') if isinstance(config, dict) else None!r} is not {FORMAT!r}")
     version = config.get("format_version")
     if version not in READ_VERSIONS:
         newer = isinstance(version, int) and version > FORMAT_VERSION

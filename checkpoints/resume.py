@@ -115,7 +115,8 @@ def find_resume(cfg: Config, run_dir: Path, resume: str) -> Path | None:
     else:
         path = Path(resume)
         if not ckpt.is_complete(path):
-            raise CheckpointError(f"train.resume: {path} is not a complete checkpoint (step-NNNNNNNN with meta.json and dcp/)")
+            raise CheckpointError(
+                f"train.resume: {path} is not a complete checkpoint (step-NNNNNNNN with meta.json and dcp/)")
     ckpt.read_meta(path)  # a checkpoint of this package's format
     check_same_run(cfg, path)
     return path

@@ -174,7 +174,8 @@ def _set_trainable(model, weights: dict, where: Path) -> None:
     result = set_model_state_dict(model, weights, options=_options(strict=False))
     missing = [k for k in result.missing_keys if not k.startswith("backbone.")]
     if missing or result.unexpected_keys:
-        raise CheckpointError(f"checkpoint {where}: missing {missing[:5]}, unexpected {list(result.unexpected_keys)[:5]}")
+        raise CheckpointError(
+            f"checkpoint {where}: missing {missing[:5]}, unexpected {list(result.unexpected_keys)[:5]}")
 
 
 class TrainableWeights:
@@ -237,7 +238,8 @@ def rng_state() -> dict:
     np_state = np.random.get_state()
     state = {
         "python": random.getstate(),
-        "numpy": [np_state[0], torch.from_numpy(np_state[1].copy()), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+        "numpy": [np_state[0], torch.from_numpy(np_state[1].copy()), int(np_state[2]), int(np_state[3]),
+                  float(np_state[4])],
         "torch": torch.get_rng_state(),
     }
     if torch.cuda.is_available():

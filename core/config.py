@@ -33,22 +33,27 @@ class ModelConfig:
         "small backbone, bench/backbone/; weights from model.pretrained)")
     pretrained: str | None = doc(
         None, "diffusers Wan2.1-VACE directory (transformer/, vae/, text_encoder/, tokenizer/) or hub id "
-        "(Wan-AI/Wan2.1-VACE-1.3B-diffusers, read from the hub cache; offline with HF_HUB_OFFLINE=1); none = tiny preset"
+        "(Wan-AI/Wan2.1-VACE-1.3B-diffusers, read from the hub cache; offline with HF_HUB_OFFLINE=1); "
+        "none = tiny preset"
     )
     pretrained_revision: str | None = doc(
-        None, "hub revision (branch, tag or commit) of model.pretrained when it is a hub id; none = main (ID@REV says the same)")
+        None, "hub revision (branch, tag or commit) of model.pretrained when it is a hub id; none = main "
+        "(ID@REV says the same)")
     image_encoder: str | None = doc(
-        None, "CLIPVisionModel directory or hub id: a CLIP vision model with its preprocessor_config.json, the image_encoder/ "
-        "folder of a diffusers image-to-video pipeline (processor from its sibling image_processor/), or that pipeline's "
-        "root (Wan-AI/Wan2.1-I2V-14B-480P-Diffusers); required with pretrained")
-    image_encoder_revision: str | None = doc(None, "hub revision of model.image_encoder when it is a hub id; none = main")
+        None, "CLIPVisionModel directory or hub id: a CLIP vision model with its preprocessor_config.json, the "
+        "image_encoder/ folder of a diffusers image-to-video pipeline (processor from its sibling image_processor/), "
+        "or that pipeline's root (Wan-AI/Wan2.1-I2V-14B-480P-Diffusers); required with pretrained")
+    image_encoder_revision: str | None = doc(
+        None, "hub revision of model.image_encoder when it is a hub id; none = main")
     image_processor: str | None = doc(
         None, "CLIPImageProcessor directory or hub id (holds preprocessor_config.json); none = the one next to "
         "model.image_encoder")
     seed: int = doc(0, "seed of the tiny preset's random weights", domain=SEED)
-    embed_dim: int = doc(64, "width of the task/embodiment encoders and of z_task, z_emb (paper: 64)", domain=AT_LEAST_1)
+    embed_dim: int = doc(64, "width of the task/embodiment encoders and of z_task, z_emb (paper: 64)",
+                         domain=AT_LEAST_1)
     encoder_heads: int = doc(4, "attention heads of the encoders' self-attention layer", domain=AT_LEAST_1)
-    num_cond_tokens: int = doc(4, "tokens per embedding fed to the adapter's decoupled cross-attention", domain=AT_LEAST_1)
+    num_cond_tokens: int = doc(4, "tokens per embedding fed to the adapter's decoupled cross-attention",
+                               domain=AT_LEAST_1)
     vace_scale: float = doc(1.0, "scale of the adapter hints added to the DiT blocks (paper: 1.0)", domain=NON_NEGATIVE)
     injection: Literal["gate", "channel_gate", "zero_proj"] = doc(
         "gate", "how the decoupled cross-attention starts closed (the model is pretrained VACE) and opens: gate = its "
@@ -74,7 +79,8 @@ class ModelConfig:
             raise ValueError("model.image_encoder: required when model.pretrained is set (a CLIPVisionModel directory "
                              "or hub id)")
         if self.embed_dim % self.encoder_heads:
-            raise ValueError(f"model.embed_dim: {self.embed_dim} is not divisible by encoder_heads={self.encoder_heads}")
+            raise ValueError(
+                f"model.embed_dim: {self.embed_dim} is not divisible by encoder_heads={self.encoder_heads}")
 
 
 @dataclass(kw_only=True)
@@ -89,7 +95,8 @@ class DataConfig:
     height: int = doc(64, "clip height in pixels; a multiple of 16 (paper: 480)", domain=Domain(lo=16))
     width: int = doc(64, "clip width in pixels; a multiple of 16 (paper: 832)", domain=Domain(lo=16))
     fps: float = doc(15.0, "clip frame rate; stored clips are stepped down to it (paper: 15)", domain=POSITIVE)
-    num_workers: int = doc(0, "loader worker processes per rank (0 = read in the training process)", domain=NON_NEGATIVE)
+    num_workers: int = doc(0, "loader worker processes per rank (0 = read in the training process)",
+                           domain=NON_NEGATIVE)
     chunk_size: int = doc(64, "samples per shuffled read chunk (the in-shard shuffle window)", domain=AT_LEAST_1)
     max_bad_fraction: float = doc(0.05, "stop when more than this fraction of samples is bad", domain=UNIT)
     mask: Literal["tracked", "box", "frame_box", "fixed_box"] = doc(
@@ -114,14 +121,16 @@ class DataConfig:
 
 @dataclass(kw_only=True)
 class LossConfig:
-    lambda_dis: float = doc(1.0, "weight of L_disentangle, the CLUB bound (paper: 1.0; 0 = ablation)", domain=NON_NEGATIVE)
+    lambda_dis: float = doc(1.0, "weight of L_disentangle, the CLUB bound (paper: 1.0; 0 = ablation)",
+                            domain=NON_NEGATIVE)
     lambda_task: float = doc(0.5, "weight of L_task_contrast (paper: 0.5)", domain=NON_NEGATIVE)
     lambda_emb: float = doc(0.5, "weight of L_emb_contrast (paper: 0.5)", domain=NON_NEGATIVE)
     contrast: Literal["supcon", "infonce"] = doc(
         "supcon", "the form of both contrastive losses: supcon = SupCon's L_out (every same-class sample a positive, "
         "all others in the denominator); infonce = the paper's Eq. 2 (one positive against the other classes' "
         "samples; with loss.temperature=1 its cosine similarity without temperature); train/losses.py")
-    temperature: float = doc(0.1, "temperature of both contrastive losses (the paper's Eq. 2 has none: 1)", domain=POSITIVE)
+    temperature: float = doc(0.1, "temperature of both contrastive losses (the paper's Eq. 2 has none: 1)",
+                             domain=POSITIVE)
     sigma_shift: float = doc(5.0, "Wan's timestep shift of the sampled sigmas (5.0 at 480p)", domain=POSITIVE)
     sigma_density: Literal["uniform", "logit_normal"] = doc("uniform", "density of sigma before the shift")
     logit_mean: float = doc(0.0, "mean of the logit-normal density", domain=FINITE)
@@ -133,16 +142,19 @@ class ClubConfig:
     lr: float = doc(1e-4, "AdamW learning rate of the CLUB estimator (paper: 1e-4)", domain=POSITIVE)
     weight_decay: float = doc(0.0, "AdamW weight decay of the estimator", domain=NON_NEGATIVE)
     hidden_dim: int = doc(128, "hidden width of the estimator's mean and log-variance heads", domain=AT_LEAST_1)
-    main_every: int = doc(10, "the main model gets lambda_dis * L_disentangle every this many steps (paper: 10)", domain=AT_LEAST_1)
+    main_every: int = doc(10, "the main model gets lambda_dis * L_disentangle every this many steps (paper: 10)",
+                          domain=AT_LEAST_1)
     estimator_steps: int = doc(10, "AdamW steps of the estimator per training step, on the step's embeddings "
-                                   "(the paper: 1; one is too few for the bound's gradient to remove anything, docs/architecture.md)", domain=AT_LEAST_1)
+                                   "(the paper: 1; one is too few for the bound's gradient to remove anything, "
+                                   "docs/architecture.md)", domain=AT_LEAST_1)
     standardize: bool = doc(True, "the estimator reads batch-standardised z_task and predicts L2-normalised z_emb, "
                                   "so the bound is scale-free; false = raw embeddings, as in the CLUB reference")
     hinge: bool = doc(True, "the main model minimises max(bound - margin, 0): no gradient from a bound within "
-                            "the margin (docs/architecture.md, Departures from the paper); false = the bound itself, as in the paper")
+                            "the margin (docs/architecture.md, Departures from the paper); false = the bound itself, "
+                            "as in the paper")
     null_margin: bool = doc(True, "with club.hinge, the margin follows the batch: the bound's 95th percentile over 16 "
-                                  "shufflings of the gathered batch's (z_task, z_emb) pairs, its null (train/objective.py); "
-                                  "false = the constant club.margin")
+                                  "shufflings of the gathered batch's (z_task, z_emb) pairs, its null "
+                                  "(train/objective.py); false = the constant club.margin")
     margin: float = doc(0.2, "with club.hinge and club.null_margin=false, the constant margin: a bound at or below "
                              "it gives the main model no gradient; 0 = the plain hinge, max(bound, 0)",
                         domain=NON_NEGATIVE)
@@ -172,7 +184,8 @@ class OptimConfig:
         "optim.weight_decay")
 
     def group_settings(self, name: str) -> tuple[float, float]:
-        """(lr_scale, weight_decay) of a parameter group: optim.groups.<name>, else GROUP_DEFAULTS, else (1, optim's)."""
+        """(lr_scale, weight_decay) of a parameter group: optim.groups.<name>, else GROUP_DEFAULTS, else
+        (1, optim's)."""
         given, default = self.groups.get(name), GROUP_DEFAULTS.get(name, {})
         scale = given.lr_scale if given and given.lr_scale is not None else default.get("lr_scale", 1.0)
         decay = given.weight_decay if given and given.weight_decay is not None else default.get(
@@ -193,12 +206,15 @@ class TrainRunConfig:
     max_steps: int = doc(40, "optimizer steps to run", domain=AT_LEAST_1)
     seed: int = doc(0, "seed of data order, noise and sigma sampling", domain=SEED)
     device: Literal["auto", "cpu", "cuda"] = doc("auto", "where to train; auto = cuda when available")
-    max_nonfinite: int = doc(3, "stop after this many consecutive steps with a non-finite loss or gradient", domain=AT_LEAST_1)
+    max_nonfinite: int = doc(3, "stop after this many consecutive steps with a non-finite loss or gradient",
+                             domain=AT_LEAST_1)
     grad_accum: int = doc(1, "micro-batches per optimizer step (gradient accumulation)", domain=AT_LEAST_1)
     resume: str = doc("auto", "auto = newest complete checkpoint of this run, never, or a checkpoint directory: one of "
                               "this run's, or another run's to continue in a new, empty output_dir (recorded there)")
-    stop_after_steps: int | None = doc(None, "save and stop after this many steps of this invocation (time-limited jobs)", domain=AT_LEAST_1)
-    peak_tflops: float | None = doc(None, "device peak (dense bf16 TFLOP/s) for the logged MFU; none = from the GPU's name", domain=POSITIVE)
+    stop_after_steps: int | None = doc(None, "save and stop after this many steps of this invocation "
+                                             "(time-limited jobs)", domain=AT_LEAST_1)
+    peak_tflops: float | None = doc(None, "device peak (dense bf16 TFLOP/s) for the logged MFU; none = from the "
+                                          "GPU's name", domain=POSITIVE)
     record_keys: bool = doc(False, "write each step's sample keys to <run>/keys-rank-N.jsonl (data-order audits)")
     parallelism: Literal["auto", "fsdp", "deepspeed", "single"] = doc(
         "auto", "fsdp = FSDP2 over the processes (auto: with several, unless launched with a DeepSpeed "
@@ -208,9 +224,12 @@ class TrainRunConfig:
 
 @dataclass(kw_only=True)
 class CheckpointConfig:
-    every_steps: int = doc(0, "write a checkpoint every this many steps (0 = only at the end and on preemption)", domain=NON_NEGATIVE)
-    every_minutes: float = doc(0.0, "also write one when this many minutes passed since the last (0 = off)", domain=NON_NEGATIVE)
-    keep: int = doc(2, "complete checkpoints to keep (>= 2: the newest may be the one being replaced)", domain=Domain(lo=2))
+    every_steps: int = doc(0, "write a checkpoint every this many steps (0 = only at the end and on preemption)",
+                           domain=NON_NEGATIVE)
+    every_minutes: float = doc(0.0, "also write one when this many minutes passed since the last (0 = off)",
+                               domain=NON_NEGATIVE)
+    keep: int = doc(2, "complete checkpoints to keep (>= 2: the newest may be the one being replaced)",
+                    domain=Domain(lo=2))
     async_save: bool = doc(False, "write checkpoints in a background thread (shorter stall; needs a process group)")
     export_every_save: bool = doc(False, "also write an export next to every checkpoint")
 
@@ -264,7 +283,8 @@ class EvalConfig:
     every_steps: int = doc(0, "validate every this many steps (0 = never)", domain=NON_NEGATIVE)
     max_clips: int = doc(16, "held-out clips per validation (split across ranks)", domain=AT_LEAST_1)
     steps: int = doc(10, "denoising steps when validating (the paper samples with 50)", domain=AT_LEAST_1)
-    videos: int = doc(2, "held-out clips whose videos (source | masked context | generated | target) are logged", domain=NON_NEGATIVE)
+    videos: int = doc(2, "held-out clips whose videos (source | masked context | generated | target) are logged",
+                      domain=NON_NEGATIVE)
     swap_clips: int = doc(4, "held-out clips rendered again with another embodiment's z_emb: the embodiment-swap "
                              "effect inside and outside the agent mask (0 = off)", domain=NON_NEGATIVE)
     plots: bool = doc(True, "also log the latent-space pictures of the held-out set (t-SNE, correlation heatmap)")
@@ -281,7 +301,8 @@ class WandbConfig:
 
 @dataclass(kw_only=True)
 class LoggingConfig:
-    every: int = doc(5, "record the step's scalars (console, metrics.jsonl, wandb) every this many steps", domain=AT_LEAST_1)
+    every: int = doc(5, "record the step's scalars (console, metrics.jsonl, wandb) every this many steps",
+                     domain=AT_LEAST_1)
     progress: bool = doc(True, "a progress bar on rank 0's console (step, loss, samples/s, ETA)")
     wandb: WandbConfig = doc(factory=WandbConfig, help="experiment tracking")
 
@@ -304,7 +325,8 @@ class Config:
 # Settings a resumed run may change; every other key must equal the checkpoint's config.yaml (checkpoints/resume.py).
 RESUMABLE_CHANGES = (
     "train.max_steps", "train.resume", "train.stop_after_steps", "train.device",
-    "train.max_nonfinite", "train.record_keys", "train.peak_tflops", "data.num_workers", "data.shards", "model.pretrained", "model.image_encoder",
+    "train.max_nonfinite", "train.record_keys", "train.peak_tflops", "data.num_workers", "data.shards",
+    "model.pretrained", "model.image_encoder",
     # Where the frozen weights are read from.
     "model.pretrained_revision", "model.image_encoder_revision", "model.image_processor",
     "checkpoint", "comm", "eval", "logging", "sampler",

@@ -28,7 +28,8 @@ def describe(holder: dict) -> str:
     """`host h, PID 12, started 2025-01-01T10:00:00+0000, SLURM job 77` from a lock file's record."""
     if not holder:
         return "a process that has not recorded itself yet"
-    parts = [f"host {holder.get('host', '?')}", f"PID {holder.get('pid', '?')}", f"started {holder.get('started', '?')}"]
+    parts = [f"host {holder.get('host', '?')}", f"PID {holder.get('pid', '?')}",
+             f"started {holder.get('started', '?')}"]
     if holder.get("slurm_job"):
         parts.append(f"SLURM job {holder['slurm_job']}")
     return ", ".join(parts)

@@ -335,7 +335,8 @@ class Watchdog:
         status = status_of(exc) if foreseen else ENVIRONMENT
         text = one_line(exc)
         # A collective decision names its ranks itself, as does a message that starts with this rank.
-        who = "" if getattr(exc, "collective", False) or text.startswith(f"rank {self.rank}:") else f"rank {self.rank}: "
+        who = ("" if getattr(exc, "collective", False) or text.startswith(f"rank {self.rank}:")
+               else f"rank {self.rank}: ")
         self._report((f"{who}{text} (in {self._where(where)})", []), status)
 
     def _write_record(self, line: str, status: int) -> None:
