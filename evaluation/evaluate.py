@@ -213,7 +213,8 @@ def _reconstruction(args, records, render, lpips_model, i3d, real_features, unav
             media.write_video(out / "videos" / f"reconstruction-{i:03d}.mp4", media.comparison_panels(r["batch"], fake),
                               args.fps)
     real, fake = torch.stack(targets), torch.stack(generated)
-    result = dict(psnr=M.psnr(fake.float() / 255, real.float() / 255), ssim=M.ssim(fake.float() / 255, real.float() / 255))
+    result = dict(psnr=M.psnr(fake.float() / 255, real.float() / 255),
+                  ssim=M.ssim(fake.float() / 255, real.float() / 255))
     if lpips_model is not None:
         try:
             result["lpips"] = lpips_video(lpips_model, fake, real)
@@ -360,7 +361,8 @@ def evaluate(args: EvalSettings, *, features: dict | None = None) -> dict:
             if "prepared" not in r:
                 r["prepared"] = pipe.prepare(r["batch"], settings=settings, vace_context=r["x"]["vace_context"])
             prepared = vace.with_references(r["prepared"], [[image]])
-            return vace.sample(prepared, seeds=[clip_seed(args.seed, r["key"])], z_emb=blank, settings=settings)["frames"][0]
+            return vace.sample(prepared, seeds=[clip_seed(args.seed, r["key"])], z_emb=blank,
+                               settings=settings)["frames"][0]
 
     unavailable = {}
     result = dict(clips=len(records), export=dict(path=str(args.export), hash=pipe.export_hash),
@@ -376,7 +378,8 @@ def evaluate(args: EvalSettings, *, features: dict | None = None) -> dict:
     result["cross_embodiment"], transfers = swap_transfers(args, records, render, generated, unavailable, out,
                                                            lpips_model=lpips_model, baseline=baseline)
     if baseline is None:
-        unavailable["vace_baseline"] = "no --vace-baseline (the backbone alone, the target image as its reference image)"
+        unavailable["vace_baseline"] = ("no --vace-baseline (the backbone alone, the target image as its reference "
+                                        "image)")
     stage("transfer probe and transfer FVD")
     for name, value in (("transfer_probe", transfer_probe(args, records, generated, transfers, model, frozen,
                                                           unavailable)),
@@ -393,7 +396,8 @@ def evaluate(args: EvalSettings, *, features: dict | None = None) -> dict:
                 judge, records, [dict(t, video=t["baseline_video"]) for t in transfers if "baseline_video" in t],
                 counterparts)
     else:
-        unavailable["judge"] = "no --judge given (an embodiment classifier on rendered agent crops: evaluation/judge.py)"
+        unavailable["judge"] = ("no --judge given (an embodiment classifier on rendered agent crops: "
+                                "evaluation/judge.py)")
     if image is not None:
         stage(f"transfers to --embodiment-image {args.embodiment_image}")
         result["image_transfer"] = image_transfers(args, records, render, model, frozen, image, out)
@@ -419,9 +423,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fvd-min-clips", type=Domain(lo=2).arg(int), default=16,
                         help="transfer FVD: only for target embodiments with this many transfers and held-out clips")
     parser.add_argument("--lpips-weights", default=None,
-                        help="LPIPS v0.1 AlexNet weights: a directory with alex.pth and alexnet-owt-7be5be79.pth, or one "
-                             "file with both (local path; evaluation/lpips.py)")
-    parser.add_argument("--steps", type=count, default=None, help="denoising steps (default: the export's sampler; paper: 50)")
+                        help="LPIPS v0.1 AlexNet weights: a directory with alex.pth and alexnet-owt-7be5be79.pth, "
+                             "or one file with both (local path; evaluation/lpips.py)")
+    parser.add_argument("--steps", type=count, default=None,
+                        help="denoising steps (default: the export's sampler; paper: 50)")
     parser.add_argument("--guidance", type=NON_NEGATIVE.arg(float), default=None,
                         help="classifier-free guidance scale (default: the export's sampler; <= 1: off)")
     parser.add_argument("--scheduler", choices=SCHEDULERS, default=None, help="default: the export's sampler")
@@ -440,8 +445,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="also render each swap with the backbone alone, the target clip's embodiment image as "
                              "VACE's reference image (the paper's VACE baseline), measured as the transfers are")
     parser.add_argument("--mask", choices=MASK_KINDS, default="tracked",
-                        help="the agent mask the model redraws: as stored, or a coarse box that hides the agent's shape "
-                             "(data/masks.py; train with the same data.mask)")
+                        help="the agent mask the model redraws: as stored, or a coarse box that hides the agent's "
+                             "shape (data/masks.py; train with the same data.mask)")
     parser.add_argument("--dilate", type=NON_NEGATIVE.arg(int), default=8,
                         help="pixels the agent mask is dilated by for background metrics")
     parser.add_argument("--device", default=None, help="default: cuda when present, else cpu")

@@ -49,7 +49,8 @@ SCALE = (0.458, 0.448, 0.450)
 def alexnet_features() -> nn.Sequential:
     """torchvision.models.alexnet().features, same layers and indices (0..12)."""
     return nn.Sequential(
-        nn.Conv2d(3, 64, kernel_size=11, stride=4, padding=2), nn.ReLU(inplace=True), nn.MaxPool2d(kernel_size=3, stride=2),
+        nn.Conv2d(3, 64, kernel_size=11, stride=4, padding=2), nn.ReLU(inplace=True),
+        nn.MaxPool2d(kernel_size=3, stride=2),
         nn.Conv2d(64, 192, kernel_size=5, padding=2), nn.ReLU(inplace=True), nn.MaxPool2d(kernel_size=3, stride=2),
         nn.Conv2d(192, 384, kernel_size=3, padding=1), nn.ReLU(inplace=True),
         nn.Conv2d(384, 256, kernel_size=3, padding=1), nn.ReLU(inplace=True),
@@ -124,7 +125,8 @@ def load_lpips(path: str | Path) -> LPIPS:
     if path.is_dir():
         missing = [name for name in (LIN_FILE, TRUNK_FILE) if not (path / name).is_file()]
         if missing:
-            raise FileNotFoundError(f"{path} lacks {' and '.join(missing)} (the LPIPS linear heads and the AlexNet trunk)")
+            raise FileNotFoundError(
+                f"{path} lacks {' and '.join(missing)} (the LPIPS linear heads and the AlexNet trunk)")
         state = {**_read(path / TRUNK_FILE), **_read(path / LIN_FILE)}
     elif path.is_file():
         state = _read(path)

@@ -36,7 +36,7 @@ def probe_accuracies(e: Embeddings, *, folds: int = 4, seed: int = 0) -> dict[st
     """The four probes (PROBES) that have two labels or more, k-fold cross-validated over the clips."""
     out = {}
     for space, z in (("z_task", e.z_task), ("z_emb", e.z_emb)):
-        for name, labels in (("task", e.tasks), ("embodiment", e.embodiments)):
-            if len(set(labels)) > 1:
-                out[f"{name}_from_{space}"] = M.linear_probe(z, labels, folds=min(folds, len(labels)), seed=seed)
+        for name, classes in (("task", e.tasks), ("embodiment", e.embodiments)):
+            if len(set(classes)) > 1:
+                out[f"{name}_from_{space}"] = M.linear_probe(z, classes, folds=min(folds, len(classes)), seed=seed)
     return out

@@ -161,7 +161,8 @@ def swap_transfers(args, records, render, generated: list, unavailable: dict, ou
                                            "the held-out clips have a single embodiment")
         return dict(videos=transfers), rendered
     result = dict(videos=transfers, clips=len(inside), agent_words=args.agent_words,
-                  swap_change_inside_mask=sum(inside) / len(inside), swap_change_outside_mask=sum(outside) / len(outside),
+                  swap_change_inside_mask=sum(inside) / len(inside),
+                  swap_change_outside_mask=sum(outside) / len(outside),
                   background=dict(dilate_px=args.dilate, psnr=_mean(background, "psnr"),
                                   ssim=_mean(background, "ssim"), fraction=_mean(background, "background_fraction")))
     if baseline is not None:
@@ -194,10 +195,12 @@ def _vace_baseline(rows: dict, dilate: int) -> dict:
         about="the backbone alone (its own VACE branch, no trained part), the target clip's embodiment image as VACE's "
               "reference image, on the same swaps, seeds and counterparts as the transfers",
         clips=len(rows["background"]),
-        background=dict(dilate_px=dilate, psnr=_mean(rows["background"], "psnr"), ssim=_mean(rows["background"], "ssim")),
+        background=dict(dilate_px=dilate, psnr=_mean(rows["background"], "psnr"),
+                        ssim=_mean(rows["background"], "ssim")),
         counterpart=None if not fidelity else dict(
             clips=len(fidelity),
-            **{name: _mean(fidelity, name) for name in ("psnr", "ssim", "lpips", "agent_psnr", "agent_ssim", "agent_lpips")},
+            **{name: _mean(fidelity, name)
+               for name in ("psnr", "ssim", "lpips", "agent_psnr", "agent_ssim", "agent_lpips")},
             by_target={t: dict(clips=len(group), **{k: _mean(group, k) for k in ("psnr", "agent_psnr", "agent_ssim",
                                                                                 "agent_lpips")})
                        for t in sorted({f["target"] for f in fidelity})
@@ -261,8 +264,8 @@ def transfer_probe(args, records, generated: list, transfers: list[dict], model,
     recon, moved_pred = predicted[:len(own)], predicted[len(own):]
     return dict(
         crop=("data/embodiment_image.py agent_box + box_crop of the source clip's agent mask (the mask's bbox in "
-              "the frame where it is largest, letterboxed to the first clip's embodiment image size), as data.trajectories "
-              "derives a clip's agent crop"),
+              "the frame where it is largest, letterboxed to the first clip's embodiment image size), as "
+              "data.trajectories derives a clip's agent crop"),
         probe=("linear (evaluation/metrics.py linear_probe), stratified k-fold over the source crops: each "
                "reconstruction and transfer classified by the probe of the fold that held its source clip out"),
         embodiments=classes, chance=1 / len(classes), chance_rule="1 / number of embodiments",
