@@ -271,7 +271,7 @@ def check_set(args, indexes, clips) -> dict:
     --robot-type names the dataset's, and one frame size, hand count and fps -- the most common; the clips unlike
     it are refused up front unless --max-failed-fraction accepts their share (they are skipped and reported then).
     Returns that shape. InputError (one line) for a refusal; warnings on stderr (rank 0)."""
-    found, shapes, embodiments, where = Survey(of=len(clips)), {}, set(), {}
+    found, shapes, embodiments = Survey(of=len(clips)), {}, set()
     for s, p, url, key in clips:
         raw = read_sample(indexes[s], p)
         try:
@@ -410,7 +410,8 @@ def pack(job: Export, clips: list, reference: dict) -> dict:
         frame = np.arange(n)
         table = {"observation.state": arrays["state"], "action": arrays["action"],
                  "timestamp": (frame / fps).astype(np.float32), "frame_index": frame,
-                 "episode_index": np.full(n, e), "index": start + frame, "task_index": np.full(n, task_index[r["task"]])}
+                 "episode_index": np.full(n, e), "index": start + frame,
+                 "task_index": np.full(n, task_index[r["task"]])}
         data = pa.table({c: (pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), v.shape[1]) if v.ndim == 2
                              else pa.array(v)) for c, v in table.items()})
         data_path = out / "data" / f"chunk-{chunk:03d}" / f"file-{file:03d}.parquet"
@@ -476,7 +477,8 @@ def main(argv: list[str] | None = None) -> int:
     if failed and share > args.max_failed_fraction:
         return fail(f"{len(failed)} of {report['clips']} clips failed ({share:.0%}, more than --max-failed-fraction "
                     f"{args.max_failed_fraction:g}; first: {failed[0]['shard']}: {failed[0]['key']}: "
-                    f"{failed[0]['reason']}); the dataset holds the rest, see {Path(args.out) / 'meta' / 'provenance.json'}",
+                    f"{failed[0]['reason']}); the dataset holds the rest, see "
+                    f"{Path(args.out) / 'meta' / 'provenance.json'}",
                     BAD_INPUT)
     return 0
 

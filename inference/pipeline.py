@@ -13,7 +13,8 @@ it) and so do the small task and embodiment encoders.
 One call of `generate` edits a batch: `prepare` computes the prompt's UMT5 features, the VACE context of the
 source with the agent masked out and z_task once per clip; `sample` takes z_emb (from the target image's CLIP
 features, or given), runs the sampler (inference/sampler.py) `steps` steps on the device without a host sync, and
-the VAE decodes. A prepared batch can be sampled towards several targets (evaluation.evaluate does). Each clip's noise comes from its own seed, so a clip's result does not depend on the batch
+the VAE decodes. A prepared batch can be sampled towards several targets (evaluation.evaluate does). Each clip's
+noise comes from its own seed, so a clip's result does not depend on the batch
 it is in beyond float rounding.
 """
 
@@ -193,7 +194,8 @@ class Pipeline:
         device, model = self.device, self.model
         text_features, text_mask = self.frozen.encode_text(list(batch["prompt"]))
         z_task = model.task_encoder(text_features=text_features.float(), text_mask=text_mask,
-                                    motion=batch["motion"].to(device).float(), objects=batch["objects"].to(device).float())
+                                    motion=batch["motion"].to(device).float(),
+                                    objects=batch["objects"].to(device).float())
         if s.agent_words == "neutral":  # what the backbone reads; z_task keeps the prompt as it is
             text_features = self.frozen.encode_text([neutral_prompt(p) for p in batch["prompt"]])[0]
         if vace_context is None:
@@ -283,7 +285,8 @@ class Pipeline:
         out = dict(latents=latents.cpu())
         if decode is not None:
             kept = latents[:, :, prepared.get("references", 0):]
-            out["frames"] = (self.frozen.decode_video(kept) if decode == "uint8" else self.frozen.decode_pixels(kept)).cpu()
+            out["frames"] = (self.frozen.decode_video(kept) if decode == "uint8"
+                             else self.frozen.decode_pixels(kept)).cpu()
         return out
 
     def generate(self, batch: dict, *, seeds: list[int], z_emb: torch.Tensor | None = None,
@@ -325,7 +328,8 @@ class Pipeline:
             raise ValueError(f"output_type: {output_type!r} is not one of {', '.join(OUTPUT_TYPES)}")
         unknown = [k for k in callback_on_step_end_tensor_inputs if k not in CALLBACK_TENSOR_INPUTS]
         if unknown:
-            raise ValueError(f"callback_on_step_end_tensor_inputs: {unknown}; the pipeline passes {list(CALLBACK_TENSOR_INPUTS)}")
+            raise ValueError(
+                f"callback_on_step_end_tensor_inputs: {unknown}; the pipeline passes {list(CALLBACK_TENSOR_INPUTS)}")
         if num_videos_per_prompt < 1:
             raise ValueError(f"num_videos_per_prompt: {num_videos_per_prompt} (needs at least 1)")
         videos = _clips_of(video, "video", batched_ndim=5)
@@ -351,7 +355,8 @@ class Pipeline:
                                          negative_prompt=negative_prompt, vace_scale=conditioning_scale)
         if reference_images is None:
             references = None
-        elif isinstance(reference_images, (list, tuple)) and reference_images and isinstance(reference_images[0], (list, tuple)):
+        elif (isinstance(reference_images, (list, tuple)) and reference_images
+              and isinstance(reference_images[0], (list, tuple))):
             references = _clips_of(reference_images, "reference_images", b)
         else:
             references = [_clips_of(reference_images, "reference_images")] * b
@@ -366,7 +371,8 @@ class Pipeline:
             noise = latents.to(torch.float32)
         elif isinstance(generator, (list, tuple)):
             if len(generator) != b * n:
-                raise ValueError(f"generator: {len(generator)} generators for {b * n} videos (clips x num_videos_per_prompt)")
+                raise ValueError(
+                    f"generator: {len(generator)} generators for {b * n} videos (clips x num_videos_per_prompt)")
             noise = randn_tensor(shape, generator=list(generator), dtype=torch.float32)
         else:
             noise = randn_tensor(shape, generator=generator, dtype=torch.float32)
@@ -398,8 +404,8 @@ class Pipeline:
              **settings) -> np.ndarray:
         """One clip: video uint8 [F, H, W, 3] RGB, agent mask [F, H, W], hand motion [F, hands, 10], object
         trajectories [F, objects, 9], a prompt, and the target embodiment -> generated frames uint8 [F, H, W, 3].
-        Keyword settings (steps=, guidance_scale=, scheduler=, shift=, vace_scale=, negative_prompt=, agent_words=) override the
-        pipeline's for this call."""
+        Keyword settings (steps=, guidance_scale=, scheduler=, shift=, vace_scale=, negative_prompt=, agent_words=)
+        override the pipeline's for this call."""
         batch = dict(video=torch.from_numpy(np.ascontiguousarray(video, dtype=np.uint8))[None],
                      mask=torch.from_numpy(np.asarray(mask) > 0.5)[None],
                      motion=torch.from_numpy(np.asarray(motion, dtype=np.float32))[None],
@@ -420,7 +426,8 @@ OUTPUT_TYPES = ("np", "pt", "pil", "latent")
 CALLBACK_TENSOR_INPUTS = ("latents",)
 
 
-def valid_size(frames: int, height: int, width: int, *, time_stride: int = 4, multiple: int = 16) -> tuple[int, int, int]:
+def valid_size(frames: int, height: int, width: int, *, time_stride: int = 4,
+               multiple: int = 16) -> tuple[int, int, int]:
     """The largest clip shape at most (frames, height, width) the model takes: frames 4k+1 (the VAE's time stride),
     height and width multiples of `multiple` (the VAE's 8 x the patch's 2), as WanVACEPipeline rounds the size down."""
     return ((frames - 1) // time_stride * time_stride + 1, height // multiple * multiple, width // multiple * multiple)
@@ -467,7 +474,8 @@ def _rgb_array(image, what: str) -> np.ndarray:
             print(conversion_line(f"({what})", note), file=sys.stderr, flush=True)
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
-        raise ValueError(f"{what}: expected uint8 [h, w, 3] RGB (or a PIL image), got {image.dtype} {list(image.shape)}")
+        raise ValueError(
+            f"{what}: expected uint8 [h, w, 3] RGB (or a PIL image), got {image.dtype} {list(image.shape)}")
     return np.ascontiguousarray(image)
 
 

@@ -22,8 +22,9 @@ drawn from (--seed, key), as data.precompute does), else taken whole.
   settings, the clip's seed, its source key and shard. The set reads as a raw training set; every clip holds the
   one target image, so data.inspect and training take it with one_embodiment_image allowed (data/fitness.py).
 - The out folder follows core.outputs: one that holds anything else (another translation's results: the
-  refusal names the options that differ; another command's output, foreign files) is refused; an earlier translation there that translated no clip
-  (every one failed) is replaced, so that a corrected command can use the same folder.
+  refusal names the options that differ; another command's output, foreign files) is refused; an earlier
+  translation there that translated no clip (every one failed) is replaced, so that a corrected command can use
+  the same folder.
 
 - Fitness: before the model loads, the set and the clip size are judged by data/fitness.py (the table in
   docs/data.md): clips with all-ones or empty agent masks are refused (the edit would redraw the whole clip, or
@@ -80,7 +81,8 @@ from inference.sampler import SCHEDULERS, clip_seed
 def _parser() -> argparse.ArgumentParser:
     p = Parser(prog="python -m inference.translate", description=__doc__.split("\n\n")[0])
     p.add_argument("--export", required=True, help="an export directory (python -m checkpoints.export)")
-    p.add_argument("--shards", required=True, help="raw human shards: a directory of .tar files, a glob or a brace pattern")
+    p.add_argument("--shards", required=True,
+                   help="raw human shards: a directory of .tar files, a glob or a brace pattern")
     p.add_argument("--embodiment-image", required=True, help="the target robot's end-effector image (PNG, JPEG)")
     p.add_argument("--image-background", default=DEFAULT_BACKGROUND, help="--embodiment-image: " + BACKGROUND_HELP)
     p.add_argument("--embodiment", required=True, help="the target embodiment's label (meta.embodiment of the output)")
@@ -88,8 +90,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=AT_LEAST_1.arg(int), default=1, help="clips per model call")
     p.add_argument("--seed", type=SEED.arg(int), default=0,
                    help="the run's seed; each clip's noise seed is drawn from it and the key")
-    p.add_argument("--steps", type=AT_LEAST_1.arg(int), default=None, help="denoising steps (default: the export's, 50)")
-    p.add_argument("--guidance-scale", type=float, default=None, help="classifier-free guidance (default: the export's, 5.0)")
+    p.add_argument("--steps", type=AT_LEAST_1.arg(int), default=None,
+                   help="denoising steps (default: the export's, 50)")
+    p.add_argument("--guidance-scale", type=float, default=None,
+                   help="classifier-free guidance (default: the export's, 5.0)")
     p.add_argument("--negative-prompt", default=None, help="default: the export's (Wan's negative prompt)")
     p.add_argument("--scheduler", choices=SCHEDULERS, default=None, help="default: the export's (unipc)")
     p.add_argument("--shift", type=float, default=None, help="flow shift (default: the export's, 3.0)")
@@ -182,8 +186,9 @@ class Translator:
     def _sample(self, clip: Clip, source: dict, frames: np.ndarray, seed: int) -> dict:
         meta = stamp(dict(source["meta"], embodiment=self.args.embodiment), "inference.translate",
                      image_png=self.image_png)
-        meta["translation"] = dict(export=self.export, settings=self.settings.to_dict(), seed=seed, run_seed=self.args.seed,
-                                   source_key=clip.key, source_shard=shard_name(self.shards[clip.shard]),
+        meta["translation"] = dict(export=self.export, settings=self.settings.to_dict(), seed=seed,
+                                   run_seed=self.args.seed, source_key=clip.key,
+                                   source_shard=shard_name(self.shards[clip.shard]),
                                    source_embodiment=source["meta"].get("embodiment"), clip=self.clip,
                                    embodiment_image=image_hash(self.image))
         return encode_sample(key=clip.key, video=frames, mask=source["mask"], motion=source["motion"],
