@@ -3,7 +3,8 @@
     L = L_FM + lambda_task * L_task_contrast + lambda_emb * L_emb_contrast  [+ lambda_dis * L_disentangle]
 
 L_disentangle (the CLUB bound through the estimator as it stands at the start of the step, past the bound's null
-with club.hinge and club.null_margin, or past club.margin) joins on steps 0, club.main_every, 2 * club.main_every, ...; the contrastive losses and the bound see the global batch
+with club.hinge and club.null_margin, or past club.margin) joins on steps 0, club.main_every, 2 * club.main_every,
+...; the contrastive losses and the bound see the global batch
 (all ranks' embeddings, gathered with gradient). The estimator learns q(z_emb | z_task) from the step's
 detached embeddings (gathered from all ranks: the batches the bound is taken over, since its
 standardisation uses the batch's statistics) and takes club.estimator_steps AdamW steps on them after

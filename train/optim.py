@@ -2,7 +2,8 @@
 
 AdamW over the trainable parameters only (the frozen backbone has none), float32 state, one AdamW parameter
 group per group of model.conditioned.PARAM_GROUPS that the model has (in that order), each at optim.lr times
-its lr_scale and with its weight decay (OptimConfig.group_settings: optim.groups.<name>, else the group's default); the schedule (a linear warm-up then constant or
+its lr_scale and with its weight decay (OptimConfig.group_settings: optim.groups.<name>, else the group's
+default); the schedule (a linear warm-up then constant or
 cosine, per optimizer step) scales every group alike.
 """
 

@@ -41,7 +41,8 @@ from model.conditioned import ConditionedVACE
 from model.frozen import FrozenModels
 from train import optim, setup
 
-MFU = 0.40  # the utilisation the time estimate assumes (the target: 50% at the paper's shape, docs/benchmarks.md, Targets)
+# The utilisation the time estimate assumes (the target: 50% at the paper's shape, docs/benchmarks.md, Targets).
+MFU = 0.40
 FALLBACK_DEVICE = "H100"  # whose peak the estimate uses when no GPU is visible
 
 
@@ -90,14 +91,16 @@ def model_facts(cfg: Config) -> ModelFacts:
             raise ConfigError(f"model.pretrained: required for preset {m.preset!r}")
         clip = presets.TINY_CLIP
         return ModelFacts(dict(presets.TINY_TRANSFORMER), dict(presets.TINY_VAE), presets.TINY_TRANSFORMER["text_dim"],
-                          clip["hidden_size"], (clip["image_size"] // clip["patch_size"]) ** 2 + 1, "tiny preset (built in code)")
+                          clip["hidden_size"], (clip["image_size"] // clip["patch_size"]) ** 2 + 1,
+                          "tiny preset (built in code)")
     src = sources.checked_sources(preset=m.preset, pretrained=m.pretrained, image_encoder=m.image_encoder,
                                   image_processor=m.image_processor, pretrained_revision=m.pretrained_revision,
                                   image_encoder_revision=m.image_encoder_revision)
     clip = sources.clip_vision_config(src.image_encoder)
     text = sources.read_json(src.text_encoder / "config.json", "model.pretrained")
     image_tokens = (clip.get("image_size", 224) // clip.get("patch_size", 32)) ** 2 + 1
-    return ModelFacts(sources.backbone_config(src.root, m.preset), sources.read_json(src.vae / "config.json", "model.pretrained"),
+    return ModelFacts(sources.backbone_config(src.root, m.preset),
+                      sources.read_json(src.vae / "config.json", "model.pretrained"),
                       text["d_model"], clip["hidden_size"], image_tokens, str(src.root), src)
 
 
@@ -144,8 +147,10 @@ def _precomputed_facts(sample: dict, cfg: Config, facts: ModelFacts) -> SampleFa
     if {k: clip.get(k) for k in want} != want:
         raise ConfigError(f"data.shards: {sample['key']} was precomputed for {clip}, the config asks {want}")
     f, t = sample["features"], facts.transformer
-    widths = {"latents": (f["latents"].shape[0], t["in_channels"]), "vace_context": (f["vace_context"].shape[0], t["vace_in_channels"]),
-              "text_features": (f["text_features"].shape[-1], facts.text_dim), "image_features": (f["image_features"].shape[-1], facts.image_dim)}
+    widths = {"latents": (f["latents"].shape[0], t["in_channels"]),
+              "vace_context": (f["vace_context"].shape[0], t["vace_in_channels"]),
+              "text_features": (f["text_features"].shape[-1], facts.text_dim),
+              "image_features": (f["image_features"].shape[-1], facts.image_dim)}
     for name, (got, need) in widths.items():
         if got != need:
             raise ConfigError(f"data.shards: {sample['key']}: {name} is {got} wide, the models read {need} "
@@ -305,7 +310,8 @@ def _b(n: float) -> str:
 
 
 def _flop(n: float) -> str:
-    unit, scale = next(((u, k) for u, k in (("PFLOP", 1e15), ("TFLOP", 1e12), ("GFLOP", 1e9)) if n >= k), ("MFLOP", 1e6))
+    unit, scale = next(((u, k) for u, k in (("PFLOP", 1e15), ("TFLOP", 1e12), ("GFLOP", 1e9)) if n >= k),
+                       ("MFLOP", 1e6))
     return f"{n / scale:.3g} {unit}"
 
 
@@ -333,7 +339,8 @@ def format_plan(p: Plan, cfg: Config) -> list[str]:
         f"({'loaded' if p.encoders_loaded else 'not loaded: precomputed shards'})",
         f"  data        {p.samples} samples in {p.shards} shards ({s.kind}); read {s.key}: motion {s.motion_tokens} "
         f"tokens, objects {s.object_tokens}",
-        f"  batch       {cfg.data.batch_size} per process x {p.world} processes x {cfg.train.grad_accum} accumulation = "
+        f"  batch       {cfg.data.batch_size} per process x {p.world} processes x {cfg.train.grad_accum} "
+        "accumulation = "
         f"{p.global_batch} per step ({p.parallelism}); {p.steps_per_epoch:g} steps per epoch; train.max_steps "
         f"{cfg.train.max_steps} = {cfg.train.max_steps / p.steps_per_epoch:.2f} epochs",
         f"  tokens      {p.tokens} latent tokens per sample ({p.latent[0]}x{p.latent[1]}x{p.latent[2]} latents), "
@@ -343,7 +350,8 @@ def format_plan(p: Plan, cfg: Config) -> list[str]:
         f"  memory      ~{_gib(e.total)} per GPU: frozen backbone {_gib(e.frozen_backbone)} (replicated), frozen "
         f"encoders {_gib(e.frozen_encoders)}, trainable weights+grads+AdamW {_gib(e.trainable_state)} ({p.parallelism} "
         f"over {p.world}), buffers {_gib(e.buffers)}, activations {_gib(e.activations)} "
-        f"({cfg.model.activation_checkpointing} checkpointing, {cfg.data.batch_size} x {p.tokens} tokens); model/memory.py",
+        f"({cfg.model.activation_checkpointing} checkpointing, {cfg.data.batch_size} x {p.tokens} tokens); "
+        "model/memory.py",
         f"  time        at {MFU:.0%} MFU of {p.peak_of} ({p.peak_tflops:g} TFLOP/s dense bf16): "
         f"{_duration(p.step_seconds)} per step, {_duration(p.step_seconds * p.steps_per_epoch)} per epoch, "
         f"{_duration(p.step_seconds * cfg.train.max_steps)} for train.max_steps",

@@ -73,7 +73,8 @@ class TrainStep:
         self.objective.begin_step()
         totals: dict[str, torch.Tensor] = {}
         for micro in range(accum):
-            parts, loss = self.forward(self.next_batch(batches, step, micro), step=step, micro=micro, apply_dis=apply_dis)
+            parts, loss = self.forward(self.next_batch(batches, step, micro), step=step, micro=micro,
+                                       apply_dis=apply_dis)
             self.backend.backward(loss, 1.0 / accum)
             for k, v in parts.items():  # kept on the device: no host sync until the step's one check
                 totals[k] = totals.get(k, 0.0) + v / accum
@@ -126,7 +127,8 @@ class TrainStep:
         # and optimizer state stay float32.
         bf16 = self.cfg.model.backbone_dtype == "bfloat16"
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16):
-            out = self.backend.module(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000, **inputs)
+            out = self.backend.module(latents=losses.add_noise(latents, noise, sigmas), timestep=sigmas * 1000,
+                                      **inputs)
         return self.objective.losses(out, latents=latents, noise=noise, batch=batch, apply_dis=apply_dis, step=step,
                                      micro=micro)
 

@@ -13,7 +13,8 @@ Steps are numbered from 1: step N is the N-th optimizer step, and its metrics, m
 logged as step N, the checkpoint after it is `step-N`, an export written then records N steps (wandb's step
 too). A step whose loss or gradient is not finite on any rank is skipped on every rank, counted and logged
 with the ranks that saw it; `train.max_nonfinite` in a row stop the run. In a run of several processes a
-failing rank ends the whole job within the collective timeouts (core/watchdog.py, `comm.*`). Checkpoints (checkpoints/state.py) hold the run's named
+failing rank ends the whole job within the collective timeouts (core/watchdog.py, `comm.*`). Checkpoints
+(checkpoints/state.py) hold the run's named
 Stateful parts; where a run starts, when it saves and the write in flight are its checkpointer's
 (checkpoints/checkpointer.py); `train.resume=auto` continues from the newest complete one. SIGUSR1/SIGTERM save
 and stop at the next step boundary (train/preemption.py).
@@ -335,8 +336,8 @@ class Trainer:
             print(f"step {self.step + 1}: non-finite loss or gradient{' on ' + where if where else ''}, step skipped"
                   f"{' on all ranks' if where else ''} ({n} in a row)", flush=True)
         if n >= limit:
-            raise TrainingError(f"{where + ': ' if where else ''}non-finite loss or gradient in {n} consecutive step{'s' * (n > 1)} "
-                                f"(the last: step "
+            raise TrainingError(f"{where + ': ' if where else ''}non-finite loss or gradient in {n} consecutive "
+                                f"step{'s' * (n > 1)} (the last: step "
                                 f"{self.step + 1}; train.max_nonfinite={limit}); lower optim.lr or check the data",
                                 collective=True)
         return metrics
