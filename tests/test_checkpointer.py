@@ -11,7 +11,7 @@ import torch.distributed as dist
 
 from checkpoints import state as ckpt
 from checkpoints.checkpointer import Checkpointer, resume_point
-from core.config import CheckpointConfig, Config
+from core.config import Config
 from core.config_io import ConfigError, yaml_text
 
 

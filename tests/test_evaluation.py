@@ -514,8 +514,8 @@ def test_a_refused_evaluation_leaves_nothing_and_a_running_one_says_what_it_does
 
 def test_a_bug_inside_an_evaluation_leaves_with_its_traceback_and_bad_input_is_one_line(tiny_export, tiny_shards,
                                                                                       tmp_path, capsys, monkeypatch):
-    """Issue 44: a torch shape error inside an evaluation is a bug: it leaves with its traceback, not as one line and
-    exit 2; bad input is still one line, exit 2, nothing written."""
+    """A torch shape error inside an evaluation is a bug: it leaves with its traceback, not as one line and exit 2;
+    bad input is still one line, exit 2, nothing written."""
     from evaluation import metrics
 
     psnr = metrics.psnr

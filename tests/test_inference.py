@@ -189,8 +189,10 @@ def test_an_export_of_another_format_version_is_refused_in_one_line_naming_it(tm
     again = "; export its checkpoint again (python -m checkpoints.export)"
     for version, words in ((1, "format_version 1 is not the one this package reads ('xembody-export' version 4)"),
                            (2, "format_version 2 is not the one this package reads"),
-                           (3, f"format_version 3 is not the one this package reads ('xembody-export' version 4){again}"),
-                           (5, "format_version 5 is newer than the one this package reads ('xembody-export' version 4)")):
+                           (3, f"format_version 3 is not the one this package reads ('xembody-export' version 4)"
+                               f"{again}"),
+                           (5, "format_version 5 is newer than the one this package reads "
+                               "('xembody-export' version 4)")):
         (out / "config.json").write_text(json.dumps(dict(config, format_version=version)))
         for load in (inference.load, load_exported):
             with pytest.raises(ValueError) as err:

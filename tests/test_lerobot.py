@@ -212,8 +212,8 @@ def test_bad_input_is_one_line_and_writes_nothing(human, tmp_path, capsys, argv,
 def test_without_the_lerobot_extra_the_export_is_refused_in_one_line_before_anything_is_written(human, tmp_path,
                                                                                                 capsys, monkeypatch,
                                                                                                 missing):
-    """Issue 44: not a ModuleNotFoundError traceback midway through the export, but one line naming the install
-    command, exit 2, no folder. The extra's module is made missing as Python marks one (None in sys.modules)."""
+    """Without the lerobot extra the export gives no ModuleNotFoundError traceback midway, but one line naming the
+    install command, exit 2, no folder. The extra's module is made missing as Python marks one (None in sys.modules)."""
     out = tmp_path / "robot"
     monkeypatch.setitem(sys.modules, missing, None)
     assert export(["--shards", str(human), "--out", str(out), "--no-progress"]) == 2
