@@ -1,4 +1,4 @@
-"""core/cli.py, the one exit-status rule every command follows (issue 26): 0 done, 2 bad input, 1 the environment,
+"""core/cli.py, the one exit-status rule every command follows: 0 done, 2 bad input, 1 the environment,
 130 Ctrl-C; one line, and a traceback only when asked for."""
 
 from __future__ import annotations

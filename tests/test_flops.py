@@ -84,8 +84,7 @@ def test_paper_setting_is_about_1_2_pflop_three_quarters_attention():
 
 
 def test_the_command_takes_the_preset_and_shape_it_is_given(capsys):
-    """`python -m model.flops --preset tiny ...` (then train.flops) counted the paper's setting whatever it was given
-    (issue 19)."""
+    """`python -m model.flops --preset tiny ...` counts the preset and shape it is given, not the paper's setting."""
     from model.flops import main, setting
 
     backbone, frozen = build_frozen(preset="tiny", pretrained=None, image_encoder=None, max_text_len=None, seed=0)

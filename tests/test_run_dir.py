@@ -1,5 +1,5 @@
 """The run directory as users treat it: one writer at a time, moved between file systems, named by a relative
-path, continued from a checkpoint into a new directory, interrupted with Ctrl-C (issue 19)."""
+path, continued from a checkpoint into a new directory, interrupted with Ctrl-C."""
 
 from __future__ import annotations
 
