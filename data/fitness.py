@@ -3,7 +3,7 @@
 `CHECKS` is the table (docs/data.md, "What each command refuses"): per check, what is found, why it matters, the
 fix, and per command whether it refuses the set (one line, exit 2, before anything is written or loaded) or
 warns (one line on stderr, then goes on). The commands: data.inspect (`inspect`: its verdict is training's),
-training (`train`, train/setup.py, before a weight is read), inference.translate (`translate`),
+training (`train`, data/training_set.py, before a weight is read), inference.translate (`translate`),
 evaluation.evaluate (`evaluate`) and inference.lerobot (`lerobot`). A command a check does not name does not
 make it.
 

@@ -31,6 +31,7 @@ import torch
 
 from core.config import Config
 from core.config_io import ConfigError
+from data import training_set
 from data.clips import cut_clip
 from data.schema import SampleError, decode_precomputed, decode_sample, is_precomputed
 from data.stream import ShardStream
@@ -160,15 +161,6 @@ def _precomputed_facts(sample: dict, cfg: Config, facts: ModelFacts) -> SampleFa
                        f["image_features"].shape[0])
 
 
-def open_shards(cfg: Config, world: int) -> ShardStream:
-    """The training stream's plan of the shard set (its tar headers indexed, nothing decoded)."""
-    urls = setup.run_shards(cfg)
-    d = cfg.data
-    return ShardStream(urls, batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames, height=d.height,
-                       width=d.width, fps=d.fps, rank=0, world_size=world, shuffle=d.shuffle, chunk_size=d.chunk_size,
-                       mask_kind=d.mask)
-
-
 def meta_model(cfg: Config, facts: ModelFacts) -> ConditionedVACE:
     """The conditioned model at the configs' dimensions on the meta device (nothing allocated, nothing read)."""
     from diffusers import WanVACETransformer3DModel
@@ -279,11 +271,9 @@ def make_plan(cfg: Config, h: Host, *, deepspeed_launch: bool = False) -> Plan:
         notes.append("train.device is cuda and no GPU is visible here: the GPU count is checked where the run starts")
     parallelism = setup.choose_parallelism(cfg, h.world_size, deepspeed_launch=deepspeed_launch)
     facts = model_facts(cfg)
-    stream = open_shards(cfg, h.world_size)
-    samples = sum(stream.counts)
-    steps_per_epoch = setup.check_samples(cfg, h.world_size, samples)
-    found = setup.check_shard_fitness(cfg, stream.urls, stream.indexes)
-    notes += [f"warning: {line}" for line in setup.unpaired_losses(cfg, h.world_size, found).values()]
+    data = training_set.open_training_set(cfg, h.world_size)
+    stream, samples, steps_per_epoch = data.stream, sum(data.stream.counts), data.steps_per_epoch
+    notes += [f"warning: {line}" for line in setup.unpaired_losses(cfg, h.world_size, data).values()]
     sample = read_one_sample(stream, cfg, facts)
     model = meta_model(cfg, facts)
     groups = [(g["name"], sum(p.numel() for p in g["params"]), g["lr"], g["weight_decay"])
@@ -296,7 +286,7 @@ def make_plan(cfg: Config, h: Host, *, deepspeed_launch: bool = False) -> Plan:
     peak, peak_of = _peak(cfg, h, notes)
     c = facts.transformer
     tokens = latent[0] // c["patch_size"][0] * (latent[1] // c["patch_size"][1]) * (latent[2] // c["patch_size"][2])
-    return Plan(world=h.world_size, parallelism=parallelism, global_batch=setup.global_batch(cfg, h.world_size),
+    return Plan(world=h.world_size, parallelism=parallelism, global_batch=training_set.global_batch(cfg, h.world_size),
                 shards=len(stream.urls), samples=samples, sample=sample, model_from=facts.where,
                 trainable=sum(p.numel() for _, p in model.trainable_named_parameters()),
                 frozen_backbone=sum(p.numel() for p in model.backbone.parameters()), encoders=encoders,

@@ -17,8 +17,7 @@ from core import distributed as dist_utils
 from core.config import Config
 from core.config_io import ConfigError, dump_yaml
 from core.lock import Busy, FolderLock
-from data import fitness, provenance
-from data.shards import list_shards
+from data.training_set import TrainingSet, global_batch
 from model import build, parallelize
 from model.conditioned import ConditionedVACE
 from model.frozen import FrozenModels
@@ -77,55 +76,13 @@ def check_devices(cfg: Config, *, local_processes: int, visible_gpus: int) -> No
             f"{os.environ.get('CUDA_VISIBLE_DEVICES', 'unset')}); launch at most {visible_gpus} processes per node")
 
 
-def _listed(key: str, pattern: str) -> list[str]:
-    try:
-        return list_shards(pattern)
-    except FileNotFoundError as e:
-        raise ConfigError(f"{key}: {e}") from None
-
-
-def run_shards(cfg: Config) -> list[str]:
-    """The training shards; the held-out ones are checked too whenever eval.shards is set (a validation set that
-    names nothing is a mistake even while eval.every_steps is 0)."""
-    shards = _listed("data.shards", cfg.data.shards)
-    if cfg.eval.shards is not None:
-        _listed("eval.shards", cfg.eval.shards)
-    return shards
-
-
-def global_batch(cfg: Config, world: int) -> int:
-    return cfg.data.batch_size * world * cfg.train.grad_accum
-
-
-def check_samples(cfg: Config, world: int, samples: int) -> float:
-    """Refuse a shard set smaller than one global batch; return optimizer steps per epoch (data/stream.py: each
-    epoch reads the largest multiple of batch x world samples; accumulation spans epochs)."""
-    batch = global_batch(cfg, world)
-    if samples < batch:
-        raise ConfigError(
-            f"data.shards: {cfg.data.shards} holds {samples} samples, fewer than one global batch of {batch} "
-            f"(data.batch_size {cfg.data.batch_size} x {world} processes x train.grad_accum {cfg.train.grad_accum})")
-    per_rank_batches = samples // (cfg.data.batch_size * world)
-    return per_rank_batches / cfg.train.grad_accum
-
-
-def check_shard_fitness(cfg: Config, urls: list[str], indexes: dict) -> provenance.Survey:
-    """Refuse a shard set the method cannot learn from (data/fitness.py: all-ones or empty agent masks, no object
-    trajectories, one image per embodiment) unless data.allow_departures names it, in one line naming the fix;
-    what it names is said as a warning (rank 0). Returns the survey it judged."""
-    found = provenance.survey(urls, indexes=indexes)
-    fitness.judge(fitness.found(found), "train", cfg.data.allow_departures).enforce(
-        f"data.shards: {cfg.data.shards}", error=ConfigError, say=dist_utils.rank() == 0)
-    return found
-
-
 # The losses that need pairs in a batch (the contrastive ones gathered over the ranks, the bound over its pairs), the
 # weight that turns each on, and the label its pairs share.
 PAIRED_LOSSES = (("L_task_contrast", "lambda_task", "task"), ("L_emb_contrast", "lambda_emb", "emb"),
                  ("L_disentangle", "lambda_dis", None))
 
 
-def unpaired_losses(cfg: Config, world: int, found: provenance.Survey) -> dict[str, str]:
+def unpaired_losses(cfg: Config, world: int, data: TrainingSet) -> dict[str, str]:
     """Before the first step, what every batch of the run will leave without pairs, {train.objective.UNPAIRED
     name: one line}: a micro-batch of one clip over all ranks (every loss that needs pairs is 0), or a set of one
     task or one embodiment (its contrastive loss has no negative in any batch). Only the losses that are on."""
@@ -139,7 +96,7 @@ def unpaired_losses(cfg: Config, world: int, found: provenance.Survey) -> dict[s
             f"{', '.join(on)} have no pairs and are 0 at every step (the model learns from flow matching alone); "
             "raise data.batch_size to at least 2")}
     out = {}
-    labels = {"task": {f.task for f in found.all()}, "emb": set(found.per_embodiment)}
+    labels = {"task": data.tasks, "emb": data.embodiments}
     for name, _, space in PAIRED_LOSSES:
         if space is not None and name in on and len(labels[space]) == 1:
             what = "task" if space == "task" else "embodiment"

@@ -45,7 +45,7 @@ from core import watchdog
 from core.cli import UserError
 from core.config import Config
 from core.config_io import ConfigError, yaml_text
-from data.stream import ShardStream
+from data.training_set import open_training_set
 from evaluation.validation import Validator
 from model import build
 from model import flops as flop_model
@@ -135,18 +135,11 @@ class Trainer:
         self.parallelism = setup.choose_parallelism(
             cfg, self.world, deepspeed_launch=self.accelerator.distributed_type == DistributedType.DEEPSPEED)
         self.run_dir = setup.run_dir_of(cfg)
-        shards = setup.run_shards(cfg)
         # The data is checked before the run directory is touched: a refusal leaves nothing there.
-        d = cfg.data
-        self.stream = ShardStream(
-            shards, batch_size=d.batch_size, seed=cfg.train.seed, num_frames=d.num_frames, height=d.height,
-            width=d.width, fps=d.fps, rank=self.rank, world_size=self.world, num_workers=d.num_workers,
-            shuffle=d.shuffle, chunk_size=d.chunk_size, max_bad_fraction=d.max_bad_fraction, mask_kind=d.mask,
-        )
-        setup.check_samples(cfg, self.world, sum(self.stream.counts))
-        found = setup.check_shard_fitness(cfg, self.stream.urls, self.stream.indexes)
+        data = open_training_set(cfg, self.world, rank=self.rank)
+        self.stream = data.stream
         # What every batch leaves a loss without is said now; what some batch does, the first time it happens.
-        self._unpaired_said = setup.unpaired_losses(cfg, self.world, found)
+        self._unpaired_said = setup.unpaired_losses(cfg, self.world, data)
         self._say = lambda line: print(line, file=sys.stderr, flush=True)
         for line in self._unpaired_said.values():
             self._warn(line)
