@@ -74,8 +74,7 @@ class Objective:
 
     def __init__(self, cfg: Config, club: CLUBEstimator, *, device: torch.device):
         self.cfg, self.device = cfg, device
-        self.club = club.to(device)
-        dist_utils.broadcast_module(self.club)  # replicated: identical on every rank
+        self.club = club.to(device)  # replicated by its builder (train/setup.py training_step)
         c = cfg.club
         self.opt = torch.optim.AdamW(self.club.parameters(), lr=c.lr, weight_decay=c.weight_decay)
         self.sched = lr_schedule(self.opt, warmup_steps=c.warmup_steps, total_steps=cfg.train.max_steps,

@@ -144,7 +144,10 @@ def training_step(cfg: Config, model: ConditionedVACE, frozen: FrozenModels, dev
     wraps both), the objective with its CLUB estimator."""
     bf16_compute = device.type == "cuda" and cfg.model.backbone_dtype == "bfloat16"
     parallelize.parallelize(model, cfg.model, device=device, fsdp=parallelism == "fsdp", bf16_compute=bf16_compute)
-    objective = Objective(cfg, build.club_estimator(cfg.model, cfg.club), device=device)
-    opt, sched = main_optimizer(model.trainable_named_parameters(), cfg.optim, total_steps=cfg.train.max_steps)
+    named = model.trainable_named_parameters()
+    club = build.club_estimator(cfg.model, cfg.club).to(device)
+    dist_utils.broadcast_module(club)  # replicated: identical on every rank
+    objective = Objective(cfg, club, device=device)
+    opt, sched = main_optimizer(named, cfg.optim, total_steps=cfg.train.max_steps)
     return TrainStep(cfg=cfg, model=model, frozen=frozen, objective=objective, opt=opt, sched=sched, device=device,
                      backend=backend.make(cfg, model, opt, parallelism=parallelism, accelerator=accelerator))
