@@ -3,11 +3,10 @@
     python -m bench.callpath [KEY=VALUE ...]
 
 Writes 16 synthetic clips to a temporary folder, then runs `train/main.py --config configs/demo.yaml
-train.max_steps=1 ...` in this process under a trace hook (calls only) until `TrainStep.__call__` is entered, and
-prints: the control path (the package's frames on the stack at that moment, outermost first: the files and calls the control
-passes through from `main()` to the step) and every package file whose functions ran before it, outside imports
-(what the run builds). Extra KEY=VALUE overrides go to the training command.
-"""
+train.max_steps=1 ...` in this process under a trace hook (calls only) until `TrainStep.__call__` is entered,
+and prints the control path (the package's frames on the stack at that moment, outermost first: the files and
+calls the control passes through from `main()` to the step) and every package file whose functions ran before
+it, outside imports (what the run builds). Extra KEY=VALUE overrides go to the training command.
 
 from __future__ import annotations
 
