@@ -7,6 +7,7 @@ train.max_steps=1 ...` in this process under a trace hook (calls only) until `Tr
 and prints the control path (the package's frames on the stack at that moment, outermost first: the files and
 calls the control passes through from `main()` to the step) and every package file whose functions ran before
 it, outside imports (what the run builds). Extra KEY=VALUE overrides go to the training command.
+"""
 
 from __future__ import annotations
 
