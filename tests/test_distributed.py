@@ -102,8 +102,8 @@ def test_sigusr1_saves_at_the_next_step_and_resume_matches(reference, tiny_shard
 @pytest.mark.parametrize("before, after", [(2, 1), (1, 2)])
 def test_checkpoint_resumes_on_another_number_of_processes(tiny_shards, tmp_path, before, after):
     out = tmp_path / "run"
-    _launch(before, _args(tiny_shards, out, "train.stop_after_steps=3"))
-    result = _launch(after, _args(tiny_shards, out, "train.max_steps=5"))
+    _launch(before, _args(tiny_shards, out, "train.max_steps=5", "train.stop_after_steps=3"))
+    result = _launch(after, _args(tiny_shards, out, "train.max_steps=5"))  # the cosine's horizon kept
     assert "resumed from" in result.stdout and "exported weights" in result.stdout
     steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert steps == [1, 2, 3, 4, 5]  # one numbering: the step after which its checkpoint is named
