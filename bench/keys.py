@@ -178,11 +178,18 @@ def folder_digest(folder: Path, suffixes: tuple[str, ...] = (".tar", ".safetenso
 
 
 def versions() -> dict[str, str]:
-    """The installed versions of the libraries whose numerics a result depends on."""
+    """The installed versions of the libraries whose numerics a result depends on, and the kernels torch runs on
+    this machine (`kernels`: the CPU's vector extension torch dispatches to, AVX2 or AVX512, and the GPU's name when
+    one is used): the same code and data train to other weights on another kernel set, so a cell computed on one
+    machine is not served on another."""
+    import torch
+
     found = {}
     for name in LIBRARIES:
         try:
             found[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             found[name] = "absent"
+    gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"
+    found["kernels"] = f"cpu {torch.backends.cpu.get_cpu_capability()}, {gpu}"
     return found

@@ -213,6 +213,16 @@ def test_the_departures_table_gives_paper_minus_default_per_departure():
     assert R.departures_table(results, _spec(steps=(200,), slugs=("full",))) == ""
 
 
+def test_a_cells_versions_name_the_kernels_torch_runs_on():
+    """The same code and data train to other weights on another CPU's kernels: the key holds them."""
+    import torch
+
+    from bench.keys import versions
+
+    found = versions()
+    assert found["kernels"].startswith(f"cpu {torch.backends.cpu.get_cpu_capability()}, ") and found["torch"]
+
+
 def test_a_digest_of_the_code_ignores_comments_docstrings_and_config_defaults_but_not_code(tmp_path):
     for package in ("core", "train"):
         shutil.copytree(ROOT / package, tmp_path / package, ignore=shutil.ignore_patterns("__pycache__"))
