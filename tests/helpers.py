@@ -1,4 +1,5 @@
-"""Sample builders shared by the data tests: encoded synthetic clips, tars, and one planted fault of each kind."""
+"""Sample builders shared by the data tests: encoded synthetic clips, tars, and one planted fault of each kind; the
+demo run's arguments shared by the training tests."""
 
 from __future__ import annotations
 
@@ -68,3 +69,25 @@ def translation_inputs(root: Path, *, clip: dict | None = None, sampler: dict | 
     synthetic_shards.write_dataset(out=str(shards), num_clips=8, seed=0, frames=5, height=32, width=32, image_size=32,
                             clips_per_shard=3)  # shards of 3, 3 and 2 clips
     return dict(root=root, export=export, image=root / "robot.png", shards=shards)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+STEPS = 8  # 3 steps per epoch at 2 ranks x 2 clips over 12 clips: the runs cross two epoch boundaries
+
+
+def demo_args(shards, out, *extra) -> list[str]:
+    """train/main.py's arguments for the demo config on the tiny shards, `STEPS` steps into `out`."""
+    return [
+        "--config", str(ROOT / "configs" / "demo.yaml"), f"data.shards={shards}", "data.num_frames=5",
+        "data.height=32", "data.width=32", "data.batch_size=2", f"train.max_steps={STEPS}", "logging.every=1",
+        "club.main_every=2", "train.record_keys=true", "optim.lr=1e-3", "optim.warmup_steps=2",
+        "optim.schedule=cosine", f"train.output_dir={out}", *extra,
+    ]
+
+
+def demo_config(shards, out, *extra):
+    """The demo run's Config in this process, on the CPU."""
+    from core.config import Config
+    from core.config_io import load_config
+
+    return load_config(Config, demo_args(shards, out, "train.device=cpu", "train.record_keys=false", *extra))

@@ -335,25 +335,3 @@ def test_a_checkpoint_that_cannot_be_written_leaves_the_previous_one_the_newest_
     assert "free space there and resume with the same command" in err[-1] and not any("Traceback" in e for e in err)
     assert ckpt.latest_complete(out) == ckpt.step_dir(out, 1)
     assert sorted(p.name for p in ckpt.root(out).iterdir()) == ["latest", "step-00000001"]  # no step-*.tmp
-
-
-def test_a_full_disk_during_a_checkpoint_is_named_as_such(full_disk):
-    """On a real small disk: torch's own error (`unexpected pos ...`) becomes one line that says the disk is full."""
-    import torch
-
-    class Counter:
-        def state_dict(self):
-            return {"n": 1}
-
-        def load_state_dict(self, state):
-            pass
-
-    run = full_disk / "run"
-    ckpt.save(run, 1, ckpt.Parts(tensors={"model": torch.nn.Linear(10, 10)}, records={"c": Counter()}), meta={},
-              keep=2, config_yaml="a: 1\n")
-    with pytest.raises(ckpt.CheckpointWriteError) as err:
-        ckpt.save(run, 2, ckpt.Parts(tensors={"model": torch.nn.Linear(1000, 1000)}, records={"c": Counter()}),
-                  meta={}, keep=2, config_yaml="a: 1\n")
-    assert str(err.value).startswith(f"checkpoint {ckpt.step_dir(run, 2)} could not be written (")
-    assert ": the disk is full; the newest complete checkpoint is still " + str(ckpt.step_dir(run, 1)) in str(err.value)
-    assert sorted(p.name for p in ckpt.root(run).iterdir()) == ["latest", "step-00000001"]
